@@ -1,0 +1,303 @@
+//! The backend seam: models are written once against [`Backend`], and run on the GPU
+//! ([`crate::gpu::GpuBackend`], WGSL kernels through wgpu) or on the CPU reference
+//! ([`crate::ops::CpuBackend`], the plain-Rust references of the same maths). A parity test can then
+//! compare whole models as well as single ops.
+//!
+//! Conventions shared by every op:
+//! - Activations are f32. Weight tensors (the `w`, `b`, `gamma` arguments) may be stored as f16 (the
+//!   checkpoint's F16 tensors stay f16 on the GPU) or f32; they are read as f32 exactly.
+//! - Shapes are row-major, PyTorch order. "Rows" = the product of all dims but the last.
+//! - Every op checks its input shapes and returns [`Error::Shape`](crate::Error) naming the op and
+//!   the shapes instead of panicking.
+//! - Backward ops return gradients w.r.t. their inputs (`*_backward`) and, where the op has weights,
+//!   w.r.t. the weights (`*_backward_weight`).
+
+use crate::Result;
+
+/// Storage type of a tensor's elements.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum DType {
+    F32,
+    F16,
+}
+
+/// Host-side data for an upload of weights, as it sits in a checkpoint (already converted from
+/// BF16 where the file had BF16, since no kernel reads BF16).
+#[derive(Clone, Copy, Debug)]
+pub enum HostData<'a> {
+    F32(&'a [f32]),
+    F16(&'a [half::f16]),
+}
+
+impl HostData<'_> {
+    pub fn len(&self) -> usize {
+        match self {
+            HostData::F32(d) => d.len(),
+            HostData::F16(d) => d.len(),
+        }
+    }
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    pub fn dtype(&self) -> DType {
+        match self {
+            HostData::F32(_) => DType::F32,
+            HostData::F16(_) => DType::F16,
+        }
+    }
+    pub fn to_f32(&self) -> Vec<f32> {
+        match self {
+            HostData::F32(d) => d.to_vec(),
+            HostData::F16(d) => d.iter().map(|v| v.to_f32()).collect(),
+        }
+    }
+}
+
+/// What every backend tensor can tell about itself.
+pub trait TensorInfo: Clone {
+    fn shape(&self) -> &[usize];
+    fn dtype(&self) -> DType;
+    fn numel(&self) -> usize {
+        self.shape().iter().product()
+    }
+}
+
+/// The two 3D convolutions stage 1 uses. Weights are PyTorch Conv3d layout
+/// `[out, in, k, k, k]`, cross-correlation, zero padding.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Conv3dKind {
+    /// kernel 3, stride 1, padding 1: `[B,Ci,D,H,W] → [B,Co,D,H,W]`.
+    K3P1,
+    /// kernel 2, stride 2, padding 0: `[B,Ci,D,H,W] → [B,Co,D/2,H/2,W/2]` (D, H, W even).
+    K2S2,
+}
+
+impl Conv3dKind {
+    pub fn kernel(self) -> usize {
+        match self {
+            Conv3dKind::K3P1 => 3,
+            Conv3dKind::K2S2 => 2,
+        }
+    }
+}
+
+/// Unary activations.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Act {
+    /// x·σ(x)
+    Silu,
+    /// 0.5·x·(1 + tanh(√(2/π)·(x + 0.044715·x³)))  (TRELLIS's MLP)
+    GeluTanh,
+    /// 0.5·x·(1 + erf(x/√2))  (DINOv2's MLP)
+    GeluErf,
+    /// 1/(1 + e^(−x))
+    Sigmoid,
+}
+
+/// The op set the models, the sampler and the guidance energies are written against.
+///
+/// All methods take `&self`; a GPU backend records into an internal command encoder and submits
+/// on [`Backend::download`] or [`Backend::flush`], so a whole forward is one submit.
+pub trait Backend {
+    type Tensor: TensorInfo;
+
+    /// Short name for messages ("cpu", or the adapter name).
+    fn name(&self) -> String;
+
+    // ---- data movement -------------------------------------------------------------------
+    /// Upload f32 activations of `shape` (`data.len()` must equal the product of `shape`).
+    fn upload(&self, shape: &[usize], data: &[f32]) -> Result<Self::Tensor>;
+    /// Upload a weight tensor, keeping f16 as f16 where the backend can read it.
+    fn upload_weight(&self, shape: &[usize], data: HostData<'_>) -> Result<Self::Tensor>;
+    fn zeros(&self, shape: &[usize]) -> Result<Self::Tensor>;
+    /// Read a tensor back as f32 (flushes pending work).
+    fn download(&self, t: &Self::Tensor) -> Result<Vec<f32>>;
+    /// Submit pending work (no-op on the CPU).
+    fn flush(&self) -> Result<()> {
+        Ok(())
+    }
+    /// The same data under another shape with the same element count (no copy where possible).
+    fn reshape(&self, t: &Self::Tensor, shape: &[usize]) -> Result<Self::Tensor>;
+
+    // ---- layout --------------------------------------------------------------------------
+    /// `[B, C, N] → [B, N, C]` (N = product of the trailing spatial dims of a `[B,C,D,H,W]`
+    /// volume; pass the volume reshaped to `[B, C, N]`). Its own inverse with C and N swapped.
+    fn transpose_last2(&self, x: &Self::Tensor) -> Result<Self::Tensor>;
+    /// `x[..., start .. start+len]` along the last dim.
+    fn slice_last(&self, x: &Self::Tensor, start: usize, len: usize) -> Result<Self::Tensor>;
+    /// Concatenate along the last dim (all leading dims equal).
+    fn concat_last(&self, xs: &[&Self::Tensor]) -> Result<Self::Tensor>;
+
+    // ---- elementwise ---------------------------------------------------------------------
+    /// `a + b`, where `b`'s shape equals `a`'s or is a suffix of it (broadcast over leading dims).
+    fn add(&self, a: &Self::Tensor, b: &Self::Tensor) -> Result<Self::Tensor>;
+    /// `α·a + β·b` (same shapes).
+    fn axpby(
+        &self,
+        alpha: f32,
+        a: &Self::Tensor,
+        beta: f32,
+        b: &Self::Tensor,
+    ) -> Result<Self::Tensor>;
+    /// `a ⊙ b` (same shapes).
+    fn mul(&self, a: &Self::Tensor, b: &Self::Tensor) -> Result<Self::Tensor>;
+    /// `s·x`.
+    fn scale(&self, x: &Self::Tensor, s: f32) -> Result<Self::Tensor>;
+    fn act(&self, act: Act, x: &Self::Tensor) -> Result<Self::Tensor>;
+    /// `dy ⊙ act'(x)`.
+    fn act_backward(&self, act: Act, x: &Self::Tensor, dy: &Self::Tensor) -> Result<Self::Tensor>;
+    /// adaLN modulate: `x [B, L, C]`, `shift`, `scale` `[B, C]` → `x·(1 + scale) + shift`.
+    fn modulate(
+        &self,
+        x: &Self::Tensor,
+        shift: &Self::Tensor,
+        scale: &Self::Tensor,
+    ) -> Result<Self::Tensor>;
+    /// Gradient of [`Backend::modulate`] w.r.t. x: `dy·(1 + scale)`.
+    fn modulate_backward(&self, dy: &Self::Tensor, scale: &Self::Tensor) -> Result<Self::Tensor>;
+    /// Gated residual: `x [B, L, C] + gate [B, C] ⊙ h [B, L, C]`.
+    fn gated_residual(
+        &self,
+        x: &Self::Tensor,
+        gate: &Self::Tensor,
+        h: &Self::Tensor,
+    ) -> Result<Self::Tensor>;
+    /// `gate [B, C] ⊙ dy [B, L, C]` — the gradient of the gated residual w.r.t. h
+    /// (w.r.t. x it is dy itself).
+    fn gate_backward(&self, dy: &Self::Tensor, gate: &Self::Tensor) -> Result<Self::Tensor>;
+    /// Sum of all elements of each tensor, `Σ a ⊙ b` (read back; for energies and tests).
+    fn dot(&self, a: &Self::Tensor, b: &Self::Tensor) -> Result<f32>;
+
+    // ---- matmul --------------------------------------------------------------------------
+    /// `y = x·Wᵀ + b`: `x [.., in]`, `w [out, in]` (PyTorch Linear), `b [out]` → `[.., out]`.
+    fn linear(
+        &self,
+        x: &Self::Tensor,
+        w: &Self::Tensor,
+        b: Option<&Self::Tensor>,
+    ) -> Result<Self::Tensor>;
+    /// `dX = dY·W`.
+    fn linear_backward(&self, dy: &Self::Tensor, w: &Self::Tensor) -> Result<Self::Tensor>;
+    /// `(dW = dYᵀ·X, db = Σ_rows dY)`, both f32.
+    fn linear_backward_weight(
+        &self,
+        dy: &Self::Tensor,
+        x: &Self::Tensor,
+    ) -> Result<(Self::Tensor, Self::Tensor)>;
+
+    // ---- norms ---------------------------------------------------------------------------
+    /// LayerNorm over the last dim, biased variance, optional affine `w`, `b` `[C]`.
+    fn layer_norm(
+        &self,
+        x: &Self::Tensor,
+        w: Option<&Self::Tensor>,
+        b: Option<&Self::Tensor>,
+        eps: f32,
+    ) -> Result<Self::Tensor>;
+    /// Gradient w.r.t. x of [`Backend::layer_norm`].
+    fn layer_norm_backward(
+        &self,
+        x: &Self::Tensor,
+        w: Option<&Self::Tensor>,
+        dy: &Self::Tensor,
+        eps: f32,
+    ) -> Result<Self::Tensor>;
+    /// `(dw, db)` of the affine LayerNorm.
+    fn layer_norm_backward_weight(
+        &self,
+        x: &Self::Tensor,
+        dy: &Self::Tensor,
+        eps: f32,
+    ) -> Result<(Self::Tensor, Self::Tensor)>;
+    /// Channel LayerNorm of a volume `[B, C, D, H, W]`: normalise over C per voxel, affine.
+    fn channel_layer_norm(
+        &self,
+        x: &Self::Tensor,
+        w: &Self::Tensor,
+        b: &Self::Tensor,
+        eps: f32,
+    ) -> Result<Self::Tensor>;
+    fn channel_layer_norm_backward(
+        &self,
+        x: &Self::Tensor,
+        w: &Self::Tensor,
+        dy: &Self::Tensor,
+        eps: f32,
+    ) -> Result<Self::Tensor>;
+    fn channel_layer_norm_backward_weight(
+        &self,
+        x: &Self::Tensor,
+        dy: &Self::Tensor,
+        eps: f32,
+    ) -> Result<(Self::Tensor, Self::Tensor)>;
+    /// TRELLIS's per-head "RMS norm": `x [.., H·D]`, `gamma [H, D]`:
+    /// `y = x / max(‖x_head‖₂, 1e-12) · gamma · √D`.
+    fn head_l2_norm(&self, x: &Self::Tensor, gamma: &Self::Tensor) -> Result<Self::Tensor>;
+    fn head_l2_norm_backward(
+        &self,
+        x: &Self::Tensor,
+        gamma: &Self::Tensor,
+        dy: &Self::Tensor,
+    ) -> Result<Self::Tensor>;
+
+    // ---- attention -----------------------------------------------------------------------
+    /// Multi-head softmax attention: `q [B, Lq, H·D]`, `k`, `v [B, Lk, H·D]`, optional additive
+    /// per-key bias `[B, Lk]` (the same for every head and query) →
+    /// `softmax(q·kᵀ·scale + bias)·v`, `[B, Lq, H·D]`.
+    fn attention(
+        &self,
+        q: &Self::Tensor,
+        k: &Self::Tensor,
+        v: &Self::Tensor,
+        heads: usize,
+        key_bias: Option<&Self::Tensor>,
+        scale: f32,
+    ) -> Result<Self::Tensor>;
+    /// `(dq, dk, dv)` of [`Backend::attention`] (the bias is a constant).
+    #[allow(clippy::too_many_arguments)]
+    fn attention_backward(
+        &self,
+        q: &Self::Tensor,
+        k: &Self::Tensor,
+        v: &Self::Tensor,
+        heads: usize,
+        key_bias: Option<&Self::Tensor>,
+        scale: f32,
+        dy: &Self::Tensor,
+    ) -> Result<(Self::Tensor, Self::Tensor, Self::Tensor)>;
+
+    // ---- conv3d --------------------------------------------------------------------------
+    /// 3D convolution (see [`Conv3dKind`]), `w [Co, Ci, k, k, k]`, `b [Co]`.
+    fn conv3d(
+        &self,
+        kind: Conv3dKind,
+        x: &Self::Tensor,
+        w: &Self::Tensor,
+        b: Option<&Self::Tensor>,
+    ) -> Result<Self::Tensor>;
+    /// Gradient w.r.t. x. `in_shape` is x's shape.
+    fn conv3d_backward(
+        &self,
+        kind: Conv3dKind,
+        dy: &Self::Tensor,
+        w: &Self::Tensor,
+        in_shape: &[usize],
+    ) -> Result<Self::Tensor>;
+    /// `(dw, db)`.
+    fn conv3d_backward_weight(
+        &self,
+        kind: Conv3dKind,
+        dy: &Self::Tensor,
+        x: &Self::Tensor,
+    ) -> Result<(Self::Tensor, Self::Tensor)>;
+    /// 3D pixel shuffle, factor 2: `[B, C·8, D, H, W] → [B, C, 2D, 2H, 2W]`, input channel
+    /// `c·8 + sx·4 + sy·2 + sz` → output voxel `(2d + sx, 2h + sy, 2w + sz)` of channel c.
+    fn pixel_shuffle3d(&self, x: &Self::Tensor) -> Result<Self::Tensor>;
+    /// The inverse permutation (= the backward of the shuffle).
+    fn pixel_unshuffle3d(&self, x: &Self::Tensor) -> Result<Self::Tensor>;
+
+    // ---- embeddings ----------------------------------------------------------------------
+    /// TRELLIS timestep embedding of `t` (already ×1000): `[len(t), dim]`,
+    /// `[cos(t·f_i), sin(t·f_i)]`, `f_i = exp(−ln(1e4)·i/(dim/2))`.
+    fn timestep_embedding(&self, t: &[f32], dim: usize) -> Result<Self::Tensor>;
+}

@@ -1,0 +1,1 @@
+//! Geometry and evaluation: occupancy → mesh, mesh I/O, voxelisation, metrics, frames, contacts.
