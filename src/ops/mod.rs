@@ -2,6 +2,14 @@
 //! the plain-Rust CPU reference of the maths and its hand-written backward; `gpu.rs` the dispatch
 //! of the WGSL kernels. [`CpuBackend`] implements [`crate::Backend`] with the references.
 
+pub mod attention;
+pub mod conv3d;
+pub mod elementwise;
+pub mod embeddings;
+pub mod layout;
+pub mod matmul;
+pub mod norms;
+
 use crate::backend::{DType, TensorInfo};
 use std::sync::Arc;
 

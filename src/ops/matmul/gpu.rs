@@ -1,0 +1,1 @@
+//! WGSL dispatch of `kernels/matmul.wgsl`.

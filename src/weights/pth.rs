@@ -1,0 +1,1 @@
+//! PyTorch `.pth` (zip + pickle) state-dict reader.
