@@ -300,4 +300,39 @@ pub trait Backend {
     /// TRELLIS timestep embedding of `t` (already ×1000): `[len(t), dim]`,
     /// `[cos(t·f_i), sin(t·f_i)]`, `f_i = exp(−ln(1e4)·i/(dim/2))`.
     fn timestep_embedding(&self, t: &[f32], dim: usize) -> Result<Self::Tensor>;
+
+    // ---- guidance energies -------------------------------------------------------------
+    /// Upload a pair list `(i, j)` for [`Backend::pair_energy`]: sorted by i, with its segments
+    /// (see [`crate::ops::guidance`]). Integers are stored as f32 (exact below 2²⁴).
+    fn upload_pairs(&self, pairs: &[(u32, u32)]) -> Result<PairSet<Self::Tensor>> {
+        let mut p = pairs.to_vec();
+        let segs = crate::ops::guidance::build_segments(&mut p);
+        if p.is_empty() {
+            return Err(crate::Error::invalid("pair energy: no valid (contact, offset) pairs"));
+        }
+        let flat: Vec<f32> = p.iter().flat_map(|&(i, j)| [i as f32, j as f32]).collect();
+        let sflat: Vec<f32> = segs
+            .iter()
+            .flat_map(|&(i, a, b)| [i as f32, a as f32, b as f32])
+            .collect();
+        Ok(PairSet {
+            pairs: self.upload(&[p.len(), 2], &flat)?,
+            segs: self.upload(&[segs.len(), 3], &sflat)?,
+            count: p.len(),
+        })
+    }
+    /// Drag energy over pairs: `x [Nx, C]`, `y [Ny, C]` (constant) → `(J [1], dJ/dx [Nx, C])`;
+    /// see [`crate::ops::guidance`] for the formulas.
+    fn pair_energy(&self, kind: crate::ops::guidance::PairKind, x: &Self::Tensor,
+        y: &Self::Tensor, pairs: &PairSet<Self::Tensor>) -> Result<(Self::Tensor, Self::Tensor)>;
+}
+
+/// A pair list on a backend (see [`Backend::upload_pairs`]).
+#[derive(Clone, Debug)]
+pub struct PairSet<T> {
+    /// `[P, 2]`: (x row, y row), sorted by x row.
+    pub pairs: T,
+    /// `[U, 3]`: (x row, start, end) into `pairs` per distinct x row.
+    pub segs: T,
+    pub count: usize,
 }

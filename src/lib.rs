@@ -16,6 +16,7 @@ pub mod gpu;
 pub mod guidance;
 pub mod models;
 pub mod ops;
+pub mod pipeline;
 pub mod vision;
 pub mod weights;
 

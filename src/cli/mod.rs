@@ -1,6 +1,9 @@
 //! The command line. `run` dispatches to one module per subcommand.
 
 pub mod args;
+pub mod backend_choice;
+pub mod forward;
+pub mod reconstruct;
 
 use crate::{Error, Result};
 
@@ -32,6 +35,8 @@ pub fn run(args: &[String]) -> Result<i32> {
             print!("{USAGE}");
             Ok(0)
         }
+        "forward" => forward::run(rest),
+        "reconstruct" => reconstruct::run(rest),
         other => {
             let _ = rest;
             Err(Error::usage(format!("unknown command {other:?}\n{USAGE}")))

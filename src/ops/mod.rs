@@ -6,6 +6,7 @@ pub mod attention;
 pub mod conv3d;
 pub mod elementwise;
 pub mod embeddings;
+pub mod guidance;
 pub mod layout;
 pub mod matmul;
 pub mod norms;

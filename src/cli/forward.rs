@@ -1,0 +1,58 @@
+//! `contactgen forward <CKPT> --inputs IN.safetensors --out OUT.safetensors [--backend gpu|cpu]
+//! [--taps all|I,J,..]`: run one checkpoint on named inputs (see [`crate::models::run_forward`]).
+
+use super::args::Args;
+use super::backend_choice::BackendKind;
+use crate::models::{run_forward, Named, Taps};
+use crate::weights::safetensors::{write_f32, SafeTensors};
+use crate::weights::Checkpoint;
+use crate::{Error, Result};
+use std::path::Path;
+
+pub fn run(argv: &[String]) -> Result<i32> {
+    let a = Args::parse(argv, &[])?;
+    let [ckpt] = a.positional.as_slice() else {
+        return Err(Error::usage(
+            "forward <CKPT> --inputs IN.safetensors --out OUT.safetensors [--backend gpu|cpu] \
+             [--taps all|I,J,..]",
+        ));
+    };
+    let inputs = a.require("inputs")?.to_string();
+    let out = a.require("out")?.to_string();
+    let kind = BackendKind::parse(a.get("backend").unwrap_or("gpu"))?;
+    let taps = match a.get("taps") {
+        Some(s) => Taps::parse(s)?,
+        None => Taps::None,
+    };
+    a.finish()?;
+    // every file check happens before any GPU work
+    let ck = Checkpoint::open(Path::new(ckpt))?;
+    let named = read_named(Path::new(&inputs))?;
+    let outputs = crate::with_backend!(kind, |be| run_forward(be, &ck, &named, &taps))?;
+    let views: Vec<(&str, &[usize], &[f32])> = outputs
+        .iter()
+        .map(|n| (n.name.as_str(), n.shape.as_slice(), n.data.as_slice()))
+        .collect();
+    write_f32(Path::new(&out), &views)?;
+    for n in &outputs {
+        eprintln!("{} {:?}", n.name, n.shape);
+    }
+    Ok(0)
+}
+
+/// Every tensor of a safetensors file as f32.
+pub fn read_named(path: &Path) -> Result<Vec<Named>> {
+    let st = SafeTensors::open(path)?;
+    let names: Vec<String> = st.names().map(|s| s.to_string()).collect();
+    names
+        .iter()
+        .map(|n| {
+            let v = st.tensor(n)?;
+            Ok(Named {
+                name: n.clone(),
+                shape: v.shape.to_vec(),
+                data: v.to_f32(),
+            })
+        })
+        .collect()
+}

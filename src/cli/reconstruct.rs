@@ -1,0 +1,210 @@
+//! `contactgen reconstruct`: condition + contacts → mesh, `occupancy.safetensors`, `report.json`.
+
+use super::args::Args;
+use super::backend_choice::BackendKind;
+use crate::flow::SamplerParams;
+use crate::guidance::{GuidanceKind, GuidanceParams};
+use crate::pipeline::{ModelDir, ReconstructOptions, Reconstruction, Reconstructor};
+use crate::weights::safetensors::{write_f32, SafeTensors};
+use crate::{Error, Result};
+use serde_json::json;
+use std::path::{Path, PathBuf};
+
+pub const HELP: &str = "\
+contactgen reconstruct [--model DIR] (--cond COND.safetensors) [--contacts FILE] --out DIR
+  --model DIR            folder with pipeline.json + the checkpoints it names
+                         (default: the embedded assets/default-model)
+  --cond FILE            safetensors holding `cond` [1, N, C]
+  --contacts FILE        text, one `x y z` per line (unit frame), # comments; none = unguided
+  --guidance KIND        none | voxel | latent | feature (default feature)
+  --seed N               noise seed (default 42)      --noise FILE   `noise` [1,8,R,R,R] instead
+  --steps N  --cfg W  --cfg-interval LO,HI  --rescale-t R  --sigma-min S   sampler overrides
+  --lambda A,B,C         step sizes early/middle/late  --recurrence N,N,N  repetitions per step
+  --fine-radius N  --coarse-radius N                   neighbourhood half-widths (10, 2)
+  --mesh-format ply|obj|glb (default ply)   --backend gpu|cpu (default gpu)   --quiet
+";
+
+fn parse_list<T: std::str::FromStr + Clone>(s: &str, n: usize, what: &str) -> Result<Vec<T>> {
+    let v: Vec<T> = s
+        .split(',')
+        .map(|p| p.trim().parse::<T>())
+        .collect::<std::result::Result<_, _>>()
+        .map_err(|_| Error::usage(format!("--{what}: cannot parse {s:?}")))?;
+    if v.len() == 1 && n > 1 {
+        return Ok(vec![v[0].clone(); n]);
+    }
+    if v.len() != n {
+        return Err(Error::usage(format!("--{what}: expected {n} comma-separated values, got {s:?}")));
+    }
+    Ok(v)
+}
+
+/// The embedded default model folder.
+pub fn default_model_dir() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("assets/default-model")
+}
+
+pub fn run(argv: &[String]) -> Result<i32> {
+    let a = Args::parse(argv, &["quiet", "help"])?;
+    if a.flag("help") {
+        print!("{HELP}");
+        return Ok(0);
+    }
+    let model = a.get("model").map(PathBuf::from).unwrap_or_else(default_model_dir);
+    let out = PathBuf::from(a.require("out")?);
+    let kind = GuidanceKind::parse(a.get("guidance").unwrap_or("feature"))?;
+    let mut gp = GuidanceParams::defaults(kind);
+    if let Some(s) = a.get("lambda") {
+        let v = parse_list::<f64>(s, 3, "lambda")?;
+        gp.lambda = [v[0], v[1], v[2]];
+    }
+    if let Some(s) = a.get("recurrence") {
+        let v = parse_list::<usize>(s, 3, "recurrence")?;
+        gp.repetitions = [v[0], v[1], v[2]];
+    }
+    gp.fine_radius = a.parse_or("fine-radius", gp.fine_radius)?;
+    gp.coarse_radius = a.parse_or("coarse-radius", gp.coarse_radius)?;
+    let seed: u64 = a.parse_or("seed", 42)?;
+    let backend = BackendKind::parse(a.get("backend").unwrap_or("gpu"))?;
+    let mesh_format = a.get("mesh-format").unwrap_or("ply").to_string();
+    if !["ply", "obj", "glb"].contains(&mesh_format.as_str()) {
+        return Err(Error::usage(format!("--mesh-format {mesh_format:?}: expected ply, obj or glb")));
+    }
+    let quiet = a.flag("quiet");
+    let cond_path = a.get("cond").map(PathBuf::from);
+    let contacts_path = a.get("contacts").map(PathBuf::from);
+    let noise_path = a.get("noise").map(PathBuf::from);
+    let steps: Option<usize> = a.parse_opt("steps")?;
+    let cfg: Option<f64> = a.parse_opt("cfg")?;
+    let interval = a.get("cfg-interval").map(|s| parse_list::<f64>(s, 2, "cfg-interval")).transpose()?;
+    let rescale: Option<f64> = a.parse_opt("rescale-t")?;
+    let sigma_min: Option<f64> = a.parse_opt("sigma-min")?;
+    a.finish()?;
+
+    // every file is read and checked before any GPU work
+    let md = ModelDir::open(&model)?;
+    let mut sampler: SamplerParams = md.sampler.clone();
+    if let Some(s) = steps {
+        sampler.steps = s;
+    }
+    if let Some(c) = cfg {
+        sampler.cfg_strength = c;
+    }
+    if let Some(i) = interval {
+        sampler.cfg_interval = [i[0], i[1]];
+    }
+    if let Some(r) = rescale {
+        sampler.rescale_t = r;
+    }
+    if let Some(s) = sigma_min {
+        sampler.sigma_min = s;
+    }
+    sampler.validate()?;
+    let cond_path = cond_path.ok_or_else(|| Error::usage("missing --cond COND.safetensors (the condition tokens)"))?;
+    let (cond, cond_shape) = read_tensor(&cond_path, "cond")?;
+    let want_c = match &md.flow.config {
+        crate::weights::config::ModelConfig::Flow(f) => f.cond_channels,
+        _ => unreachable!("ModelDir checks the flow class"),
+    };
+    if cond_shape.len() != 3 || cond_shape[0] != 1 || cond_shape[2] != want_c {
+        return Err(Error::format(
+            &cond_path,
+            format!("tensor cond: shape {cond_shape:?} where [1, N, {want_c}] was expected (the model's cond_channels)"),
+        ));
+    }
+    let contacts: Vec<[f32; 3]> = match &contacts_path {
+        Some(p) => crate::geometry::contacts::read_contacts(p)?.iter().map(|v| [v.x, v.y, v.z]).collect(),
+        None => vec![],
+    };
+    let noise = match &noise_path {
+        Some(p) => Some(read_tensor(p, "noise")?.0),
+        None => None,
+    };
+    let opts = ReconstructOptions {
+        guidance: gp,
+        sampler: Some(sampler),
+        seed,
+        noise,
+        quiet,
+    };
+    std::fs::create_dir_all(&out).map_err(|e| Error::io(&out, e))?;
+    let t0 = std::time::Instant::now();
+    let rec = crate::with_backend!(backend, |be| {
+        let r = Reconstructor::from_dir(be, &md, opts.clone())?;
+        r.reconstruct(&cond, &cond_shape, &contacts)
+    })?;
+    write_outputs(&out, &rec, &contacts, &mesh_format, &model, t0.elapsed().as_secs_f64())?;
+    if !quiet {
+        eprintln!("wrote {}", out.display());
+    }
+    Ok(0)
+}
+
+fn read_tensor(path: &Path, name: &str) -> Result<(Vec<f32>, Vec<usize>)> {
+    let st = SafeTensors::open(path)?;
+    let v = st.tensor(name)?;
+    Ok((v.to_f32(), v.shape.to_vec()))
+}
+
+/// Write mesh, occupancy.safetensors and report.json.
+pub fn write_outputs(
+    out: &Path,
+    rec: &Reconstruction,
+    contacts: &[[f32; 3]],
+    mesh_format: &str,
+    model: &Path,
+    total_seconds: f64,
+) -> Result<()> {
+    let res = rec.logits_shape[2];
+    let t_mesh = std::time::Instant::now();
+    let mesh = crate::geometry::mc::marching_cubes(&rec.logits, res, 0.0);
+    let mesh_path = out.join(format!("mesh.{mesh_format}"));
+    crate::geometry::write_mesh(&mesh_path, &mesh)?;
+    let mesh_secs = t_mesh.elapsed().as_secs_f64();
+    let pts: Vec<glam::Vec3> = contacts.iter().map(|p| glam::Vec3::from_array(*p)).collect();
+    let dist = |logits: &[f32]| -> serde_json::Value {
+        if pts.is_empty() {
+            return serde_json::Value::Null;
+        }
+        let m = crate::geometry::mc::marching_cubes(logits, res, 0.0);
+        if m.faces.is_empty() {
+            return json!({"error": "empty mesh"});
+        }
+        let s = crate::geometry::metrics::contact_distance(&m, &pts);
+        json!({"mean": s.mean, "max": s.max, "signed_mean": s.signed_mean})
+    };
+    let mut tensors: Vec<(&str, &[usize], &[f32])> = vec![
+        ("logits", &rec.logits_shape, &rec.logits),
+        ("latent", &rec.latent_shape, &rec.latent),
+    ];
+    if let Some(r) = &rec.reference {
+        tensors.push(("reference.logits", &rec.logits_shape, &r.logits));
+        tensors.push(("reference.latent", &rec.latent_shape, &r.latent));
+    }
+    write_f32(&out.join("occupancy.safetensors"), &tensors)?;
+    let s = &rec.sampler;
+    let g = &rec.guidance;
+    let report = json!({
+        "model": model.display().to_string(),
+        "seed": rec.seed,
+        "sampler": {"steps": s.steps, "cfg_strength": s.cfg_strength, "cfg_interval": s.cfg_interval,
+                    "rescale_t": s.rescale_t, "sigma_min": s.sigma_min},
+        "guidance": {"kind": g.kind.name(), "lambda": g.lambda, "repetitions": g.repetitions,
+                     "fine_radius": g.fine_radius, "coarse_radius": g.coarse_radius,
+                     "applied": rec.reference.is_some()},
+        "contacts": contacts,
+        "sources": rec.sources,
+        "energies_per_step": rec.guided.energies,
+        "final_energy": {"reference": rec.final_energy_reference, "guided": rec.final_energy_guided},
+        "contact_distance": {
+            "reference": rec.reference.as_ref().map(|r| dist(&r.logits)).unwrap_or_else(|| dist(&rec.logits)),
+            "result": dist(&rec.logits),
+        },
+        "occupied_voxels": rec.logits.iter().filter(|&&l| l > 0.0).count(),
+        "mesh": {"path": mesh_path.display().to_string(), "vertices": mesh.vertices.len(), "faces": mesh.faces.len()},
+        "timings_s": rec.timings.iter().map(|(k, v)| (k.clone(), json!(v))).chain([("mesh".to_string(), json!(mesh_secs)), ("total".to_string(), json!(total_seconds))]).collect::<serde_json::Map<_, _>>(),
+    });
+    let rp = out.join("report.json");
+    std::fs::write(&rp, serde_json::to_string_pretty(&report).expect("json")).map_err(|e| Error::io(&rp, e))?;
+    Ok(())
+}

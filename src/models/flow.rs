@@ -1,0 +1,625 @@
+//! The stage-1 flow DiTs: TRELLIS `SparseStructureFlowModel` and Amodal3R
+//! `SparseStructureFlowModelMaskAsCondWeighted` (facts: `shared/reference/trellis-stage1.md` §1,
+//! `amodal3r.md` §2), written once against [`Backend`].
+//!
+//! Forward, for `x [B, Cin, R, R, R]`, `t [B]` (already ×1000) and a condition:
+//! ```text
+//! h    = input_layer(tokens(x)) + pos_emb                 tokens: [B, R³, Cin], n = i·R² + j·R + k
+//! temb = mlp.2(SiLU(mlp.0(timestep_embedding(t, 256))))
+//! per block (adaLN chunks: shift_msa, scale_msa, gate_msa, shift_mlp, scale_mlp, gate_mlp):
+//!   h += gate_msa ⊙ to_out(attn(l2q(q), l2k(k), v))  with q,k,v = to_qkv(LN₁(h)·(1+scale_msa)+shift_msa)
+//!   h += cross_to_out(attn(to_q(LN₂(h; w, b)), k_c, v_c, bias))      k_c|v_c = to_kv(cond)
+//!   h += mask_to_out(attn(to_q(LN_mask(h)), k_o, v_o))               (Amodal3R only)
+//!   h += gate_mlp ⊙ mlp.2(GELU_tanh(mlp.0(LN₃(h)·(1+scale_mlp)+shift_mlp)))
+//! v    = untokens(out_layer(LN_final(h)))                LN₁,₃,mask: eps 1e-6 no affine; final: 1e-5
+//! ```
+//! Amodal3R's condition is `[B, 1374 + 1369 + 1369, C]`: image tokens, visibility ratios (channel 0
+//! read, as the additive key bias ln(w + 1e-6), weight 1 for the 5 CLS/register keys) and
+//! occlusion-ratio tokens (the context of the extra occlusion cross-attention).
+//!
+//! [`FlowModel::backward_input`] is the hand-written gradient w.r.t. `x` (t and the condition held
+//! constant). It keeps only the block inputs from the forward pass and recomputes each block's
+//! intermediates during backward, so memory stays bounded by one block.
+
+use crate::backend::{Act, Backend, TensorInfo};
+use crate::weights::config::FlowConfig;
+use crate::weights::Checkpoint;
+use crate::{Error, Result};
+
+/// Number of DINOv2 tokens (CLS + 4 registers + 37² patches) and of mask-ratio tokens in an
+/// Amodal3R condition.
+pub const AMODAL_IMAGE_TOKENS: usize = 1374;
+pub const AMODAL_MASK_TOKENS: usize = 1369;
+/// Keys of the image cross-attention that get weight 1 (CLS + 4 registers).
+pub const AMODAL_UNWEIGHTED_KEYS: usize = AMODAL_IMAGE_TOKENS - AMODAL_MASK_TOKENS;
+/// Timestep frequency-embedding size.
+pub const T_FREQ_DIM: usize = 256;
+
+struct Linear<B: Backend> {
+    w: B::Tensor,
+    b: Option<B::Tensor>,
+}
+
+impl<B: Backend> Linear<B> {
+    fn load(be: &B, ck: &Checkpoint, prefix: &str, bias: bool) -> Result<Self> {
+        Ok(Linear {
+            w: load_tensor(be, ck, &format!("{prefix}.weight"))?,
+            b: if bias {
+                Some(load_tensor(be, ck, &format!("{prefix}.bias"))?)
+            } else {
+                None
+            },
+        })
+    }
+    fn fwd(&self, be: &B, x: &B::Tensor) -> Result<B::Tensor> {
+        be.linear(x, &self.w, self.b.as_ref())
+    }
+    fn bwd(&self, be: &B, dy: &B::Tensor) -> Result<B::Tensor> {
+        be.linear_backward(dy, &self.w)
+    }
+}
+
+/// Upload one checkpoint tensor (f16 stays f16).
+pub(crate) fn load_tensor<B: Backend>(be: &B, ck: &Checkpoint, key: &str) -> Result<B::Tensor> {
+    let view = ck.get(key)?;
+    let host = view.to_host();
+    be.upload_weight(view.shape, host.as_host_data())
+}
+
+/// A cross-attention (`to_q`, `to_kv`, `to_out`, no q/k norm).
+struct CrossAttn<B: Backend> {
+    to_q: Linear<B>,
+    to_kv: Linear<B>,
+    to_out: Linear<B>,
+}
+
+impl<B: Backend> CrossAttn<B> {
+    fn load(be: &B, ck: &Checkpoint, prefix: &str) -> Result<Self> {
+        Ok(CrossAttn {
+            to_q: Linear::load(be, ck, &format!("{prefix}.to_q"), true)?,
+            to_kv: Linear::load(be, ck, &format!("{prefix}.to_kv"), true)?,
+            to_out: Linear::load(be, ck, &format!("{prefix}.to_out"), true)?,
+        })
+    }
+    /// `(k, v)` of a context `[B, M, Cc]`, each `[B, M, C]`.
+    fn kv(&self, be: &B, ctx: &B::Tensor, c: usize) -> Result<(B::Tensor, B::Tensor)> {
+        let kv = self.to_kv.fwd(be, ctx)?;
+        Ok((be.slice_last(&kv, 0, c)?, be.slice_last(&kv, c, c)?))
+    }
+}
+
+struct Block<B: Backend> {
+    ada: Linear<B>,
+    to_qkv: Linear<B>,
+    q_gamma: Option<B::Tensor>,
+    k_gamma: Option<B::Tensor>,
+    sa_out: Linear<B>,
+    norm2_w: B::Tensor,
+    norm2_b: B::Tensor,
+    cross: CrossAttn<B>,
+    mask: Option<CrossAttn<B>>,
+    mlp0: Linear<B>,
+    mlp2: Linear<B>,
+}
+
+/// The condition as the blocks read it: per block the image (and occlusion) cross-attention keys
+/// and values, and the visibility key bias. Built once per condition by
+/// [`FlowModel::prepare_cond`] and reused for every sampling step.
+pub struct PreparedCond<B: Backend> {
+    /// Per block: (k, v) of the image cross-attention, each `[B, M, C]`.
+    cross_kv: Vec<(B::Tensor, B::Tensor)>,
+    /// Per block (Amodal3R): (k, v) of the occlusion cross-attention.
+    mask_kv: Vec<(B::Tensor, B::Tensor)>,
+    /// `[B, 1374]` = ln(w + 1e-6) (Amodal3R).
+    key_bias: Option<B::Tensor>,
+    pub batch: usize,
+}
+
+/// What one block's forward keeps for its backward (recomputed from the block input).
+struct BlockTape<B: Backend> {
+    x0: B::Tensor,
+    h1: B::Tensor,
+    q: B::Tensor,
+    k: B::Tensor,
+    qn: B::Tensor,
+    kn: B::Tensor,
+    v: B::Tensor,
+    x1: B::Tensor,
+    cq: B::Tensor,
+    x2: B::Tensor,
+    mq: Option<B::Tensor>,
+    x3: B::Tensor,
+    f1: B::Tensor,
+}
+
+/// adaLN modulation vectors of one block, each `[B, C]`.
+struct Mods<B: Backend> {
+    shift_msa: B::Tensor,
+    scale_msa: B::Tensor,
+    gate_msa: B::Tensor,
+    shift_mlp: B::Tensor,
+    scale_mlp: B::Tensor,
+    gate_mlp: B::Tensor,
+}
+
+/// Output of [`FlowModel::forward`].
+pub struct FlowOutput<B: Backend> {
+    /// Predicted velocity `[B, Cout, R, R, R]`.
+    pub v: B::Tensor,
+    /// Hidden state after each block `[B, R³, C]` (only the blocks asked for in `taps`; `None`
+    /// elsewhere).
+    pub block_out: Vec<Option<B::Tensor>>,
+    /// What [`FlowModel::backward_input`] needs (present when `record` was set).
+    pub tape: Option<FlowTape<B>>,
+}
+
+/// Saved state of a forward pass: the block inputs, the final hidden state, the modulations.
+pub struct FlowTape<B: Backend> {
+    block_in: Vec<B::Tensor>,
+    h_final: B::Tensor,
+    mods: Vec<Mods<B>>,
+    batch: usize,
+}
+
+/// A loaded flow DiT.
+pub struct FlowModel<B: Backend> {
+    pub cfg: FlowConfig,
+    t_mlp0: Linear<B>,
+    t_mlp2: Linear<B>,
+    pos_emb: B::Tensor,
+    input_layer: Linear<B>,
+    out_layer: Linear<B>,
+    blocks: Vec<Block<B>>,
+}
+
+impl<B: Backend> FlowModel<B> {
+    /// Build the model from a checked checkpoint (layout already validated by
+    /// [`Checkpoint::open`]).
+    pub fn load(be: &B, ck: &Checkpoint) -> Result<Self> {
+        let cfg = match &ck.config {
+            crate::weights::config::ModelConfig::Flow(c) => c.clone(),
+            _ => {
+                return Err(Error::format(
+                    &ck.json_path,
+                    "not a flow model (expected SparseStructureFlowModel or \
+                     SparseStructureFlowModelMaskAsCondWeighted)",
+                ))
+            }
+        };
+        let mut blocks = Vec::with_capacity(cfg.num_blocks);
+        for i in 0..cfg.num_blocks {
+            let p = format!("blocks.{i}");
+            let (q_gamma, k_gamma) = if cfg.qk_rms_norm {
+                (
+                    Some(load_tensor(be, ck, &format!("{p}.self_attn.q_rms_norm.gamma"))?),
+                    Some(load_tensor(be, ck, &format!("{p}.self_attn.k_rms_norm.gamma"))?),
+                )
+            } else {
+                (None, None)
+            };
+            blocks.push(Block {
+                ada: Linear::load(be, ck, &format!("{p}.adaLN_modulation.1"), true)?,
+                to_qkv: Linear::load(be, ck, &format!("{p}.self_attn.to_qkv"), true)?,
+                q_gamma,
+                k_gamma,
+                sa_out: Linear::load(be, ck, &format!("{p}.self_attn.to_out"), true)?,
+                norm2_w: load_tensor(be, ck, &format!("{p}.norm2.weight"))?,
+                norm2_b: load_tensor(be, ck, &format!("{p}.norm2.bias"))?,
+                cross: CrossAttn::load(be, ck, &format!("{p}.cross_attn"))?,
+                mask: if cfg.amodal {
+                    Some(CrossAttn::load(be, ck, &format!("{p}.cross_attn_mask"))?)
+                } else {
+                    None
+                },
+                mlp0: Linear::load(be, ck, &format!("{p}.mlp.mlp.0"), true)?,
+                mlp2: Linear::load(be, ck, &format!("{p}.mlp.mlp.2"), true)?,
+            });
+        }
+        Ok(FlowModel {
+            t_mlp0: Linear::load(be, ck, "t_embedder.mlp.0", true)?,
+            t_mlp2: Linear::load(be, ck, "t_embedder.mlp.2", true)?,
+            pos_emb: load_tensor(be, ck, "pos_emb")?,
+            input_layer: Linear::load(be, ck, "input_layer", true)?,
+            out_layer: Linear::load(be, ck, "out_layer", true)?,
+            blocks,
+            cfg,
+        })
+    }
+
+    fn tokens(&self) -> usize {
+        self.cfg.resolution.pow(3)
+    }
+    fn head_dim(&self) -> usize {
+        self.cfg.model_channels / self.cfg.num_heads
+    }
+
+    /// Blocks whose outputs the feature energy reads: mid = ⌊B/2⌋ − 1 and final = B − 1.
+    pub fn feature_blocks(&self) -> [usize; 2] {
+        let b = self.cfg.num_blocks;
+        [(b / 2).saturating_sub(1), b - 1]
+    }
+
+    /// The condition length the model expects (`None` = any length, TRELLIS).
+    pub fn expected_cond_len(&self) -> Option<usize> {
+        self.cfg
+            .amodal
+            .then_some(AMODAL_IMAGE_TOKENS + 2 * AMODAL_MASK_TOKENS)
+    }
+
+    /// Split and project a host-side condition `[B, N, Cc]` once: per-block cross-attention keys
+    /// and values (and, for Amodal3R, the visibility key bias and occlusion keys/values).
+    pub fn prepare_cond(&self, be: &B, cond: &[f32], shape: &[usize]) -> Result<PreparedCond<B>> {
+        let cc = self.cfg.cond_channels;
+        if shape.len() != 3 || shape[2] != cc {
+            return Err(Error::shape(
+                "flow condition",
+                format!("cond has shape {shape:?}, expected [B, N, {cc}]"),
+            ));
+        }
+        if cond.len() != shape.iter().product::<usize>() {
+            return Err(Error::shape(
+                "flow condition",
+                format!("{} values for shape {shape:?}", cond.len()),
+            ));
+        }
+        let (b, n) = (shape[0], shape[1]);
+        let c = self.cfg.model_channels;
+        let mut cross_kv = Vec::new();
+        let mut mask_kv = Vec::new();
+        let mut key_bias = None;
+        if self.cfg.amodal {
+            let want = AMODAL_IMAGE_TOKENS + 2 * AMODAL_MASK_TOKENS;
+            if n != want {
+                return Err(Error::shape(
+                    "flow condition",
+                    format!(
+                        "Amodal3R condition has {n} tokens, expected {want} = {AMODAL_IMAGE_TOKENS} \
+                         image + {AMODAL_MASK_TOKENS} visibility + {AMODAL_MASK_TOKENS} occlusion"
+                    ),
+                ));
+            }
+            let mut img = Vec::with_capacity(b * AMODAL_IMAGE_TOKENS * cc);
+            let mut occ = Vec::with_capacity(b * AMODAL_MASK_TOKENS * cc);
+            let mut bias = Vec::with_capacity(b * AMODAL_IMAGE_TOKENS);
+            for bi in 0..b {
+                let base = bi * n * cc;
+                img.extend_from_slice(&cond[base..base + AMODAL_IMAGE_TOKENS * cc]);
+                let occ0 = base + (AMODAL_IMAGE_TOKENS + AMODAL_MASK_TOKENS) * cc;
+                occ.extend_from_slice(&cond[occ0..occ0 + AMODAL_MASK_TOKENS * cc]);
+                for _ in 0..AMODAL_UNWEIGHTED_KEYS {
+                    bias.push((1.0f32 + 1e-6).ln());
+                }
+                for j in 0..AMODAL_MASK_TOKENS {
+                    let w = cond[base + (AMODAL_IMAGE_TOKENS + j) * cc];
+                    bias.push((w + 1e-6).ln());
+                }
+            }
+            let img = be.upload(&[b, AMODAL_IMAGE_TOKENS, cc], &img)?;
+            let occ = be.upload(&[b, AMODAL_MASK_TOKENS, cc], &occ)?;
+            key_bias = Some(be.upload(&[b, AMODAL_IMAGE_TOKENS], &bias)?);
+            for blk in &self.blocks {
+                cross_kv.push(blk.cross.kv(be, &img, c)?);
+                let m = blk.mask.as_ref().expect("amodal block has cross_attn_mask");
+                mask_kv.push(m.kv(be, &occ, c)?);
+            }
+        } else {
+            let t = be.upload(shape, cond)?;
+            for blk in &self.blocks {
+                cross_kv.push(blk.cross.kv(be, &t, c)?);
+            }
+        }
+        Ok(PreparedCond {
+            cross_kv,
+            mask_kv,
+            key_bias,
+            batch: b,
+        })
+    }
+
+    /// The all-zero negative condition of the same batch (CFG's unconditional branch).
+    pub fn zero_cond(&self, be: &B, batch: usize) -> Result<PreparedCond<B>> {
+        let n = self.expected_cond_len().unwrap_or(1);
+        let cc = self.cfg.cond_channels;
+        self.prepare_cond(be, &vec![0.0; batch * n * cc], &[batch, n, cc])
+    }
+
+    fn mods(&self, be: &B, temb_act: &B::Tensor, blk: &Block<B>) -> Result<Mods<B>> {
+        let c = self.cfg.model_channels;
+        let m = blk.ada.fwd(be, temb_act)?;
+        Ok(Mods {
+            shift_msa: be.slice_last(&m, 0, c)?,
+            scale_msa: be.slice_last(&m, c, c)?,
+            gate_msa: be.slice_last(&m, 2 * c, c)?,
+            shift_mlp: be.slice_last(&m, 3 * c, c)?,
+            scale_mlp: be.slice_last(&m, 4 * c, c)?,
+            gate_mlp: be.slice_last(&m, 5 * c, c)?,
+        })
+    }
+
+    /// One block forward; with `keep`, returns what its backward needs.
+    fn block_fwd(
+        &self,
+        be: &B,
+        i: usize,
+        x0: &B::Tensor,
+        m: &Mods<B>,
+        cond: &PreparedCond<B>,
+        keep: bool,
+    ) -> Result<(B::Tensor, Option<BlockTape<B>>)> {
+        let blk = &self.blocks[i];
+        let c = self.cfg.model_channels;
+        let heads = self.cfg.num_heads;
+        let scale = 1.0 / (self.head_dim() as f32).sqrt();
+        // self-attention
+        let h1 = be.layer_norm(x0, None, None, 1e-6)?;
+        let m1 = be.modulate(&h1, &m.shift_msa, &m.scale_msa)?;
+        let qkv = blk.to_qkv.fwd(be, &m1)?;
+        let q = be.slice_last(&qkv, 0, c)?;
+        let k = be.slice_last(&qkv, c, c)?;
+        let v = be.slice_last(&qkv, 2 * c, c)?;
+        let (qn, kn) = match (&blk.q_gamma, &blk.k_gamma) {
+            (Some(gq), Some(gk)) => (be.head_l2_norm(&q, gq)?, be.head_l2_norm(&k, gk)?),
+            _ => (q.clone(), k.clone()),
+        };
+        let a = be.attention(&qn, &kn, &v, heads, None, scale)?;
+        let o = blk.sa_out.fwd(be, &a)?;
+        let x1 = be.gated_residual(x0, &m.gate_msa, &o)?;
+        // image cross-attention (no modulation, no gate)
+        let h2 = be.layer_norm(&x1, Some(&blk.norm2_w), Some(&blk.norm2_b), 1e-6)?;
+        let cq = blk.cross.to_q.fwd(be, &h2)?;
+        let (ck, cv) = &cond.cross_kv[i];
+        let ca = be.attention(&cq, ck, cv, heads, cond.key_bias.as_ref(), scale)?;
+        let x2 = be.add(&x1, &blk.cross.to_out.fwd(be, &ca)?)?;
+        // occlusion cross-attention (Amodal3R)
+        let (x3, mq) = match &blk.mask {
+            Some(ma) => {
+                let h3 = be.layer_norm(&x2, None, None, 1e-6)?;
+                let mq = ma.to_q.fwd(be, &h3)?;
+                let (mk, mv) = &cond.mask_kv[i];
+                let mo = be.attention(&mq, mk, mv, heads, None, scale)?;
+                (be.add(&x2, &ma.to_out.fwd(be, &mo)?)?, Some(mq))
+            }
+            None => (x2.clone(), None),
+        };
+        // MLP
+        let h4 = be.layer_norm(&x3, None, None, 1e-6)?;
+        let m4 = be.modulate(&h4, &m.shift_mlp, &m.scale_mlp)?;
+        let f1 = blk.mlp0.fwd(be, &m4)?;
+        let g = be.act(Act::GeluTanh, &f1)?;
+        let f2 = blk.mlp2.fwd(be, &g)?;
+        let x4 = be.gated_residual(&x3, &m.gate_mlp, &f2)?;
+        let tape = keep.then(|| BlockTape {
+            x0: x0.clone(),
+            h1,
+            q,
+            k,
+            qn,
+            kn,
+            v,
+            x1,
+            cq,
+            x2,
+            mq,
+            x3,
+            f1,
+        });
+        Ok((x4, tape))
+    }
+
+    /// Gradient of one block w.r.t. its input, given the gradient on its output.
+    fn block_bwd(
+        &self,
+        be: &B,
+        i: usize,
+        tp: &BlockTape<B>,
+        m: &Mods<B>,
+        cond: &PreparedCond<B>,
+        dx4: &B::Tensor,
+    ) -> Result<B::Tensor> {
+        let blk = &self.blocks[i];
+        let heads = self.cfg.num_heads;
+        let scale = 1.0 / (self.head_dim() as f32).sqrt();
+        // MLP
+        let df2 = be.gate_backward(dx4, &m.gate_mlp)?;
+        let dg = blk.mlp2.bwd(be, &df2)?;
+        let df1 = be.act_backward(Act::GeluTanh, &tp.f1, &dg)?;
+        let dm4 = blk.mlp0.bwd(be, &df1)?;
+        let dh4 = be.modulate_backward(&dm4, &m.scale_mlp)?;
+        let mut dx = be.add(dx4, &be.layer_norm_backward(&tp.x3, None, &dh4, 1e-6)?)?;
+        // occlusion cross-attention
+        if let (Some(ma), Some(mq)) = (&blk.mask, &tp.mq) {
+            let dmo = ma.to_out.bwd(be, &dx)?;
+            let (mk, mv) = &cond.mask_kv[i];
+            let (dmq, _, _) = be.attention_backward(mq, mk, mv, heads, None, scale, &dmo)?;
+            let dh3 = ma.to_q.bwd(be, &dmq)?;
+            dx = be.add(&dx, &be.layer_norm_backward(&tp.x2, None, &dh3, 1e-6)?)?;
+        }
+        // image cross-attention
+        let dca = blk.cross.to_out.bwd(be, &dx)?;
+        let (ck, cv) = &cond.cross_kv[i];
+        let (dcq, _, _) =
+            be.attention_backward(&tp.cq, ck, cv, heads, cond.key_bias.as_ref(), scale, &dca)?;
+        let dh2 = blk.cross.to_q.bwd(be, &dcq)?;
+        dx = be.add(
+            &dx,
+            &be.layer_norm_backward(&tp.x1, Some(&blk.norm2_w), &dh2, 1e-6)?,
+        )?;
+        // self-attention
+        let do_ = be.gate_backward(&dx, &m.gate_msa)?;
+        let da = blk.sa_out.bwd(be, &do_)?;
+        let (dqn, dkn, dv) =
+            be.attention_backward(&tp.qn, &tp.kn, &tp.v, heads, None, scale, &da)?;
+        let (dq, dk) = match (&blk.q_gamma, &blk.k_gamma) {
+            (Some(gq), Some(gk)) => (
+                be.head_l2_norm_backward(&tp.q, gq, &dqn)?,
+                be.head_l2_norm_backward(&tp.k, gk, &dkn)?,
+            ),
+            _ => (dqn, dkn),
+        };
+        let dqkv = be.concat_last(&[&dq, &dk, &dv])?;
+        let dm1 = blk.to_qkv.bwd(be, &dqkv)?;
+        let dh1 = be.modulate_backward(&dm1, &m.scale_msa)?;
+        let _ = &tp.h1;
+        be.add(&dx, &be.layer_norm_backward(&tp.x0, None, &dh1, 1e-6)?)
+    }
+
+    /// Forward pass. `x [B, Cin, R, R, R]`, `t` the B timesteps (×1000), `cond` prepared by
+    /// [`FlowModel::prepare_cond`]. `taps[i]` asks for the output of block i; `record` keeps what
+    /// [`FlowModel::backward_input`] needs.
+    pub fn forward(
+        &self,
+        be: &B,
+        x: &B::Tensor,
+        t: &[f32],
+        cond: &PreparedCond<B>,
+        taps: &[usize],
+        record: bool,
+    ) -> Result<FlowOutput<B>> {
+        let r = self.cfg.resolution;
+        let n = self.tokens();
+        let cin = self.cfg.in_channels;
+        let s = x.shape();
+        if s.len() != 5 || s[1] != cin || s[2] != r || s[3] != r || s[4] != r {
+            return Err(Error::shape(
+                "flow forward",
+                format!("x has shape {s:?}, expected [B, {cin}, {r}, {r}, {r}]"),
+            ));
+        }
+        let b = s[0];
+        if t.len() != b {
+            return Err(Error::shape(
+                "flow forward",
+                format!("t has {} values for batch {b}", t.len()),
+            ));
+        }
+        if cond.batch != b {
+            return Err(Error::shape(
+                "flow forward",
+                format!("condition batch {} for x batch {b}", cond.batch),
+            ));
+        }
+        if let Some(&bad) = taps.iter().find(|&&i| i >= self.cfg.num_blocks) {
+            return Err(Error::invalid(format!(
+                "tap block {bad} out of range (model has {} blocks)",
+                self.cfg.num_blocks
+            )));
+        }
+        let xt = be.transpose_last2(&be.reshape(x, &[b, cin, n])?)?;
+        let mut h = be.add(&self.input_layer.fwd(be, &xt)?, &self.pos_emb)?;
+        let temb = self.t_embed(be, t)?;
+        let temb_act = be.act(Act::Silu, &temb)?;
+        let mut block_out = vec![None; self.cfg.num_blocks];
+        let mut block_in = Vec::new();
+        let mut mods = Vec::new();
+        for i in 0..self.cfg.num_blocks {
+            let m = self.mods(be, &temb_act, &self.blocks[i])?;
+            if record {
+                block_in.push(h.clone());
+            }
+            let (h_next, _) = self.block_fwd(be, i, &h, &m, cond, false)?;
+            h = h_next;
+            if taps.contains(&i) {
+                block_out[i] = Some(h.clone());
+            }
+            if record {
+                mods.push(m);
+            }
+        }
+        let v = self.head(be, &h, b)?;
+        let tape = record.then(|| FlowTape {
+            block_in,
+            h_final: h,
+            mods,
+            batch: b,
+        });
+        Ok(FlowOutput { v, block_out, tape })
+    }
+
+    fn t_embed(&self, be: &B, t: &[f32]) -> Result<B::Tensor> {
+        let f = be.timestep_embedding(t, T_FREQ_DIM)?;
+        let h = be.act(Act::Silu, &self.t_mlp0.fwd(be, &f)?)?;
+        self.t_mlp2.fwd(be, &h)
+    }
+
+    fn head(&self, be: &B, h: &B::Tensor, b: usize) -> Result<B::Tensor> {
+        let r = self.cfg.resolution;
+        let cout = self.cfg.out_channels;
+        let y = self
+            .out_layer
+            .fwd(be, &be.layer_norm(h, None, None, 1e-5)?)?;
+        let y = be.transpose_last2(&y)?;
+        be.reshape(&y, &[b, cout, r, r, r])
+    }
+
+    /// Hand-written gradient w.r.t. `x` of `Σ ⟨grad_v, v⟩ + Σ_i ⟨grad_block[i], block_out[i]⟩`
+    /// (t and the condition constant). `grad_v` is `[B, Cout, R, R, R]`; each block gradient
+    /// `[B, R³, C]`. Returns `[B, Cin, R, R, R]`.
+    pub fn backward_input(
+        &self,
+        be: &B,
+        tape: &FlowTape<B>,
+        cond: &PreparedCond<B>,
+        grad_v: Option<&B::Tensor>,
+        grad_blocks: &[(usize, B::Tensor)],
+    ) -> Result<B::Tensor> {
+        let r = self.cfg.resolution;
+        let n = self.tokens();
+        let c = self.cfg.model_channels;
+        let b = tape.batch;
+        let nb = self.cfg.num_blocks;
+        for (i, g) in grad_blocks {
+            if *i >= nb || g.shape() != [b, n, c] {
+                return Err(Error::shape(
+                    "flow backward",
+                    format!(
+                        "gradient on block {i} has shape {:?}, expected [{b}, {n}, {c}] for one of \
+                         {nb} blocks",
+                        g.shape()
+                    ),
+                ));
+            }
+        }
+        // gradient on the final hidden state
+        let mut dh: Option<B::Tensor> = None;
+        if let Some(gv) = grad_v {
+            let cout = self.cfg.out_channels;
+            if gv.shape() != [b, cout, r, r, r] {
+                return Err(Error::shape(
+                    "flow backward",
+                    format!(
+                        "gradient on v has shape {:?}, expected [{b}, {cout}, {r}, {r}, {r}]",
+                        gv.shape()
+                    ),
+                ));
+            }
+            let gt = be.transpose_last2(&be.reshape(gv, &[b, cout, n])?)?;
+            let d = self.out_layer.bwd(be, &gt)?;
+            dh = Some(be.layer_norm_backward(&tape.h_final, None, &d, 1e-5)?);
+        }
+        let acc = |be: &B, dh: Option<B::Tensor>, g: &B::Tensor| -> Result<B::Tensor> {
+            match dh {
+                Some(d) => be.add(&d, g),
+                None => Ok(g.clone()),
+            }
+        };
+        for i in (0..nb).rev() {
+            for (j, g) in grad_blocks {
+                if *j == i {
+                    dh = Some(acc(be, dh.take(), g)?);
+                }
+            }
+            let Some(d) = dh.take() else { continue };
+            let (_, tp) = self.block_fwd(be, i, &tape.block_in[i], &tape.mods[i], cond, true)?;
+            let tp = tp.expect("kept");
+            dh = Some(self.block_bwd(be, i, &tp, &tape.mods[i], cond, &d)?);
+        }
+        let cin = self.cfg.in_channels;
+        let d = match dh {
+            Some(d) => d,
+            None => return be.zeros(&[b, cin, r, r, r]),
+        };
+        let dxt = self.input_layer.bwd(be, &d)?;
+        let dx = be.transpose_last2(&dxt)?;
+        be.reshape(&dx, &[b, cin, r, r, r])
+    }
+}

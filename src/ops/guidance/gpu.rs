@@ -1,0 +1,1 @@
+//! WGSL dispatch of `kernels/guidance.wgsl`.

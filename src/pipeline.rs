@@ -1,0 +1,428 @@
+//! The library API behind `contactgen reconstruct`: a model folder laid out as released
+//! (`pipeline.json` + the checkpoints it names), a condition, contact points → a reconstruction.
+//!
+//! ```no_run
+//! # fn main() -> contactgen::Result<()> {
+//! use contactgen::pipeline::{Reconstructor, ReconstructOptions};
+//! let be = contactgen::ops::CpuBackend;
+//! let r = Reconstructor::new(&be, "models/Amodal3R".as_ref(), ReconstructOptions::default())?;
+//! # let (cond, shape) = (vec![0f32; 4112 * 1024], [1usize, 4112, 1024]);
+//! let out = r.reconstruct(&cond, &shape, &[[0.1, 0.2, -0.3]])?;
+//! println!("{} voxels occupied", out.logits.iter().filter(|&&l| l > 0.0).count());
+//! # Ok(()) }
+//! ```
+
+use crate::backend::{Act, Backend, TensorInfo};
+use crate::flow::rng::Rng;
+use crate::flow::{sample, NoHook, SampleOutput, SamplerParams, StepHook};
+use crate::guidance::energy::{FeatureCache, FeatureGuide, LatentGuide, VoxelGuide};
+use crate::guidance::sources::{drag_sources, latent_shift, neighbourhood_pairs, point_index, shift_grid};
+use crate::guidance::{GuidanceKind, GuidanceParams};
+use crate::models::{Decoder, Encoder, FlowModel};
+use crate::ops::guidance::PairKind;
+use crate::weights::Checkpoint;
+use crate::{Error, Result};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// A model folder: `pipeline.json` and the checkpoints it names.
+pub struct ModelDir {
+    pub dir: PathBuf,
+    pub pipeline: serde_json::Value,
+    pub flow: Checkpoint,
+    pub decoder: Checkpoint,
+    pub encoder: Option<Checkpoint>,
+    pub sampler: SamplerParams,
+    /// `image_cond_model` of pipeline.json, if any.
+    pub image_cond_model: Option<String>,
+}
+
+impl ModelDir {
+    /// Open and check everything (all checkpoint errors come before any GPU work). The encoder
+    /// (needed only by latent guidance) is `models.sparse_structure_encoder` when named, else
+    /// `ckpts/ss_enc_conv3d_16l8_fp16` beside when present.
+    pub fn open(dir: &Path) -> Result<ModelDir> {
+        let pj = dir.join("pipeline.json");
+        let text = std::fs::read_to_string(&pj).map_err(|e| Error::io(&pj, e))?;
+        let pipeline: serde_json::Value = serde_json::from_str(&text)
+            .map_err(|e| Error::format(&pj, format!("not valid JSON: {e}")))?;
+        let args = pipeline.get("args").unwrap_or(&pipeline);
+        let models = args
+            .get("models")
+            .ok_or_else(|| Error::format(&pj, "no \"models\" entry"))?;
+        let named = |key: &str| -> Option<PathBuf> {
+            models.get(key).and_then(|v| v.as_str()).map(|s| dir.join(s))
+        };
+        let need = |key: &str| -> Result<Checkpoint> {
+            let p = named(key)
+                .ok_or_else(|| Error::format(&pj, format!("models.{key} is missing")))?;
+            Checkpoint::open(&p).map_err(|e| match e {
+                Error::Io { path, source } => Error::format(
+                    &pj,
+                    format!("models.{key} names {}, which cannot be read: {path}: {source}", p.display()),
+                ),
+                other => other,
+            })
+        };
+        let flow = need("sparse_structure_flow_model")?;
+        let decoder = need("sparse_structure_decoder")?;
+        let enc_path = named("sparse_structure_encoder").or_else(|| {
+            let p = dir.join("ckpts/ss_enc_conv3d_16l8_fp16");
+            p.with_extension("json").exists().then_some(p)
+        });
+        let encoder = match enc_path {
+            Some(p) => Some(Checkpoint::open(&p)?),
+            None => None,
+        };
+        let sampler = SamplerParams::from_pipeline(args, &pj)?;
+        let image_cond_model = args
+            .get("image_cond_model")
+            .and_then(|v| v.as_str())
+            .map(|s| s.to_string());
+        Ok(ModelDir {
+            dir: dir.to_path_buf(),
+            pipeline,
+            flow,
+            decoder,
+            encoder,
+            sampler,
+            image_cond_model,
+        })
+    }
+}
+
+/// Options of a reconstruction.
+#[derive(Clone, Debug)]
+pub struct ReconstructOptions {
+    pub guidance: GuidanceParams,
+    /// `None` = the model folder's `pipeline.json` sampler.
+    pub sampler: Option<SamplerParams>,
+    pub seed: u64,
+    /// Initial noise `[1, 8, R, R, R]` (overrides the seed).
+    pub noise: Option<Vec<f32>>,
+    pub quiet: bool,
+}
+
+impl Default for ReconstructOptions {
+    fn default() -> Self {
+        ReconstructOptions {
+            guidance: GuidanceParams::defaults(GuidanceKind::Feature),
+            sampler: None,
+            seed: 42,
+            noise: None,
+            quiet: true,
+        }
+    }
+}
+
+/// One sampling pass's results on the host.
+#[derive(Clone, Debug)]
+pub struct PassResult {
+    pub latent: Vec<f32>,
+    pub logits: Vec<f32>,
+    /// J per step (one value per repetition) of a guided pass.
+    pub energies: Vec<Vec<f32>>,
+    pub seconds: f64,
+}
+
+/// The result of [`Reconstructor::reconstruct`].
+#[derive(Clone, Debug)]
+pub struct Reconstruction {
+    pub latent_shape: Vec<usize>,
+    pub logits_shape: Vec<usize>,
+    /// The final (guided, when contacts are given) result.
+    pub latent: Vec<f32>,
+    pub logits: Vec<f32>,
+    /// The unguided reference pass (same noise), when guidance ran.
+    pub reference: Option<PassResult>,
+    pub guided: PassResult,
+    /// Drag sources (unit-frame voxel centres), one per contact.
+    pub sources: Vec<[f32; 3]>,
+    /// The energy J evaluated on the final reference and on the final guided result (feature:
+    /// the last step's features; voxel/latent: the final latent).
+    pub final_energy_reference: Option<f64>,
+    pub final_energy_guided: Option<f64>,
+    pub sampler: SamplerParams,
+    pub guidance: GuidanceParams,
+    pub seed: u64,
+    pub timings: Vec<(String, f64)>,
+}
+
+/// A loaded model folder on a backend.
+pub struct Reconstructor<'b, B: Backend> {
+    be: &'b B,
+    pub flow: FlowModel<B>,
+    pub decoder: Decoder<B>,
+    pub encoder: Option<Encoder<B>>,
+    pub sampler: SamplerParams,
+    pub options: ReconstructOptions,
+    pub image_cond_model: Option<String>,
+}
+
+impl<'b, B: Backend> Reconstructor<'b, B> {
+    pub fn new(be: &'b B, model_dir: &Path, options: ReconstructOptions) -> Result<Self> {
+        let md = ModelDir::open(model_dir)?;
+        Self::from_dir(be, &md, options)
+    }
+
+    pub fn from_dir(be: &'b B, md: &ModelDir, options: ReconstructOptions) -> Result<Self> {
+        if options.guidance.kind == GuidanceKind::Latent && md.encoder.is_none() {
+            return Err(Error::invalid(format!(
+                "latent guidance needs the sparse-structure encoder: {} names no \
+                 models.sparse_structure_encoder and has no ckpts/ss_enc_conv3d_16l8_fp16",
+                md.dir.join("pipeline.json").display()
+            )));
+        }
+        let flow = FlowModel::load(be, &md.flow)?;
+        let decoder = Decoder::load(be, &md.decoder)?;
+        if decoder.cfg.latent_channels != flow.cfg.out_channels {
+            return Err(Error::invalid(format!(
+                "decoder latent channels {} ≠ flow out channels {}",
+                decoder.cfg.latent_channels, flow.cfg.out_channels
+            )));
+        }
+        let encoder = match (&md.encoder, options.guidance.kind) {
+            (Some(e), GuidanceKind::Latent) => Some(Encoder::load(be, e)?),
+            _ => None,
+        };
+        Ok(Reconstructor {
+            be,
+            flow,
+            decoder,
+            encoder,
+            sampler: options.sampler.clone().unwrap_or_else(|| md.sampler.clone()),
+            options,
+            image_cond_model: md.image_cond_model.clone(),
+        })
+    }
+
+    fn latent_shape(&self) -> Vec<usize> {
+        let r = self.flow.cfg.resolution;
+        vec![1, self.flow.cfg.in_channels, r, r, r]
+    }
+
+    fn noise(&self) -> Result<B::Tensor> {
+        let shape = self.latent_shape();
+        let n: usize = shape.iter().product();
+        let data = match &self.options.noise {
+            Some(v) if v.len() == n => v.clone(),
+            Some(v) => {
+                return Err(Error::shape(
+                    "reconstruct noise",
+                    format!("{} values given, expected {shape:?}", v.len()),
+                ))
+            }
+            None => Rng::new(self.options.seed).normals(n),
+        };
+        self.be.upload(&shape, &data)
+    }
+
+    fn run_pass(
+        &self,
+        cond: &crate::models::flow::PreparedCond<B>,
+        neg: &crate::models::flow::PreparedCond<B>,
+        noise: &B::Tensor,
+        hook: &mut dyn StepHook<B>,
+        label: &str,
+        seed_offset: u64,
+    ) -> Result<(SampleOutput<B>, f64)> {
+        let t0 = Instant::now();
+        let mut rng = Rng::new(self.options.seed.wrapping_add(seed_offset));
+        let quiet = self.options.quiet;
+        let steps = self.sampler.steps;
+        let out = sample(self.be, &self.flow, cond, neg, noise, &self.sampler, hook, &mut rng, false, |k, t| {
+            if !quiet {
+                eprintln!("{label} step {}/{steps} t={t:.4} {:.2}s", k + 1, t0.elapsed().as_secs_f64());
+            }
+        })?;
+        Ok((out, t0.elapsed().as_secs_f64()))
+    }
+
+    fn energies(&self, out: &SampleOutput<B>) -> Result<Vec<Vec<f32>>> {
+        out.steps
+            .iter()
+            .map(|s| {
+                s.energies
+                    .iter()
+                    .map(|e| Ok(self.be.download(e)?[0]))
+                    .collect::<Result<Vec<f32>>>()
+            })
+            .collect()
+    }
+
+    /// Reconstruct from a host condition `[1, N, C]` and unit-frame contact points. Zero
+    /// contacts (or guidance `none`) = plain unguided generation.
+    pub fn reconstruct(&self, cond: &[f32], cond_shape: &[usize], contacts: &[[f32; 3]]) -> Result<Reconstruction> {
+        let be = self.be;
+        let mut timings = Vec::new();
+        let t0 = Instant::now();
+        if cond_shape.first() != Some(&1) {
+            return Err(Error::shape("reconstruct", format!("condition {cond_shape:?}: batch must be 1")));
+        }
+        let pc = self.flow.prepare_cond(be, cond, cond_shape)?;
+        let neg = self.flow.zero_cond(be, 1)?;
+        let noise = self.noise()?;
+        timings.push(("prepare".to_string(), t0.elapsed().as_secs_f64()));
+        let kind = self.options.guidance.kind;
+        let guided = kind != GuidanceKind::None && !contacts.is_empty();
+        let feat_blocks = self.flow.feature_blocks().to_vec();
+
+        // reference (or only) pass
+        let mut cache = FeatureCache::<B>::new(feat_blocks.clone());
+        let mut nohook = NoHook;
+        let hook: &mut dyn StepHook<B> = if guided && kind == GuidanceKind::Feature { &mut cache } else { &mut nohook };
+        let (ref_out, ref_secs) = self.run_pass(&pc, &neg, &noise, hook, if guided { "reference" } else { "sample" }, 1)?;
+        timings.push((if guided { "reference_pass" } else { "sample" }.to_string(), ref_secs));
+        let t1 = Instant::now();
+        let ref_logits = self.decoder.forward(be, &ref_out.x0)?;
+        let ref_logits_h = be.download(&ref_logits)?;
+        let ref_latent_h = be.download(&ref_out.x0)?;
+        timings.push(("decode_reference".to_string(), t1.elapsed().as_secs_f64()));
+        let logits_shape = ref_logits.shape().to_vec();
+        let latent_shape = ref_out.x0.shape().to_vec();
+        let ref_pass = PassResult { latent: ref_latent_h.clone(), logits: ref_logits_h.clone(), energies: vec![], seconds: ref_secs };
+        if !guided {
+            return Ok(Reconstruction {
+                latent_shape,
+                logits_shape,
+                latent: ref_latent_h,
+                logits: ref_logits_h,
+                reference: None,
+                guided: ref_pass,
+                sources: vec![],
+                final_energy_reference: None,
+                final_energy_guided: None,
+                sampler: self.sampler.clone(),
+                guidance: self.options.guidance.clone(),
+                seed: self.options.seed,
+                timings,
+            });
+        }
+
+        // drag sources on the binary reference
+        let fine = logits_shape[2];
+        let coarse = self.flow.cfg.resolution;
+        let occ: Vec<bool> = ref_logits_h.iter().map(|&l| l > 0.0).collect();
+        let src = drag_sources(&occ, fine, contacts)?;
+        let sources: Vec<[f32; 3]> = src.iter().map(|&s| crate::guidance::sources::voxel_centre(s, fine)).collect();
+        let gp = self.options.guidance.clone();
+        let ratio = (fine / coarse) as i32;
+        let t2 = Instant::now();
+        let (guided_out, secs, e_ref, e_fin);
+        match kind {
+            GuidanceKind::Feature => {
+                let mut pairs = Vec::new();
+                for (p, s) in contacts.iter().zip(&src) {
+                    let cc = point_index(*p, coarse);
+                    let cs = [s[0] / ratio, s[1] / ratio, s[2] / ratio];
+                    pairs.extend(neighbourhood_pairs(cc, cs, gp.coarse_radius, coarse, 0));
+                }
+                let ps = be.upload_pairs(&pairs)?;
+                let mut g = FeatureGuide { params: gp.clone(), blocks: feat_blocks.clone(), reference: cache.per_step, pairs: ps };
+                let (o, s) = self.run_pass(&pc, &neg, &noise, &mut g, "guided", 2)?;
+                // final-step energies: reference features against themselves, guided = last J
+                let last = g.reference.last().expect("steps ≥ 1");
+                let mut er = 0.0;
+                for f in last {
+                    er += be.download(&be.pair_energy(PairKind::InvCos, f, f, &g.pairs)?.0)?[0] as f64;
+                }
+                let eg = o.steps.last().and_then(|st| st.energies.last()).map(|e| be.download(e)).transpose()?.map(|v| v[0] as f64);
+                (guided_out, secs, e_ref, e_fin) = (o, s, Some(er), eg);
+            }
+            GuidanceKind::Voxel => {
+                let mut pairs = Vec::new();
+                for (p, s) in contacts.iter().zip(&src) {
+                    pairs.extend(neighbourhood_pairs(point_index(*p, fine), *s, gp.fine_radius, fine, 0));
+                }
+                let ps = be.upload_pairs(&pairs)?;
+                let soft = be.act(Act::Sigmoid, &ref_logits)?;
+                let reference = be.reshape(&soft, &[soft.numel(), 1])?;
+                let mut g = VoxelGuide { params: gp.clone(), decoder: &self.decoder, reference, pairs: ps };
+                let (o, s) = self.run_pass(&pc, &neg, &noise, &mut g, "guided", 2)?;
+                let er = self.voxel_energy(&ref_out.x0, &g)?;
+                let eg = self.voxel_energy(&o.x0, &g)?;
+                (guided_out, secs, e_ref, e_fin) = (o, s, Some(er), Some(eg));
+            }
+            GuidanceKind::Latent => {
+                let enc = self.encoder.as_ref().expect("checked in from_dir");
+                let n = coarse * coarse * coarse;
+                let cl = self.flow.cfg.in_channels;
+                let mut refs = Vec::new();
+                let mut pairs = Vec::new();
+                for (k, (p, s)) in contacts.iter().zip(&src).enumerate() {
+                    let fc = point_index(*p, fine);
+                    let (r, cc, cs) = latent_shift(fc, *s, point_index(*p, coarse), ratio);
+                    let shifted = shift_grid(&occ, fine, r);
+                    let occ_t = be.upload(&[1, 1, fine, fine, fine], &shifted.iter().map(|&b| b as u8 as f32).collect::<Vec<_>>())?;
+                    let (mean, _) = enc.forward(be, &occ_t)?;
+                    let rows = be.transpose_last2(&be.reshape(&mean, &[1, cl, n])?)?;
+                    refs.push(be.reshape(&rows, &[n, cl])?);
+                    pairs.extend(neighbourhood_pairs(cc, cs, gp.coarse_radius, coarse, k * n));
+                }
+                let rr: Vec<&B::Tensor> = refs.iter().collect();
+                let reference = be.reshape(&concat_rows(be, &rr, cl)?, &[refs.len() * n, cl])?;
+                let ps = be.upload_pairs(&pairs)?;
+                let mut g = LatentGuide { params: gp.clone(), reference, pairs: ps };
+                let (o, s) = self.run_pass(&pc, &neg, &noise, &mut g, "guided", 2)?;
+                let er = self.latent_energy(&ref_out.x0, &g)?;
+                let eg = self.latent_energy(&o.x0, &g)?;
+                (guided_out, secs, e_ref, e_fin) = (o, s, Some(er), Some(eg));
+            }
+            GuidanceKind::None => unreachable!("guided implies a kind"),
+        }
+        timings.push(("guided_pass".to_string(), secs));
+        let _ = t2;
+        let t3 = Instant::now();
+        let logits = self.decoder.forward(be, &guided_out.x0)?;
+        let logits_h = be.download(&logits)?;
+        let latent_h = be.download(&guided_out.x0)?;
+        timings.push(("decode".to_string(), t3.elapsed().as_secs_f64()));
+        let energies = self.energies(&guided_out)?;
+        Ok(Reconstruction {
+            latent_shape,
+            logits_shape,
+            latent: latent_h.clone(),
+            logits: logits_h.clone(),
+            reference: Some(ref_pass),
+            guided: PassResult { latent: latent_h, logits: logits_h, energies, seconds: secs },
+            sources,
+            final_energy_reference: e_ref,
+            final_energy_guided: e_fin,
+            sampler: self.sampler.clone(),
+            guidance: gp,
+            seed: self.options.seed,
+            timings,
+        })
+    }
+
+    fn voxel_energy(&self, x0: &B::Tensor, g: &VoxelGuide<'_, B>) -> Result<f64> {
+        let be = self.be;
+        let s = be.act(Act::Sigmoid, &self.decoder.forward(be, x0)?)?;
+        let (j, _) = be.pair_energy(PairKind::SqDiff, &be.reshape(&s, &[s.numel(), 1])?, &g.reference, &g.pairs)?;
+        Ok(be.download(&j)?[0] as f64)
+    }
+
+    fn latent_energy(&self, x0: &B::Tensor, g: &LatentGuide<B>) -> Result<f64> {
+        let be = self.be;
+        let s = x0.shape().to_vec();
+        let n: usize = s[2..].iter().product();
+        let rows = be.transpose_last2(&be.reshape(x0, &[1, s[1], n])?)?;
+        let (j, _) = be.pair_energy(PairKind::InvCos, &be.reshape(&rows, &[n, s[1]])?, &g.reference, &g.pairs)?;
+        Ok(be.download(&j)?[0] as f64)
+    }
+}
+
+/// Stack `[n, c]` tensors along rows (via a transpose round trip: rows of [c, n] concatenate
+/// along the last dim).
+fn concat_rows<B: Backend>(be: &B, parts: &[&B::Tensor], c: usize) -> Result<B::Tensor> {
+    let ts: Vec<B::Tensor> = parts
+        .iter()
+        .map(|p| {
+            let n = p.numel() / c;
+            be.transpose_last2(&be.reshape(p, &[1, n, c])?)
+        })
+        .collect::<Result<_>>()?;
+    let refs: Vec<&B::Tensor> = ts.iter().collect();
+    let cat = be.concat_last(&refs)?; // [1, c, K·n]
+    be.transpose_last2(&cat)
+}
