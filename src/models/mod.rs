@@ -5,7 +5,9 @@
 //! named inputs and returns named outputs, including input gradients for `grad_seed.<name>`
 //! inputs (the contract is in the module doc of [`run_forward`]).
 
+pub mod dinov2;
 pub mod flow;
+pub mod random;
 pub mod vae;
 
 use crate::backend::{Backend, TensorInfo};
