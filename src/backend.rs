@@ -112,6 +112,13 @@ pub trait Backend {
     fn zeros(&self, shape: &[usize]) -> Result<Self::Tensor>;
     /// Read a tensor back as f32 (flushes pending work).
     fn download(&self, t: &Self::Tensor) -> Result<Vec<f32>>;
+    /// `(bytes allocated now, peak bytes)` of device memory held by tensors, where the backend
+    /// tracks it (the GPU backend does; the CPU reference returns `None`).
+    fn memory_stats(&self) -> Option<(u64, u64)> {
+        None
+    }
+    /// Reset the peak of [`Backend::memory_stats`] to the current allocation.
+    fn reset_peak_memory(&self) {}
     /// Submit pending work (no-op on the CPU).
     fn flush(&self) -> Result<()> {
         Ok(())

@@ -2,6 +2,7 @@
 
 pub mod args;
 pub mod backend_choice;
+pub mod bench_model;
 pub mod forward;
 pub mod reconstruct;
 

@@ -260,6 +260,31 @@ impl Dinov2Weights {
         Ok(w)
     }
 
+    /// Random weights for a config (benchmarks and tests): Linear/conv N(0,1)/√fan_in, biases
+    /// 0.02·N, norm weights 1 + 0.1·N, layer-scale gammas 0.5 + 0.1·N, tokens N(0, 1).
+    pub fn random(config: Dinov2Config, seed: u64) -> Self {
+        let mut rng = crate::flow::rng::Rng::new(seed);
+        let mut tensors = BTreeMap::new();
+        for (k, s) in config.expected() {
+            let n: usize = s.iter().product();
+            let v: Vec<f32> = if k.ends_with("gamma") {
+                (0..n).map(|_| 0.5 + 0.1 * rng.normal() as f32).collect()
+            } else if k.contains("norm") && k.ends_with("weight") {
+                (0..n).map(|_| 1.0 + 0.1 * rng.normal() as f32).collect()
+            } else if k.ends_with("bias") {
+                (0..n).map(|_| 0.02 * rng.normal() as f32).collect()
+            } else if k.ends_with("weight") {
+                let fan: usize = s[1..].iter().product();
+                let sc = 1.0 / (fan as f64).sqrt();
+                (0..n).map(|_| (sc * rng.normal()) as f32).collect()
+            } else {
+                rng.normals(n)
+            };
+            tensors.insert(k, (s, HostTensor::F32(v)));
+        }
+        Dinov2Weights { config, source: PathBuf::from("<random>"), tensors }
+    }
+
     /// Every expected key present with its shape, nothing else.
     fn check(&self) -> Result<()> {
         let exp = self.config.expected();

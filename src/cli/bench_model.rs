@@ -1,0 +1,145 @@
+//! `contactgen bench model` and `contactgen bench reconstruct`: full-size models with random
+//! weights built in memory (the released L configurations), timed on the current adapter (or the
+//! CPU reference with `--backend cpu`), with peak device memory where the backend tracks it.
+
+use super::args::Args;
+use super::backend_choice::BackendKind;
+use crate::backend::Backend;
+use crate::flow::rng::Rng;
+use crate::flow::SamplerParams;
+use crate::guidance::{GuidanceKind, GuidanceParams};
+use crate::models::dinov2::{Dinov2, Dinov2Config, Dinov2Weights};
+use crate::models::random::{full_flow_json, random_checkpoint, vae_json};
+use crate::models::{Decoder, FlowModel};
+use crate::pipeline::{ReconstructOptions, Reconstructor};
+use crate::Result;
+use serde_json::json;
+use std::time::Instant;
+
+fn mib(b: u64) -> f64 {
+    b as f64 / (1024.0 * 1024.0)
+}
+
+fn peak<B: Backend>(be: &B) -> serde_json::Value {
+    match be.memory_stats() {
+        Some((_, p)) => json!(mib(p)),
+        None => serde_json::Value::Null,
+    }
+}
+
+fn report(rows: &[serde_json::Value], as_json: bool) {
+    if as_json {
+        println!("{}", serde_json::to_string_pretty(rows).expect("json"));
+        return;
+    }
+    for r in rows {
+        let peak = r["peak_mib"].as_f64().map(|p| format!("{p:.0} MiB")).unwrap_or_else(|| "n/a".into());
+        println!("{:<42} {:>10.3} s   peak {}", r["what"].as_str().unwrap_or(""), r["seconds"].as_f64().unwrap_or(0.0), peak);
+    }
+}
+
+/// `bench model [--backend gpu|cpu] [--amodal] [--skip dinov2,flow,decoder] [--json]`.
+pub fn run_model(argv: &[String]) -> Result<i32> {
+    let a = Args::parse(argv, &["json", "amodal"])?;
+    let kind = BackendKind::parse(a.get("backend").unwrap_or("gpu"))?;
+    let as_json = a.flag("json");
+    let amodal = a.flag("amodal");
+    let skip: Vec<String> = a.get("skip").unwrap_or("").split(',').map(|s| s.trim().to_string()).collect();
+    a.finish()?;
+    let rows = crate::with_backend!(kind, |be| bench_model(be, amodal, &skip))?;
+    report(&rows, as_json);
+    Ok(0)
+}
+
+fn bench_model<B: Backend>(be: &B, amodal: bool, skip: &[String]) -> Result<Vec<serde_json::Value>> {
+    let mut rows = Vec::new();
+    let name = be.name();
+    if !skip.iter().any(|s| s == "flow") {
+        let ck = random_checkpoint(&full_flow_json(amodal), 1, "random_ss_flow_L")?;
+        be.reset_peak_memory();
+        let m = FlowModel::load(be, &ck)?;
+        drop(ck);
+        let n = m.expected_cond_len().unwrap_or(1374);
+        let cond = Rng::new(2).normals(n * 1024);
+        let pc = m.prepare_cond(be, &cond, &[1, n, 1024])?;
+        let x = be.upload(&[1, 8, 16, 16, 16], &Rng::new(3).normals(8 * 4096))?;
+        be.download(&x)?;
+        let t0 = Instant::now();
+        let v = m.forward(be, &x, &[500.0], &pc, &[], false)?.v;
+        be.download(&v)?;
+        rows.push(json!({"what": format!("DiT forward ({}, L, 4096 tok, {n} cond) [{name}]", if amodal {"Amodal3R"} else {"TRELLIS"}),
+                         "seconds": t0.elapsed().as_secs_f64(), "peak_mib": peak(be)}));
+    }
+    if !skip.iter().any(|s| s == "decoder") {
+        let ck = random_checkpoint(&vae_json(true, &[512, 128, 32]), 4, "random_ss_dec")?;
+        be.reset_peak_memory();
+        let d = Decoder::load(be, &ck)?;
+        let z = be.upload(&[1, 8, 16, 16, 16], &Rng::new(5).normals(8 * 4096))?;
+        be.download(&z)?;
+        let t0 = Instant::now();
+        let y = d.forward(be, &z)?;
+        be.download(&y)?;
+        rows.push(json!({"what": format!("decoder forward 16³×8 → 64³ [{name}]"), "seconds": t0.elapsed().as_secs_f64(), "peak_mib": peak(be)}));
+    }
+    if !skip.iter().any(|s| s == "dinov2") {
+        let w = Dinov2Weights::random(Dinov2Config::vitl14_reg(), 6);
+        be.reset_peak_memory();
+        let m = Dinov2::load(be, &w)?;
+        drop(w);
+        let img = Rng::new(7).normals(3 * 518 * 518);
+        let t0 = Instant::now();
+        let c = m.condition(be, &img, 518)?;
+        be.download(&c)?;
+        rows.push(json!({"what": format!("DINOv2 ViT-L/14-reg forward 518² [{name}]"), "seconds": t0.elapsed().as_secs_f64(), "peak_mib": peak(be)}));
+    }
+    Ok(rows)
+}
+
+/// `bench reconstruct [--backend gpu|cpu] [--steps N] [--contacts K] [--json]`: full-size
+/// Amodal3R (random weights): one unguided sample and one feature-guided sample.
+pub fn run_reconstruct(argv: &[String]) -> Result<i32> {
+    let a = Args::parse(argv, &["json"])?;
+    let kind = BackendKind::parse(a.get("backend").unwrap_or("gpu"))?;
+    let as_json = a.flag("json");
+    let steps: usize = a.parse_or("steps", 12)?;
+    let k: usize = a.parse_or("contacts", 10)?;
+    a.finish()?;
+    let rows = crate::with_backend!(kind, |be| bench_reconstruct(be, steps, k))?;
+    report(&rows, as_json);
+    Ok(0)
+}
+
+fn bench_reconstruct<B: Backend>(be: &B, steps: usize, k: usize) -> Result<Vec<serde_json::Value>> {
+    let dir = std::env::temp_dir().join(format!("contactgen-bench-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).map_err(|e| crate::Error::io(&dir, e))?;
+    let flow = random_checkpoint(&full_flow_json(true), 1, "random_amodal_flow_L")?;
+    let dec = random_checkpoint(&vae_json(true, &[512, 128, 32]), 4, "random_ss_dec")?;
+    let md = crate::pipeline::ModelDir {
+        dir: dir.clone(),
+        pipeline: json!({}),
+        flow,
+        decoder: dec,
+        encoder: None,
+        sampler: SamplerParams { steps, ..SamplerParams::amodal3r() },
+        image_cond_model: None,
+    };
+    let cond = Rng::new(2).normals(4112 * 1024);
+    let mut rng = Rng::new(9);
+    let contacts: Vec<[f32; 3]> = (0..k)
+        .map(|_| [(rng.uniform() - 0.5) as f32 * 0.8, (rng.uniform() - 0.5) as f32 * 0.8, (rng.uniform() - 0.5) as f32 * 0.8])
+        .collect();
+    let mut rows = Vec::new();
+    let name = be.name();
+    for (label, kind, cts) in [("unguided", GuidanceKind::None, vec![]), ("feature-guided", GuidanceKind::Feature, contacts)] {
+        be.reset_peak_memory();
+        let opts = ReconstructOptions { guidance: GuidanceParams::defaults(kind), ..Default::default() };
+        let r = Reconstructor::from_dir(be, &md, opts)?;
+        let t0 = Instant::now();
+        let out = r.reconstruct(&cond, &[1, 4112, 1024], &cts)?;
+        rows.push(json!({"what": format!("{label} sample, Amodal3R L, {steps} steps, {} contacts [{name}]", cts.len()),
+                         "seconds": t0.elapsed().as_secs_f64(), "peak_mib": peak(be),
+                         "timings": out.timings.iter().map(|(a, b)| json!([a, b])).collect::<Vec<_>>()}));
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    Ok(rows)
+}
