@@ -5,6 +5,7 @@ pub mod backend_choice;
 pub mod bench_model;
 pub mod forward;
 pub mod reconstruct;
+pub mod inspect;
 
 use crate::{Error, Result};
 
@@ -38,6 +39,7 @@ pub fn run(args: &[String]) -> Result<i32> {
         }
         "forward" => forward::run(rest),
         "reconstruct" => reconstruct::run(rest),
+        "inspect" => inspect::run(rest),
         other => {
             let _ = rest;
             Err(Error::usage(format!("unknown command {other:?}\n{USAGE}")))
