@@ -1,0 +1,735 @@
+//! `impl Backend for CpuBackend`: shape checks, then the plain-Rust references of each family.
+
+use super::{attention, conv3d, elementwise, embeddings, layout, matmul, norms};
+use super::{CpuBackend, CpuTensor};
+use crate::backend::{Act, Backend, Conv3dKind, HostData, TensorInfo};
+use crate::{Error, Result};
+use std::sync::Arc;
+
+fn tensor(shape: Vec<usize>, data: Vec<f32>) -> CpuTensor {
+    CpuTensor::new(shape, data)
+}
+
+/// `(rows, last)`: the product of all dims but the last, and the last (rank ≥ 1 required).
+fn rows_last(op: &str, what: &str, s: &[usize]) -> Result<(usize, usize)> {
+    match s.split_last() {
+        Some((&last, lead)) => Ok((lead.iter().product(), last)),
+        None => Err(Error::shape(
+            op,
+            format!("{what} must have rank ≥ 1, got {s:?}"),
+        )),
+    }
+}
+
+fn same_shape(op: &str, a: &CpuTensor, b: &CpuTensor) -> Result<()> {
+    if a.shape != b.shape {
+        return Err(Error::shape(
+            op,
+            format!(
+                "operands must have the same shape, got {:?} and {:?}",
+                a.shape, b.shape
+            ),
+        ));
+    }
+    Ok(())
+}
+
+fn want_shape(op: &str, what: &str, t: &CpuTensor, want: &[usize]) -> Result<()> {
+    if t.shape != want {
+        return Err(Error::shape(
+            op,
+            format!("{what} must be {want:?}, got {:?}", t.shape),
+        ));
+    }
+    Ok(())
+}
+
+/// `x [B, L, C]` with a per-batch vector `v [B, C]` (or `[B, 1, C]`): returns (B, L, C).
+fn blc_with_bc(
+    op: &str,
+    x: &CpuTensor,
+    vs: &[(&str, &CpuTensor)],
+) -> Result<(usize, usize, usize)> {
+    if x.shape.len() != 3 {
+        return Err(Error::shape(
+            op,
+            format!("x must be [B, L, C], got {:?}", x.shape),
+        ));
+    }
+    let (b, l, c) = (x.shape[0], x.shape[1], x.shape[2]);
+    for (name, v) in vs {
+        if v.shape != [b, c] && v.shape != [b, 1, c] {
+            return Err(Error::shape(
+                op,
+                format!(
+                    "{name} must be [{b}, {c}] for x {:?}, got {:?}",
+                    x.shape, v.shape
+                ),
+            ));
+        }
+    }
+    Ok((b, l, c))
+}
+
+/// `[B, C, D, H, W]` dims of a volume.
+fn vol5(op: &str, what: &str, s: &[usize]) -> Result<[usize; 5]> {
+    <[usize; 5]>::try_from(s)
+        .map_err(|_| Error::shape(op, format!("{what} must be [B, C, D, H, W], got {s:?}")))
+}
+
+fn attn_dims(
+    op: &str,
+    q: &CpuTensor,
+    k: &CpuTensor,
+    v: &CpuTensor,
+    heads: usize,
+    bias: Option<&CpuTensor>,
+) -> Result<attention::AttnDims> {
+    let bad = || {
+        Error::shape(
+            op,
+            format!(
+                "q [B, Lq, H·D], k, v [B, Lk, H·D] with {heads} heads expected, got q {:?}, k {:?}, v {:?}",
+                q.shape, k.shape, v.shape
+            ),
+        )
+    };
+    if q.shape.len() != 3 || k.shape.len() != 3 || k.shape != v.shape || heads == 0 {
+        return Err(bad());
+    }
+    let (b, lq, c) = (q.shape[0], q.shape[1], q.shape[2]);
+    let lk = k.shape[1];
+    if k.shape[0] != b || k.shape[2] != c || !c.is_multiple_of(heads) {
+        return Err(bad());
+    }
+    if let Some(bias) = bias {
+        want_shape(op, "key bias", bias, &[b, lk])?;
+    }
+    Ok(attention::AttnDims {
+        b,
+        lq,
+        lk,
+        heads,
+        d: c / heads,
+    })
+}
+
+fn check_conv_w(op: &str, kind: Conv3dKind, w: &CpuTensor) -> Result<(usize, usize)> {
+    let k = kind.kernel();
+    match w.shape[..] {
+        [co, ci, a, b, c] if a == k && b == k && c == k => Ok((co, ci)),
+        _ => Err(Error::shape(
+            op,
+            format!(
+                "weight must be [Co, Ci, {k}, {k}, {k}] for {kind:?}, got {:?}",
+                w.shape
+            ),
+        )),
+    }
+}
+
+fn check_k2s2_even(op: &str, kind: Conv3dKind, s: &[usize; 5]) -> Result<()> {
+    if kind == Conv3dKind::K2S2
+        && (!s[2].is_multiple_of(2) || !s[3].is_multiple_of(2) || !s[4].is_multiple_of(2))
+    {
+        return Err(Error::shape(
+            op,
+            format!("K2S2 needs even D, H, W, got input {s:?}"),
+        ));
+    }
+    Ok(())
+}
+
+impl Backend for CpuBackend {
+    type Tensor = CpuTensor;
+
+    fn name(&self) -> String {
+        "cpu".into()
+    }
+
+    fn upload(&self, shape: &[usize], data: &[f32]) -> Result<CpuTensor> {
+        let n: usize = shape.iter().product();
+        if n != data.len() {
+            return Err(Error::shape(
+                "upload",
+                format!(
+                    "shape {shape:?} holds {n} elements, data has {}",
+                    data.len()
+                ),
+            ));
+        }
+        Ok(tensor(shape.to_vec(), data.to_vec()))
+    }
+
+    fn upload_weight(&self, shape: &[usize], data: HostData<'_>) -> Result<CpuTensor> {
+        let n: usize = shape.iter().product();
+        if n != data.len() {
+            return Err(Error::shape(
+                "upload_weight",
+                format!(
+                    "shape {shape:?} holds {n} elements, data has {}",
+                    data.len()
+                ),
+            ));
+        }
+        Ok(CpuTensor {
+            shape: shape.to_vec(),
+            data: Arc::new(data.to_f32()),
+            stored: data.dtype(),
+        })
+    }
+
+    fn zeros(&self, shape: &[usize]) -> Result<CpuTensor> {
+        Ok(tensor(shape.to_vec(), vec![0.0; shape.iter().product()]))
+    }
+
+    fn download(&self, t: &CpuTensor) -> Result<Vec<f32>> {
+        Ok(t.data.to_vec())
+    }
+
+    fn reshape(&self, t: &CpuTensor, shape: &[usize]) -> Result<CpuTensor> {
+        let n: usize = shape.iter().product();
+        if n != t.numel() {
+            return Err(Error::shape(
+                "reshape",
+                format!(
+                    "cannot view {:?} ({} elements) as {shape:?} ({n})",
+                    t.shape,
+                    t.numel()
+                ),
+            ));
+        }
+        Ok(CpuTensor {
+            shape: shape.to_vec(),
+            data: t.data.clone(),
+            stored: t.stored,
+        })
+    }
+
+    // ---- layout ----
+    fn transpose_last2(&self, x: &CpuTensor) -> Result<CpuTensor> {
+        let r = x.shape.len();
+        if r < 2 {
+            return Err(Error::shape(
+                "transpose_last2",
+                format!("x must have rank ≥ 2 ([B, C, N]), got {:?}", x.shape),
+            ));
+        }
+        let (c, n) = (x.shape[r - 2], x.shape[r - 1]);
+        let b: usize = x.shape[..r - 2].iter().product();
+        let mut shape = x.shape.clone();
+        shape.swap(r - 2, r - 1);
+        Ok(tensor(shape, layout::transpose_last2(&x.data, b, c, n)))
+    }
+
+    fn slice_last(&self, x: &CpuTensor, start: usize, len: usize) -> Result<CpuTensor> {
+        let (rows, c) = rows_last("slice_last", "x", &x.shape)?;
+        if start.checked_add(len).is_none_or(|e| e > c) {
+            return Err(Error::shape(
+                "slice_last",
+                format!(
+                    "range {start}..{start}+{len} outside last dim of {:?}",
+                    x.shape
+                ),
+            ));
+        }
+        let mut shape = x.shape.clone();
+        *shape.last_mut().unwrap() = len;
+        Ok(tensor(
+            shape,
+            layout::slice_last(&x.data, rows, c, start, len),
+        ))
+    }
+
+    fn concat_last(&self, xs: &[&CpuTensor]) -> Result<CpuTensor> {
+        let first = xs
+            .first()
+            .ok_or_else(|| Error::shape("concat_last", "no tensors to concatenate"))?;
+        let (rows, _) = rows_last("concat_last", "x", &first.shape)?;
+        let lead = &first.shape[..first.shape.len() - 1];
+        let mut parts = Vec::with_capacity(xs.len());
+        let mut total = 0;
+        for x in xs {
+            let (_, c) = rows_last("concat_last", "x", &x.shape)?;
+            if &x.shape[..x.shape.len() - 1] != lead {
+                let shapes: Vec<_> = xs.iter().map(|t| t.shape.clone()).collect();
+                return Err(Error::shape(
+                    "concat_last",
+                    format!("leading dims differ: {shapes:?}"),
+                ));
+            }
+            parts.push((&x.data[..], c));
+            total += c;
+        }
+        let mut shape = lead.to_vec();
+        shape.push(total);
+        Ok(tensor(shape, layout::concat_last(&parts, rows)))
+    }
+
+    // ---- elementwise ----
+    fn add(&self, a: &CpuTensor, b: &CpuTensor) -> Result<CpuTensor> {
+        if b.shape.len() > a.shape.len() || !a.shape.ends_with(&b.shape) {
+            return Err(Error::shape(
+                "add",
+                format!(
+                    "b's shape must equal or be a suffix of a's, got a {:?}, b {:?}",
+                    a.shape, b.shape
+                ),
+            ));
+        }
+        Ok(tensor(a.shape.clone(), elementwise::add(&a.data, &b.data)))
+    }
+
+    fn axpby(&self, alpha: f32, a: &CpuTensor, beta: f32, b: &CpuTensor) -> Result<CpuTensor> {
+        same_shape("axpby", a, b)?;
+        Ok(tensor(
+            a.shape.clone(),
+            elementwise::axpby(alpha, &a.data, beta, &b.data),
+        ))
+    }
+
+    fn mul(&self, a: &CpuTensor, b: &CpuTensor) -> Result<CpuTensor> {
+        same_shape("mul", a, b)?;
+        Ok(tensor(a.shape.clone(), elementwise::mul(&a.data, &b.data)))
+    }
+
+    fn scale(&self, x: &CpuTensor, s: f32) -> Result<CpuTensor> {
+        Ok(tensor(x.shape.clone(), elementwise::scale(&x.data, s)))
+    }
+
+    fn act(&self, act: Act, x: &CpuTensor) -> Result<CpuTensor> {
+        Ok(tensor(x.shape.clone(), elementwise::act(act, &x.data)))
+    }
+
+    fn act_backward(&self, act: Act, x: &CpuTensor, dy: &CpuTensor) -> Result<CpuTensor> {
+        same_shape("act_backward", x, dy)?;
+        Ok(tensor(
+            x.shape.clone(),
+            elementwise::act_backward(act, &x.data, &dy.data),
+        ))
+    }
+
+    fn modulate(&self, x: &CpuTensor, shift: &CpuTensor, scale: &CpuTensor) -> Result<CpuTensor> {
+        let (b, l, c) = blc_with_bc("modulate", x, &[("shift", shift), ("scale", scale)])?;
+        Ok(tensor(
+            x.shape.clone(),
+            elementwise::modulate(&x.data, b, l, c, &shift.data, &scale.data),
+        ))
+    }
+
+    fn modulate_backward(&self, dy: &CpuTensor, scale: &CpuTensor) -> Result<CpuTensor> {
+        let (b, l, c) = blc_with_bc("modulate_backward", dy, &[("scale", scale)])?;
+        Ok(tensor(
+            dy.shape.clone(),
+            elementwise::modulate_backward(&dy.data, b, l, c, &scale.data),
+        ))
+    }
+
+    fn gated_residual(&self, x: &CpuTensor, gate: &CpuTensor, h: &CpuTensor) -> Result<CpuTensor> {
+        let (b, l, c) = blc_with_bc("gated_residual", x, &[("gate", gate)])?;
+        same_shape("gated_residual", x, h)?;
+        Ok(tensor(
+            x.shape.clone(),
+            elementwise::gated_residual(&x.data, b, l, c, &gate.data, &h.data),
+        ))
+    }
+
+    fn gate_backward(&self, dy: &CpuTensor, gate: &CpuTensor) -> Result<CpuTensor> {
+        let (b, l, c) = blc_with_bc("gate_backward", dy, &[("gate", gate)])?;
+        Ok(tensor(
+            dy.shape.clone(),
+            elementwise::gate_backward(&dy.data, b, l, c, &gate.data),
+        ))
+    }
+
+    fn dot(&self, a: &CpuTensor, b: &CpuTensor) -> Result<f32> {
+        same_shape("dot", a, b)?;
+        Ok(elementwise::dot(&a.data, &b.data) as f32)
+    }
+
+    // ---- matmul ----
+    fn linear(&self, x: &CpuTensor, w: &CpuTensor, b: Option<&CpuTensor>) -> Result<CpuTensor> {
+        let (rows, inp) = rows_last("linear", "x", &x.shape)?;
+        let bad = || {
+            Error::shape(
+                "linear",
+                format!(
+                    "x {:?} needs w [out, {inp}], got w {:?}{}",
+                    x.shape,
+                    w.shape,
+                    b.map_or(String::new(), |b| format!(", b {:?}", b.shape))
+                ),
+            )
+        };
+        if w.shape.len() != 2 || w.shape[1] != inp {
+            return Err(bad());
+        }
+        let out = w.shape[0];
+        if let Some(b) = b {
+            if b.shape != [out] {
+                return Err(bad());
+            }
+        }
+        let mut shape = x.shape.clone();
+        *shape.last_mut().unwrap() = out;
+        let y = matmul::linear(&x.data, rows, inp, &w.data, out, b.map(|b| &b.data[..]));
+        Ok(tensor(shape, y))
+    }
+
+    fn linear_backward(&self, dy: &CpuTensor, w: &CpuTensor) -> Result<CpuTensor> {
+        let (rows, out) = rows_last("linear_backward", "dy", &dy.shape)?;
+        if w.shape.len() != 2 || w.shape[0] != out {
+            return Err(Error::shape(
+                "linear_backward",
+                format!("dy {:?} needs w [{out}, in], got w {:?}", dy.shape, w.shape),
+            ));
+        }
+        let inp = w.shape[1];
+        let mut shape = dy.shape.clone();
+        *shape.last_mut().unwrap() = inp;
+        Ok(tensor(
+            shape,
+            matmul::linear_backward_input(&dy.data, rows, out, &w.data, inp),
+        ))
+    }
+
+    fn linear_backward_weight(
+        &self,
+        dy: &CpuTensor,
+        x: &CpuTensor,
+    ) -> Result<(CpuTensor, CpuTensor)> {
+        let (rows, out) = rows_last("linear_backward_weight", "dy", &dy.shape)?;
+        let (xrows, inp) = rows_last("linear_backward_weight", "x", &x.shape)?;
+        if xrows != rows || dy.shape[..dy.shape.len() - 1] != x.shape[..x.shape.len() - 1] {
+            return Err(Error::shape(
+                "linear_backward_weight",
+                format!(
+                    "dy {:?} and x {:?} must share leading dims",
+                    dy.shape, x.shape
+                ),
+            ));
+        }
+        let (dw, db) = matmul::linear_backward_weight(&dy.data, &x.data, rows, out, inp);
+        Ok((tensor(vec![out, inp], dw), tensor(vec![out], db)))
+    }
+
+    // ---- norms ----
+    fn layer_norm(
+        &self,
+        x: &CpuTensor,
+        w: Option<&CpuTensor>,
+        b: Option<&CpuTensor>,
+        eps: f32,
+    ) -> Result<CpuTensor> {
+        let (rows, c) = rows_last("layer_norm", "x", &x.shape)?;
+        for (name, t) in [("w", w), ("b", b)] {
+            if let Some(t) = t {
+                want_shape("layer_norm", name, t, &[c])?;
+            }
+        }
+        Ok(tensor(
+            x.shape.clone(),
+            norms::layer_norm(
+                &x.data,
+                rows,
+                c,
+                w.map(|t| &t.data[..]),
+                b.map(|t| &t.data[..]),
+                eps,
+            ),
+        ))
+    }
+
+    fn layer_norm_backward(
+        &self,
+        x: &CpuTensor,
+        w: Option<&CpuTensor>,
+        dy: &CpuTensor,
+        eps: f32,
+    ) -> Result<CpuTensor> {
+        let (rows, c) = rows_last("layer_norm_backward", "x", &x.shape)?;
+        same_shape("layer_norm_backward", x, dy)?;
+        if let Some(w) = w {
+            want_shape("layer_norm_backward", "w", w, &[c])?;
+        }
+        Ok(tensor(
+            x.shape.clone(),
+            norms::layer_norm_backward(&x.data, rows, c, w.map(|t| &t.data[..]), &dy.data, eps),
+        ))
+    }
+
+    fn layer_norm_backward_weight(
+        &self,
+        x: &CpuTensor,
+        dy: &CpuTensor,
+        eps: f32,
+    ) -> Result<(CpuTensor, CpuTensor)> {
+        let (rows, c) = rows_last("layer_norm_backward_weight", "x", &x.shape)?;
+        same_shape("layer_norm_backward_weight", x, dy)?;
+        let (dw, db) = norms::layer_norm_backward_weight(&x.data, rows, c, &dy.data, eps);
+        Ok((tensor(vec![c], dw), tensor(vec![c], db)))
+    }
+
+    fn channel_layer_norm(
+        &self,
+        x: &CpuTensor,
+        w: &CpuTensor,
+        b: &CpuTensor,
+        eps: f32,
+    ) -> Result<CpuTensor> {
+        let s = vol5("channel_layer_norm", "x", &x.shape)?;
+        want_shape("channel_layer_norm", "w", w, &[s[1]])?;
+        want_shape("channel_layer_norm", "b", b, &[s[1]])?;
+        let n = s[2] * s[3] * s[4];
+        Ok(tensor(
+            x.shape.clone(),
+            norms::channel_layer_norm(&x.data, s[0], s[1], n, &w.data, &b.data, eps),
+        ))
+    }
+
+    fn channel_layer_norm_backward(
+        &self,
+        x: &CpuTensor,
+        w: &CpuTensor,
+        dy: &CpuTensor,
+        eps: f32,
+    ) -> Result<CpuTensor> {
+        let s = vol5("channel_layer_norm_backward", "x", &x.shape)?;
+        want_shape("channel_layer_norm_backward", "w", w, &[s[1]])?;
+        same_shape("channel_layer_norm_backward", x, dy)?;
+        let n = s[2] * s[3] * s[4];
+        Ok(tensor(
+            x.shape.clone(),
+            norms::channel_layer_norm_backward(&x.data, s[0], s[1], n, &w.data, &dy.data, eps),
+        ))
+    }
+
+    fn channel_layer_norm_backward_weight(
+        &self,
+        x: &CpuTensor,
+        dy: &CpuTensor,
+        eps: f32,
+    ) -> Result<(CpuTensor, CpuTensor)> {
+        let s = vol5("channel_layer_norm_backward_weight", "x", &x.shape)?;
+        same_shape("channel_layer_norm_backward_weight", x, dy)?;
+        let n = s[2] * s[3] * s[4];
+        let (dw, db) =
+            norms::channel_layer_norm_backward_weight(&x.data, s[0], s[1], n, &dy.data, eps);
+        Ok((tensor(vec![s[1]], dw), tensor(vec![s[1]], db)))
+    }
+
+    fn head_l2_norm(&self, x: &CpuTensor, gamma: &CpuTensor) -> Result<CpuTensor> {
+        let (rows, c, h, d) = head_dims("head_l2_norm", x, gamma)?;
+        let _ = c;
+        Ok(tensor(
+            x.shape.clone(),
+            norms::head_l2_norm(&x.data, rows, h, d, &gamma.data),
+        ))
+    }
+
+    fn head_l2_norm_backward(
+        &self,
+        x: &CpuTensor,
+        gamma: &CpuTensor,
+        dy: &CpuTensor,
+    ) -> Result<CpuTensor> {
+        let (rows, _, h, d) = head_dims("head_l2_norm_backward", x, gamma)?;
+        same_shape("head_l2_norm_backward", x, dy)?;
+        Ok(tensor(
+            x.shape.clone(),
+            norms::head_l2_norm_backward(&x.data, rows, h, d, &gamma.data, &dy.data),
+        ))
+    }
+
+    // ---- attention ----
+    fn attention(
+        &self,
+        q: &CpuTensor,
+        k: &CpuTensor,
+        v: &CpuTensor,
+        heads: usize,
+        key_bias: Option<&CpuTensor>,
+        scale: f32,
+    ) -> Result<CpuTensor> {
+        let dims = attn_dims("attention", q, k, v, heads, key_bias)?;
+        let y = attention::attention(
+            &q.data,
+            &k.data,
+            &v.data,
+            dims,
+            key_bias.map(|t| &t.data[..]),
+            scale,
+        );
+        Ok(tensor(q.shape.clone(), y))
+    }
+
+    fn attention_backward(
+        &self,
+        q: &CpuTensor,
+        k: &CpuTensor,
+        v: &CpuTensor,
+        heads: usize,
+        key_bias: Option<&CpuTensor>,
+        scale: f32,
+        dy: &CpuTensor,
+    ) -> Result<(CpuTensor, CpuTensor, CpuTensor)> {
+        let dims = attn_dims("attention_backward", q, k, v, heads, key_bias)?;
+        want_shape("attention_backward", "dy", dy, &q.shape)?;
+        let (dq, dk, dv) = attention::attention_backward(
+            &q.data,
+            &k.data,
+            &v.data,
+            dims,
+            key_bias.map(|t| &t.data[..]),
+            scale,
+            &dy.data,
+        );
+        Ok((
+            tensor(q.shape.clone(), dq),
+            tensor(k.shape.clone(), dk),
+            tensor(v.shape.clone(), dv),
+        ))
+    }
+
+    // ---- conv3d ----
+    fn conv3d(
+        &self,
+        kind: Conv3dKind,
+        x: &CpuTensor,
+        w: &CpuTensor,
+        b: Option<&CpuTensor>,
+    ) -> Result<CpuTensor> {
+        let s = vol5("conv3d", "x", &x.shape)?;
+        let (co, ci) = check_conv_w("conv3d", kind, w)?;
+        if ci != s[1] {
+            return Err(Error::shape(
+                "conv3d",
+                format!(
+                    "x {:?} has {} channels, weight {:?} expects {ci}",
+                    x.shape, s[1], w.shape
+                ),
+            ));
+        }
+        if let Some(b) = b {
+            want_shape("conv3d", "bias", b, &[co])?;
+        }
+        check_k2s2_even("conv3d", kind, &s)?;
+        let (od, oh, ow) = conv3d::out_dims(kind, s[2], s[3], s[4]);
+        let y = conv3d::conv3d(
+            kind,
+            &x.data,
+            s[0],
+            ci,
+            s[2],
+            s[3],
+            s[4],
+            &w.data,
+            co,
+            b.map(|t| &t.data[..]),
+        );
+        Ok(tensor(vec![s[0], co, od, oh, ow], y))
+    }
+
+    fn conv3d_backward(
+        &self,
+        kind: Conv3dKind,
+        dy: &CpuTensor,
+        w: &CpuTensor,
+        in_shape: &[usize],
+    ) -> Result<CpuTensor> {
+        let s = vol5("conv3d_backward", "in_shape", in_shape)?;
+        let (co, ci) = check_conv_w("conv3d_backward", kind, w)?;
+        check_k2s2_even("conv3d_backward", kind, &s)?;
+        let (od, oh, ow) = conv3d::out_dims(kind, s[2], s[3], s[4]);
+        if ci != s[1] || dy.shape != [s[0], co, od, oh, ow] {
+            return Err(Error::shape(
+                "conv3d_backward",
+                format!(
+                    "in_shape {in_shape:?} and weight {:?} need dy {:?}, got {:?}",
+                    w.shape,
+                    [s[0], co, od, oh, ow],
+                    dy.shape
+                ),
+            ));
+        }
+        let dx =
+            conv3d::conv3d_backward_input(kind, &dy.data, s[0], co, &w.data, ci, s[2], s[3], s[4]);
+        Ok(tensor(in_shape.to_vec(), dx))
+    }
+
+    fn conv3d_backward_weight(
+        &self,
+        kind: Conv3dKind,
+        dy: &CpuTensor,
+        x: &CpuTensor,
+    ) -> Result<(CpuTensor, CpuTensor)> {
+        let s = vol5("conv3d_backward_weight", "x", &x.shape)?;
+        check_k2s2_even("conv3d_backward_weight", kind, &s)?;
+        let (od, oh, ow) = conv3d::out_dims(kind, s[2], s[3], s[4]);
+        let dys = vol5("conv3d_backward_weight", "dy", &dy.shape)?;
+        if dys[0] != s[0] || dys[2..] != [od, oh, ow] {
+            return Err(Error::shape(
+                "conv3d_backward_weight",
+                format!(
+                    "x {:?} with {kind:?} needs dy [{}, Co, {od}, {oh}, {ow}], got {:?}",
+                    x.shape, s[0], dy.shape
+                ),
+            ));
+        }
+        let co = dys[1];
+        let k = kind.kernel();
+        let (dw, db) = conv3d::conv3d_backward_weight(
+            kind, &dy.data, co, &x.data, s[0], s[1], s[2], s[3], s[4],
+        );
+        Ok((tensor(vec![co, s[1], k, k, k], dw), tensor(vec![co], db)))
+    }
+
+    fn pixel_shuffle3d(&self, x: &CpuTensor) -> Result<CpuTensor> {
+        let s = vol5("pixel_shuffle3d", "x", &x.shape)?;
+        if !s[1].is_multiple_of(8) {
+            return Err(Error::shape(
+                "pixel_shuffle3d",
+                format!("channels must be a multiple of 8, got x {:?}", x.shape),
+            ));
+        }
+        let c = s[1] / 8;
+        let y = conv3d::pixel_shuffle3d(&x.data, s[0], c, s[2], s[3], s[4]);
+        Ok(tensor(vec![s[0], c, 2 * s[2], 2 * s[3], 2 * s[4]], y))
+    }
+
+    fn pixel_unshuffle3d(&self, x: &CpuTensor) -> Result<CpuTensor> {
+        let s = vol5("pixel_unshuffle3d", "x", &x.shape)?;
+        if !s[2].is_multiple_of(2) || !s[3].is_multiple_of(2) || !s[4].is_multiple_of(2) {
+            return Err(Error::shape(
+                "pixel_unshuffle3d",
+                format!("D, H, W must be even, got x {:?}", x.shape),
+            ));
+        }
+        let (d, h, w) = (s[2] / 2, s[3] / 2, s[4] / 2);
+        let y = conv3d::pixel_unshuffle3d(&x.data, s[0], s[1], d, h, w);
+        Ok(tensor(vec![s[0], s[1] * 8, d, h, w], y))
+    }
+
+    // ---- embeddings ----
+    fn timestep_embedding(&self, t: &[f32], dim: usize) -> Result<CpuTensor> {
+        Ok(tensor(
+            vec![t.len(), dim],
+            embeddings::timestep_embedding(t, dim),
+        ))
+    }
+}
+
+/// `(rows, H·D, H, D)` of a head norm: `x [.., H·D]`, `gamma [H, D]`.
+fn head_dims(op: &str, x: &CpuTensor, gamma: &CpuTensor) -> Result<(usize, usize, usize, usize)> {
+    let (rows, c) = rows_last(op, "x", &x.shape)?;
+    match gamma.shape[..] {
+        [h, d] if h * d == c => Ok((rows, c, h, d)),
+        _ => Err(Error::shape(
+            op,
+            format!(
+                "gamma must be [H, D] with H·D = last dim of x {:?}, got {:?}",
+                x.shape, gamma.shape
+            ),
+        )),
+    }
+}

@@ -1,0 +1,156 @@
+//! CPU reference of the matmul family: values against a naive f64 product, backward against
+//! finite differences, shape errors.
+
+mod ops_cpu_support;
+
+use contactgen::ops::{matmul, CpuBackend};
+use contactgen::{Backend, Error, HostData};
+use ops_cpu_support::*;
+
+fn naive_linear(
+    x: &[f32],
+    rows: usize,
+    inp: usize,
+    w: &[f32],
+    out: usize,
+    b: Option<&[f32]>,
+) -> Vec<f32> {
+    let mut y = vec![0f32; rows * out];
+    for r in 0..rows {
+        for o in 0..out {
+            let mut s = b.map_or(0.0, |b| b[o] as f64);
+            for i in 0..inp {
+                s += x[r * inp + i] as f64 * w[o * inp + i] as f64;
+            }
+            y[r * out + o] = s as f32;
+        }
+    }
+    y
+}
+
+fn max_rel(a: &[f32], b: &[f32]) -> f32 {
+    let scale = b.iter().fold(1e-30f32, |m, v| m.max(v.abs()));
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
+        / scale
+}
+
+#[test]
+fn linear_matches_naive_on_awkward_sizes() {
+    // sizes straddling the 4×16 register tile and the 256-deep K block
+    for &(rows, inp, out) in &[
+        (7, 13, 5),
+        (1, 1, 1),
+        (33, 300, 17),
+        (130, 257, 70),
+        (4, 16, 16),
+    ] {
+        let x = rand_vec(1, rows * inp);
+        let w = rand_vec(2, out * inp);
+        let b = rand_vec(3, out);
+        let y = matmul::linear(&x, rows, inp, &w, out, Some(&b));
+        let e = max_rel(&y, &naive_linear(&x, rows, inp, &w, out, Some(&b)));
+        assert!(e < 1e-5, "linear {rows}x{inp}x{out}: error {e:e}");
+        let y0 = matmul::linear(&x, rows, inp, &w, out, None);
+        let e0 = max_rel(&y0, &naive_linear(&x, rows, inp, &w, out, None));
+        assert!(e0 < 1e-5, "linear no bias {rows}x{inp}x{out}: error {e0:e}");
+    }
+}
+
+#[test]
+fn linear_large_multithreaded_matches_naive_rows() {
+    // big enough to go through the threaded path; check a few rows against f64 dots
+    let (rows, inp, out) = (300, 512, 384);
+    let x = rand_vec(4, rows * inp);
+    let w = rand_vec(5, out * inp);
+    let y = matmul::linear(&x, rows, inp, &w, out, None);
+    for r in [0, 1, 77, 150, 299] {
+        let xr = &x[r * inp..(r + 1) * inp];
+        let want = naive_linear(xr, 1, inp, &w, out, None);
+        let e = max_rel(&y[r * out..(r + 1) * out], &want);
+        assert!(e < 1e-5, "row {r}: error {e:e}");
+    }
+}
+
+#[test]
+fn linear_backward_matches_finite_differences() {
+    let (rows, inp, out) = (7, 13, 5);
+    let cpu = CpuBackend;
+    let x = rand_t(10, &[rows, inp]);
+    let w = rand_t(11, &[out, inp]);
+    let b = rand_t(12, &[out]);
+    let seed = rand_vec(13, rows * out);
+    let dy = up(&[rows, out], &seed);
+    let dx = cpu
+        .download(&cpu.linear_backward(&dy, &w).unwrap())
+        .unwrap();
+    let (dw, db) = cpu.linear_backward_weight(&dy, &x).unwrap();
+    assert_eq!(dw.shape, vec![out, inp]);
+    assert_eq!(db.shape, vec![out]);
+    let f = |xv: &[f32], wv: &[f32], bv: &[f32]| {
+        weighted(&seed, &matmul::linear(xv, rows, inp, wv, out, Some(bv)))
+    };
+    let (xd, wd, bd) = (x.data.to_vec(), w.data.to_vec(), b.data.to_vec());
+    check_grad("linear dx", &xd, &dx, 1e-2, 200, 1e-3, |v| f(v, &wd, &bd));
+    check_grad("linear dw", &wd, &dw.data, 1e-2, 200, 1e-3, |v| {
+        f(&xd, v, &bd)
+    });
+    check_grad("linear db", &bd, &db.data, 1e-2, 200, 1e-3, |v| {
+        f(&xd, &wd, v)
+    });
+}
+
+#[test]
+fn linear_leading_dims_and_f16_weights() {
+    let cpu = CpuBackend;
+    let x = rand_t(20, &[2, 3, 6]);
+    let wv = rand_vec(21, 4 * 6);
+    let wh: Vec<half::f16> = wv.iter().map(|&v| half::f16::from_f32(v)).collect();
+    let w = cpu.upload_weight(&[4, 6], HostData::F16(&wh)).unwrap();
+    assert_eq!(w.stored, contactgen::DType::F16);
+    let widened: Vec<f32> = wh.iter().map(|v| v.to_f32()).collect();
+    assert_eq!(&w.data[..], &widened[..]);
+    let y = cpu.linear(&x, &w, None).unwrap();
+    assert_eq!(y.shape, vec![2, 3, 4]);
+    let want = naive_linear(&x.data, 6, 6, &widened, 4, None);
+    assert!(max_rel(&y.data, &want) < 1e-6);
+}
+
+#[test]
+fn linear_shape_errors_name_op_and_shapes() {
+    let cpu = CpuBackend;
+    let x = rand_t(30, &[7, 13]);
+    let w = rand_t(31, &[5, 12]);
+    match cpu.linear(&x, &w, None) {
+        Err(e @ Error::Shape { .. }) => {
+            let m = e.to_string();
+            assert!(m.contains("linear"), "{m}");
+            assert!(m.contains("[7, 13]") && m.contains("[5, 12]"), "{m}");
+        }
+        other => panic!("expected a shape error, got {other:?}"),
+    }
+    let w = rand_t(32, &[5, 13]);
+    let b = rand_t(33, &[4]);
+    assert!(matches!(
+        cpu.linear(&x, &w, Some(&b)),
+        Err(Error::Shape { .. })
+    ));
+    let dy = rand_t(34, &[7, 4]);
+    assert!(matches!(
+        cpu.linear_backward(&dy, &w),
+        Err(Error::Shape { .. })
+    ));
+    let x6 = rand_t(35, &[6, 13]);
+    assert!(matches!(
+        cpu.linear_backward_weight(&dy, &x6),
+        Err(Error::Shape { .. })
+    ));
+    assert!(matches!(
+        cpu.upload(&[2, 3], &[0.0; 5]),
+        Err(Error::Shape { .. })
+    ));
+    assert!(matches!(cpu.reshape(&x, &[90]), Err(Error::Shape { .. })));
+    assert_eq!(cpu.reshape(&x, &[91]).unwrap().shape, vec![91]);
+}

@@ -1,0 +1,93 @@
+//! Helpers for the `ops_cpu_*` tests: a seeded RNG and central finite-difference checks.
+#![allow(dead_code)]
+
+use contactgen::ops::{CpuBackend, CpuTensor};
+use contactgen::Backend;
+
+/// splitmix64 stream mapped to uniform f32 in [−1, 1).
+pub fn rand_vec(seed: u64, n: usize) -> Vec<f32> {
+    let mut s = seed
+        .wrapping_mul(0x9E37_79B9_7F4A_7C15)
+        .wrapping_add(0x1234_5678);
+    (0..n)
+        .map(|_| {
+            s = s.wrapping_add(0x9E37_79B9_7F4A_7C15);
+            let mut z = s;
+            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+            z ^= z >> 31;
+            ((z >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+        })
+        .collect()
+}
+
+pub fn up(shape: &[usize], data: &[f32]) -> CpuTensor {
+    CpuBackend.upload(shape, data).unwrap()
+}
+
+pub fn rand_t(seed: u64, shape: &[usize]) -> CpuTensor {
+    let n = shape.iter().product();
+    up(shape, &rand_vec(seed, n))
+}
+
+/// `Σ seed·y` in f64.
+pub fn weighted(seed: &[f32], y: &[f32]) -> f64 {
+    assert_eq!(seed.len(), y.len());
+    seed.iter().zip(y).map(|(&a, &b)| a as f64 * b as f64).sum()
+}
+
+/// Checks an analytic gradient `grad` of `loss(x)` against central differences with step `h` at
+/// up to `samples` indices (all when the input is small). Asserts the worst error, normalised by
+/// the largest |gradient| checked, is ≤ tol, and returns it.
+pub fn check_grad(
+    what: &str,
+    x: &[f32],
+    grad: &[f32],
+    h: f32,
+    samples: usize,
+    tol: f64,
+    mut loss: impl FnMut(&[f32]) -> f64,
+) -> f64 {
+    assert_eq!(x.len(), grad.len(), "{what}: gradient length");
+    let idx: Vec<usize> = if x.len() <= samples {
+        (0..x.len()).collect()
+    } else {
+        let r = rand_vec(x.len() as u64 + 77, samples);
+        r.iter()
+            .map(|v| (((v + 1.0) * 0.5 * x.len() as f32) as usize).min(x.len() - 1))
+            .collect()
+    };
+    let mut xp = x.to_vec();
+    let mut worst = 0f64;
+    let mut scale = 1e-30f64;
+    let mut pairs = Vec::new();
+    for &i in &idx {
+        let orig = xp[i];
+        xp[i] = orig + h;
+        let lp = loss(&xp);
+        xp[i] = orig - h;
+        let lm = loss(&xp);
+        xp[i] = orig;
+        // the actual step in f32
+        let step = ((orig + h) as f64) - ((orig - h) as f64);
+        let fd = (lp - lm) / step;
+        pairs.push((i, fd, grad[i] as f64));
+        scale = scale.max(fd.abs()).max((grad[i] as f64).abs());
+    }
+    let mut at = (0, 0.0, 0.0);
+    for &(i, fd, g) in &pairs {
+        let e = (fd - g).abs() / scale;
+        if e > worst {
+            worst = e;
+            at = (i, fd, g);
+        }
+    }
+    assert!(
+        worst <= tol,
+        "{what}: finite-difference error {worst:.3e} > {tol:.1e} at index {}: fd {} analytic {}",
+        at.0,
+        at.1,
+        at.2
+    );
+    worst
+}
