@@ -1,6 +1,8 @@
 //! CPU reference of the matmul family: values against a naive f64 product, backward against
 //! finite differences, shape errors.
 
+#![allow(clippy::needless_range_loop, clippy::identity_op)]
+
 mod ops_cpu_support;
 
 use contactgen::ops::{matmul, CpuBackend};

@@ -1,0 +1,222 @@
+//! CPU reference of conv3d: values against a direct loop, backward against finite differences,
+//! pixel (un)shuffle exact values, shape errors.
+
+#![allow(clippy::needless_range_loop, clippy::identity_op)]
+
+mod ops_cpu_support;
+
+use contactgen::backend::Conv3dKind;
+use contactgen::ops::{conv3d, CpuBackend};
+use contactgen::{Backend, Error};
+use ops_cpu_support::*;
+
+/// Direct PyTorch Conv3d loop (f64 accumulation).
+#[allow(clippy::too_many_arguments)]
+fn naive(
+    kind: Conv3dKind,
+    x: &[f32],
+    s: [usize; 5],
+    w: &[f32],
+    co: usize,
+    b: Option<&[f32]>,
+) -> Vec<f32> {
+    let [bsz, ci, d, h, ww] = s;
+    let (k, st, p) = match kind {
+        Conv3dKind::K3P1 => (3, 1, 1isize),
+        Conv3dKind::K2S2 => (2, 2, 0),
+    };
+    let (od, oh, ow) = conv3d::out_dims(kind, d, h, ww);
+    let mut y = vec![0f32; bsz * co * od * oh * ow];
+    for bi in 0..bsz {
+        for o in 0..co {
+            for z in 0..od {
+                for yy in 0..oh {
+                    for xx in 0..ow {
+                        let mut acc = b.map_or(0.0, |b| b[o] as f64);
+                        for c in 0..ci {
+                            for a in 0..k {
+                                for bb in 0..k {
+                                    for cc in 0..k {
+                                        let iz = (z * st + a) as isize - p;
+                                        let iy = (yy * st + bb) as isize - p;
+                                        let ix = (xx * st + cc) as isize - p;
+                                        if iz < 0
+                                            || iy < 0
+                                            || ix < 0
+                                            || iz >= d as isize
+                                            || iy >= h as isize
+                                            || ix >= ww as isize
+                                        {
+                                            continue;
+                                        }
+                                        let xi = (((bi * ci + c) * d + iz as usize) * h
+                                            + iy as usize)
+                                            * ww
+                                            + ix as usize;
+                                        let wi = (((o * ci + c) * k + a) * k + bb) * k + cc;
+                                        acc += x[xi] as f64 * w[wi] as f64;
+                                    }
+                                }
+                            }
+                        }
+                        y[(((bi * co + o) * od + z) * oh + yy) * ow + xx] = acc as f32;
+                    }
+                }
+            }
+        }
+    }
+    y
+}
+
+fn check_kind(kind: Conv3dKind, s: [usize; 5], co: usize) {
+    let cpu = CpuBackend;
+    let k = kind.kernel();
+    let x = rand_t(1, &s);
+    let w = rand_t(2, &[co, s[1], k, k, k]);
+    let b = rand_t(3, &[co]);
+    let y = cpu.conv3d(kind, &x, &w, Some(&b)).unwrap();
+    let want = naive(kind, &x.data, s, &w.data, co, Some(&b.data));
+    let (od, oh, ow) = conv3d::out_dims(kind, s[2], s[3], s[4]);
+    assert_eq!(y.shape, vec![s[0], co, od, oh, ow]);
+    let e = y
+        .data
+        .iter()
+        .zip(&want)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
+    assert!(e < 1e-5, "{kind:?} forward vs direct loop: {e:e}");
+
+    let seed = rand_vec(4, y.data.len());
+    let dy = up(&y.shape, &seed);
+    let dx = cpu.conv3d_backward(kind, &dy, &w, &s).unwrap();
+    let (dw, db) = cpu.conv3d_backward_weight(kind, &dy, &x).unwrap();
+    assert_eq!(dw.shape, w.shape);
+    let (xd, wd, bd) = (x.data.to_vec(), w.data.to_vec(), b.data.to_vec());
+    let f = |xv: &[f32], wv: &[f32], bv: &[f32]| {
+        weighted(
+            &seed,
+            &conv3d::conv3d(kind, xv, s[0], s[1], s[2], s[3], s[4], wv, co, Some(bv)),
+        )
+    };
+    check_grad(
+        &format!("{kind:?} dx"),
+        &xd,
+        &dx.data,
+        1e-2,
+        120,
+        1e-3,
+        |v| f(v, &wd, &bd),
+    );
+    check_grad(
+        &format!("{kind:?} dw"),
+        &wd,
+        &dw.data,
+        1e-2,
+        120,
+        1e-3,
+        |v| f(&xd, v, &bd),
+    );
+    check_grad(
+        &format!("{kind:?} db"),
+        &bd,
+        &db.data,
+        1e-2,
+        10,
+        1e-3,
+        |v| f(&xd, &wd, v),
+    );
+}
+
+#[test]
+fn conv3d_k3p1_values_and_backward() {
+    check_kind(Conv3dKind::K3P1, [1, 3, 5, 6, 4], 4);
+    check_kind(Conv3dKind::K3P1, [2, 2, 3, 1, 2], 3);
+}
+
+#[test]
+fn conv3d_k2s2_values_and_backward() {
+    check_kind(Conv3dKind::K2S2, [1, 3, 6, 4, 8], 4);
+    check_kind(Conv3dKind::K2S2, [2, 2, 2, 2, 4], 5);
+}
+
+#[test]
+fn conv3d_threaded_size_matches_direct_loop() {
+    // 16³ × 8 → 8: goes through the threaded path
+    let cpu = CpuBackend;
+    let s = [1, 8, 16, 16, 16];
+    let x = rand_t(5, &s);
+    let w = rand_t(6, &[8, 8, 3, 3, 3]);
+    let y = cpu.conv3d(Conv3dKind::K3P1, &x, &w, None).unwrap();
+    let want = naive(Conv3dKind::K3P1, &x.data, s, &w.data, 8, None);
+    let e = y
+        .data
+        .iter()
+        .zip(&want)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
+    assert!(e < 1e-4, "{e:e}");
+}
+
+#[test]
+fn pixel_shuffle_on_index_volume() {
+    let cpu = CpuBackend;
+    // [1, 16, 2, 3, 2]: C = 2 output channels
+    let (d, h, w) = (2, 3, 2);
+    let n = 16 * d * h * w;
+    let idx: Vec<f32> = (0..n).map(|i| i as f32).collect();
+    let x = up(&[1, 16, d, h, w], &idx);
+    let y = cpu.pixel_shuffle3d(&x).unwrap();
+    assert_eq!(y.shape, vec![1, 2, 4, 6, 4]);
+    for c in 0..2 {
+        for z in 0..4 {
+            for yy in 0..6 {
+                for xx in 0..4 {
+                    let (sx, sy, sz) = (z % 2, yy % 2, xx % 2);
+                    let ch = c * 8 + sx * 4 + sy * 2 + sz;
+                    let src = ((ch * d + z / 2) * h + yy / 2) * w + xx / 2;
+                    let got = y.data[((c * 4 + z) * 6 + yy) * 4 + xx];
+                    assert_eq!(got, src as f32, "c {c} voxel ({z},{yy},{xx})");
+                }
+            }
+        }
+    }
+    // unshuffle ∘ shuffle = identity and shuffle ∘ unshuffle = identity
+    let back = cpu.pixel_unshuffle3d(&y).unwrap();
+    assert_eq!(back.shape, x.shape);
+    assert_eq!(&back.data[..], &x.data[..]);
+    let big = rand_t(7, &[2, 3, 4, 2, 6]);
+    let again = cpu
+        .pixel_shuffle3d(&cpu.pixel_unshuffle3d(&big).unwrap())
+        .unwrap();
+    assert_eq!(&again.data[..], &big.data[..]);
+}
+
+#[test]
+fn conv3d_shape_errors() {
+    let cpu = CpuBackend;
+    let x = rand_t(8, &[1, 3, 4, 4, 4]);
+    let w = rand_t(9, &[4, 2, 3, 3, 3]);
+    let e = cpu.conv3d(Conv3dKind::K3P1, &x, &w, None).unwrap_err();
+    assert!(
+        matches!(e, Error::Shape { .. }) && e.to_string().contains("conv3d"),
+        "{e}"
+    );
+    let w2 = rand_t(10, &[4, 3, 3, 3, 3]);
+    assert!(matches!(
+        cpu.conv3d(Conv3dKind::K2S2, &x, &w2, None),
+        Err(Error::Shape { .. })
+    ));
+    let odd = rand_t(11, &[1, 3, 5, 4, 4]);
+    let w3 = rand_t(12, &[4, 3, 2, 2, 2]);
+    assert!(matches!(
+        cpu.conv3d(Conv3dKind::K2S2, &odd, &w3, None),
+        Err(Error::Shape { .. })
+    ));
+    let dy = rand_t(13, &[1, 4, 4, 4, 3]);
+    assert!(matches!(
+        cpu.conv3d_backward(Conv3dKind::K3P1, &dy, &w2, &[1, 3, 4, 4, 4]),
+        Err(Error::Shape { .. })
+    ));
+    let x7 = rand_t(14, &[1, 7, 2, 2, 2]);
+    assert!(matches!(cpu.pixel_shuffle3d(&x7), Err(Error::Shape { .. })));
+}
