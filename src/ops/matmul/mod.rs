@@ -219,18 +219,15 @@ fn gemm_body<const FMA: bool>(
                         &a[i * lda + k0..i * lda + k0 + kc]
                     });
                     let mut acc = [[0f32; NR]; MR];
-                    for p in 0..kc {
-                        let bp: &[f32; NR] = panel[p * NR..(p + 1) * NR].try_into().unwrap();
-                        for r in 0..MR {
-                            let av = rows[r][p];
-                            for j in 0..NR {
-                                acc[r][j] = if FMA {
-                                    av.mul_add(bp[j], acc[r][j])
-                                } else {
-                                    acc[r][j] + av * bp[j]
-                                };
-                            }
-                        }
+                    if FMA {
+                        #[cfg(target_arch = "x86_64")]
+                        // SAFETY: FMA = true only on the AVX2+FMA path (checked at run time); the
+                        // rows hold kc elements and the panel kc·NR.
+                        unsafe {
+                            micro_avx2(kc, &rows, panel, &mut acc)
+                        };
+                    } else {
+                        micro_generic(kc, &rows, panel, &mut acc);
                     }
                     for r in 0..mr {
                         let crow = &mut c[(i0 + r) * ldc + j0..(i0 + r) * ldc + j0 + nr];
@@ -241,5 +238,63 @@ fn gemm_body<const FMA: bool>(
                 }
             }
         }
+    }
+}
+
+/// `acc[r][j] = Σ_p rows[r][p]·panel[p·NR + j]` (portable).
+#[inline(always)]
+fn micro_generic(kc: usize, rows: &[&[f32]; MR], panel: &[f32], acc: &mut [[f32; NR]; MR]) {
+    for p in 0..kc {
+        let bp: &[f32; NR] = panel[p * NR..(p + 1) * NR].try_into().unwrap();
+        for r in 0..MR {
+            let av = rows[r][p];
+            for j in 0..NR {
+                acc[r][j] += av * bp[j];
+            }
+        }
+    }
+}
+
+/// [`micro_generic`] with AVX2 FMA: 4 rows × 16 columns in eight 8-lane registers.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn micro_avx2(kc: usize, rows: &[&[f32]; MR], panel: &[f32], acc: &mut [[f32; NR]; MR]) {
+    use std::arch::x86_64::*;
+    assert!(panel.len() >= kc * NR && rows.iter().all(|r| r.len() >= kc));
+    let bp = panel.as_ptr();
+    let (r0, r1, r2, r3) = (
+        rows[0].as_ptr(),
+        rows[1].as_ptr(),
+        rows[2].as_ptr(),
+        rows[3].as_ptr(),
+    );
+    let mut c00 = _mm256_setzero_ps();
+    let mut c01 = _mm256_setzero_ps();
+    let mut c10 = _mm256_setzero_ps();
+    let mut c11 = _mm256_setzero_ps();
+    let mut c20 = _mm256_setzero_ps();
+    let mut c21 = _mm256_setzero_ps();
+    let mut c30 = _mm256_setzero_ps();
+    let mut c31 = _mm256_setzero_ps();
+    for p in 0..kc {
+        let b0 = _mm256_loadu_ps(bp.add(p * NR));
+        let b1 = _mm256_loadu_ps(bp.add(p * NR + 8));
+        let a = _mm256_set1_ps(*r0.add(p));
+        c00 = _mm256_fmadd_ps(a, b0, c00);
+        c01 = _mm256_fmadd_ps(a, b1, c01);
+        let a = _mm256_set1_ps(*r1.add(p));
+        c10 = _mm256_fmadd_ps(a, b0, c10);
+        c11 = _mm256_fmadd_ps(a, b1, c11);
+        let a = _mm256_set1_ps(*r2.add(p));
+        c20 = _mm256_fmadd_ps(a, b0, c20);
+        c21 = _mm256_fmadd_ps(a, b1, c21);
+        let a = _mm256_set1_ps(*r3.add(p));
+        c30 = _mm256_fmadd_ps(a, b0, c30);
+        c31 = _mm256_fmadd_ps(a, b1, c31);
+    }
+    let out = [[c00, c01], [c10, c11], [c20, c21], [c30, c31]];
+    for r in 0..MR {
+        _mm256_storeu_ps(acc[r].as_mut_ptr(), out[r][0]);
+        _mm256_storeu_ps(acc[r].as_mut_ptr().add(8), out[r][1]);
     }
 }
