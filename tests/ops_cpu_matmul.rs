@@ -156,3 +156,35 @@ fn linear_shape_errors_name_op_and_shapes() {
     assert!(matches!(cpu.reshape(&x, &[90]), Err(Error::Shape { .. })));
     assert_eq!(cpu.reshape(&x, &[91]).unwrap().shape, vec![91]);
 }
+
+#[test]
+fn portable_gemm_kernel_matches_naive() {
+    // C (+)= A·B with leading dims larger than the widths: A [9, 20] in a 24-wide buffer,
+    // B [20, 19] in a 21-wide buffer, C [9, 19] in a 22-wide buffer accumulated onto ones
+    let (m, k, n, lda, ldb, ldc) = (9, 20, 19, 24, 21, 22);
+    let a = rand_vec(40, m * lda);
+    let b = rand_vec(41, k * ldb);
+    for portable in [true, false] {
+        let mut c = vec![1f32; m * ldc];
+        if portable {
+            matmul::gemm_serial_portable(m, n, k, &a, lda, &b, ldb, &mut c, ldc);
+        } else {
+            matmul::gemm(m, n, k, &a, lda, &b, ldb, &mut c, ldc, true);
+        }
+        for i in 0..m {
+            for j in 0..ldc {
+                let want = if j < n {
+                    1.0 + (0..k)
+                        .map(|p| a[i * lda + p] as f64 * b[p * ldb + j] as f64)
+                        .sum::<f64>()
+                } else {
+                    1.0
+                };
+                assert!(
+                    (c[i * ldc + j] as f64 - want).abs() < 1e-5,
+                    "portable {portable} ({i},{j})"
+                );
+            }
+        }
+    }
+}

@@ -519,8 +519,7 @@ impl Backend for CpuBackend {
     }
 
     fn head_l2_norm(&self, x: &CpuTensor, gamma: &CpuTensor) -> Result<CpuTensor> {
-        let (rows, c, h, d) = head_dims("head_l2_norm", x, gamma)?;
-        let _ = c;
+        let (rows, _, h, d) = head_dims("head_l2_norm", x, gamma)?;
         Ok(tensor(
             x.shape.clone(),
             norms::head_l2_norm(&x.data, rows, h, d, &gamma.data),

@@ -160,6 +160,25 @@ pub fn gemm_serial(
     gemm_body::<false>(m, n, k, a, lda, b, ldb, c, ldc);
 }
 
+/// [`gemm_serial`] without the SIMD kernel (the path CPUs without AVX2/FMA take; for tests).
+#[allow(clippy::too_many_arguments)]
+pub fn gemm_serial_portable(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[f32],
+    lda: usize,
+    b: &[f32],
+    ldb: usize,
+    c: &mut [f32],
+    ldc: usize,
+) {
+    if m == 0 || n == 0 || k == 0 {
+        return;
+    }
+    gemm_body::<false>(m, n, k, a, lda, b, ldb, c, ldc);
+}
+
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::too_many_arguments)]

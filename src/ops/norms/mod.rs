@@ -7,9 +7,8 @@ pub mod gpu;
 
 use super::par_chunks_mut;
 
-/// Rows per parallel chunk for a row-wise op of width `c`.
-fn rows_per_chunk(rows: usize, c: usize) -> usize {
-    let _ = c;
+/// Rows per parallel chunk for a row-wise op.
+fn rows_per_chunk(rows: usize) -> usize {
     rows.div_ceil(super::num_threads() * 4).max(1)
 }
 
@@ -39,7 +38,7 @@ pub fn layer_norm(
     eps: f32,
 ) -> Vec<f32> {
     let mut y = vec![0f32; rows * c];
-    let per = rows_per_chunk(rows, c);
+    let per = rows_per_chunk(rows);
     par_chunks_mut(&mut y, per * c, rows * c * 8, |ci, yc| {
         for (ri, yr) in yc.chunks_mut(c.max(1)).enumerate() {
             let r = ci * per + ri;
@@ -71,7 +70,7 @@ pub fn layer_norm_backward(
     eps: f32,
 ) -> Vec<f32> {
     let mut dx = vec![0f32; rows * c];
-    let per = rows_per_chunk(rows, c);
+    let per = rows_per_chunk(rows);
     par_chunks_mut(&mut dx, per * c, rows * c * 12, |ci, dc| {
         let mut g = vec![0f32; c];
         for (ri, dr) in dc.chunks_mut(c.max(1)).enumerate() {
@@ -265,7 +264,7 @@ pub fn head_l2_norm(x: &[f32], rows: usize, heads: usize, d: usize, gamma: &[f32
     let c = heads * d;
     let sd = (d as f32).sqrt();
     let mut y = vec![0f32; rows * c];
-    let per = rows_per_chunk(rows, c);
+    let per = rows_per_chunk(rows);
     par_chunks_mut(&mut y, per * c, rows * c * 4, |ci, yc| {
         for (ri, yr) in yc.chunks_mut(c.max(1)).enumerate() {
             let r = ci * per + ri;
@@ -299,7 +298,7 @@ pub fn head_l2_norm_backward(
     let c = heads * d;
     let sd = (d as f32).sqrt();
     let mut dx = vec![0f32; rows * c];
-    let per = rows_per_chunk(rows, c);
+    let per = rows_per_chunk(rows);
     par_chunks_mut(&mut dx, per * c, rows * c * 6, |ci, dc| {
         let mut g = vec![0f32; d];
         for (ri, dr) in dc.chunks_mut(c.max(1)).enumerate() {
