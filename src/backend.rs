@@ -315,7 +315,9 @@ pub trait Backend {
         let mut p = pairs.to_vec();
         let segs = crate::ops::guidance::build_segments(&mut p);
         if p.is_empty() {
-            return Err(crate::Error::invalid("pair energy: no valid (contact, offset) pairs"));
+            return Err(crate::Error::invalid(
+                "pair energy: no valid (contact, offset) pairs",
+            ));
         }
         let flat: Vec<f32> = p.iter().flat_map(|&(i, j)| [i as f32, j as f32]).collect();
         let sflat: Vec<f32> = segs
@@ -330,8 +332,13 @@ pub trait Backend {
     }
     /// Drag energy over pairs: `x [Nx, C]`, `y [Ny, C]` (constant) → `(J [1], dJ/dx [Nx, C])`;
     /// see [`crate::ops::guidance`] for the formulas.
-    fn pair_energy(&self, kind: crate::ops::guidance::PairKind, x: &Self::Tensor,
-        y: &Self::Tensor, pairs: &PairSet<Self::Tensor>) -> Result<(Self::Tensor, Self::Tensor)>;
+    fn pair_energy(
+        &self,
+        kind: crate::ops::guidance::PairKind,
+        x: &Self::Tensor,
+        y: &Self::Tensor,
+        pairs: &PairSet<Self::Tensor>,
+    ) -> Result<(Self::Tensor, Self::Tensor)>;
 }
 
 /// A pair list on a backend (see [`Backend::upload_pairs`]).

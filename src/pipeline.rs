@@ -16,7 +16,9 @@ use crate::backend::{Act, Backend, TensorInfo};
 use crate::flow::rng::Rng;
 use crate::flow::{sample, NoHook, SampleOutput, SamplerParams, StepHook};
 use crate::guidance::energy::{FeatureCache, FeatureGuide, LatentGuide, VoxelGuide};
-use crate::guidance::sources::{drag_sources, latent_shift, neighbourhood_pairs, point_index, shift_grid};
+use crate::guidance::sources::{
+    drag_sources, latent_shift, neighbourhood_pairs, point_index, shift_grid,
+};
 use crate::guidance::{GuidanceKind, GuidanceParams};
 use crate::models::{Decoder, Encoder, FlowModel};
 use crate::ops::guidance::PairKind;
@@ -51,15 +53,21 @@ impl ModelDir {
             .get("models")
             .ok_or_else(|| Error::format(&pj, "no \"models\" entry"))?;
         let named = |key: &str| -> Option<PathBuf> {
-            models.get(key).and_then(|v| v.as_str()).map(|s| dir.join(s))
+            models
+                .get(key)
+                .and_then(|v| v.as_str())
+                .map(|s| dir.join(s))
         };
         let need = |key: &str| -> Result<Checkpoint> {
-            let p = named(key)
-                .ok_or_else(|| Error::format(&pj, format!("models.{key} is missing")))?;
+            let p =
+                named(key).ok_or_else(|| Error::format(&pj, format!("models.{key} is missing")))?;
             Checkpoint::open(&p).map_err(|e| match e {
                 Error::Io { path, source } => Error::format(
                     &pj,
-                    format!("models.{key} names {}, which cannot be read: {path}: {source}", p.display()),
+                    format!(
+                        "models.{key} names {}, which cannot be read: {path}: {source}",
+                        p.display()
+                    ),
                 ),
                 other => other,
             })
@@ -190,7 +198,10 @@ impl<'b, B: Backend> Reconstructor<'b, B> {
             flow,
             decoder,
             encoder,
-            sampler: options.sampler.clone().unwrap_or_else(|| md.sampler.clone()),
+            sampler: options
+                .sampler
+                .clone()
+                .unwrap_or_else(|| md.sampler.clone()),
             options,
             image_cond_model: md.image_cond_model.clone(),
         })
@@ -230,11 +241,26 @@ impl<'b, B: Backend> Reconstructor<'b, B> {
         let mut rng = Rng::new(self.options.seed.wrapping_add(seed_offset));
         let quiet = self.options.quiet;
         let steps = self.sampler.steps;
-        let out = sample(self.be, &self.flow, cond, neg, noise, &self.sampler, hook, &mut rng, false, |k, t| {
-            if !quiet {
-                eprintln!("{label} step {}/{steps} t={t:.4} {:.2}s", k + 1, t0.elapsed().as_secs_f64());
-            }
-        })?;
+        let out = sample(
+            self.be,
+            &self.flow,
+            cond,
+            neg,
+            noise,
+            &self.sampler,
+            hook,
+            &mut rng,
+            false,
+            |k, t| {
+                if !quiet {
+                    eprintln!(
+                        "{label} step {}/{steps} t={t:.4} {:.2}s",
+                        k + 1,
+                        t0.elapsed().as_secs_f64()
+                    );
+                }
+            },
+        )?;
         Ok((out, t0.elapsed().as_secs_f64()))
     }
 
@@ -252,12 +278,20 @@ impl<'b, B: Backend> Reconstructor<'b, B> {
 
     /// Reconstruct from a host condition `[1, N, C]` and unit-frame contact points. Zero
     /// contacts (or guidance `none`) = plain unguided generation.
-    pub fn reconstruct(&self, cond: &[f32], cond_shape: &[usize], contacts: &[[f32; 3]]) -> Result<Reconstruction> {
+    pub fn reconstruct(
+        &self,
+        cond: &[f32],
+        cond_shape: &[usize],
+        contacts: &[[f32; 3]],
+    ) -> Result<Reconstruction> {
         let be = self.be;
         let mut timings = Vec::new();
         let t0 = Instant::now();
         if cond_shape.first() != Some(&1) {
-            return Err(Error::shape("reconstruct", format!("condition {cond_shape:?}: batch must be 1")));
+            return Err(Error::shape(
+                "reconstruct",
+                format!("condition {cond_shape:?}: batch must be 1"),
+            ));
         }
         let pc = self.flow.prepare_cond(be, cond, cond_shape)?;
         let neg = self.flow.zero_cond(be, 1)?;
@@ -270,9 +304,23 @@ impl<'b, B: Backend> Reconstructor<'b, B> {
         // reference (or only) pass
         let mut cache = FeatureCache::<B>::new(feat_blocks.clone());
         let mut nohook = NoHook;
-        let hook: &mut dyn StepHook<B> = if guided && kind == GuidanceKind::Feature { &mut cache } else { &mut nohook };
-        let (ref_out, ref_secs) = self.run_pass(&pc, &neg, &noise, hook, if guided { "reference" } else { "sample" }, 1)?;
-        timings.push((if guided { "reference_pass" } else { "sample" }.to_string(), ref_secs));
+        let hook: &mut dyn StepHook<B> = if guided && kind == GuidanceKind::Feature {
+            &mut cache
+        } else {
+            &mut nohook
+        };
+        let (ref_out, ref_secs) = self.run_pass(
+            &pc,
+            &neg,
+            &noise,
+            hook,
+            if guided { "reference" } else { "sample" },
+            1,
+        )?;
+        timings.push((
+            if guided { "reference_pass" } else { "sample" }.to_string(),
+            ref_secs,
+        ));
         let t1 = Instant::now();
         let ref_logits = self.decoder.forward(be, &ref_out.x0)?;
         let ref_logits_h = be.download(&ref_logits)?;
@@ -280,7 +328,12 @@ impl<'b, B: Backend> Reconstructor<'b, B> {
         timings.push(("decode_reference".to_string(), t1.elapsed().as_secs_f64()));
         let logits_shape = ref_logits.shape().to_vec();
         let latent_shape = ref_out.x0.shape().to_vec();
-        let ref_pass = PassResult { latent: ref_latent_h.clone(), logits: ref_logits_h.clone(), energies: vec![], seconds: ref_secs };
+        let ref_pass = PassResult {
+            latent: ref_latent_h.clone(),
+            logits: ref_logits_h.clone(),
+            energies: vec![],
+            seconds: ref_secs,
+        };
         if !guided {
             return Ok(Reconstruction {
                 latent_shape,
@@ -304,7 +357,10 @@ impl<'b, B: Backend> Reconstructor<'b, B> {
         let coarse = self.flow.cfg.resolution;
         let occ: Vec<bool> = ref_logits_h.iter().map(|&l| l > 0.0).collect();
         let src = drag_sources(&occ, fine, contacts)?;
-        let sources: Vec<[f32; 3]> = src.iter().map(|&s| crate::guidance::sources::voxel_centre(s, fine)).collect();
+        let sources: Vec<[f32; 3]> = src
+            .iter()
+            .map(|&s| crate::guidance::sources::voxel_centre(s, fine))
+            .collect();
         let gp = self.options.guidance.clone();
         let ratio = (fine / coarse) as i32;
         let t2 = Instant::now();
@@ -318,26 +374,49 @@ impl<'b, B: Backend> Reconstructor<'b, B> {
                     pairs.extend(neighbourhood_pairs(cc, cs, gp.coarse_radius, coarse, 0));
                 }
                 let ps = be.upload_pairs(&pairs)?;
-                let mut g = FeatureGuide { params: gp.clone(), blocks: feat_blocks.clone(), reference: cache.per_step, pairs: ps };
+                let mut g = FeatureGuide {
+                    params: gp.clone(),
+                    blocks: feat_blocks.clone(),
+                    reference: cache.per_step,
+                    pairs: ps,
+                };
                 let (o, s) = self.run_pass(&pc, &neg, &noise, &mut g, "guided", 2)?;
                 // final-step energies: reference features against themselves, guided = last J
                 let last = g.reference.last().expect("steps ≥ 1");
                 let mut er = 0.0;
                 for f in last {
-                    er += be.download(&be.pair_energy(PairKind::InvCos, f, f, &g.pairs)?.0)?[0] as f64;
+                    er += be.download(&be.pair_energy(PairKind::InvCos, f, f, &g.pairs)?.0)?[0]
+                        as f64;
                 }
-                let eg = o.steps.last().and_then(|st| st.energies.last()).map(|e| be.download(e)).transpose()?.map(|v| v[0] as f64);
+                let eg = o
+                    .steps
+                    .last()
+                    .and_then(|st| st.energies.last())
+                    .map(|e| be.download(e))
+                    .transpose()?
+                    .map(|v| v[0] as f64);
                 (guided_out, secs, e_ref, e_fin) = (o, s, Some(er), eg);
             }
             GuidanceKind::Voxel => {
                 let mut pairs = Vec::new();
                 for (p, s) in contacts.iter().zip(&src) {
-                    pairs.extend(neighbourhood_pairs(point_index(*p, fine), *s, gp.fine_radius, fine, 0));
+                    pairs.extend(neighbourhood_pairs(
+                        point_index(*p, fine),
+                        *s,
+                        gp.fine_radius,
+                        fine,
+                        0,
+                    ));
                 }
                 let ps = be.upload_pairs(&pairs)?;
                 let soft = be.act(Act::Sigmoid, &ref_logits)?;
                 let reference = be.reshape(&soft, &[soft.numel(), 1])?;
-                let mut g = VoxelGuide { params: gp.clone(), decoder: &self.decoder, reference, pairs: ps };
+                let mut g = VoxelGuide {
+                    params: gp.clone(),
+                    decoder: &self.decoder,
+                    reference,
+                    pairs: ps,
+                };
                 let (o, s) = self.run_pass(&pc, &neg, &noise, &mut g, "guided", 2)?;
                 let er = self.voxel_energy(&ref_out.x0, &g)?;
                 let eg = self.voxel_energy(&o.x0, &g)?;
@@ -353,7 +432,10 @@ impl<'b, B: Backend> Reconstructor<'b, B> {
                     let fc = point_index(*p, fine);
                     let (r, cc, cs) = latent_shift(fc, *s, point_index(*p, coarse), ratio);
                     let shifted = shift_grid(&occ, fine, r);
-                    let occ_t = be.upload(&[1, 1, fine, fine, fine], &shifted.iter().map(|&b| b as u8 as f32).collect::<Vec<_>>())?;
+                    let occ_t = be.upload(
+                        &[1, 1, fine, fine, fine],
+                        &shifted.iter().map(|&b| b as u8 as f32).collect::<Vec<_>>(),
+                    )?;
                     let (mean, _) = enc.forward(be, &occ_t)?;
                     let rows = be.transpose_last2(&be.reshape(&mean, &[1, cl, n])?)?;
                     refs.push(be.reshape(&rows, &[n, cl])?);
@@ -362,7 +444,11 @@ impl<'b, B: Backend> Reconstructor<'b, B> {
                 let rr: Vec<&B::Tensor> = refs.iter().collect();
                 let reference = be.reshape(&concat_rows(be, &rr, cl)?, &[refs.len() * n, cl])?;
                 let ps = be.upload_pairs(&pairs)?;
-                let mut g = LatentGuide { params: gp.clone(), reference, pairs: ps };
+                let mut g = LatentGuide {
+                    params: gp.clone(),
+                    reference,
+                    pairs: ps,
+                };
                 let (o, s) = self.run_pass(&pc, &neg, &noise, &mut g, "guided", 2)?;
                 let er = self.latent_energy(&ref_out.x0, &g)?;
                 let eg = self.latent_energy(&o.x0, &g)?;
@@ -384,7 +470,12 @@ impl<'b, B: Backend> Reconstructor<'b, B> {
             latent: latent_h.clone(),
             logits: logits_h.clone(),
             reference: Some(ref_pass),
-            guided: PassResult { latent: latent_h, logits: logits_h, energies, seconds: secs },
+            guided: PassResult {
+                latent: latent_h,
+                logits: logits_h,
+                energies,
+                seconds: secs,
+            },
             sources,
             final_energy_reference: e_ref,
             final_energy_guided: e_fin,
@@ -398,7 +489,12 @@ impl<'b, B: Backend> Reconstructor<'b, B> {
     fn voxel_energy(&self, x0: &B::Tensor, g: &VoxelGuide<'_, B>) -> Result<f64> {
         let be = self.be;
         let s = be.act(Act::Sigmoid, &self.decoder.forward(be, x0)?)?;
-        let (j, _) = be.pair_energy(PairKind::SqDiff, &be.reshape(&s, &[s.numel(), 1])?, &g.reference, &g.pairs)?;
+        let (j, _) = be.pair_energy(
+            PairKind::SqDiff,
+            &be.reshape(&s, &[s.numel(), 1])?,
+            &g.reference,
+            &g.pairs,
+        )?;
         Ok(be.download(&j)?[0] as f64)
     }
 
@@ -407,7 +503,12 @@ impl<'b, B: Backend> Reconstructor<'b, B> {
         let s = x0.shape().to_vec();
         let n: usize = s[2..].iter().product();
         let rows = be.transpose_last2(&be.reshape(x0, &[1, s[1], n])?)?;
-        let (j, _) = be.pair_energy(PairKind::InvCos, &be.reshape(&rows, &[n, s[1]])?, &g.reference, &g.pairs)?;
+        let (j, _) = be.pair_energy(
+            PairKind::InvCos,
+            &be.reshape(&rows, &[n, s[1]])?,
+            &g.reference,
+            &g.pairs,
+        )?;
         Ok(be.download(&j)?[0] as f64)
     }
 }

@@ -35,15 +35,39 @@ fn run<B: Backend>(be: &B, tol: f32) {
     let noise_v = io.tensor("noise").unwrap();
     let noise = be.upload(noise_v.shape, &noise_v.to_f32()).unwrap();
     let cond_v = io.tensor("cond").unwrap();
-    let cond = model.prepare_cond(be, &cond_v.to_f32(), cond_v.shape).unwrap();
+    let cond = model
+        .prepare_cond(be, &cond_v.to_f32(), cond_v.shape)
+        .unwrap();
     let neg = model.zero_cond(be, 1).unwrap();
-    let out = sample(be, &model, &cond, &neg, &noise, &p, &mut NoHook, &mut Rng::new(0), true, |_, _| {}).unwrap();
+    let out = sample(
+        be,
+        &model,
+        &cond,
+        &neg,
+        &noise,
+        &p,
+        &mut NoHook,
+        &mut Rng::new(0),
+        true,
+        |_, _| {},
+    )
+    .unwrap();
     for (k, s) in out.steps.iter().enumerate() {
         assert_eq!(s.model_t, model_t[k], "model t at step {k}");
         let x = be.download(s.x.as_ref().unwrap()).unwrap();
-        assert_close(&format!("[{}] x_step.{k}", be.name()), &x, &io.tensor(&format!("x_step.{k}")).unwrap().to_f32(), tol);
+        assert_close(
+            &format!("[{}] x_step.{k}", be.name()),
+            &x,
+            &io.tensor(&format!("x_step.{k}")).unwrap().to_f32(),
+            tol,
+        );
         let x0 = be.download(s.pred_x0.as_ref().unwrap()).unwrap();
-        assert_close(&format!("[{}] pred_x0.{k}", be.name()), &x0, &io.tensor(&format!("pred_x0.{k}")).unwrap().to_f32(), tol);
+        assert_close(
+            &format!("[{}] pred_x0.{k}", be.name()),
+            &x0,
+            &io.tensor(&format!("pred_x0.{k}")).unwrap().to_f32(),
+            tol,
+        );
     }
     let x0 = be.download(&out.x0).unwrap();
     assert_close("x0", &x0, &io.tensor("x0").unwrap().to_f32(), tol);

@@ -44,9 +44,14 @@ fn pair_energy_gradients_match_finite_differences() {
             xp[i] += h;
             let mut xm = x.clone();
             xm[i] -= h;
-            let fd = (pair_energy_value(kind, &xp, &y, c, &pairs) - pair_energy_value(kind, &xm, &y, c, &pairs))
+            let fd = (pair_energy_value(kind, &xp, &y, c, &pairs)
+                - pair_energy_value(kind, &xm, &y, c, &pairs))
                 / (2.0 * h as f64);
-            assert!((fd - g[i] as f64).abs() <= 2e-3 * (1.0 + fd.abs()), "{kind:?} x[{i}]: fd {fd} vs {}", g[i]);
+            assert!(
+                (fd - g[i] as f64).abs() <= 2e-3 * (1.0 + fd.abs()),
+                "{kind:?} x[{i}]: fd {fd} vs {}",
+                g[i]
+            );
         }
     }
 }
@@ -76,10 +81,25 @@ fn directional_check<B: Backend>(be: &B, s: &Setup<B>, hook: &mut dyn StepHook<B
     let taps = hook.taps();
     let energy_grad = |hook: &mut dyn StepHook<B>, xh: &[f32]| -> (f64, Option<Vec<f32>>) {
         let x = be.upload(&shape, xh).unwrap();
-        let out = s.flow.forward(be, &x, &[(1000.0 * t) as f32], &s.cond, &taps, true).unwrap();
-        let ctx = StepCtx { k: 0, rep: 0, t, x: &x, cond_out: &out, cond: &s.cond, model: &s.flow, sigma_min: 1e-5 };
+        let out = s
+            .flow
+            .forward(be, &x, &[(1000.0 * t) as f32], &s.cond, &taps, true)
+            .unwrap();
+        let ctx = StepCtx {
+            k: 0,
+            rep: 0,
+            t,
+            x: &x,
+            cond_out: &out,
+            cond: &s.cond,
+            model: &s.flow,
+            sigma_min: 1e-5,
+        };
         let g = hook.on_cond(be, &ctx).unwrap().unwrap();
-        (be.download(&g.energy).unwrap()[0] as f64, Some(be.download(&g.grad).unwrap()))
+        (
+            be.download(&g.energy).unwrap()[0] as f64,
+            Some(be.download(&g.grad).unwrap()),
+        )
     };
     let (_, g) = energy_grad(hook, &x_h);
     let g = g.unwrap();
@@ -91,7 +111,10 @@ fn directional_check<B: Backend>(be: &B, s: &Setup<B>, hook: &mut dyn StepHook<B
     let (jm, _) = energy_grad(hook, &xm);
     let fd = (jp - jm) / (2.0 * h as f64);
     assert!(dot.abs() > 1e-6, "{what}: gradient is zero");
-    assert!((fd - dot).abs() <= 2e-2 * fd.abs().max(dot.abs()), "{what}: finite difference {fd} vs ⟨∇J, u⟩ {dot}");
+    assert!(
+        (fd - dot).abs() <= 2e-2 * fd.abs().max(dot.abs()),
+        "{what}: finite difference {fd} vs ⟨∇J, u⟩ {dot}"
+    );
 }
 
 fn coarse_pairs() -> Vec<(u32, u32)> {
@@ -102,8 +125,13 @@ fn coarse_pairs() -> Vec<(u32, u32)> {
 
 fn feature_hook<B: Backend>(be: &B, s: &Setup<B>) -> FeatureGuide<B> {
     let blocks = s.flow.feature_blocks().to_vec();
-    let x = be.upload(&[1, 8, 8, 8, 8], &Rng::new(99).normals(8 * 512)).unwrap();
-    let out = s.flow.forward(be, &x, &[800.0], &s.cond, &blocks, false).unwrap();
+    let x = be
+        .upload(&[1, 8, 8, 8, 8], &Rng::new(99).normals(8 * 512))
+        .unwrap();
+    let out = s
+        .flow
+        .forward(be, &x, &[800.0], &s.cond, &blocks, false)
+        .unwrap();
     let refs: Vec<B::Tensor> = blocks
         .iter()
         .map(|&b| {
@@ -122,7 +150,9 @@ fn feature_hook<B: Backend>(be: &B, s: &Setup<B>) -> FeatureGuide<B> {
 fn voxel_hook<'d, B: Backend>(be: &B, s: &'d Setup<B>) -> VoxelGuide<'d, B> {
     let mut pairs = neighbourhood_pairs([20, 9, 15], [14, 12, 15], 4, 32, 0);
     pairs.extend(neighbourhood_pairs([3, 28, 5], [8, 22, 10], 4, 32, 0));
-    let refs: Vec<f32> = (0..32 * 32 * 32).map(|i| ((i * 7919) % 13) as f32 / 12.0).collect();
+    let refs: Vec<f32> = (0..32 * 32 * 32)
+        .map(|i| ((i * 7919) % 13) as f32 / 12.0)
+        .collect();
     VoxelGuide {
         params: GuidanceParams::defaults(GuidanceKind::Voxel),
         decoder: &s.dec,
@@ -136,7 +166,9 @@ fn latent_hook<B: Backend>(be: &B) -> LatentGuide<B> {
     pairs.extend(neighbourhood_pairs([1, 6, 1], [2, 5, 3], 2, 8, 512));
     LatentGuide {
         params: GuidanceParams::defaults(GuidanceKind::Latent),
-        reference: be.upload(&[1024, 8], &Rng::new(5).normals(1024 * 8)).unwrap(),
+        reference: be
+            .upload(&[1024, 8], &Rng::new(5).normals(1024 * 8))
+            .unwrap(),
         pairs: be.upload_pairs(&pairs).unwrap(),
     }
 }
@@ -159,20 +191,57 @@ fn gpu_energy_gradients_match_cpu() {
     let sc = setup(&cpu, &dir);
     let sg = setup(&gpu, &dir);
     let x_h = Rng::new(11).normals(8 * 512);
-    fn grad<B: Backend>(be: &B, s: &Setup<B>, hook: &mut dyn StepHook<B>, xh: &[f32]) -> (f32, Vec<f32>) {
+    fn grad<B: Backend>(
+        be: &B,
+        s: &Setup<B>,
+        hook: &mut dyn StepHook<B>,
+        xh: &[f32],
+    ) -> (f32, Vec<f32>) {
         let x = be.upload(&[1, 8, 8, 8, 8], xh).unwrap();
-        let out = s.flow.forward(be, &x, &[800.0], &s.cond, &hook.taps(), true).unwrap();
-        let ctx = StepCtx { k: 0, rep: 0, t: 0.8, x: &x, cond_out: &out, cond: &s.cond, model: &s.flow, sigma_min: 1e-5 };
+        let out = s
+            .flow
+            .forward(be, &x, &[800.0], &s.cond, &hook.taps(), true)
+            .unwrap();
+        let ctx = StepCtx {
+            k: 0,
+            rep: 0,
+            t: 0.8,
+            x: &x,
+            cond_out: &out,
+            cond: &s.cond,
+            model: &s.flow,
+            sigma_min: 1e-5,
+        };
         let g = hook.on_cond(be, &ctx).unwrap().unwrap();
-        (be.download(&g.energy).unwrap()[0], be.download(&g.grad).unwrap())
+        (
+            be.download(&g.energy).unwrap()[0],
+            be.download(&g.grad).unwrap(),
+        )
     }
     let pairs: [(&str, (f32, Vec<f32>), (f32, Vec<f32>)); 3] = [
-        ("J_feat", grad(&cpu, &sc, &mut feature_hook(&cpu, &sc), &x_h), grad(&gpu, &sg, &mut feature_hook(&gpu, &sg), &x_h)),
-        ("J_vox", grad(&cpu, &sc, &mut voxel_hook(&cpu, &sc), &x_h), grad(&gpu, &sg, &mut voxel_hook(&gpu, &sg), &x_h)),
-        ("J_lat", grad(&cpu, &sc, &mut latent_hook(&cpu), &x_h), grad(&gpu, &sg, &mut latent_hook(&gpu), &x_h)),
+        (
+            "J_feat",
+            grad(&cpu, &sc, &mut feature_hook(&cpu, &sc), &x_h),
+            grad(&gpu, &sg, &mut feature_hook(&gpu, &sg), &x_h),
+        ),
+        (
+            "J_vox",
+            grad(&cpu, &sc, &mut voxel_hook(&cpu, &sc), &x_h),
+            grad(&gpu, &sg, &mut voxel_hook(&gpu, &sg), &x_h),
+        ),
+        (
+            "J_lat",
+            grad(&cpu, &sc, &mut latent_hook(&cpu), &x_h),
+            grad(&gpu, &sg, &mut latent_hook(&gpu), &x_h),
+        ),
     ];
     for (name, c, g) in pairs {
-        assert!((c.0 - g.0).abs() <= 1e-3 * c.0.abs().max(1e-3), "{name}: energy cpu {} gpu {}", c.0, g.0);
+        assert!(
+            (c.0 - g.0).abs() <= 1e-3 * c.0.abs().max(1e-3),
+            "{name}: energy cpu {} gpu {}",
+            c.0,
+            g.0
+        );
         common::assert_close(&format!("{name} gradient gpu vs cpu"), &g.1, &c.1, 5e-3);
     }
 }
@@ -184,14 +253,38 @@ fn guided_sampling_lowers_each_energy() {
     let md = ModelDir::open(&dir).unwrap();
     let (c, s) = cond_host(1);
     let contacts = [[0.3f32, -0.2, 0.1], [-0.25, 0.3, -0.3], [0.1, 0.35, 0.3]];
-    for kind in [GuidanceKind::Feature, GuidanceKind::Voxel, GuidanceKind::Latent] {
+    for kind in [
+        GuidanceKind::Feature,
+        GuidanceKind::Voxel,
+        GuidanceKind::Latent,
+    ] {
+        // Energies are means over all (contact, offset) pairs, so on a random tiny model the
+        // paper's step sizes barely move x; the sign contract is checked with larger steps
+        // (and one recurrent repetition for the latent energy, which exercises re-noising).
         let mut gp = GuidanceParams::defaults(kind);
         gp.fine_radius = 4;
-        let opts = ReconstructOptions { guidance: gp, seed: 3, ..Default::default() };
+        match kind {
+            GuidanceKind::Voxel => (gp.lambda, gp.repetitions) = ([300.0; 3], [1; 3]),
+            GuidanceKind::Feature => gp.lambda = [30.0; 3],
+            GuidanceKind::Latent => (gp.lambda, gp.repetitions) = ([30.0; 3], [1, 2, 1]),
+            _ => {}
+        }
+        let opts = ReconstructOptions {
+            guidance: gp,
+            seed: 3,
+            ..Default::default()
+        };
         let r = Reconstructor::from_dir(&be, &md, opts).unwrap();
         let out = r.reconstruct(&c, &s, &contacts).unwrap();
-        let (er, eg) = (out.final_energy_reference.unwrap(), out.final_energy_guided.unwrap());
-        assert!(eg < er, "{kind:?}: guided energy {eg} is not below the reference's {er}");
+        let (er, eg) = (
+            out.final_energy_reference.unwrap(),
+            out.final_energy_guided.unwrap(),
+        );
+        eprintln!("{kind:?}: reference {er}, guided {eg}");
+        assert!(
+            eg < er,
+            "{kind:?}: guided energy {eg} is not below the reference's {er}"
+        );
         assert_eq!(out.guided.energies.len(), 12);
     }
 }

@@ -40,8 +40,17 @@ fn check_case<B: Backend>(be: &B, model: &str, case: &str, taps: Taps, tol: f32,
             .find(|o| o.name == e.name)
             .unwrap_or_else(|| panic!("{case}: output {} missing", e.name));
         assert_eq!(got.shape, e.shape, "{case}: {} shape", e.name);
-        let t = if e.name.starts_with("grad.") { gtol } else { tol };
-        assert_close(&format!("{case} [{}] {}", be.name(), e.name), &got.data, &e.data, t);
+        let t = if e.name.starts_with("grad.") {
+            gtol
+        } else {
+            tol
+        };
+        assert_close(
+            &format!("{case} [{}] {}", be.name(), e.name),
+            &got.data,
+            &e.data,
+            t,
+        );
         checked += 1;
     }
     assert!(checked >= 2, "{case}: compared only {checked} tensors");
@@ -49,22 +58,50 @@ fn check_case<B: Backend>(be: &B, model: &str, case: &str, taps: Taps, tol: f32,
 
 #[test]
 fn cpu_tiny_flow_taps_and_grad() {
-    check_case(&CpuBackend, "tiny_flow", "tiny_flow_taps", Taps::All, 1e-4, 1e-3);
+    check_case(
+        &CpuBackend,
+        "tiny_flow",
+        "tiny_flow_taps",
+        Taps::All,
+        1e-4,
+        1e-3,
+    );
 }
 
 #[test]
 fn cpu_tiny_flow_v_grad() {
-    check_case(&CpuBackend, "tiny_flow", "tiny_flow_v", Taps::None, 1e-4, 1e-3);
+    check_case(
+        &CpuBackend,
+        "tiny_flow",
+        "tiny_flow_v",
+        Taps::None,
+        1e-4,
+        1e-3,
+    );
 }
 
 #[test]
 fn cpu_tiny_amodal_flow_taps_and_grad() {
-    check_case(&CpuBackend, "tiny_amodal_flow", "tiny_amodal_flow_taps", Taps::All, 1e-4, 1e-3);
+    check_case(
+        &CpuBackend,
+        "tiny_amodal_flow",
+        "tiny_amodal_flow_taps",
+        Taps::All,
+        1e-4,
+        1e-3,
+    );
 }
 
 #[test]
 fn cpu_tiny_amodal_flow_v_grad() {
-    check_case(&CpuBackend, "tiny_amodal_flow", "tiny_amodal_flow_v", Taps::None, 1e-4, 1e-3);
+    check_case(
+        &CpuBackend,
+        "tiny_amodal_flow",
+        "tiny_amodal_flow_v",
+        Taps::None,
+        1e-4,
+        1e-3,
+    );
 }
 
 #[test]
@@ -95,11 +132,25 @@ mod gpu {
     }
     #[test]
     fn gpu_tiny_amodal_flow_taps_and_grad() {
-        check_case(&be(), "tiny_amodal_flow", "tiny_amodal_flow_taps", Taps::All, 1e-3, 5e-3);
+        check_case(
+            &be(),
+            "tiny_amodal_flow",
+            "tiny_amodal_flow_taps",
+            Taps::All,
+            1e-3,
+            5e-3,
+        );
     }
     #[test]
     fn gpu_tiny_amodal_flow_v_grad() {
-        check_case(&be(), "tiny_amodal_flow", "tiny_amodal_flow_v", Taps::None, 1e-3, 5e-3);
+        check_case(
+            &be(),
+            "tiny_amodal_flow",
+            "tiny_amodal_flow_v",
+            Taps::None,
+            1e-3,
+            5e-3,
+        );
     }
     #[test]
     fn gpu_tiny_decoder_and_grad() {
@@ -125,7 +176,11 @@ fn forward_cli_matches_upstream_and_rejects_bad_input() {
         .args(["--backend", "cpu"])
         .output()
         .unwrap();
-    assert!(st.status.success(), "{}", String::from_utf8_lossy(&st.stderr));
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
     let got = read(&o);
     let exp = read(&fixture("tiny_flow_v.expected.safetensors"));
     for name in ["v", "grad.x"] {
@@ -146,5 +201,8 @@ fn forward_cli_matches_upstream_and_rejects_bad_input() {
         .unwrap();
     assert!(!st.status.success());
     let err = String::from_utf8_lossy(&st.stderr);
-    assert!(err.contains("\"z\"") || err.contains("missing input"), "{err}");
+    assert!(
+        err.contains("\"z\"") || err.contains("missing input"),
+        "{err}"
+    );
 }

@@ -15,7 +15,9 @@ impl BackendKind {
         match s {
             "gpu" => Ok(BackendKind::Gpu),
             "cpu" => Ok(BackendKind::Cpu),
-            o => Err(Error::usage(format!("--backend {o:?}: expected gpu or cpu"))),
+            o => Err(Error::usage(format!(
+                "--backend {o:?}: expected gpu or cpu"
+            ))),
         }
     }
 }

@@ -33,8 +33,16 @@ fn report(rows: &[serde_json::Value], as_json: bool) {
         return;
     }
     for r in rows {
-        let peak = r["peak_mib"].as_f64().map(|p| format!("{p:.0} MiB")).unwrap_or_else(|| "n/a".into());
-        println!("{:<42} {:>10.3} s   peak {}", r["what"].as_str().unwrap_or(""), r["seconds"].as_f64().unwrap_or(0.0), peak);
+        let peak = r["peak_mib"]
+            .as_f64()
+            .map(|p| format!("{p:.0} MiB"))
+            .unwrap_or_else(|| "n/a".into());
+        println!(
+            "{:<42} {:>10.3} s   peak {}",
+            r["what"].as_str().unwrap_or(""),
+            r["seconds"].as_f64().unwrap_or(0.0),
+            peak
+        );
     }
 }
 
@@ -44,14 +52,23 @@ pub fn run_model(argv: &[String]) -> Result<i32> {
     let kind = BackendKind::parse(a.get("backend").unwrap_or("gpu"))?;
     let as_json = a.flag("json");
     let amodal = a.flag("amodal");
-    let skip: Vec<String> = a.get("skip").unwrap_or("").split(',').map(|s| s.trim().to_string()).collect();
+    let skip: Vec<String> = a
+        .get("skip")
+        .unwrap_or("")
+        .split(',')
+        .map(|s| s.trim().to_string())
+        .collect();
     a.finish()?;
     let rows = crate::with_backend!(kind, |be| bench_model(be, amodal, &skip))?;
     report(&rows, as_json);
     Ok(0)
 }
 
-fn bench_model<B: Backend>(be: &B, amodal: bool, skip: &[String]) -> Result<Vec<serde_json::Value>> {
+fn bench_model<B: Backend>(
+    be: &B,
+    amodal: bool,
+    skip: &[String],
+) -> Result<Vec<serde_json::Value>> {
     let mut rows = Vec::new();
     let name = be.name();
     if !skip.iter().any(|s| s == "flow") {
@@ -120,19 +137,34 @@ fn bench_reconstruct<B: Backend>(be: &B, steps: usize, k: usize) -> Result<Vec<s
         flow,
         decoder: dec,
         encoder: None,
-        sampler: SamplerParams { steps, ..SamplerParams::amodal3r() },
+        sampler: SamplerParams {
+            steps,
+            ..SamplerParams::amodal3r()
+        },
         image_cond_model: None,
     };
     let cond = Rng::new(2).normals(4112 * 1024);
     let mut rng = Rng::new(9);
     let contacts: Vec<[f32; 3]> = (0..k)
-        .map(|_| [(rng.uniform() - 0.5) as f32 * 0.8, (rng.uniform() - 0.5) as f32 * 0.8, (rng.uniform() - 0.5) as f32 * 0.8])
+        .map(|_| {
+            [
+                (rng.uniform() - 0.5) as f32 * 0.8,
+                (rng.uniform() - 0.5) as f32 * 0.8,
+                (rng.uniform() - 0.5) as f32 * 0.8,
+            ]
+        })
         .collect();
     let mut rows = Vec::new();
     let name = be.name();
-    for (label, kind, cts) in [("unguided", GuidanceKind::None, vec![]), ("feature-guided", GuidanceKind::Feature, contacts)] {
+    for (label, kind, cts) in [
+        ("unguided", GuidanceKind::None, vec![]),
+        ("feature-guided", GuidanceKind::Feature, contacts),
+    ] {
         be.reset_peak_memory();
-        let opts = ReconstructOptions { guidance: GuidanceParams::defaults(kind), ..Default::default() };
+        let opts = ReconstructOptions {
+            guidance: GuidanceParams::defaults(kind),
+            ..Default::default()
+        };
         let r = Reconstructor::from_dir(be, &md, opts)?;
         let t0 = Instant::now();
         let out = r.reconstruct(&cond, &[1, 4112, 1024], &cts)?;

@@ -4,8 +4,8 @@ pub mod args;
 pub mod backend_choice;
 pub mod bench_model;
 pub mod forward;
-pub mod reconstruct;
 pub mod inspect;
+pub mod reconstruct;
 
 use crate::{Error, Result};
 

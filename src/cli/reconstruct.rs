@@ -34,7 +34,9 @@ fn parse_list<T: std::str::FromStr + Clone>(s: &str, n: usize, what: &str) -> Re
         return Ok(vec![v[0].clone(); n]);
     }
     if v.len() != n {
-        return Err(Error::usage(format!("--{what}: expected {n} comma-separated values, got {s:?}")));
+        return Err(Error::usage(format!(
+            "--{what}: expected {n} comma-separated values, got {s:?}"
+        )));
     }
     Ok(v)
 }
@@ -50,7 +52,10 @@ pub fn run(argv: &[String]) -> Result<i32> {
         print!("{HELP}");
         return Ok(0);
     }
-    let model = a.get("model").map(PathBuf::from).unwrap_or_else(default_model_dir);
+    let model = a
+        .get("model")
+        .map(PathBuf::from)
+        .unwrap_or_else(default_model_dir);
     let out = PathBuf::from(a.require("out")?);
     let kind = GuidanceKind::parse(a.get("guidance").unwrap_or("feature"))?;
     let mut gp = GuidanceParams::defaults(kind);
@@ -68,7 +73,9 @@ pub fn run(argv: &[String]) -> Result<i32> {
     let backend = BackendKind::parse(a.get("backend").unwrap_or("gpu"))?;
     let mesh_format = a.get("mesh-format").unwrap_or("ply").to_string();
     if !["ply", "obj", "glb"].contains(&mesh_format.as_str()) {
-        return Err(Error::usage(format!("--mesh-format {mesh_format:?}: expected ply, obj or glb")));
+        return Err(Error::usage(format!(
+            "--mesh-format {mesh_format:?}: expected ply, obj or glb"
+        )));
     }
     let quiet = a.flag("quiet");
     let cond_path = a.get("cond").map(PathBuf::from);
@@ -76,7 +83,10 @@ pub fn run(argv: &[String]) -> Result<i32> {
     let noise_path = a.get("noise").map(PathBuf::from);
     let steps: Option<usize> = a.parse_opt("steps")?;
     let cfg: Option<f64> = a.parse_opt("cfg")?;
-    let interval = a.get("cfg-interval").map(|s| parse_list::<f64>(s, 2, "cfg-interval")).transpose()?;
+    let interval = a
+        .get("cfg-interval")
+        .map(|s| parse_list::<f64>(s, 2, "cfg-interval"))
+        .transpose()?;
     let rescale: Option<f64> = a.parse_opt("rescale-t")?;
     let sigma_min: Option<f64> = a.parse_opt("sigma-min")?;
     a.finish()?;
@@ -100,7 +110,8 @@ pub fn run(argv: &[String]) -> Result<i32> {
         sampler.sigma_min = s;
     }
     sampler.validate()?;
-    let cond_path = cond_path.ok_or_else(|| Error::usage("missing --cond COND.safetensors (the condition tokens)"))?;
+    let cond_path = cond_path
+        .ok_or_else(|| Error::usage("missing --cond COND.safetensors (the condition tokens)"))?;
     let (cond, cond_shape) = read_tensor(&cond_path, "cond")?;
     let want_c = match &md.flow.config {
         crate::weights::config::ModelConfig::Flow(f) => f.cond_channels,
@@ -113,7 +124,10 @@ pub fn run(argv: &[String]) -> Result<i32> {
         ));
     }
     let contacts: Vec<[f32; 3]> = match &contacts_path {
-        Some(p) => crate::geometry::contacts::read_contacts(p)?.iter().map(|v| [v.x, v.y, v.z]).collect(),
+        Some(p) => crate::geometry::contacts::read_contacts(p)?
+            .iter()
+            .map(|v| [v.x, v.y, v.z])
+            .collect(),
         None => vec![],
     };
     let noise = match &noise_path {
@@ -133,7 +147,14 @@ pub fn run(argv: &[String]) -> Result<i32> {
         let r = Reconstructor::from_dir(be, &md, opts.clone())?;
         r.reconstruct(&cond, &cond_shape, &contacts)
     })?;
-    write_outputs(&out, &rec, &contacts, &mesh_format, &model, t0.elapsed().as_secs_f64())?;
+    write_outputs(
+        &out,
+        &rec,
+        &contacts,
+        &mesh_format,
+        &model,
+        t0.elapsed().as_secs_f64(),
+    )?;
     if !quiet {
         eprintln!("wrote {}", out.display());
     }
@@ -161,7 +182,10 @@ pub fn write_outputs(
     let mesh_path = out.join(format!("mesh.{mesh_format}"));
     crate::geometry::write_mesh(&mesh_path, &mesh)?;
     let mesh_secs = t_mesh.elapsed().as_secs_f64();
-    let pts: Vec<glam::Vec3> = contacts.iter().map(|p| glam::Vec3::from_array(*p)).collect();
+    let pts: Vec<glam::Vec3> = contacts
+        .iter()
+        .map(|p| glam::Vec3::from_array(*p))
+        .collect();
     let dist = |logits: &[f32]| -> serde_json::Value {
         if pts.is_empty() {
             return serde_json::Value::Null;
@@ -205,6 +229,7 @@ pub fn write_outputs(
         "timings_s": rec.timings.iter().map(|(k, v)| (k.clone(), json!(v))).chain([("mesh".to_string(), json!(mesh_secs)), ("total".to_string(), json!(total_seconds))]).collect::<serde_json::Map<_, _>>(),
     });
     let rp = out.join("report.json");
-    std::fs::write(&rp, serde_json::to_string_pretty(&report).expect("json")).map_err(|e| Error::io(&rp, e))?;
+    std::fs::write(&rp, serde_json::to_string_pretty(&report).expect("json"))
+        .map_err(|e| Error::io(&rp, e))?;
     Ok(())
 }

@@ -55,33 +55,54 @@ impl SamplerParams {
     /// Amodal3R's defaults. `path` is for messages.
     pub fn from_pipeline(v: &serde_json::Value, path: &std::path::Path) -> Result<Self> {
         let mut p = Self::amodal3r();
-        let Some(s) = v.get("args").and_then(|a| a.get("sparse_structure_sampler")).or_else(|| v.get("sparse_structure_sampler")) else {
+        let Some(s) = v
+            .get("args")
+            .and_then(|a| a.get("sparse_structure_sampler"))
+            .or_else(|| v.get("sparse_structure_sampler"))
+        else {
             return Ok(p);
         };
         let bad = |what: &str| Error::format(path, format!("sparse_structure_sampler: {what}"));
         if let Some(name) = s.get("name").and_then(|n| n.as_str()) {
-            if name != "FlowEulerGuidanceIntervalSampler" && name != "FlowEulerCfgSampler" && name != "FlowEulerSampler" {
+            if name != "FlowEulerGuidanceIntervalSampler"
+                && name != "FlowEulerCfgSampler"
+                && name != "FlowEulerSampler"
+            {
                 return Err(bad(&format!("unsupported sampler {name:?}")));
             }
         }
         if let Some(sm) = s.get("args").and_then(|a| a.get("sigma_min")) {
-            p.sigma_min = sm.as_f64().ok_or_else(|| bad("args.sigma_min is not a number"))?;
+            p.sigma_min = sm
+                .as_f64()
+                .ok_or_else(|| bad("args.sigma_min is not a number"))?;
         }
         if let Some(pr) = s.get("params") {
             if let Some(x) = pr.get("steps") {
-                p.steps = x.as_u64().ok_or_else(|| bad("params.steps is not an integer"))? as usize;
+                p.steps = x
+                    .as_u64()
+                    .ok_or_else(|| bad("params.steps is not an integer"))?
+                    as usize;
             }
             if let Some(x) = pr.get("cfg_strength") {
-                p.cfg_strength = x.as_f64().ok_or_else(|| bad("params.cfg_strength is not a number"))?;
+                p.cfg_strength = x
+                    .as_f64()
+                    .ok_or_else(|| bad("params.cfg_strength is not a number"))?;
             }
             if let Some(x) = pr.get("rescale_t") {
-                p.rescale_t = x.as_f64().ok_or_else(|| bad("params.rescale_t is not a number"))?;
+                p.rescale_t = x
+                    .as_f64()
+                    .ok_or_else(|| bad("params.rescale_t is not a number"))?;
             }
             if let Some(x) = pr.get("cfg_interval") {
-                let a = x.as_array().filter(|a| a.len() == 2).ok_or_else(|| bad("params.cfg_interval is not [lo, hi]"))?;
+                let a = x
+                    .as_array()
+                    .filter(|a| a.len() == 2)
+                    .ok_or_else(|| bad("params.cfg_interval is not [lo, hi]"))?;
                 p.cfg_interval = [
-                    a[0].as_f64().ok_or_else(|| bad("cfg_interval[0] is not a number"))?,
-                    a[1].as_f64().ok_or_else(|| bad("cfg_interval[1] is not a number"))?,
+                    a[0].as_f64()
+                        .ok_or_else(|| bad("cfg_interval[0] is not a number"))?,
+                    a[1].as_f64()
+                        .ok_or_else(|| bad("cfg_interval[1] is not a number"))?,
                 ];
             }
         }
@@ -94,10 +115,16 @@ impl SamplerParams {
             return Err(Error::invalid("sampler steps must be at least 1"));
         }
         if !(self.rescale_t > 0.0) {
-            return Err(Error::invalid(format!("rescale_t must be > 0, got {}", self.rescale_t)));
+            return Err(Error::invalid(format!(
+                "rescale_t must be > 0, got {}",
+                self.rescale_t
+            )));
         }
         if !(0.0..1.0).contains(&self.sigma_min) {
-            return Err(Error::invalid(format!("sigma_min must be in [0, 1), got {}", self.sigma_min)));
+            return Err(Error::invalid(format!(
+                "sigma_min must be in [0, 1), got {}",
+                self.sigma_min
+            )));
         }
         Ok(())
     }
@@ -119,7 +146,11 @@ pub fn schedule(steps: usize, r: f64) -> Vec<f64> {
     let step = -1.0 / steps as f64;
     (0..=steps)
         .map(|i| {
-            let s = if i == steps { 0.0 } else { 1.0 + i as f64 * step };
+            let s = if i == steps {
+                0.0
+            } else {
+                1.0 + i as f64 * step
+            };
             r * s / (1.0 + (r - 1.0) * s)
         })
         .collect()
@@ -252,12 +283,8 @@ pub fn sample<B: Backend>(
             }
             drop(out);
             if keep_steps {
-                pred_x0 = Some(be.axpby(
-                    (1.0 - sm) as f32,
-                    &x,
-                    -(sm + (1.0 - sm) * t) as f32,
-                    &v,
-                )?);
+                pred_x0 =
+                    Some(be.axpby((1.0 - sm) as f32, &x, -(sm + (1.0 - sm) * t) as f32, &v)?);
             }
             let x_prev = be.axpby(1.0, &x, -(t - tp) as f32, &v)?;
             if rep + 1 < reps {
@@ -292,12 +319,18 @@ mod tests {
     fn amodal_schedule_matches_the_spec() {
         let p = SamplerParams::amodal3r();
         let ts = p.schedule();
-        let want = [1.0, 0.9706, 0.9375, 0.9, 0.8571, 0.8077, 0.75, 0.6818, 0.6, 0.5, 0.375, 0.2143, 0.0];
+        let want = [
+            1.0, 0.9706, 0.9375, 0.9, 0.8571, 0.8077, 0.75, 0.6818, 0.6, 0.5, 0.375, 0.2143, 0.0,
+        ];
         for (a, b) in ts.iter().zip(want) {
             assert!((a - b).abs() < 1e-4, "{a} vs {b}");
         }
         let cfg: Vec<bool> = ts[..12].iter().map(|&t| p.cfg_applies(t)).collect();
-        assert_eq!(cfg.iter().filter(|&&c| c).count(), 10, "steps 0–9 get CFG (step 9 at t = 0.5)");
+        assert_eq!(
+            cfg.iter().filter(|&&c| c).count(),
+            10,
+            "steps 0–9 get CFG (step 9 at t = 0.5)"
+        );
         assert!(cfg[9] && !cfg[10]);
     }
 

@@ -95,8 +95,12 @@ impl<B: Backend> StepHook<B> for FeatureGuide<B> {
             let f = ctx.cond_out.block_out[b]
                 .as_ref()
                 .expect("tapped block output present");
-            let (j, df) =
-                be.pair_energy(PairKind::InvCos, &as_rows(be, f)?, &self.reference[ctx.k][bi], &self.pairs)?;
+            let (j, df) = be.pair_energy(
+                PairKind::InvCos,
+                &as_rows(be, f)?,
+                &self.reference[ctx.k][bi],
+                &self.pairs,
+            )?;
             grads.push((b, be.reshape(&df, f.shape())?));
             energy = Some(match energy {
                 Some(e) => be.add(&e, &j)?,
@@ -126,7 +130,9 @@ fn pred_x0<B: Backend>(be: &B, ctx: &StepCtx<'_, B>) -> Result<(B::Tensor, f64)>
 fn chain_x0<B: Backend>(be: &B, ctx: &StepCtx<'_, B>, g: &B::Tensor, c: f64) -> Result<B::Tensor> {
     let tape = ctx.cond_out.tape.as_ref().expect("tape recorded");
     let gv = be.scale(g, -c as f32)?;
-    let through_v = ctx.model.backward_input(be, tape, ctx.cond, Some(&gv), &[])?;
+    let through_v = ctx
+        .model
+        .backward_input(be, tape, ctx.cond, Some(&gv), &[])?;
     be.axpby(1.0, &through_v, (1.0 - ctx.sigma_min) as f32, g)
 }
 
@@ -153,7 +159,12 @@ impl<B: Backend> StepHook<B> for VoxelGuide<'_, B> {
         let (x0, c) = pred_x0(be, ctx)?;
         let logits = self.decoder.forward(be, &x0)?;
         let s = be.act(Act::Sigmoid, &logits)?;
-        let (j, ds) = be.pair_energy(PairKind::SqDiff, &as_rows(be, &be.reshape(&s, &[s.numel(), 1])?)?, &self.reference, &self.pairs)?;
+        let (j, ds) = be.pair_energy(
+            PairKind::SqDiff,
+            &as_rows(be, &be.reshape(&s, &[s.numel(), 1])?)?,
+            &self.reference,
+            &self.pairs,
+        )?;
         let dlog = be.act_backward(Act::Sigmoid, &logits, &be.reshape(&ds, logits.shape())?)?;
         let dx0 = self.decoder.backward_input(be, &x0, &dlog)?;
         let grad = chain_x0(be, ctx, &dx0, c)?;
@@ -185,7 +196,12 @@ impl<B: Backend> StepHook<B> for LatentGuide<B> {
         let (b, cl) = (s[0], s[1]);
         let n: usize = s[2..].iter().product();
         let rows = be.transpose_last2(&be.reshape(&x0, &[b, cl, n])?)?;
-        let (j, drows) = be.pair_energy(PairKind::InvCos, &be.reshape(&rows, &[b * n, cl])?, &self.reference, &self.pairs)?;
+        let (j, drows) = be.pair_energy(
+            PairKind::InvCos,
+            &be.reshape(&rows, &[b * n, cl])?,
+            &self.reference,
+            &self.pairs,
+        )?;
         let d = be.transpose_last2(&be.reshape(&drows, &[b, n, cl])?)?;
         let dx0 = be.reshape(&d, &s)?;
         let grad = chain_x0(be, ctx, &dx0, c)?;

@@ -14,7 +14,11 @@ pub fn grid_index(p: f32, res: usize) -> i32 {
 
 /// Fine/coarse index of a point.
 pub fn point_index(p: [f32; 3], res: usize) -> [i32; 3] {
-    [grid_index(p[0], res), grid_index(p[1], res), grid_index(p[2], res)]
+    [
+        grid_index(p[0], res),
+        grid_index(p[1], res),
+        grid_index(p[2], res),
+    ]
 }
 
 /// Voxel centre of an index.

@@ -64,7 +64,10 @@ impl Dinov2Config {
         let g = self.grid();
         let mut v = vec![
             ("cls_token".to_string(), vec![1, 1, c]),
-            ("register_tokens".to_string(), vec![1, self.num_register_tokens, c]),
+            (
+                "register_tokens".to_string(),
+                vec![1, self.num_register_tokens, c],
+            ),
             ("pos_embed".to_string(), vec![1, 1 + g * g, c]),
             ("mask_token".to_string(), vec![1, c]),
             ("patch_embed.proj.weight".to_string(), vec![c, 3, p, p]),
@@ -170,7 +173,11 @@ impl Dinov2Weights {
                 ))
             }
         }
-        let w = Dinov2Weights { config, source: path.to_path_buf(), tensors };
+        let w = Dinov2Weights {
+            config,
+            source: path.to_path_buf(),
+            tensors,
+        };
         w.check()?;
         Ok(w)
     }
@@ -180,12 +187,21 @@ impl Dinov2Weights {
         let v = read_json(&cp)?;
         let c = json_usize(&v, "hidden_size", &cp)?;
         let ratio = v.get("mlp_ratio").and_then(|x| x.as_f64()).unwrap_or(4.0);
-        if v.get("use_swiglu_ffn").and_then(|x| x.as_bool()).unwrap_or(false) {
-            return Err(Error::format(&cp, "use_swiglu_ffn = true is not supported (dinov2_vitl14_reg uses an MLP)"));
+        if v.get("use_swiglu_ffn")
+            .and_then(|x| x.as_bool())
+            .unwrap_or(false)
+        {
+            return Err(Error::format(
+                &cp,
+                "use_swiglu_ffn = true is not supported (dinov2_vitl14_reg uses an MLP)",
+            ));
         }
         if let Some(act) = v.get("hidden_act").and_then(|x| x.as_str()) {
             if act != "gelu" {
-                return Err(Error::format(&cp, format!("hidden_act {act:?} is not supported (expected \"gelu\")")));
+                return Err(Error::format(
+                    &cp,
+                    format!("hidden_act {act:?} is not supported (expected \"gelu\")"),
+                ));
             }
         }
         let config = Dinov2Config {
@@ -196,7 +212,10 @@ impl Dinov2Weights {
             patch_size: json_usize(&v, "patch_size", &cp)?,
             num_register_tokens: json_usize(&v, "num_register_tokens", &cp)?,
             img_size: json_usize(&v, "image_size", &cp)?,
-            ln_eps: v.get("layer_norm_eps").and_then(|x| x.as_f64()).unwrap_or(1e-6) as f32,
+            ln_eps: v
+                .get("layer_norm_eps")
+                .and_then(|x| x.as_f64())
+                .unwrap_or(1e-6) as f32,
         };
         let sp = dir.join("model.safetensors");
         let st = SafeTensors::open(&sp)?;
@@ -206,19 +225,25 @@ impl Dinov2Weights {
         };
         let mut tensors = BTreeMap::new();
         let mut used = std::collections::BTreeSet::new();
-        let mut map = |hub: &str, hf: &str, tensors: &mut BTreeMap<String, (Vec<usize>, HostTensor)>| -> Result<()> {
-            tensors.insert(hub.to_string(), get(hf)?);
-            used.insert(hf.to_string());
-            Ok(())
-        };
-        map("cls_token", "embeddings.cls_token", &mut tensors)?;
-        map("mask_token", "embeddings.mask_token", &mut tensors)?;
-        map("register_tokens", "embeddings.register_tokens", &mut tensors)?;
-        map("pos_embed", "embeddings.position_embeddings", &mut tensors)?;
-        map("patch_embed.proj.weight", "embeddings.patch_embeddings.projection.weight", &mut tensors)?;
-        map("patch_embed.proj.bias", "embeddings.patch_embeddings.projection.bias", &mut tensors)?;
-        map("norm.weight", "layernorm.weight", &mut tensors)?;
-        map("norm.bias", "layernorm.bias", &mut tensors)?;
+        let mut renames: Vec<(String, String)> = [
+            ("cls_token", "embeddings.cls_token"),
+            ("mask_token", "embeddings.mask_token"),
+            ("register_tokens", "embeddings.register_tokens"),
+            ("pos_embed", "embeddings.position_embeddings"),
+            (
+                "patch_embed.proj.weight",
+                "embeddings.patch_embeddings.projection.weight",
+            ),
+            (
+                "patch_embed.proj.bias",
+                "embeddings.patch_embeddings.projection.bias",
+            ),
+            ("norm.weight", "layernorm.weight"),
+            ("norm.bias", "layernorm.bias"),
+        ]
+        .iter()
+        .map(|(a, b)| (a.to_string(), b.to_string()))
+        .collect();
         for i in 0..config.depth {
             let (b, l) = (format!("blocks.{i}"), format!("encoder.layer.{i}"));
             for (h, f) in [
@@ -235,8 +260,15 @@ impl Dinov2Weights {
                 ("mlp.fc2.bias", "mlp.fc2.bias"),
                 ("ls2.gamma", "layer_scale2.lambda1"),
             ] {
-                map(&format!("{b}.{h}"), &format!("{l}.{f}"), &mut tensors)?;
+                renames.push((format!("{b}.{h}"), format!("{l}.{f}")));
             }
+        }
+        for (hub, hf) in &renames {
+            tensors.insert(hub.clone(), get(hf)?);
+            used.insert(hf.clone());
+        }
+        for i in 0..config.depth {
+            let (b, l) = (format!("blocks.{i}"), format!("encoder.layer.{i}"));
             for part in ["weight", "bias"] {
                 let mut shape = None;
                 let mut data = Vec::new();
@@ -253,9 +285,18 @@ impl Dinov2Weights {
             }
         }
         if let Some(extra) = st.names().find(|n| !used.contains(*n)) {
-            return Err(Error::format(&sp, format!("unexpected tensor {extra:?} for a Dinov2WithRegistersModel of this config")));
+            return Err(Error::format(
+                &sp,
+                format!(
+                    "unexpected tensor {extra:?} for a Dinov2WithRegistersModel of this config"
+                ),
+            ));
         }
-        let w = Dinov2Weights { config, source: sp, tensors };
+        let w = Dinov2Weights {
+            config,
+            source: sp,
+            tensors,
+        };
         w.check()?;
         Ok(w)
     }
@@ -282,7 +323,11 @@ impl Dinov2Weights {
             };
             tensors.insert(k, (s, HostTensor::F32(v)));
         }
-        Dinov2Weights { config, source: PathBuf::from("<random>"), tensors }
+        Dinov2Weights {
+            config,
+            source: PathBuf::from("<random>"),
+            tensors,
+        }
     }
 
     /// Every expected key present with its shape, nothing else.
@@ -290,15 +335,30 @@ impl Dinov2Weights {
         let exp = self.config.expected();
         for (k, s) in &exp {
             match self.tensors.get(k) {
-                None => return Err(Error::format(&self.source, format!("missing tensor {k:?} (DINOv2 hub layout)"))),
+                None => {
+                    return Err(Error::format(
+                        &self.source,
+                        format!("missing tensor {k:?} (DINOv2 hub layout)"),
+                    ))
+                }
                 Some((got, _)) if got != s => {
-                    return Err(Error::format(&self.source, format!("tensor {k}: shape {got:?} where {s:?} was expected")))
+                    return Err(Error::format(
+                        &self.source,
+                        format!("tensor {k}: shape {got:?} where {s:?} was expected"),
+                    ))
                 }
                 _ => {}
             }
         }
-        if let Some(k) = self.tensors.keys().find(|k| !exp.iter().any(|(e, _)| e == *k)) {
-            return Err(Error::format(&self.source, format!("unexpected tensor {k:?} for this DINOv2 config")));
+        if let Some(k) = self
+            .tensors
+            .keys()
+            .find(|k| !exp.iter().any(|(e, _)| e == *k))
+        {
+            return Err(Error::format(
+                &self.source,
+                format!("unexpected tensor {k:?} for this DINOv2 config"),
+            ));
         }
         if self.config.embed_dim % self.config.num_heads != 0 {
             return Err(Error::invalid(format!(
@@ -423,7 +483,10 @@ impl<B: Backend> Dinov2<B> {
             }
         }
         let cols = be.upload(&[1, g * g, 3 * p * p], &cols)?;
-        let patches = be.add(&be.linear(&cols, &self.patch_w, Some(&self.patch_b))?, &self.pos_patches)?;
+        let patches = be.add(
+            &be.linear(&cols, &self.patch_w, Some(&self.patch_b))?,
+            &self.pos_patches,
+        )?;
         let mut head = self.cls_pos0.clone();
         head.extend_from_slice(&self.registers);
         let head = be.upload(&[1, 1 + cfg.num_register_tokens, c], &head)?;

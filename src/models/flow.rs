@@ -191,8 +191,16 @@ impl<B: Backend> FlowModel<B> {
             let p = format!("blocks.{i}");
             let (q_gamma, k_gamma) = if cfg.qk_rms_norm {
                 (
-                    Some(load_tensor(be, ck, &format!("{p}.self_attn.q_rms_norm.gamma"))?),
-                    Some(load_tensor(be, ck, &format!("{p}.self_attn.k_rms_norm.gamma"))?),
+                    Some(load_tensor(
+                        be,
+                        ck,
+                        &format!("{p}.self_attn.q_rms_norm.gamma"),
+                    )?),
+                    Some(load_tensor(
+                        be,
+                        ck,
+                        &format!("{p}.self_attn.k_rms_norm.gamma"),
+                    )?),
                 )
             } else {
                 (None, None)

@@ -44,7 +44,9 @@ impl Taps {
         let mut v = Vec::new();
         for p in s.split(',').filter(|p| !p.trim().is_empty()) {
             v.push(p.trim().parse::<usize>().map_err(|_| {
-                Error::usage(format!("--taps: {p:?} is not a block index (use all or I,J,..)"))
+                Error::usage(format!(
+                    "--taps: {p:?} is not a block index (use all or I,J,..)"
+                ))
             })?);
         }
         Ok(Taps::Blocks(v))
@@ -71,10 +73,7 @@ pub fn run_forward<B: Backend>(
     inputs: &[Named],
     taps: &Taps,
 ) -> Result<Vec<Named>> {
-    let map: BTreeMap<String, Named> = inputs
-        .iter()
-        .map(|n| (n.name.clone(), n.clone()))
-        .collect();
+    let map: BTreeMap<String, Named> = inputs.iter().map(|n| (n.name.clone(), n.clone())).collect();
     let seeds: Vec<(&str, &Named)> = map
         .iter()
         .filter_map(|(k, v)| k.strip_prefix("grad_seed.").map(|n| (n, v)))

@@ -15,7 +15,10 @@ use serde_json::{json, Value};
 use std::path::Path;
 
 /// The tensors of a random checkpoint for `config_json` (`{"name", "args"}`).
-fn random_tensors(config: &ModelConfig, seed: u64) -> Vec<(String, Vec<usize>, FileDType, Vec<f32>)> {
+fn random_tensors(
+    config: &ModelConfig,
+    seed: u64,
+) -> Vec<(String, Vec<usize>, FileDType, Vec<f32>)> {
     let mut rng = Rng::new(seed);
     expected_layout(config)
         .into_iter()
@@ -45,7 +48,9 @@ fn random_tensors(config: &ModelConfig, seed: u64) -> Vec<(String, Vec<usize>, F
 fn serialise(t: &[(String, Vec<usize>, FileDType, Vec<f32>)]) -> Result<Vec<u8>> {
     let halves: Vec<Option<Vec<half::f16>>> = t
         .iter()
-        .map(|(_, _, d, v)| (*d == FileDType::F16).then(|| v.iter().map(|&x| half::f16::from_f32(x)).collect()))
+        .map(|(_, _, d, v)| {
+            (*d == FileDType::F16).then(|| v.iter().map(|&x| half::f16::from_f32(x)).collect())
+        })
         .collect();
     let views: Vec<(&str, &[usize], HostData<'_>)> = t
         .iter()
@@ -86,7 +91,8 @@ pub fn write_random_checkpoint(ckpt: &Path, config_json: &Value, seed: u64) -> R
         std::fs::create_dir_all(d).map_err(|e| Error::io(d, e))?;
     }
     let j = ckpt.with_extension("json");
-    std::fs::write(&j, serde_json::to_string_pretty(config_json).expect("json")).map_err(|e| Error::io(&j, e))?;
+    std::fs::write(&j, serde_json::to_string_pretty(config_json).expect("json"))
+        .map_err(|e| Error::io(&j, e))?;
     let s = ckpt.with_extension("safetensors");
     std::fs::write(&s, serialise(&t)?).map_err(|e| Error::io(&s, e))?;
     Ok(())
@@ -94,7 +100,14 @@ pub fn write_random_checkpoint(ckpt: &Path, config_json: &Value, seed: u64) -> R
 
 /// JSON of a flow model config (TRELLIS class unless `amodal`).
 #[allow(clippy::too_many_arguments)]
-pub fn flow_json(amodal: bool, resolution: usize, model: usize, cond: usize, blocks: usize, heads: usize) -> Value {
+pub fn flow_json(
+    amodal: bool,
+    resolution: usize,
+    model: usize,
+    cond: usize,
+    blocks: usize,
+    heads: usize,
+) -> Value {
     json!({
         "name": if amodal { "SparseStructureFlowModelMaskAsCondWeighted" } else { "SparseStructureFlowModel" },
         "args": {
@@ -135,7 +148,11 @@ pub fn write_tiny_model_dir(
     seed: u64,
 ) -> Result<()> {
     let ck = dir.join("ckpts");
-    write_random_checkpoint(&ck.join("ss_flow"), &flow_json(amodal, resolution, model, cond, 2, 2), seed)?;
+    write_random_checkpoint(
+        &ck.join("ss_flow"),
+        &flow_json(amodal, resolution, model, cond, 2, 2),
+        seed,
+    )?;
     write_random_checkpoint(&ck.join("ss_dec"), &vae_json(true, vae_channels), seed + 1)?;
     let mut enc: Vec<usize> = vae_channels.to_vec();
     enc.reverse();
@@ -157,6 +174,7 @@ pub fn write_tiny_model_dir(
         }
     });
     let pj = dir.join("pipeline.json");
-    std::fs::write(&pj, serde_json::to_string_pretty(&p).expect("json")).map_err(|e| Error::io(&pj, e))?;
+    std::fs::write(&pj, serde_json::to_string_pretty(&p).expect("json"))
+        .map_err(|e| Error::io(&pj, e))?;
     Ok(())
 }

@@ -112,7 +112,9 @@ impl<B: Backend> Stage<B> {
     fn fwd(&self, be: &B, x: &B::Tensor) -> Result<B::Tensor> {
         match self {
             Stage::Res(r) => Ok(r.fwd(be, x, false)?.0),
-            Stage::Up(c) => be.pixel_shuffle3d(&be.conv3d(Conv3dKind::K3P1, x, &c.w, Some(&c.b))?),
+            Stage::Up(c) => {
+                be.pixel_shuffle3d(&be.conv3d(Conv3dKind::K3P1, x, &c.w, Some(&c.b))?)
+            }
             Stage::Down(c) => be.conv3d(Conv3dKind::K2S2, x, &c.w, Some(&c.b)),
         }
     }
@@ -214,16 +216,28 @@ impl<B: Backend> Decoder<B> {
         let cfg = vae_config(ck, true)?;
         let mut stages = Vec::new();
         for i in 0..cfg.num_res_blocks_middle {
-            stages.push(Stage::Res(ResBlock::load(be, ck, &format!("middle_block.{i}"))?));
+            stages.push(Stage::Res(ResBlock::load(
+                be,
+                ck,
+                &format!("middle_block.{i}"),
+            )?));
         }
         let mut idx = 0;
         for (level, _) in cfg.channels.iter().enumerate() {
             for _ in 0..cfg.num_res_blocks {
-                stages.push(Stage::Res(ResBlock::load(be, ck, &format!("blocks.{idx}"))?));
+                stages.push(Stage::Res(ResBlock::load(
+                    be,
+                    ck,
+                    &format!("blocks.{idx}"),
+                )?));
                 idx += 1;
             }
             if level + 1 < cfg.channels.len() {
-                stages.push(Stage::Up(Conv::load(be, ck, &format!("blocks.{idx}.conv"))?));
+                stages.push(Stage::Up(Conv::load(
+                    be,
+                    ck,
+                    &format!("blocks.{idx}.conv"),
+                )?));
                 idx += 1;
             }
         }
@@ -288,16 +302,28 @@ impl<B: Backend> Encoder<B> {
         let mut idx = 0;
         for (level, _) in cfg.channels.iter().enumerate() {
             for _ in 0..cfg.num_res_blocks {
-                stages.push(Stage::Res(ResBlock::load(be, ck, &format!("blocks.{idx}"))?));
+                stages.push(Stage::Res(ResBlock::load(
+                    be,
+                    ck,
+                    &format!("blocks.{idx}"),
+                )?));
                 idx += 1;
             }
             if level + 1 < cfg.channels.len() {
-                stages.push(Stage::Down(Conv::load(be, ck, &format!("blocks.{idx}.conv"))?));
+                stages.push(Stage::Down(Conv::load(
+                    be,
+                    ck,
+                    &format!("blocks.{idx}.conv"),
+                )?));
                 idx += 1;
             }
         }
         for i in 0..cfg.num_res_blocks_middle {
-            stages.push(Stage::Res(ResBlock::load(be, ck, &format!("middle_block.{i}"))?));
+            stages.push(Stage::Res(ResBlock::load(
+                be,
+                ck,
+                &format!("middle_block.{i}"),
+            )?));
         }
         let net = ConvNet {
             input_layer: Conv::load(be, ck, "input_layer")?,

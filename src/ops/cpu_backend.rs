@@ -1,8 +1,8 @@
 //! `impl Backend for CpuBackend`: shape checks, then the plain-Rust references of each family.
 
-use super::{attention, conv3d, elementwise, embeddings, layout, matmul, norms};
+use super::{attention, conv3d, elementwise, embeddings, guidance, layout, matmul, norms};
 use super::{CpuBackend, CpuTensor};
-use crate::backend::{Act, Backend, Conv3dKind, HostData, TensorInfo};
+use crate::backend::{Act, Backend, Conv3dKind, HostData, PairSet, TensorInfo};
 use crate::{Error, Result};
 use std::sync::Arc;
 
@@ -715,6 +715,41 @@ impl Backend for CpuBackend {
             vec![t.len(), dim],
             embeddings::timestep_embedding(t, dim),
         ))
+    }
+
+    // ---- guidance ----
+    fn pair_energy(
+        &self,
+        kind: guidance::PairKind,
+        x: &CpuTensor,
+        y: &CpuTensor,
+        pairs: &PairSet<CpuTensor>,
+    ) -> Result<(CpuTensor, CpuTensor)> {
+        let (nx, c) = rows_last("pair_energy", "x", &x.shape)?;
+        let (ny, cy) = rows_last("pair_energy", "y", &y.shape)?;
+        if c != cy {
+            return Err(Error::shape(
+                "pair_energy",
+                format!("x {:?} and y {:?} differ in channels", x.shape, y.shape),
+            ));
+        }
+        let list: Vec<(u32, u32)> = pairs
+            .pairs
+            .data
+            .chunks_exact(2)
+            .map(|p| (p[0] as u32, p[1] as u32))
+            .collect();
+        if let Some(&(i, j)) = list
+            .iter()
+            .find(|&&(i, j)| i as usize >= nx || j as usize >= ny)
+        {
+            return Err(Error::shape(
+                "pair_energy",
+                format!("pair ({i}, {j}) outside x rows {nx} / y rows {ny}"),
+            ));
+        }
+        let (j, g) = guidance::pair_energy(kind, &x.data, &y.data, c, &list);
+        Ok((tensor(vec![1], vec![j]), tensor(x.shape.clone(), g)))
     }
 }
 

@@ -97,13 +97,25 @@ pub fn pair_energy(
 }
 
 /// Energy only.
-pub fn pair_energy_value(kind: PairKind, x: &[f32], y: &[f32], c: usize, pairs: &[(u32, u32)]) -> f64 {
+pub fn pair_energy_value(
+    kind: PairKind,
+    x: &[f32],
+    y: &[f32],
+    c: usize,
+    pairs: &[(u32, u32)],
+) -> f64 {
     let p = pairs.len().max(1) as f64;
     pairs
         .iter()
         .map(|&(i, j)| {
             let (i, j) = (i as usize, j as usize);
-            pair_term(kind, &x[i * c..(i + 1) * c], &y[j * c..(j + 1) * c], None, 0.0)
+            pair_term(
+                kind,
+                &x[i * c..(i + 1) * c],
+                &y[j * c..(j + 1) * c],
+                None,
+                0.0,
+            )
         })
         .sum::<f64>()
         / p
