@@ -1,6 +1,8 @@
 //! The command line. `run` dispatches to one module per subcommand.
 
 pub mod args;
+pub mod bench_kernels;
+pub mod devices;
 
 use crate::{Error, Result};
 
@@ -32,9 +34,25 @@ pub fn run(args: &[String]) -> Result<i32> {
             print!("{USAGE}");
             Ok(0)
         }
+        "devices" => devices::run(rest),
+        "bench" => bench(rest),
         other => {
             let _ = rest;
             Err(Error::usage(format!("unknown command {other:?}\n{USAGE}")))
         }
+    }
+}
+
+/// `bench <what>`: dispatch on the first positional word.
+fn bench(rest: &[String]) -> Result<i32> {
+    const KNOWN: &str = "kernels";
+    match rest.first().map(|s| s.as_str()) {
+        Some("kernels") => bench_kernels::run(&rest[1..]),
+        Some(other) => Err(Error::usage(format!(
+            "unknown bench {other:?}; known: {KNOWN}"
+        ))),
+        None => Err(Error::usage(format!(
+            "bench needs a subcommand; known: {KNOWN}"
+        ))),
     }
 }

@@ -1,1 +1,410 @@
-//! WGSL dispatch of `kernels/matmul.wgsl`.
+//! WGSL dispatch of `kernels/matmul.wgsl` and the generated subgroup kernel.
+//!
+//! `linear`: `y[M, N] = x[M, K]·Wᵀ + b`, W `[N, K]` f32 or packed f16. Paths ([`MatmulPath`]):
+//! - `Subgroup` (llvmpipe-like adapters): one subgroup of SG lanes computes an RM × (SG·CN) tile;
+//!   lane l keeps the weights of its CN columns for an SG-wide K chunk in registers, each lane
+//!   loads one x value per row and the row's SG values reach every lane by `subgroupBroadcast`,
+//!   so every load feeds SG·CN (x) or RM (weights) FMAs. The kernel text is generated (fully
+//!   unrolled; `subgroupBroadcast` needs constant lane ids).
+//! - `Tiled`: 64×64 workgroup tiles through workgroup memory (real GPUs).
+//! - `Naive`: one invocation per output.
+//!
+//! Backward: `dX = dY·W` and `dW = dYᵀ·X` run the tiled (or naive) kernel with strides; `db` is a
+//! column sum.
+
+use crate::backend::{DType, TensorInfo};
+use crate::gpu::{f16_const, Access, GpuBackend, GpuTensor, Kernel, MatmulPath, Params};
+use crate::{Error, Result};
+use std::fmt::Write;
+
+pub const SRC: &str = include_str!("../../../kernels/matmul.wgsl");
+const R: Access = Access::Read;
+const W: Access = Access::ReadWrite;
+
+/// Strided GEMM description: `C[m, n] = Σ_k A(i, k)·B(k, j) (+ bias[j])`.
+struct Gemm {
+    m: usize,
+    n: usize,
+    k: usize,
+    sai: usize,
+    sak: usize,
+    sbk: usize,
+    sbj: usize,
+}
+
+fn gemm(
+    be: &GpuBackend,
+    path: MatmulPath,
+    g: &Gemm,
+    a: &GpuTensor,
+    b: &GpuTensor,
+    bias: Option<&GpuTensor>,
+    y: &GpuTensor,
+) -> Result<()> {
+    let d = be.dummy()?;
+    let defs = f16_const("B_F16", Some(b)) + &f16_const("BIAS_F16", bias);
+    let base = Params::new()
+        .u(g.m)
+        .u(g.n)
+        .u(g.k)
+        .u(g.sai)
+        .u(g.sak)
+        .u(g.sbk)
+        .u(g.sbj)
+        .u(bias.is_some() as usize);
+    let binds = [a, b, bias.unwrap_or(&d), y];
+    match path {
+        MatmulPath::Naive => {
+            let k = Kernel::new("matmul", SRC, "naive", &[R, R, R, W]).defs(defs);
+            be.dispatch(&k, &base, &binds, be.groups256(g.m * g.n))
+        }
+        _ => {
+            let tn = g.n.div_ceil(64);
+            let tm = g.m.div_ceil(64);
+            let k = Kernel::new("matmul", SRC, "tiled", &[R, R, R, W]).defs(defs);
+            be.dispatch(&k, &base.u(tn), &binds, be.groups(tn * tm))
+        }
+    }
+}
+
+/// Rows-per-subgroup and columns-per-lane of the subgroup kernel (`CONTACTGEN_SG_TILE=RMxCN`
+/// overrides, for tuning).
+fn sg_tile() -> (usize, usize) {
+    if let Ok(s) = std::env::var("CONTACTGEN_SG_TILE") {
+        if let Some((a, b)) = s.split_once('x') {
+            if let (Ok(a), Ok(b)) = (a.parse::<usize>(), b.parse::<usize>()) {
+                if (1..=16).contains(&a) && (1..=8).contains(&b) {
+                    return (a, b);
+                }
+            }
+        }
+    }
+    (8, 4)
+}
+
+/// The generated subgroup kernel: SG lanes, RM rows, CN columns per lane; `vec` = K is a
+/// multiple of the chunk so weights load as vec4<u32> without bounds checks.
+fn subgroup_source(sg: usize, rm: usize, cn: usize, f16: bool, vec: bool) -> String {
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "struct P {{ m: u32, n: u32, k: u32, has_bias: u32, tiles_m: u32 }}"
+    );
+    let _ = writeln!(s, "@group(0) @binding(0) var<uniform> p: P;");
+    let _ = writeln!(s, "@group(0) @binding(1) var<storage, read> x: array<f32>;");
+    if vec {
+        let _ = writeln!(
+            s,
+            "@group(0) @binding(2) var<storage, read> w: array<vec4<u32>>;"
+        );
+    } else {
+        let _ = writeln!(s, "@group(0) @binding(2) var<storage, read> w: array<u32>;");
+        let _ = writeln!(s, "fn ldw(i: u32) -> f32 {{");
+        if f16 {
+            let _ = writeln!(
+                s,
+                "  let v = unpack2x16float(w[i >> 1u]); return select(v.x, v.y, (i & 1u) == 1u);"
+            );
+        } else {
+            let _ = writeln!(s, "  return bitcast<f32>(w[i]);");
+        }
+        let _ = writeln!(s, "}}");
+    }
+    let _ = writeln!(
+        s,
+        "@group(0) @binding(3) var<storage, read> bias: array<u32>;"
+    );
+    let _ = writeln!(
+        s,
+        "@group(0) @binding(4) var<storage, read_write> y: array<f32>;"
+    );
+    let _ = writeln!(s, "fn ldbias(i: u32) -> f32 {{ if (BIAS_F16) {{ let v = unpack2x16float(bias[i >> 1u]); return select(v.x, v.y, (i & 1u) == 1u); }} return bitcast<f32>(bias[i]); }}");
+    let _ = writeln!(s, "@compute @workgroup_size({sg})");
+    let _ = writeln!(s, "fn subgroup(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {{");
+    let _ = writeln!(s, "  let g = wid.x + wid.y * nwg.x;");
+    let _ = writeln!(s, "  let i0 = (g % p.tiles_m) * {rm}u;");
+    let _ = writeln!(s, "  let j0 = (g / p.tiles_m) * {}u;", sg * cn);
+    let _ = writeln!(s, "  if (j0 >= p.n) {{ return; }}");
+    for r in 0..rm {
+        let _ = writeln!(s, "  let xr{r} = min(i0 + {r}u, p.m - 1u) * p.k;");
+    }
+    for c in 0..cn {
+        let _ = writeln!(
+            s,
+            "  let wc{c} = min(j0 + {}u + lane, p.n - 1u) * p.k;",
+            c * sg
+        );
+    }
+    for r in 0..rm {
+        for c in 0..cn {
+            let _ = writeln!(s, "  var a{r}_{c} = 0.0;");
+        }
+    }
+    let _ = writeln!(s, "  for (var k0 = 0u; k0 < p.k; k0 += {sg}u) {{");
+    // x values: lane loads column k0 + lane of each row
+    if vec {
+        for r in 0..rm {
+            let _ = writeln!(s, "    let x{r} = x[xr{r} + k0 + lane];");
+        }
+    } else {
+        let _ = writeln!(
+            s,
+            "    let kl = k0 + lane; let inb = kl < p.k; let klc = min(kl, p.k - 1u);"
+        );
+        for r in 0..rm {
+            let _ = writeln!(s, "    let x{r} = select(0.0, x[xr{r} + klc], inb);");
+        }
+    }
+    // weights: SG values per column
+    for c in 0..cn {
+        if vec {
+            if f16 {
+                for q in 0..sg / 8 {
+                    let _ = writeln!(s, "    let q{c}_{q} = w[(wc{c} + k0) / 8u + {q}u];");
+                    for h in 0..4 {
+                        let comp = ["x", "y", "z", "w"][h];
+                        let _ = writeln!(
+                            s,
+                            "    let u{c}_{q}_{h} = unpack2x16float(q{c}_{q}.{comp});"
+                        );
+                    }
+                }
+                for kk in 0..sg {
+                    let (q, rem) = (kk / 8, kk % 8);
+                    let comp = if rem % 2 == 0 { "x" } else { "y" };
+                    let _ = writeln!(s, "    let w{c}_{kk} = u{c}_{q}_{}.{comp};", rem / 2);
+                }
+            } else {
+                for q in 0..sg / 4 {
+                    let _ = writeln!(
+                        s,
+                        "    let v{c}_{q} = bitcast<vec4<f32>>(w[(wc{c} + k0) / 4u + {q}u]);"
+                    );
+                }
+                for kk in 0..sg {
+                    let comp = ["x", "y", "z", "w"][kk % 4];
+                    let _ = writeln!(s, "    let w{c}_{kk} = v{c}_{}.{comp};", kk / 4);
+                }
+            }
+        } else {
+            for kk in 0..sg {
+                let _ = writeln!(s, "    let w{c}_{kk} = select(0.0, ldw(wc{c} + min(k0 + {kk}u, p.k - 1u)), k0 + {kk}u < p.k);");
+            }
+        }
+    }
+    for kk in 0..sg {
+        for r in 0..rm {
+            let _ = writeln!(s, "    let b{r}_{kk} = subgroupBroadcast(x{r}, {kk}u);");
+            for c in 0..cn {
+                let _ = writeln!(s, "    a{r}_{c} = fma(b{r}_{kk}, w{c}_{kk}, a{r}_{c});");
+            }
+        }
+    }
+    let _ = writeln!(s, "  }}");
+    for c in 0..cn {
+        let _ = writeln!(s, "  let j{c} = j0 + {}u + lane;", c * sg);
+        let _ = writeln!(
+            s,
+            "  var bb{c} = 0.0; if (p.has_bias != 0u && j{c} < p.n) {{ bb{c} = ldbias(j{c}); }}"
+        );
+    }
+    for r in 0..rm {
+        let _ = writeln!(s, "  if (i0 + {r}u < p.m) {{");
+        for c in 0..cn {
+            let _ = writeln!(
+                s,
+                "    if (j{c} < p.n) {{ y[(i0 + {r}u) * p.n + j{c}] = a{r}_{c} + bb{c}; }}"
+            );
+        }
+        let _ = writeln!(s, "  }}");
+    }
+    let _ = writeln!(s, "}}");
+    s
+}
+
+fn linear_subgroup(
+    be: &GpuBackend,
+    sg: usize,
+    x: &GpuTensor,
+    w: &GpuTensor,
+    b: Option<&GpuTensor>,
+    y: &GpuTensor,
+    m: usize,
+    n: usize,
+    k: usize,
+) -> Result<()> {
+    let (rm, cn) = sg_tile();
+    let f16 = w.dtype == DType::F16;
+    let vec = k % sg == 0 && sg % 8 == 0;
+    let src = subgroup_source(sg, rm, cn, f16, vec);
+    let tag = format!("// sg{sg} rm{rm} cn{cn} f16 {f16} vec {vec}\n");
+    let defs = tag + &f16_const("BIAS_F16", b);
+    let d = be.dummy()?;
+    let kern = Kernel::new("matmul", &src, "subgroup", &[R, R, R, W])
+        .defs(defs)
+        .section(None);
+    let tm = m.div_ceil(rm);
+    let tn = n.div_ceil(sg * cn);
+    let p = Params::new().u(m).u(n).u(k).u(b.is_some() as usize).u(tm);
+    be.dispatch(&kern, &p, &[x, w, b.unwrap_or(&d), y], be.groups(tm * tn))
+}
+
+/// `y = x·Wᵀ + b` on the backend's current [`MatmulPath`].
+pub fn linear(
+    be: &GpuBackend,
+    x: &GpuTensor,
+    w: &GpuTensor,
+    b: Option<&GpuTensor>,
+) -> Result<GpuTensor> {
+    linear_with(be, be.matmul_path(), x, w, b)
+}
+
+/// `y = x·Wᵀ + b` on an explicit path (tests, bench).
+pub fn linear_with(
+    be: &GpuBackend,
+    path: MatmulPath,
+    x: &GpuTensor,
+    w: &GpuTensor,
+    b: Option<&GpuTensor>,
+) -> Result<GpuTensor> {
+    let op = "linear";
+    be.require_f32(op, &[("x", x)])?;
+    let (xs, ws) = (x.shape(), w.shape());
+    if ws.len() != 2 || xs.last() != Some(&ws[1]) {
+        return Err(Error::shape(
+            op,
+            format!("w {ws:?} must be [out, in] with in = last dim of x {xs:?}"),
+        ));
+    }
+    let (n, k) = (ws[0], ws[1]);
+    if let Some(b) = b {
+        if b.shape() != [n] {
+            return Err(Error::shape(
+                op,
+                format!("b {:?} must be [{n}] for w {ws:?}", b.shape()),
+            ));
+        }
+    }
+    let m = if k == 0 {
+        xs[..xs.len() - 1].iter().product()
+    } else {
+        x.numel() / k
+    };
+    let mut os = xs.to_vec();
+    *os.last_mut().expect("rank ≥ 1") = n;
+    let y = be.alloc(op, &os)?;
+    if m == 0 || n == 0 {
+        return Ok(y);
+    }
+    if k == 0 {
+        return Err(Error::shape(op, format!("w {ws:?} has no input features")));
+    }
+    let sg = match path {
+        MatmulPath::Subgroup => be.ctx.fixed_subgroup_size(),
+        _ => None,
+    };
+    match (path, sg) {
+        (MatmulPath::Subgroup, Some(sg)) => linear_subgroup(be, sg as usize, x, w, b, &y, m, n, k)?,
+        (MatmulPath::Subgroup, None) => {
+            return Err(Error::gpu(format!(
+                "linear: matmul path subgroup unavailable on {} (no fixed subgroup size)",
+                be.ctx.info.name
+            )))
+        }
+        _ => {
+            let g = Gemm {
+                m,
+                n,
+                k,
+                sai: k,
+                sak: 1,
+                sbk: 1,
+                sbj: k,
+            };
+            gemm(be, path, &g, x, w, b, &y)?
+        }
+    }
+    Ok(y)
+}
+
+fn bwd_path(be: &GpuBackend) -> MatmulPath {
+    match be.matmul_path() {
+        MatmulPath::Naive => MatmulPath::Naive,
+        _ => MatmulPath::Tiled,
+    }
+}
+
+/// `dX = dY·W`: `dy [.., out]`, `w [out, in]` → `[.., in]`.
+pub fn linear_backward(be: &GpuBackend, dy: &GpuTensor, w: &GpuTensor) -> Result<GpuTensor> {
+    let op = "linear_backward";
+    be.require_f32(op, &[("dy", dy)])?;
+    let (ds, ws) = (dy.shape(), w.shape());
+    if ws.len() != 2 || ds.last() != Some(&ws[0]) {
+        return Err(Error::shape(
+            op,
+            format!("w {ws:?} must be [out, in] with out = last dim of dy {ds:?}"),
+        ));
+    }
+    let (n, k) = (ws[0], ws[1]);
+    let m = if n == 0 { 0 } else { dy.numel() / n };
+    let mut os = ds.to_vec();
+    *os.last_mut().expect("rank ≥ 1") = k;
+    let y = be.alloc(op, &os)?;
+    if m == 0 || k == 0 {
+        return Ok(y);
+    }
+    let g = Gemm {
+        m,
+        n: k,
+        k: n,
+        sai: n,
+        sak: 1,
+        sbk: k,
+        sbj: 1,
+    };
+    gemm(be, bwd_path(be), &g, dy, w, None, &y)?;
+    Ok(y)
+}
+
+/// `(dW = dYᵀ·X [out, in], db = Σ_rows dY [out])`.
+pub fn linear_backward_weight(
+    be: &GpuBackend,
+    dy: &GpuTensor,
+    x: &GpuTensor,
+) -> Result<(GpuTensor, GpuTensor)> {
+    let op = "linear_backward_weight";
+    be.require_f32(op, &[("dy", dy), ("x", x)])?;
+    let (ds, xs) = (dy.shape(), x.shape());
+    if ds.len() != xs.len() || ds.is_empty() || ds[..ds.len() - 1] != xs[..xs.len() - 1] {
+        return Err(Error::shape(
+            op,
+            format!("dy {ds:?} and x {xs:?} must share leading dims"),
+        ));
+    }
+    let (n, k) = (ds[ds.len() - 1], xs[xs.len() - 1]);
+    let m: usize = ds[..ds.len() - 1].iter().product();
+    let dw = be.alloc(op, &[n, k])?;
+    let db = be.alloc(op, &[n])?;
+    if n == 0 {
+        return Ok((dw, db));
+    }
+    if m == 0 {
+        return Ok((be.zeros_f32(&[n, k])?, be.zeros_f32(&[n])?));
+    }
+    if k > 0 {
+        let g = Gemm {
+            m: n,
+            n: k,
+            k: m,
+            sai: 1,
+            sak: n,
+            sbk: k,
+            sbj: 1,
+        };
+        gemm(be, bwd_path(be), &g, dy, x, None, &dw)?;
+    }
+    let kern = Kernel::new("matmul", SRC, "colsum", &[R, W])
+        .defs(f16_const("B_F16", None) + &f16_const("BIAS_F16", None));
+    be.dispatch(&kern, &Params::new().u(m).u(n), &[dy, &db], be.groups256(n))?;
+    Ok((dw, db))
+}

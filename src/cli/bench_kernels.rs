@@ -1,0 +1,177 @@
+//! `contactgen bench kernels [--quick] [--json] [--iters N]`: median time, GFLOP/s and GB/s of
+//! the main kernels at the model's shapes. GPU time comes from timestamp queries around the
+//! kernel's compute pass when the adapter has TIMESTAMP_QUERY, else wall clock around
+//! submit + wait.
+
+use super::args::Args;
+use crate::backend::{Backend, Conv3dKind, HostData};
+use crate::gpu::{GpuBackend, GpuTensor};
+use crate::ops::matmul::gpu::linear;
+use crate::{Error, Result};
+use std::time::Instant;
+
+struct Row {
+    kernel: String,
+    shape: String,
+    median_ms: f64,
+    gflops: f64,
+    gbps: f64,
+}
+
+fn rand_vec(n: usize, seed: u64) -> Vec<f32> {
+    let mut s = seed
+        .wrapping_mul(6364136223846793005)
+        .wrapping_add(1442695040888963407);
+    (0..n)
+        .map(|_| {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((s >> 40) as f32 / (1u64 << 24) as f32) - 0.5
+        })
+        .collect()
+}
+
+fn f16_weight(be: &GpuBackend, shape: &[usize], seed: u64) -> Result<GpuTensor> {
+    let n: usize = shape.iter().product();
+    let v: Vec<half::f16> = rand_vec(n, seed)
+        .iter()
+        .map(|&x| half::f16::from_f32(x * 0.1))
+        .collect();
+    be.upload_weight(shape, HostData::F16(&v))
+}
+
+/// Median ms of `iters` runs of `f` (after one warm-up run that also compiles the pipelines).
+fn time_it(be: &GpuBackend, iters: usize, f: &dyn Fn() -> Result<GpuTensor>) -> Result<f64> {
+    let (warm, _) = be.timed(f)?;
+    drop(warm);
+    let mut ts = Vec::with_capacity(iters);
+    for _ in 0..iters {
+        let t0 = Instant::now();
+        let (out, gpu_ms) = be.timed(f)?;
+        be.sync()?;
+        let wall = t0.elapsed().as_secs_f64() * 1e3;
+        drop(out);
+        ts.push(gpu_ms.filter(|&g| g > 0.0).unwrap_or(wall));
+    }
+    ts.sort_by(|a, b| a.total_cmp(b));
+    Ok(ts[ts.len() / 2])
+}
+
+pub fn run(rest: &[String]) -> Result<i32> {
+    let a = Args::parse(rest, &["quick", "json"])?;
+    let quick = a.flag("quick");
+    let json = a.flag("json");
+    let iters: usize = a.parse_or("iters", if quick { 3 } else { 5 })?;
+    a.finish()?;
+    if iters == 0 {
+        return Err(Error::usage("--iters must be ≥ 1"));
+    }
+    let be = GpuBackend::new()?;
+    if !json {
+        println!(
+            "adapter: {} ({:?}), matmul path {:?}",
+            be.ctx.info.name,
+            be.ctx.info.backend,
+            be.matmul_path()
+        );
+    }
+    let mut rows = Vec::new();
+    let mut push = |r: Row, json: bool| {
+        if !json {
+            println!(
+                "{:<12} {:<28} {:>10.3} ms {:>9.2} GFLOP/s {:>8.2} GB/s",
+                r.kernel, r.shape, r.median_ms, r.gflops, r.gbps
+            );
+        }
+        rows.push(r);
+    };
+
+    // matmul M×K×N, f16 weights
+    let mm: &[(usize, usize, usize)] = if quick {
+        &[(4096, 1024, 1024)]
+    } else {
+        &[(4096, 1024, 1024), (4096, 1024, 4096), (4096, 4096, 1024)]
+    };
+    for &(m, k, n) in mm {
+        let x = be.upload(&[m, k], &rand_vec(m * k, 1))?;
+        let w = f16_weight(&be, &[n, k], 2)?;
+        let b = f16_weight(&be, &[n], 3)?;
+        let ms = time_it(&be, iters, &|| linear(&be, &x, &w, Some(&b)))?;
+        let fl = 2.0 * (m * k * n) as f64;
+        let by = (m * k * 4 + n * k * 2 + m * n * 4) as f64;
+        push(
+            Row {
+                kernel: "matmul_f16".into(),
+                shape: format!("{m}x{k}x{n}"),
+                median_ms: ms,
+                gflops: fl / ms / 1e6,
+                gbps: by / ms / 1e6,
+            },
+            json,
+        );
+    }
+
+    // attention Lq × Lk, 16 heads of 64
+    let at: &[(usize, usize)] = if quick {
+        &[(512, 512), (512, 1374)]
+    } else {
+        &[(4096, 4096), (4096, 1374), (4096, 4112)]
+    };
+    for &(lq, lk) in at {
+        let (h, d) = (16, 64);
+        let q = be.upload(&[1, lq, h * d], &rand_vec(lq * h * d, 4))?;
+        let k = be.upload(&[1, lk, h * d], &rand_vec(lk * h * d, 5))?;
+        let v = be.upload(&[1, lk, h * d], &rand_vec(lk * h * d, 6))?;
+        let ms = time_it(&be, iters, &|| be.attention(&q, &k, &v, h, None, 0.125))?;
+        let fl = 4.0 * (lq * lk * h * d) as f64;
+        let by = ((2 * lq + 2 * lk) * h * d * 4) as f64;
+        push(
+            Row {
+                kernel: "attention".into(),
+                shape: format!("{lq}x{lk} h{h} d{d}"),
+                median_ms: ms,
+                gflops: fl / ms / 1e6,
+                gbps: by / ms / 1e6,
+            },
+            json,
+        );
+    }
+
+    // conv3d K3P1 at res³ × channels
+    let cv: &[(usize, usize)] = if quick {
+        &[(16, 64)]
+    } else {
+        &[(64, 32), (32, 128), (16, 512)]
+    };
+    for &(r, c) in cv {
+        let s = r * r * r;
+        let x = be.upload(&[1, c, r, r, r], &rand_vec(s * c, 7))?;
+        let w = f16_weight(&be, &[c, c, 3, 3, 3], 8)?;
+        let b = f16_weight(&be, &[c], 9)?;
+        let ms = time_it(&be, iters, &|| {
+            be.conv3d(Conv3dKind::K3P1, &x, &w, Some(&b))
+        })?;
+        let fl = 2.0 * (s * c * c * 27) as f64;
+        let by = (2 * s * c * 4 + c * c * 27 * 2) as f64;
+        push(
+            Row {
+                kernel: "conv3d_k3p1".into(),
+                shape: format!("{r}^3x{c}"),
+                median_ms: ms,
+                gflops: fl / ms / 1e6,
+                gbps: by / ms / 1e6,
+            },
+            json,
+        );
+    }
+
+    if json {
+        let v: Vec<serde_json::Value> = rows
+            .iter()
+            .map(|r| serde_json::json!({"kernel": r.kernel, "shape": r.shape, "median_ms": r.median_ms, "gflops": r.gflops, "gbps": r.gbps}))
+            .collect();
+        println!("{}", serde_json::Value::Array(v));
+    }
+    Ok(0)
+}

@@ -1,0 +1,235 @@
+//! `impl Backend for GpuBackend`: shape checks and dispatch live in `ops/<family>/gpu.rs`; this
+//! file only routes the trait's methods there.
+
+use super::{GpuBackend, GpuTensor};
+use crate::backend::{Act, Backend, Conv3dKind, HostData, TensorInfo};
+use crate::ops::{attention, conv3d, elementwise as ew, embeddings, layout, matmul, norms};
+use crate::{Error, Result};
+
+impl GpuBackend {
+    /// Absolute 3D position embedding `[res³, channels]` (see `ops::embeddings::gpu`).
+    pub fn abs_pos_embedding(&self, res: usize, channels: usize) -> Result<GpuTensor> {
+        embeddings::gpu::abs_pos_embedding(self, res, channels)
+    }
+}
+
+impl Backend for GpuBackend {
+    type Tensor = GpuTensor;
+
+    fn name(&self) -> String {
+        self.ctx.info.name.clone()
+    }
+
+    fn upload(&self, shape: &[usize], data: &[f32]) -> Result<GpuTensor> {
+        self.upload_host(shape, HostData::F32(data))
+    }
+    fn upload_weight(&self, shape: &[usize], data: HostData<'_>) -> Result<GpuTensor> {
+        self.upload_host(shape, data)
+    }
+    fn zeros(&self, shape: &[usize]) -> Result<GpuTensor> {
+        self.zeros_f32(shape)
+    }
+    fn download(&self, t: &GpuTensor) -> Result<Vec<f32>> {
+        self.download_f32(t)
+    }
+    fn flush(&self) -> Result<()> {
+        self.submit()
+    }
+    fn reshape(&self, t: &GpuTensor, shape: &[usize]) -> Result<GpuTensor> {
+        let n: usize = shape.iter().product();
+        if n != t.numel() {
+            return Err(Error::shape(
+                "reshape",
+                format!(
+                    "{:?} ({} elements) to {shape:?} ({n} elements)",
+                    t.shape(),
+                    t.numel()
+                ),
+            ));
+        }
+        Ok(t.with_shape(shape))
+    }
+
+    fn transpose_last2(&self, x: &GpuTensor) -> Result<GpuTensor> {
+        layout::gpu::transpose_last2(self, x)
+    }
+    fn slice_last(&self, x: &GpuTensor, start: usize, len: usize) -> Result<GpuTensor> {
+        layout::gpu::slice_last(self, x, start, len)
+    }
+    fn concat_last(&self, xs: &[&GpuTensor]) -> Result<GpuTensor> {
+        layout::gpu::concat_last(self, xs)
+    }
+
+    fn add(&self, a: &GpuTensor, b: &GpuTensor) -> Result<GpuTensor> {
+        ew::gpu::add(self, a, b)
+    }
+    fn axpby(&self, alpha: f32, a: &GpuTensor, beta: f32, b: &GpuTensor) -> Result<GpuTensor> {
+        ew::gpu::axpby(self, alpha, a, beta, b)
+    }
+    fn mul(&self, a: &GpuTensor, b: &GpuTensor) -> Result<GpuTensor> {
+        ew::gpu::mul(self, a, b)
+    }
+    fn scale(&self, x: &GpuTensor, s: f32) -> Result<GpuTensor> {
+        ew::gpu::scale(self, x, s)
+    }
+    fn act(&self, act: Act, x: &GpuTensor) -> Result<GpuTensor> {
+        ew::gpu::act(self, act, x)
+    }
+    fn act_backward(&self, act: Act, x: &GpuTensor, dy: &GpuTensor) -> Result<GpuTensor> {
+        ew::gpu::act_backward(self, act, x, dy)
+    }
+    fn modulate(&self, x: &GpuTensor, shift: &GpuTensor, scale: &GpuTensor) -> Result<GpuTensor> {
+        ew::gpu::modulate(self, x, shift, scale)
+    }
+    fn modulate_backward(&self, dy: &GpuTensor, scale: &GpuTensor) -> Result<GpuTensor> {
+        ew::gpu::modulate_backward(self, dy, scale)
+    }
+    fn gated_residual(&self, x: &GpuTensor, gate: &GpuTensor, h: &GpuTensor) -> Result<GpuTensor> {
+        ew::gpu::gated_residual(self, x, gate, h)
+    }
+    fn gate_backward(&self, dy: &GpuTensor, gate: &GpuTensor) -> Result<GpuTensor> {
+        ew::gpu::gate_backward(self, dy, gate)
+    }
+    fn dot(&self, a: &GpuTensor, b: &GpuTensor) -> Result<f32> {
+        ew::gpu::dot(self, a, b)
+    }
+
+    fn linear(&self, x: &GpuTensor, w: &GpuTensor, b: Option<&GpuTensor>) -> Result<GpuTensor> {
+        matmul::gpu::linear(self, x, w, b)
+    }
+    fn linear_backward(&self, dy: &GpuTensor, w: &GpuTensor) -> Result<GpuTensor> {
+        matmul::gpu::linear_backward(self, dy, w)
+    }
+    fn linear_backward_weight(
+        &self,
+        dy: &GpuTensor,
+        x: &GpuTensor,
+    ) -> Result<(GpuTensor, GpuTensor)> {
+        matmul::gpu::linear_backward_weight(self, dy, x)
+    }
+
+    fn layer_norm(
+        &self,
+        x: &GpuTensor,
+        w: Option<&GpuTensor>,
+        b: Option<&GpuTensor>,
+        eps: f32,
+    ) -> Result<GpuTensor> {
+        norms::gpu::layer_norm(self, x, w, b, eps)
+    }
+    fn layer_norm_backward(
+        &self,
+        x: &GpuTensor,
+        w: Option<&GpuTensor>,
+        dy: &GpuTensor,
+        eps: f32,
+    ) -> Result<GpuTensor> {
+        norms::gpu::layer_norm_backward(self, x, w, dy, eps)
+    }
+    fn layer_norm_backward_weight(
+        &self,
+        x: &GpuTensor,
+        dy: &GpuTensor,
+        eps: f32,
+    ) -> Result<(GpuTensor, GpuTensor)> {
+        norms::gpu::layer_norm_backward_weight(self, x, dy, eps)
+    }
+    fn channel_layer_norm(
+        &self,
+        x: &GpuTensor,
+        w: &GpuTensor,
+        b: &GpuTensor,
+        eps: f32,
+    ) -> Result<GpuTensor> {
+        norms::gpu::channel_layer_norm(self, x, w, b, eps)
+    }
+    fn channel_layer_norm_backward(
+        &self,
+        x: &GpuTensor,
+        w: &GpuTensor,
+        dy: &GpuTensor,
+        eps: f32,
+    ) -> Result<GpuTensor> {
+        norms::gpu::channel_layer_norm_backward(self, x, w, dy, eps)
+    }
+    fn channel_layer_norm_backward_weight(
+        &self,
+        x: &GpuTensor,
+        dy: &GpuTensor,
+        eps: f32,
+    ) -> Result<(GpuTensor, GpuTensor)> {
+        norms::gpu::channel_layer_norm_backward_weight(self, x, dy, eps)
+    }
+    fn head_l2_norm(&self, x: &GpuTensor, gamma: &GpuTensor) -> Result<GpuTensor> {
+        norms::gpu::head_l2_norm(self, x, gamma)
+    }
+    fn head_l2_norm_backward(
+        &self,
+        x: &GpuTensor,
+        gamma: &GpuTensor,
+        dy: &GpuTensor,
+    ) -> Result<GpuTensor> {
+        norms::gpu::head_l2_norm_backward(self, x, gamma, dy)
+    }
+
+    fn attention(
+        &self,
+        q: &GpuTensor,
+        k: &GpuTensor,
+        v: &GpuTensor,
+        heads: usize,
+        key_bias: Option<&GpuTensor>,
+        scale: f32,
+    ) -> Result<GpuTensor> {
+        attention::gpu::attention(self, q, k, v, heads, key_bias, scale)
+    }
+    fn attention_backward(
+        &self,
+        q: &GpuTensor,
+        k: &GpuTensor,
+        v: &GpuTensor,
+        heads: usize,
+        key_bias: Option<&GpuTensor>,
+        scale: f32,
+        dy: &GpuTensor,
+    ) -> Result<(GpuTensor, GpuTensor, GpuTensor)> {
+        attention::gpu::attention_backward(self, q, k, v, heads, key_bias, scale, dy)
+    }
+
+    fn conv3d(
+        &self,
+        kind: Conv3dKind,
+        x: &GpuTensor,
+        w: &GpuTensor,
+        b: Option<&GpuTensor>,
+    ) -> Result<GpuTensor> {
+        conv3d::gpu::conv3d(self, kind, x, w, b)
+    }
+    fn conv3d_backward(
+        &self,
+        kind: Conv3dKind,
+        dy: &GpuTensor,
+        w: &GpuTensor,
+        in_shape: &[usize],
+    ) -> Result<GpuTensor> {
+        conv3d::gpu::conv3d_backward(self, kind, dy, w, in_shape)
+    }
+    fn conv3d_backward_weight(
+        &self,
+        kind: Conv3dKind,
+        dy: &GpuTensor,
+        x: &GpuTensor,
+    ) -> Result<(GpuTensor, GpuTensor)> {
+        conv3d::gpu::conv3d_backward_weight(self, kind, dy, x)
+    }
+    fn pixel_shuffle3d(&self, x: &GpuTensor) -> Result<GpuTensor> {
+        conv3d::gpu::pixel_shuffle3d(self, x)
+    }
+    fn pixel_unshuffle3d(&self, x: &GpuTensor) -> Result<GpuTensor> {
+        conv3d::gpu::pixel_unshuffle3d(self, x)
+    }
+
+    fn timestep_embedding(&self, t: &[f32], dim: usize) -> Result<GpuTensor> {
+        embeddings::gpu::timestep_embedding(self, t, dim)
+    }
+}
