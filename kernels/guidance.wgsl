@@ -16,15 +16,15 @@ struct Params {
     _pad: u32,
 }
 
-@group(0) @binding(0) var<storage, read> x: array<f32>;
-@group(0) @binding(1) var<storage, read> y: array<f32>;
-@group(0) @binding(2) var<storage, read> pairs: array<f32>;
-@group(0) @binding(3) var<storage, read> segs: array<f32>;
-@group(0) @binding(4) var<storage, read_write> out: array<f32>;
-@group(0) @binding(5) var<uniform> prm: Params;
+// Shared bindings (binding 0 is the uniform block; each section declares its own output).
+@group(0) @binding(0) var<uniform> prm: Params;
+@group(0) @binding(1) var<storage, read> x: array<f32>;
+@group(0) @binding(2) var<storage, read> y: array<f32>;
+@group(0) @binding(3) var<storage, read> pairs: array<f32>;
 
 const WG: u32 = 256u;
 var<workgroup> red: array<f32, 256>;
+
 
 // (x·y, x·x, y·y) of rows i (of x) and j (of y)
 fn dots(i: u32, j: u32) -> vec3<f32> {
@@ -52,6 +52,8 @@ fn term(i: u32, j: u32) -> f32 {
     return 1.0 / (0.5 * d.x / den + 0.5 + prm.eps);
 }
 
+// @section energy_partial
+@group(0) @binding(4) var<storage, read_write> out: array<f32>;
 // Stage 1: out[g] = Σ of D over the pairs of workgroup g's stride.
 @compute @workgroup_size(256)
 fn energy_partial(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) li: u32,
@@ -74,7 +76,9 @@ fn energy_partial(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocatio
     if (li == 0u) { out[wg.x] = red[0]; }
 }
 
-// Stage 2 (one workgroup): out[0] = (Σ partials) / P, reading partials from `x`.
+// @section energy_final
+// Stage 2 (one workgroup): out[0] = (Σ partials) / P, reading the partials as `x`.
+@group(0) @binding(4) var<storage, read_write> out: array<f32>;
 @compute @workgroup_size(256)
 fn energy_final(@builtin(local_invocation_index) li: u32) {
     var s = 0.0;
@@ -94,6 +98,9 @@ fn energy_final(@builtin(local_invocation_index) li: u32) {
     if (li == 0u) { out[0] = red[0] * prm.inv_p; }
 }
 
+// @section grad_rows
+@group(0) @binding(4) var<storage, read> segs: array<f32>;
+@group(0) @binding(5) var<storage, read_write> out: array<f32>;
 // One invocation per segment: writes the whole gradient row of its x row (out must be
 // zero-filled beforehand for rows no pair touches).
 @compute @workgroup_size(64)

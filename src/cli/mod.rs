@@ -2,7 +2,9 @@
 
 pub mod args;
 pub mod backend_choice;
+pub mod bench_kernels;
 pub mod bench_model;
+pub mod devices;
 pub mod forward;
 pub mod inspect;
 pub mod reconstruct;
@@ -40,9 +42,25 @@ pub fn run(args: &[String]) -> Result<i32> {
         "forward" => forward::run(rest),
         "reconstruct" => reconstruct::run(rest),
         "inspect" => inspect::run(rest),
+        "devices" => devices::run(rest),
+        "bench" => bench(rest),
         other => {
             let _ = rest;
             Err(Error::usage(format!("unknown command {other:?}\n{USAGE}")))
         }
+    }
+}
+
+/// `bench <what>`: dispatch on the first positional word.
+fn bench(rest: &[String]) -> Result<i32> {
+    const KNOWN: &str = "kernels";
+    match rest.first().map(|s| s.as_str()) {
+        Some("kernels") => bench_kernels::run(&rest[1..]),
+        Some(other) => Err(Error::usage(format!(
+            "unknown bench {other:?}; known: {KNOWN}"
+        ))),
+        None => Err(Error::usage(format!(
+            "bench needs a subcommand; known: {KNOWN}"
+        ))),
     }
 }
