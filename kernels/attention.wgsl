@@ -31,7 +31,6 @@ fn fwd(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) l
     for (var d = 0u; d < D; d++) { qv[d] = q[qbase + d] * p.scale; acc[d] = 0.0; }
     var m = -3.0e38;
     var l = 0.0;
-    var sc: array<f32, KT>;
     for (var k0 = 0u; k0 < p.lk; k0 += KT) {
         for (var e = lid; e < KT * D; e += 64u) {
             let kj = k0 + e / D;
@@ -43,24 +42,20 @@ fn fwd(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) l
         }
         workgroupBarrier();
         let kn = min(KT, p.lk - k0);
-        var tmax = -3.0e38;
         for (var j = 0u; j < kn; j++) {
             var s = 0.0;
             for (var d = 0u; d < D; d++) { s += qv[d] * ks[j * D + d]; }
             if (p.has_bias != 0u) { s += bias[bi * p.lk + k0 + j]; }
-            sc[j] = s;
-            tmax = max(tmax, s);
-        }
-        let mn = max(m, tmax);
-        let corr = exp(m - mn);
-        l *= corr;
-        for (var d = 0u; d < D; d++) { acc[d] *= corr; }
-        for (var j = 0u; j < kn; j++) {
-            let pj = exp(sc[j] - mn);
+            if (s > m) {
+                let corr = exp(m - s);
+                l *= corr;
+                for (var d = 0u; d < D; d++) { acc[d] *= corr; }
+                m = s;
+            }
+            let pj = exp(s - m);
             l += pj;
             for (var d = 0u; d < D; d++) { acc[d] += pj * vs[j * D + d]; }
         }
-        m = mn;
         workgroupBarrier();
     }
     if (qi < p.lq) {

@@ -6,11 +6,12 @@ fn flat(wid: vec3<u32>, nwg: vec3<u32>, lid: u32) -> u32 {
 
 // @section timestep
 // y[i, j] = cos(t_i·f_j) for j < half, sin(t_i·f_(j−half)) for half ≤ j < 2·half, 0 after
-// (odd dim); f_j = exp(−ln(1e4)·j/half), half = dim / 2.
+// (odd dim); f_j = exp(−ln(1e4)·j/half) (rounded on the host), half = dim / 2.
 struct P { n: u32, dim: u32 }
 @group(0) @binding(0) var<uniform> p: P;
 @group(0) @binding(1) var<storage, read> t: array<f32>;
-@group(0) @binding(2) var<storage, read_write> y: array<f32>;
+@group(0) @binding(2) var<storage, read> freqs: array<f32>;
+@group(0) @binding(3) var<storage, read_write> y: array<f32>;
 @compute @workgroup_size(256)
 fn timestep(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
             @builtin(local_invocation_index) lid: u32) {
@@ -21,8 +22,7 @@ fn timestep(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg:
     let half = p.dim / 2u;
     if (j >= 2u * half) { y[i] = 0.0; return; }
     let k = select(j, j - half, j >= half);
-    let f = exp(-9.210340371976184 * f32(k) / f32(half));
-    let a = t[r] * f;
+    let a = t[r] * freqs[k];
     y[i] = select(cos(a), sin(a), j >= half);
 }
 

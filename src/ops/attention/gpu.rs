@@ -77,7 +77,7 @@ fn check(
 }
 
 fn defs(d: usize) -> String {
-    let kt = (2048 / d).clamp(1, 32);
+    let kt = (1024 / d).clamp(1, 16);
     format!("const D: u32 = {d}u;\nconst KT: u32 = {kt}u;\n")
 }
 

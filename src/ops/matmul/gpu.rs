@@ -202,10 +202,10 @@ fn subgroup_source(sg: usize, rm: usize, cn: usize, f16: bool, vec: bool) -> Str
     }
     let _ = writeln!(s, "  }}");
     for c in 0..cn {
-        let _ = writeln!(s, "  let j{c} = j0 + {}u + lane;", c * sg);
+        let _ = writeln!(s, "  let jj{c} = j0 + {}u + lane;", c * sg);
         let _ = writeln!(
             s,
-            "  var bb{c} = 0.0; if (p.has_bias != 0u && j{c} < p.n) {{ bb{c} = ldbias(j{c}); }}"
+            "  var bb{c} = 0.0; if (p.has_bias != 0u && jj{c} < p.n) {{ bb{c} = ldbias(jj{c}); }}"
         );
     }
     for r in 0..rm {
@@ -213,7 +213,7 @@ fn subgroup_source(sg: usize, rm: usize, cn: usize, f16: bool, vec: bool) -> Str
         for c in 0..cn {
             let _ = writeln!(
                 s,
-                "    if (j{c} < p.n) {{ y[(i0 + {r}u) * p.n + j{c}] = a{r}_{c} + bb{c}; }}"
+                "    if (jj{c} < p.n) {{ y[(i0 + {r}u) * p.n + jj{c}] = a{r}_{c} + bb{c}; }}"
             );
         }
         let _ = writeln!(s, "  }}");

@@ -1,0 +1,110 @@
+//! GPU vs CPU: elementwise and layout families (tolerance 1e-5 normalised).
+mod common;
+mod gpu_support;
+use contactgen::backend::Act;
+use gpu_support::rnd;
+
+#[test]
+fn binary_ops_and_scale() {
+    parity!("add/axpby/mul/scale [3,77,13]", 1e-5, |be| {
+        let a = be.upload(&[3, 77, 13], &rnd(3 * 77 * 13, 1))?;
+        let b = be.upload(&[3, 77, 13], &rnd(3 * 77 * 13, 2))?;
+        let bs = be.upload(&[13], &rnd(13, 3))?;
+        let bs2 = be.upload(&[77, 13], &rnd(77 * 13, 4))?;
+        Ok(vec![
+            be.download(&be.add(&a, &b)?)?,
+            be.download(&be.add(&a, &bs)?)?,
+            be.download(&be.add(&a, &bs2)?)?,
+            be.download(&be.axpby(0.7, &a, -1.3, &b)?)?,
+            be.download(&be.mul(&a, &b)?)?,
+            be.download(&be.scale(&a, 2.5)?)?,
+        ])
+    });
+}
+
+#[test]
+fn activations_and_derivatives() {
+    parity!("act / act_backward", 1e-5, |be| {
+        let xs: Vec<f32> = rnd(1001, 5).iter().map(|v| v * 9.0).collect();
+        let x = be.upload(&[1001], &xs)?;
+        let dy = be.upload(&[1001], &rnd(1001, 6))?;
+        let mut out = Vec::new();
+        for a in [Act::Silu, Act::GeluTanh, Act::GeluErf, Act::Sigmoid] {
+            out.push(be.download(&be.act(a, &x)?)?);
+            out.push(be.download(&be.act_backward(a, &x, &dy)?)?);
+        }
+        Ok(out)
+    });
+}
+
+#[test]
+fn modulate_gates_and_dot() {
+    parity!("modulate / gated residual", 1e-5, |be| {
+        let (b, l, c) = (2, 77, 19);
+        let x = be.upload(&[b, l, c], &rnd(b * l * c, 7))?;
+        let h = be.upload(&[b, l, c], &rnd(b * l * c, 8))?;
+        let sh = be.upload(&[b, c], &rnd(b * c, 9))?;
+        let sc = be.upload(&[b, c], &rnd(b * c, 10))?;
+        Ok(vec![
+            be.download(&be.modulate(&x, &sh, &sc)?)?,
+            be.download(&be.modulate_backward(&x, &sc)?)?,
+            be.download(&be.gated_residual(&x, &sh, &h)?)?,
+            be.download(&be.gate_backward(&x, &sc)?)?,
+            vec![be.dot(&x, &h)?],
+        ])
+    });
+}
+
+#[test]
+fn big_dot_reduction() {
+    parity!("dot of 300001", 1e-5, |be| {
+        let a = be.upload(&[300001], &rnd(300001, 11))?;
+        let b = be.upload(&[300001], &rnd(300001, 12))?;
+        Ok(vec![vec![be.dot(&a, &b)?]])
+    });
+}
+
+#[test]
+fn layout_ops() {
+    parity!("transpose/slice/concat", 0.0, |be| {
+        let x = be.upload(&[2, 37, 53], &rnd(2 * 37 * 53, 13))?;
+        let y = be.upload(&[2, 37, 7], &rnd(2 * 37 * 7, 14))?;
+        let t = be.transpose_last2(&x)?;
+        let s = be.slice_last(&x, 11, 29)?;
+        let c = be.concat_last(&[&x, &y, &s])?;
+        let r = be.reshape(&t, &[2 * 53, 37])?;
+        Ok(vec![be.download(&t)?, be.download(&s)?, be.download(&c)?, be.download(&r)?])
+    });
+}
+
+#[test]
+fn shape_errors_are_err() {
+    use contactgen::Backend;
+    let be = gpu_support::gpu();
+    let a = be.upload(&[4, 5], &rnd(20, 1)).unwrap();
+    let b = be.upload(&[5, 4], &rnd(20, 2)).unwrap();
+    assert!(be.mul(&a, &b).is_err());
+    assert!(be.add(&a, &be.upload(&[4], &rnd(4, 3)).unwrap()).is_err());
+    assert!(be.slice_last(&a, 3, 3).is_err());
+    assert!(be.reshape(&a, &[3, 7]).is_err());
+    assert!(be.upload(&[3, 3], &rnd(8, 1)).is_err());
+}
+
+#[test]
+fn oversized_requests_are_err() {
+    use contactgen::Backend;
+    let be = gpu_support::gpu();
+    // beyond max_buffer_size
+    let e = be.zeros(&[1 << 20, 1 << 12]).err().expect("16 GiB request must fail");
+    assert!(e.to_string().contains("max_buffer_size"), "{e}");
+    // overflowing element count
+    assert!(be.zeros(&[usize::MAX / 2, 4]).is_err());
+    // a tensor larger than one storage binding: the op must say so, not panic
+    let maxb = be.max_binding() as usize;
+    let n = maxb / 4 + 64;
+    if (n as u64) * 4 <= be.ctx.limits.max_buffer_size {
+        let x = be.zeros(&[n]).unwrap();
+        let e = be.scale(&x, 2.0).err().expect("oversized binding must fail");
+        assert!(e.to_string().contains("max_storage_buffer_binding_size"), "{e}");
+    }
+}

@@ -1,0 +1,98 @@
+//! GPU vs CPU: linear on every matmul path (naive, tiled, subgroup where the adapter has fixed
+//! subgroups), f32 and f16 weights, K multiple of 8 or not; backward dX, dW, db.
+//! Tolerance 1e-5 normalised (f16 weights are rounded identically on both sides).
+mod common;
+mod gpu_support;
+use contactgen::gpu::MatmulPath;
+use contactgen::Backend;
+use gpu_support::{f16s, gpu, rnd};
+
+fn case(path: MatmulPath, m: usize, k: usize, n: usize, f16: bool, bias: bool) {
+    let be = gpu();
+    be.set_matmul_path(path).unwrap();
+    let cpu = contactgen::ops::CpuBackend;
+    let xs = rnd(m * k, 1);
+    let ws = rnd(n * k, 2);
+    let bs = rnd(n, 3);
+    let g = {
+        let x = be.upload(&[1, m, k], &xs).unwrap();
+        let w = if f16 {
+            be.upload_weight(&[n, k], contactgen::HostData::F16(&f16s(&ws))).unwrap()
+        } else {
+            be.upload_weight(&[n, k], contactgen::HostData::F32(&ws)).unwrap()
+        };
+        let b = be.upload_weight(&[n], contactgen::HostData::F16(&f16s(&bs))).unwrap();
+        be.download(&be.linear(&x, &w, bias.then_some(&b)).unwrap()).unwrap()
+    };
+    let c = {
+        let x = cpu.upload(&[1, m, k], &xs).unwrap();
+        let w = if f16 {
+            cpu.upload_weight(&[n, k], contactgen::HostData::F16(&f16s(&ws))).unwrap()
+        } else {
+            cpu.upload_weight(&[n, k], contactgen::HostData::F32(&ws)).unwrap()
+        };
+        let b = cpu.upload_weight(&[n], contactgen::HostData::F16(&f16s(&bs))).unwrap();
+        cpu.download(&cpu.linear(&x, &w, bias.then_some(&b)).unwrap()).unwrap()
+    };
+    common::assert_close(&format!("linear {path:?} m{m} k{k} n{n} f16 {f16} bias {bias}"), &g, &c, 1e-5);
+}
+
+fn paths() -> Vec<MatmulPath> {
+    let mut p = vec![MatmulPath::Naive, MatmulPath::Tiled];
+    if gpu().ctx.fixed_subgroup_size().is_some() {
+        p.push(MatmulPath::Subgroup);
+    }
+    p
+}
+
+#[test]
+fn linear_all_paths() {
+    for p in paths() {
+        case(p, 77, 64, 45, true, true);
+        case(p, 77, 67, 45, true, false);
+        case(p, 13, 136, 70, false, true);
+        case(p, 130, 33, 129, false, false);
+    }
+}
+
+#[test]
+fn subgroup_path_unavailable_is_err_or_works() {
+    let be = gpu();
+    match be.ctx.fixed_subgroup_size() {
+        Some(_) => assert!(be.set_matmul_path(MatmulPath::Subgroup).is_ok()),
+        None => assert!(be.set_matmul_path(MatmulPath::Subgroup).is_err()),
+    }
+}
+
+#[test]
+fn linear_backward_parity() {
+    for p in [MatmulPath::Naive, MatmulPath::Tiled] {
+        gpu().set_matmul_path(p).unwrap();
+        parity!(format!("linear_backward {p:?}"), 1e-5, |be| {
+            let (m, k, n) = (77, 37, 45);
+            let x = be.upload(&[1, m, k], &rnd(m * k, 4))?;
+            let dy = be.upload(&[1, m, n], &rnd(m * n, 5))?;
+            let w = be.upload_weight(&[n, k], HostData::F16(&f16s(&rnd(n * k, 6))))?;
+            let wf = be.upload_weight(&[n, k], HostData::F32(&rnd(n * k, 7)))?;
+            let (dw, db) = be.linear_backward_weight(&dy, &x)?;
+            Ok(vec![
+                be.download(&be.linear_backward(&dy, &w)?)?,
+                be.download(&be.linear_backward(&dy, &wf)?)?,
+                be.download(&dw)?,
+                be.download(&db)?,
+            ])
+        });
+    }
+}
+
+#[test]
+fn linear_shape_errors() {
+    let be = gpu();
+    let x = be.upload(&[4, 6], &rnd(24, 1)).unwrap();
+    let w = be.upload(&[5, 7], &rnd(35, 1)).unwrap();
+    assert!(be.linear(&x, &w, None).is_err());
+    assert!(be.linear_backward(&x, &w).is_err());
+    let w = be.upload(&[5, 6], &rnd(30, 1)).unwrap();
+    let b = be.upload(&[4], &rnd(4, 1)).unwrap();
+    assert!(be.linear(&x, &w, Some(&b)).is_err());
+}
