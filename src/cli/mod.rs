@@ -1,6 +1,7 @@
 //! The command line. `run` dispatches to one module per subcommand.
 
 pub mod args;
+pub mod geometry;
 
 use crate::{Error, Result};
 
@@ -32,6 +33,9 @@ pub fn run(args: &[String]) -> Result<i32> {
             print!("{USAGE}");
             Ok(0)
         }
+        "eval" => geometry::eval(rest),
+        "contacts" => geometry::contacts(rest),
+        "mesh" => geometry::mesh(rest),
         other => {
             let _ = rest;
             Err(Error::usage(format!("unknown command {other:?}\n{USAGE}")))
