@@ -349,9 +349,14 @@ pub fn parse_ply(bytes: &[u8]) -> std::result::Result<Mesh, String> {
                         }
                     }
                     PropKind::List(ct, it) => {
-                        let at = body.where_();
+                        let before = body.where_();
                         let n = body
                             .read(ct, &|| format!("{} {i} list length of {}", el.name, p.name))?;
+                        // ASCII: the line of the count; binary: the offset where the list starts
+                        let at = match body {
+                            Body::Ascii { .. } => body.where_(),
+                            Body::Bin { .. } => before,
+                        };
                         if n < 0.0 {
                             return Err(format!(
                                 "{at}: {} {i} has a negative list length {n}",
