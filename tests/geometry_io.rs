@@ -322,11 +322,11 @@ fn obj_malformed_inputs_give_clear_errors() {
 /// A minimal GLB with the given JSON and BIN chunk.
 fn glb(json: &str, bin: &[u8]) -> Vec<u8> {
     let mut js = json.as_bytes().to_vec();
-    while js.len() % 4 != 0 {
+    while !js.len().is_multiple_of(4) {
         js.push(b' ');
     }
     let mut bin = bin.to_vec();
-    while bin.len() % 4 != 0 {
+    while !bin.len().is_multiple_of(4) {
         bin.push(0);
     }
     let total = 12 + 8 + js.len() + if bin.is_empty() { 0 } else { 8 + bin.len() };
@@ -559,7 +559,6 @@ fn glb_and_gltf_malformed_inputs_give_clear_errors() {
         "list.glb",
         &glb(
             &tri_json(ACC, VIEWS, r#"{"attributes":{"POSITION":0}}"#, "")
-                .replace("\"VEC3\"}", "\"VEC3\"}")
                 .replace(r#""count":3,"type":"VEC3""#, r#""count":2,"type":"VEC3""#),
             &bin,
         ),

@@ -121,11 +121,11 @@ pub fn pose_from_numbers(n: &[f32]) -> std::result::Result<Mat4, String> {
         7 | 8 => {
             let q = Quat::from_xyzw(n[3], n[4], n[5], n[6]);
             let len = q.length();
-            if !(len > 1e-6) {
+            if len.is_nan() || len <= 1e-6 {
                 return Err(format!("pose quaternion {:?} has zero length", &n[3..7]));
             }
             let s = if n.len() == 8 { n[7] } else { 1.0 };
-            if !(s > 0.0) {
+            if s.is_nan() || s <= 0.0 {
                 return Err(format!("pose scale {s} must be positive"));
             }
             let rt = Mat4::from_rotation_translation(q / len, Vec3::new(n[0], n[1], n[2]));
@@ -309,7 +309,7 @@ fn orthonormalise(m: Mat3) -> Mat3 {
 pub fn obb_scale_match(src: &[Vec3], reference: &[Vec3]) -> Result<f32> {
     let ds = obb(src)?.diagonal();
     let dr = obb(reference)?.diagonal();
-    if !(ds > 0.0) {
+    if ds.is_nan() || ds <= 0.0 {
         return Err(Error::invalid(
             "obb scale match: the source has a zero-size box",
         ));

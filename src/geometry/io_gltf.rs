@@ -374,7 +374,7 @@ pub fn parse_gltf(bytes: &[u8], load: &dyn Fn(&str) -> R<Vec<u8>>) -> R<Mesh> {
             };
             match mode {
                 4 => {
-                    if idx.len() % 3 != 0 {
+                    if !idx.len().is_multiple_of(3) {
                         return Err(format!(
                             "{ctx}: triangle list of {} indices is not a multiple of 3",
                             idx.len()
@@ -532,10 +532,10 @@ fn document(mesh: &Mesh, uri: Option<String>) -> (Value, Vec<u8>) {
 pub fn write_glb(path: impl AsRef<Path>, mesh: &Mesh) -> Result<()> {
     let (doc, mut bin) = document(mesh, None);
     let mut js = serde_json::to_vec(&doc).expect("serialising a JSON value");
-    while js.len() % 4 != 0 {
+    while !js.len().is_multiple_of(4) {
         js.push(b' ');
     }
-    while bin.len() % 4 != 0 {
+    while !bin.len().is_multiple_of(4) {
         bin.push(0);
     }
     let has_bin = !(mesh.vertices.is_empty() || mesh.faces.is_empty());
