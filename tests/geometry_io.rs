@@ -623,6 +623,38 @@ fn glb_and_gltf_malformed_inputs_give_clear_errors() {
             .as_bytes(),
         &["buffers[0]", "nothere.bin"],
     );
+    expect_err(
+        "hugeacc.glb",
+        &glb(
+            &tri_json(
+                &ACC.replace(
+                    r#""count":3,"type":"VEC3""#,
+                    r#""count":4611686018427387904,"type":"VEC3""#,
+                ),
+                VIEWS,
+                PRIM,
+                "",
+            ),
+            &bin,
+        ),
+        &["accessors[0]", "run past the end"],
+    );
+    expect_err(
+        "hugezero.glb",
+        &glb(
+            &tri_json(
+                &ACC.replace(
+                    r#""bufferView":0,"componentType":5126,"count":3"#,
+                    r#""componentType":5126,"count":4611686018427387904"#,
+                ),
+                VIEWS,
+                PRIM,
+                "",
+            ),
+            &bin,
+        ),
+        &["accessors[0]", "implausibly large"],
+    );
     expect_err("text.gltf", b"not json", &["JSON", "line 1"]);
 }
 

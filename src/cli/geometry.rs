@@ -306,15 +306,16 @@ pub fn read_safetensors_f32(path: &Path, name: Option<&str>) -> Result<F32Tensor
         .and_then(|s| s.iter().map(|d| d.as_u64().map(|d| d as usize)).collect())
         .filter(|v: &Vec<usize>| v.len() == 2)
         .ok_or_else(|| fmt(format!("tensor {key:?}: bad or missing \"data_offsets\"")))?;
-    let numel: usize = shape.iter().product();
-    let (s, e) = (8 + hlen + offs[0], 8 + hlen + offs[1]);
-    if offs[0] > offs[1] || e > bytes.len() || e - s != numel * 4 {
+    let numel = shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
+    let base = 8 + hlen;
+    let fits = offs[0] <= offs[1] && offs[1] <= bytes.len() - base;
+    if !fits || numel.and_then(|n| n.checked_mul(4)) != Some(offs[1] - offs[0]) {
         return Err(fmt(format!(
-            "tensor {key:?}: data_offsets {offs:?} do not hold {numel} F32 values within the file ({} bytes after the header)",
-            bytes.len() - 8 - hlen
+            "tensor {key:?}: data_offsets {offs:?} do not hold the {shape:?} F32 values within the file ({} bytes after the header)",
+            bytes.len() - base
         )));
     }
-    let data = bytes[s..e]
+    let data = bytes[base + offs[0]..base + offs[1]]
         .chunks_exact(4)
         .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
         .collect();

@@ -266,6 +266,11 @@ pub fn parse_gltf(bytes: &[u8], load: &dyn Fn(&str) -> R<Vec<u8>>) -> R<Mesh> {
             _ => return Err(format!("{ctx}: unknown componentType {ctype}")),
         };
         let Some(vi) = get_usize(acc, "bufferView", &ctx)? else {
+            if count > 1 << 26 {
+                return Err(format!(
+                    "{ctx}: {count} elements without a bufferView is implausibly large"
+                ));
+            }
             return Ok((vec![0.0; count * ncomp], ncomp)); // no view: all zeros (spec)
         };
         let vctx = format!("bufferViews[{vi}]");
@@ -284,7 +289,7 @@ pub fn parse_gltf(bytes: &[u8], load: &dyn Fn(&str) -> R<Vec<u8>>) -> R<Mesh> {
         })?;
         let voff = get_usize(view, "byteOffset", &vctx)?.unwrap_or(0);
         let vlen = req_usize(view, "byteLength", &vctx)?;
-        if voff + vlen > buf.len() {
+        if voff as u128 + vlen as u128 > buf.len() as u128 {
             return Err(format!(
                 "{vctx}: bytes {voff}..{} run past the end of buffer {bi} ({} bytes)",
                 voff + vlen,
@@ -299,7 +304,9 @@ pub fn parse_gltf(bytes: &[u8], load: &dyn Fn(&str) -> R<Vec<u8>>) -> R<Mesh> {
             ));
         }
         let aoff = get_usize(acc, "byteOffset", &ctx)?.unwrap_or(0);
-        if count > 0 && aoff + (count - 1) * stride + elem > vlen {
+        if count > 0
+            && aoff as u128 + (count as u128 - 1) * stride as u128 + elem as u128 > vlen as u128
+        {
             return Err(format!(
                 "{ctx}: {count} elements from byte {aoff} (stride {stride}) run past the end of bufferView {vi} ({vlen} bytes)"
             ));

@@ -325,7 +325,7 @@ pub fn parse_ply(bytes: &[u8]) -> std::result::Result<Mesh, String> {
             if xi.is_none() || yi.is_none() || zi.is_none() {
                 return Err("the vertex element lacks one of the scalar properties x, y, z".into());
             }
-            mesh.vertices.reserve(el.count);
+            mesh.vertices.reserve(el.count.min(bytes.len()));
         }
         if is_face && fi.is_none() && el.count > 0 {
             return Err(
@@ -365,7 +365,7 @@ pub fn parse_ply(bytes: &[u8]) -> std::result::Result<Mesh, String> {
                         }
                         let n = n as usize;
                         let is_idx = Some(k) == fi;
-                        let mut idx = Vec::with_capacity(if is_idx { n } else { 0 });
+                        let mut idx = Vec::with_capacity(if is_idx { n.min(1 << 16) } else { 0 });
                         for j in 0..n {
                             let v =
                                 body.read(it, &|| format!("{} {i} {}[{j}]", el.name, p.name))?;
