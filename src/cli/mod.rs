@@ -6,6 +6,7 @@ pub mod bench_kernels;
 pub mod bench_model;
 pub mod devices;
 pub mod forward;
+pub mod geometry;
 pub mod inspect;
 pub mod reconstruct;
 
@@ -44,18 +45,21 @@ pub fn run(args: &[String]) -> Result<i32> {
         "inspect" => inspect::run(rest),
         "devices" => devices::run(rest),
         "bench" => bench(rest),
-        other => {
-            let _ = rest;
-            Err(Error::usage(format!("unknown command {other:?}\n{USAGE}")))
-        }
+        "eval" => geometry::eval(rest),
+        "contacts" => geometry::contacts(rest),
+        "mesh" => geometry::mesh(rest),
+        other => Err(Error::usage(format!("unknown command {other:?}\n{USAGE}"))),
     }
 }
 
 /// `bench <what>`: dispatch on the first positional word.
 fn bench(rest: &[String]) -> Result<i32> {
-    const KNOWN: &str = "kernels";
+    const KNOWN: &str = "kernels, model, reconstruct, eval";
     match rest.first().map(|s| s.as_str()) {
         Some("kernels") => bench_kernels::run(&rest[1..]),
+        Some("model") => bench_model::run_model(&rest[1..]),
+        Some("reconstruct") => bench_model::run_reconstruct(&rest[1..]),
+        Some("eval") => geometry::bench_eval(&rest[1..]),
         Some(other) => Err(Error::usage(format!(
             "unknown bench {other:?}; known: {KNOWN}"
         ))),

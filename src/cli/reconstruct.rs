@@ -124,7 +124,7 @@ pub fn run(argv: &[String]) -> Result<i32> {
         ));
     }
     let contacts: Vec<[f32; 3]> = match &contacts_path {
-        Some(p) => crate::geometry::contacts::read_contacts(p)?
+        Some(p) => crate::geometry::read_contacts(p)?
             .iter()
             .map(|v| [v.x, v.y, v.z])
             .collect(),
@@ -178,7 +178,7 @@ pub fn write_outputs(
 ) -> Result<()> {
     let res = rec.logits_shape[2];
     let t_mesh = std::time::Instant::now();
-    let mesh = crate::geometry::mc::marching_cubes(&rec.logits, res, 0.0);
+    let mesh = crate::geometry::marching_cubes(&rec.logits, res, 0.0)?;
     let mesh_path = out.join(format!("mesh.{mesh_format}"));
     crate::geometry::write_mesh(&mesh_path, &mesh)?;
     let mesh_secs = t_mesh.elapsed().as_secs_f64();
@@ -186,16 +186,16 @@ pub fn write_outputs(
         .iter()
         .map(|p| glam::Vec3::from_array(*p))
         .collect();
-    let dist = |logits: &[f32]| -> serde_json::Value {
+    let dist = |logits: &[f32]| -> Result<serde_json::Value> {
         if pts.is_empty() {
-            return serde_json::Value::Null;
+            return Ok(serde_json::Value::Null);
         }
-        let m = crate::geometry::mc::marching_cubes(logits, res, 0.0);
+        let m = crate::geometry::marching_cubes(logits, res, 0.0)?;
         if m.faces.is_empty() {
-            return json!({"error": "empty mesh"});
+            return Ok(json!({"error": "empty mesh (no occupied voxel)"}));
         }
-        let s = crate::geometry::metrics::contact_distance(&m, &pts);
-        json!({"mean": s.mean, "max": s.max, "signed_mean": s.signed_mean})
+        let s = crate::geometry::contact_distance(&m, &pts)?;
+        Ok(json!({"mean": s.mean, "max": s.max, "signed_mean": s.signed_mean}))
     };
     let mut tensors: Vec<(&str, &[usize], &[f32])> = vec![
         ("logits", &rec.logits_shape, &rec.logits),
@@ -221,8 +221,8 @@ pub fn write_outputs(
         "energies_per_step": rec.guided.energies,
         "final_energy": {"reference": rec.final_energy_reference, "guided": rec.final_energy_guided},
         "contact_distance": {
-            "reference": rec.reference.as_ref().map(|r| dist(&r.logits)).unwrap_or_else(|| dist(&rec.logits)),
-            "result": dist(&rec.logits),
+            "reference": dist(rec.reference.as_ref().map(|r| r.logits.as_slice()).unwrap_or(&rec.logits))?,
+            "result": dist(&rec.logits)?,
         },
         "occupied_voxels": rec.logits.iter().filter(|&&l| l > 0.0).count(),
         "mesh": {"path": mesh_path.display().to_string(), "vertices": mesh.vertices.len(), "faces": mesh.faces.len()},
