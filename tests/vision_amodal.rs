@@ -81,7 +81,10 @@ fn amodal_preprocess_matches_upstream() {
         worst = worst.max(d);
     }
     eprintln!("image_518: {ndiff} values differ, max {worst} levels");
-    assert_eq!(ndiff, 0, "image_518 not bit-exact: {ndiff} values differ, max {worst}/255");
+    assert_eq!(
+        ndiff, 0,
+        "image_518 not bit-exact: {ndiff} values differ, max {worst}/255"
+    );
 
     let norm = imagenet_normalize(&got.image);
     common::assert_close(
@@ -107,7 +110,13 @@ fn threshold_probes() {
         for dy in 0..2 {
             for dx in 0..2 {
                 let k = (100 + dy) * w + col + dx;
-                assert_eq!(mask.data[k], v, "probe value at ({}, {})", col + dx, 100 + dy);
+                assert_eq!(
+                    mask.data[k],
+                    v,
+                    "probe value at ({}, {})",
+                    col + dx,
+                    100 + dy
+                );
                 if occluded {
                     assert_eq!(got.masks.occ[k], 1, "probe {v} must be occluded");
                 }
@@ -157,7 +166,9 @@ fn bad_inputs_give_clear_errors() {
 
     // mask of a different size
     let small = image_io::Image8::filled(100, 80, 1, 188);
-    let e = amodal::preprocess(&rgb, &small, &p, None).unwrap_err().to_string();
+    let e = amodal::preprocess(&rgb, &small, &p, None)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("100×80") && e.contains("200×160"), "{e}");
 
     // empty visible region: all background / occluded
@@ -165,7 +176,9 @@ fn bad_inputs_give_clear_errors() {
     for v in &mut empty.data {
         *v = if *v < 127 { 0 } else { 255 };
     }
-    let e = amodal::preprocess(&rgb, &empty, &p, None).unwrap_err().to_string();
+    let e = amodal::preprocess(&rgb, &empty, &p, None)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("empty visible region"), "{e}");
     let e = amodal::preprocess(&rgb, &empty, &p, Some(&Default::default()))
         .unwrap_err()
@@ -191,6 +204,8 @@ fn bad_inputs_give_clear_errors() {
     let e = image_io::load_rgb(&trunc).unwrap_err().to_string();
     assert!(e.contains("truncated.png"), "{e}");
     // a missing file
-    let e = image_io::load_rgb(&dir.join("missing.png")).unwrap_err().to_string();
+    let e = image_io::load_rgb(&dir.join("missing.png"))
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("missing.png"), "{e}");
 }

@@ -86,8 +86,8 @@ pub fn ellipse_kernel(k: usize) -> Vec<u8> {
     for i in 0..k as i64 {
         let dy = i - r;
         if dy.abs() <= r {
-            let dx = (c as f64 * (((r * r - dy * dy) as f64) * inv_r2).sqrt()).round_ties_even()
-                as i64;
+            let dx =
+                (c as f64 * (((r * r - dy * dy) as f64) * inv_r2).sqrt()).round_ties_even() as i64;
             let j1 = (c - dx).max(0);
             let j2 = (c + dx + 1).min(k as i64);
             for j in j1..j2 {

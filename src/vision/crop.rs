@@ -102,7 +102,11 @@ fn place(lo: f64, hi: f64, target: f64, out: f64) -> i64 {
 
 /// Crop an RGB image and its grayscale mask (same size) around the visible part; returns the
 /// `out_size²` image, mask and the [`CropInfo`].
-pub fn visible_crop(rgb: &Image8, mask: &Image8, p: &CropParams) -> Result<(Image8, Image8, CropInfo)> {
+pub fn visible_crop(
+    rgb: &Image8,
+    mask: &Image8,
+    p: &CropParams,
+) -> Result<(Image8, Image8, CropInfo)> {
     if !(p.fraction > 0.0 && p.fraction <= 1.0) {
         return Err(Error::invalid(format!(
             "crop: fraction {} must be in (0, 1]",
@@ -115,7 +119,10 @@ pub fn visible_crop(rgb: &Image8, mask: &Image8, p: &CropParams) -> Result<(Imag
             p.left_offset, p.out_size
         )));
     }
-    if rgb.channels != 3 || mask.channels != 1 || (rgb.width, rgb.height) != (mask.width, mask.height) {
+    if rgb.channels != 3
+        || mask.channels != 1
+        || (rgb.width, rgb.height) != (mask.width, mask.height)
+    {
         return Err(Error::shape(
             "visible crop",
             format!(

@@ -114,7 +114,13 @@ fn pass_horizontal(img: &Image8, n_out: usize, xr: Range<usize>) -> Image8 {
 }
 
 /// `row0`: the source row that `img`'s first row is (the horizontal pass may hold a band only).
-fn pass_vertical(img: &Image8, n_out_full: usize, n_in_full: usize, row0: usize, yr: Range<usize>) -> Image8 {
+fn pass_vertical(
+    img: &Image8,
+    n_out_full: usize,
+    n_in_full: usize,
+    row0: usize,
+    yr: Range<usize>,
+) -> Image8 {
     let t = axis_taps_range(n_in_full, n_out_full, yr);
     let n_out = t.taps.len();
     let c = img.channels;

@@ -58,7 +58,9 @@ pub fn crop_box(bbox: [usize; 4]) -> [i64; 4] {
 pub fn crop(img: &Image8, b: [i64; 4]) -> Result<Image8> {
     let (w, h) = (b[2] - b[0], b[3] - b[1]);
     if w <= 0 || h <= 0 || w > 1 << 16 || h > 1 << 16 {
-        return Err(Error::invalid(format!("crop: box {b:?} is empty or too large")));
+        return Err(Error::invalid(format!(
+            "crop: box {b:?} is empty or too large"
+        )));
     }
     let (w, h, c) = (w as usize, h as usize, img.channels);
     let mut out = Image8::filled(w, h, c, 0);
