@@ -462,7 +462,7 @@ impl<'a> Unpickler<'a> {
     }
 
     fn setitems(&mut self, kv: Vec<V>) -> R<()> {
-        if kv.len() % 2 != 0 {
+        if !kv.len().is_multiple_of(2) {
             return self.err("SETITEMS with an odd number of values");
         }
         let pos = self.pos;
