@@ -1,7 +1,9 @@
 //! Pillow-exact 8-bit Lanczos resize (`Image.resize(size, Image.LANCZOS)`).
 //!
-//! Separable, two passes: the **horizontal pass first**, into a `u8` intermediate, then the
-//! vertical pass. For output index `i` along an axis of `n_in → n_out` samples:
+//! Separable, two passes into a `u8` intermediate. Pillow ≤ 12 always runs the horizontal pass
+//! first; Pillow 13 (the fixtures' version) runs the vertical pass first when the height shrinks
+//! by more than twice as many pixels as the width ([`PassOrder`]; found by probing Pillow 13.0.0,
+//! 500+ random size pairs, all bit-exact). Both orders agree whenever one axis is unchanged. For output index `i` along an axis of `n_in → n_out` samples:
 //! - `scale = n_in / n_out`, `f = max(scale, 1)`, `support = 3f`, `center = (i + 0.5)·scale`;
 //! - taps: source indices `max(trunc(center − support + 0.5), 0) .. min(trunc(center + support +
 //!   0.5), n_in)` (end exclusive);
@@ -87,8 +89,15 @@ fn clip8(acc: i64) -> u8 {
     (acc >> PRECISION_BITS).clamp(0, 255) as u8
 }
 
-fn pass_horizontal(img: &Image8, n_out: usize, xr: Range<usize>) -> Image8 {
-    let t = axis_taps_range(img.width, n_out, xr);
+/// `col0`: the source column that `img`'s first column is (the vertical pass may hold a band).
+fn pass_horizontal(
+    img: &Image8,
+    n_out_full: usize,
+    n_in_full: usize,
+    col0: usize,
+    xr: Range<usize>,
+) -> Image8 {
+    let t = axis_taps_range(n_in_full, n_out_full, xr);
     let n_out = t.taps.len();
     let c = img.channels;
     let mut out = vec![0u8; n_out * img.height * c];
@@ -99,7 +108,7 @@ fn pass_horizontal(img: &Image8, n_out: usize, xr: Range<usize>) -> Image8 {
             for ch in 0..c {
                 let mut acc: i64 = 1 << (PRECISION_BITS - 1);
                 for (k, &wk) in w.iter().enumerate() {
-                    acc += row[(x0 + k) * c + ch] as i64 * wk as i64;
+                    acc += row[(x0 + k - col0) * c + ch] as i64 * wk as i64;
                 }
                 orow[i * c + ch] = clip8(acc);
             }
@@ -149,14 +158,78 @@ pub fn resize_channels(img: &Image8, out_w: usize, out_h: usize) -> Result<Image
     resize_window(img, out_w, out_h, 0..out_w, 0..out_h)
 }
 
+/// Which pass runs first.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PassOrder {
+    /// Pillow ≥ 13 (the fixtures' version): vertical first iff the height shrinks and by more
+    /// than twice as many pixels as the width does (`h_out < h_in` and `h_in − h_out >
+    /// 2·(w_in − w_out)`), horizontal first otherwise.
+    Pillow13,
+    /// Pillow ≤ 12: always horizontal first.
+    HorizontalFirst,
+}
+
+impl PassOrder {
+    /// Whether the vertical pass runs first for `(w_in, h_in) → (w_out, h_out)`.
+    pub fn vertical_first(self, w_in: usize, h_in: usize, w_out: usize, h_out: usize) -> bool {
+        match self {
+            PassOrder::HorizontalFirst => false,
+            PassOrder::Pillow13 => {
+                h_out < h_in && (h_in - h_out) as i64 > 2 * (w_in as i64 - w_out as i64)
+            }
+        }
+    }
+}
+
+/// Source index range `[lo, hi)` read by the taps of the output indices `r` (`r` itself when the
+/// axis is not resampled).
+fn source_span(n_in: usize, n_out: usize, r: &Range<usize>) -> (usize, usize) {
+    if n_in == n_out {
+        return (r.start, r.end);
+    }
+    let t = axis_taps_range(n_in, n_out, r.clone());
+    let lo = t.taps.iter().map(|(s, _)| *s).min().unwrap_or(0);
+    let hi = t.taps.iter().map(|(s, w)| s + w.len()).max().unwrap_or(0);
+    (lo, hi.max(lo))
+}
+
+/// The sub-image `[x0, x1) × [y0, y1)`.
+fn sub_image(img: &Image8, x0: usize, x1: usize, y0: usize, y1: usize) -> Image8 {
+    let c = img.channels;
+    let mut data = Vec::with_capacity((x1 - x0) * (y1 - y0) * c);
+    for y in y0..y1 {
+        let r = (y * img.width) * c;
+        data.extend_from_slice(&img.data[r + x0 * c..r + x1 * c]);
+    }
+    Image8 {
+        width: x1 - x0,
+        height: y1 - y0,
+        channels: c,
+        data,
+    }
+}
+
 /// The window `xr × yr` of [`resize_channels`]`(img, out_w, out_h)`, computed without the rest
-/// (bit-identical to cropping the full result). Returns an `xr.len() × yr.len()` image.
+/// (bit-identical to cropping the full result), with Pillow 13's pass order. Returns an
+/// `xr.len() × yr.len()` image.
 pub fn resize_window(
     img: &Image8,
     out_w: usize,
     out_h: usize,
     xr: Range<usize>,
     yr: Range<usize>,
+) -> Result<Image8> {
+    resize_window_ordered(img, out_w, out_h, xr, yr, PassOrder::Pillow13)
+}
+
+/// [`resize_window`] with an explicit [`PassOrder`].
+pub fn resize_window_ordered(
+    img: &Image8,
+    out_w: usize,
+    out_h: usize,
+    xr: Range<usize>,
+    yr: Range<usize>,
+    order: PassOrder,
 ) -> Result<Image8> {
     if out_w == 0 || out_h == 0 || img.width == 0 || img.height == 0 {
         return Err(Error::invalid(format!(
@@ -181,42 +254,38 @@ pub fn resize_window(
             ),
         ));
     }
-    // Source rows the vertical pass reads (all rows when that pass is skipped).
-    let (row0, row1) = if out_h != img.height {
-        let t = axis_taps_range(img.height, out_h, yr.clone());
-        let lo = t.taps.iter().map(|(s, _)| *s).min().unwrap_or(0);
-        let hi = t.taps.iter().map(|(s, w)| s + w.len()).max().unwrap_or(0);
-        (lo, hi.max(lo))
+    let (w, h) = (img.width, img.height);
+    let need_h = out_w != w;
+    let need_v = out_h != h;
+    if order.vertical_first(w, h, out_w, out_h) && need_h {
+        // Columns the horizontal pass reads; the vertical pass computes only those.
+        let (c0, c1) = source_span(w, out_w, &xr);
+        let band = sub_image(img, c0, c1, 0, h);
+        let v = if need_v {
+            pass_vertical(&band, out_h, h, 0, yr)
+        } else {
+            sub_image(&band, 0, band.width, yr.start, yr.end)
+        };
+        Ok(pass_horizontal(&v, out_w, w, c0, xr))
     } else {
-        (yr.start, yr.end)
-    };
-    let band = Image8 {
-        width: img.width,
-        height: row1 - row0,
-        channels: img.channels,
-        data: img.data[row0 * img.width * img.channels..row1 * img.width * img.channels].to_vec(),
-    };
-    let h = if out_w != img.width {
-        pass_horizontal(&band, out_w, xr)
-    } else {
-        let c = img.channels;
-        let data = band
-            .data
-            .chunks_exact(img.width * c)
-            .flat_map(|r| r[xr.start * c..xr.end * c].iter().copied())
-            .collect();
-        Image8 {
-            width: xr.len(),
-            height: band.height,
-            channels: c,
-            data,
-        }
-    };
-    Ok(if out_h != img.height {
-        pass_vertical(&h, out_h, img.height, row0, yr)
-    } else {
-        h
-    })
+        // Rows the vertical pass reads; the horizontal pass computes only those.
+        let (r0, r1) = if need_v {
+            source_span(h, out_h, &yr)
+        } else {
+            (yr.start, yr.end)
+        };
+        let band = sub_image(img, 0, w, r0, r1);
+        let hz = if need_h {
+            pass_horizontal(&band, out_w, w, 0, xr)
+        } else {
+            sub_image(&band, xr.start, xr.end, 0, band.height)
+        };
+        Ok(if need_v {
+            pass_vertical(&hz, out_h, h, r0, yr)
+        } else {
+            hz
+        })
+    }
 }
 
 /// Pillow's `rgba2rgbA`: `c' = MULDIV255(c, α) = ((t >> 8) + t) >> 8` with `t = c·α + 128`.
