@@ -383,3 +383,22 @@ fn pillow_conversions() {
     assert_eq!(rgba.to_rgb().to_rgba().channel(3).data, vec![255; 6]);
     assert_eq!(rgba.to_l().data, rgba.to_rgb().to_l().data);
 }
+
+#[test]
+fn jpeg_loads() {
+    let dir = common::scratch_dir("vision_jpeg");
+    let p = dir.join("x.jpg");
+    let img = Image8::filled(33, 17, 3, 120);
+    let mut buf = Vec::new();
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut buf, 95)
+        .encode(&img.data, 33, 17, image::ExtendedColorType::Rgb8)
+        .unwrap();
+    std::fs::write(&p, &buf).unwrap();
+    let got = image_io::load_rgb(&p).unwrap();
+    assert_eq!((got.width, got.height, got.channels), (33, 17, 3));
+    assert!(got.data.iter().all(|&v| (v as i32 - 120).abs() <= 2));
+    // a JPEG cut short names the file
+    std::fs::write(&p, &buf[..buf.len() / 3]).unwrap();
+    let e = image_io::load_rgb(&p).unwrap_err().to_string();
+    assert!(e.contains("x.jpg"), "{e}");
+}

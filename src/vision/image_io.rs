@@ -138,9 +138,10 @@ pub fn luma601(r: u8, g: u8, b: u8) -> u8 {
     ((r as u32 * 19595 + g as u32 * 38470 + b as u32 * 7471 + 0x8000) >> 16) as u8
 }
 
-/// Decode an image file (PNG) as it is stored: L (also L+alpha → L, alpha dropped), RGB or RGBA;
+/// Decode an image file (PNG or JPEG) as it is stored: L (also L+alpha → L, alpha dropped), RGB or RGBA;
 /// 16-bit images are reduced to 8 bits. The error names the file and says it is not a readable
-/// image.
+/// image. PNG decoding is lossless, so it equals Pillow's; JPEG decoding (zune-jpeg) may differ
+/// from Pillow's libjpeg by a level here and there.
 pub fn load_image(path: &Path) -> Result<Image8> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
     let reader = image::ImageReader::new(std::io::Cursor::new(&bytes))
@@ -149,7 +150,7 @@ pub fn load_image(path: &Path) -> Result<Image8> {
     if reader.format().is_none() {
         return Err(Error::format(
             path,
-            "not an image file (unknown format; PNG expected)",
+            "not an image file (unknown format; PNG or JPEG expected)",
         ));
     }
     let img = reader
