@@ -209,3 +209,45 @@ fn bad_inputs_give_clear_errors() {
         .to_string();
     assert!(e.contains("missing.png"), "{e}");
 }
+
+#[test]
+fn rgba_input_is_processed_like_upstream() {
+    // Upstream multiplies all four channels by the visibility, so alpha becomes 0 where the
+    // image is blacked out; Pillow then resizes premultiplied and un-premultiplies, which
+    // brightens the edge pixels relative to the RGB path (where they blend with black). Away
+    // from edges both agree.
+    let rgb = image_io::load_rgb(&common::fixture("amodal_preprocess.rgb.png")).unwrap();
+    let mask = image_io::load_l(&common::fixture("amodal_preprocess.mask.png")).unwrap();
+    let p = amodal::AmodalParams::default();
+    let a = amodal::preprocess(&rgb, &mask, &p, None).unwrap();
+    let b = amodal::preprocess(&rgb.to_rgba(), &mask, &p, None).unwrap();
+    assert_eq!(b.image.channels, 3);
+    assert_eq!(b.vis_ratio, a.vis_ratio);
+    let brighter = a
+        .image
+        .data
+        .iter()
+        .zip(&b.image.data)
+        .filter(|(x, y)| y > x)
+        .count();
+    let darker = a
+        .image
+        .data
+        .iter()
+        .zip(&b.image.data)
+        .filter(|(x, y)| y < x)
+        .count();
+    let same = a
+        .image
+        .data
+        .iter()
+        .zip(&b.image.data)
+        .filter(|(x, y)| x == y)
+        .count();
+    assert!(brighter > 1000, "{brighter} brighter");
+    assert!(
+        darker < brighter / 4,
+        "{darker} darker vs {brighter} brighter"
+    );
+    assert!(same > a.image.data.len() / 2, "{same} equal");
+}

@@ -236,8 +236,10 @@ pub fn mask_patcher(mask: &[u8], w: usize, h: usize) -> Vec<f32> {
         .collect()
 }
 
-/// Steps 1–5 on an RGB image (L/RGBA are converted as Pillow's `convert('RGB')`) and a grayscale
-/// mask of the same size; `crop`: the visible-part crop applied first (see [`crop`]).
+/// Steps 1–5 on an RGB image (L is converted as Pillow's `convert('RGB')`; RGBA is processed in
+/// four channels as upstream does, then converted, except with a crop, which drops alpha first)
+/// and a grayscale mask of the same size; `crop_params`: the visible-part crop applied first
+/// (see [`crop`]).
 pub fn preprocess(
     rgb: &Image8,
     mask: &Image8,
@@ -253,23 +255,26 @@ pub fn preprocess(
             ),
         ));
     }
-    let rgb = rgb.to_rgb();
     let mask = mask.to_l();
-    let (rgb, mask, crop_info) = match crop_params {
+    let (img, mask, crop_info) = match crop_params {
         Some(p) => {
-            let (r, m, info) = crop::visible_crop(&rgb, &mask, p)?;
+            let (r, m, info) = crop::visible_crop(&rgb.to_rgb(), &mask, p)?;
             (r, m, Some(info))
         }
-        None => (rgb, mask, None),
+        // RGBA is kept as upstream keeps it: blacked out in all four channels, resized through
+        // Pillow's premultiplied round trip, then `convert('RGB')`. L becomes RGB.
+        None if rgb.channels == 4 => (rgb.clone(), mask, None),
+        None => (rgb.to_rgb(), mask, None),
     };
     let masks = masks_from_gray(&mask, params.kernel_size)?;
-    let mut black = rgb;
-    for (p, &nv) in black.data.chunks_exact_mut(3).zip(&masks.notvisible) {
+    let mut black = img;
+    let c = black.channels;
+    for (p, &nv) in black.data.chunks_exact_mut(c).zip(&masks.notvisible) {
         if nv != 0 {
             p.fill(0);
         }
     }
-    let image = lanczos::resize(&black, SIDE, SIDE)?;
+    let image = lanczos::resize(&black, SIDE, SIDE)?.to_rgb();
     let visible: Vec<u8> = masks.notvisible.iter().map(|&v| 1 - v).collect();
     let vis_ratio = mask_patcher(&visible, masks.width, masks.height);
     let occ_ratio = mask_patcher(&masks.occ, masks.width, masks.height);
@@ -282,7 +287,7 @@ pub fn preprocess(
     })
 }
 
-/// [`preprocess`] from files: the image (`Image.open(rgb)`, as RGB) and the mask
+/// [`preprocess`] from files: the image (`Image.open(rgb)`: L, RGB or RGBA as stored) and the mask
 /// (`convert('L')`); errors name the files.
 pub fn preprocess_files(
     rgb_path: &Path,
@@ -290,7 +295,7 @@ pub fn preprocess_files(
     params: &AmodalParams,
     crop_params: Option<&CropParams>,
 ) -> Result<AmodalInput> {
-    let rgb = image_io::load_rgb(rgb_path)?;
+    let rgb = image_io::load_image(rgb_path)?;
     let mask = image_io::load_l(mask_path)?;
     preprocess(&rgb, &mask, params, crop_params).map_err(|e| {
         Error::invalid(format!(

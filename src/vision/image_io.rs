@@ -169,7 +169,7 @@ pub fn load_image(path: &Path) -> Result<Image8> {
     Image8::from_vec(w, h, channels, data).map_err(|e| Error::format(path, e.to_string()))
 }
 
-/// [`load_image`] then Pillow's `convert('RGB')`.
+/// [`load_image`] then Pillow's `convert('RGB')` (alpha dropped; [`load_image`] keeps it).
 pub fn load_rgb(path: &Path) -> Result<Image8> {
     Ok(load_image(path)?.to_rgb())
 }
