@@ -224,6 +224,8 @@ fn dtypes_strides_and_ordered_dict() {
     assert_eq!(t[0].data, PthData::F32(vec![0., 3., 1., 4., 2., 5.]));
     assert_eq!(t[1].data.to_f32(), vec![1.5, -2., 0.25, 7.]);
     assert!(matches!(t[1].data, PthData::F16(_)));
+    assert_eq!(t[1].data.host_data().dtype(), contactgen::DType::F16);
+    assert_eq!(t[1].data.host_data().len(), 4);
     assert_eq!(t[2].data, PthData::F32(vec![1., -3., 0.5]));
 
     // A compressed entry, a big-endian file, a missing storage, a storage too small.

@@ -45,6 +45,13 @@ impl PthData {
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }
+    /// A borrowed view for [`crate::Backend::upload_weight`].
+    pub fn host_data(&self) -> crate::HostData<'_> {
+        match self {
+            PthData::F32(v) => crate::HostData::F32(v),
+            PthData::F16(v) => crate::HostData::F16(v),
+        }
+    }
     /// The elements as f32 (exact for F16).
     pub fn to_f32(&self) -> Vec<f32> {
         match self {
