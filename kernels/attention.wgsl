@@ -7,6 +7,8 @@
 
 // @section fwd
 // o = softmax(q·kᵀ·scale + bias)·v; lse[b, h, i] = log Σ_j exp(s_ij) (for the backward).
+// Head vectors are held as D4 = ceil(D/4) vec4s (zero padded): far fewer dynamically indexed
+// private elements, which llvmpipe handles badly.
 struct P { b: u32, h: u32, lq: u32, lk: u32, has_bias: u32, scale: f32 }
 @group(0) @binding(0) var<uniform> p: P;
 @group(0) @binding(1) var<storage, read> q: array<f32>;
@@ -15,8 +17,24 @@ struct P { b: u32, h: u32, lq: u32, lk: u32, has_bias: u32, scale: f32 }
 @group(0) @binding(4) var<storage, read> bias: array<f32>;
 @group(0) @binding(5) var<storage, read_write> o: array<f32>;
 @group(0) @binding(6) var<storage, read_write> lse: array<f32>;
-var<workgroup> ks: array<f32, KT * D>;
-var<workgroup> vs: array<f32, KT * D>;
+const D4: u32 = (D + 3u) / 4u;
+var<workgroup> ks: array<vec4<f32>, KT * D4>;
+var<workgroup> vs: array<vec4<f32>, KT * D4>;
+fn ld4q(base: u32, c4: u32) -> vec4<f32> {
+    var r = vec4<f32>(0.0);
+    for (var c = 0u; c < 4u; c++) { if (c4 * 4u + c < D) { r[c] = q[base + c4 * 4u + c]; } }
+    return r;
+}
+fn ld4k(base: u32, c4: u32) -> vec4<f32> {
+    var r = vec4<f32>(0.0);
+    for (var c = 0u; c < 4u; c++) { if (c4 * 4u + c < D) { r[c] = k[base + c4 * 4u + c]; } }
+    return r;
+}
+fn ld4v(base: u32, c4: u32) -> vec4<f32> {
+    var r = vec4<f32>(0.0);
+    for (var c = 0u; c < 4u; c++) { if (c4 * 4u + c < D) { r[c] = v[base + c4 * 4u + c]; } }
+    return r;
+}
 @compute @workgroup_size(64)
 fn fwd(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let bh = wid.y;
@@ -26,41 +44,42 @@ fn fwd(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) l
     let qc = min(qi, p.lq - 1u);
     let hd = p.h * D;
     let qbase = (bi * p.lq + qc) * hd + hi * D;
-    var qv: array<f32, D>;
-    var acc: array<f32, D>;
-    for (var d = 0u; d < D; d++) { qv[d] = q[qbase + d] * p.scale; acc[d] = 0.0; }
+    var qv: array<vec4<f32>, D4>;
+    var acc: array<vec4<f32>, D4>;
+    for (var d = 0u; d < D4; d++) { qv[d] = ld4q(qbase, d) * p.scale; acc[d] = vec4<f32>(0.0); }
     var m = -3.0e38;
     var l = 0.0;
     for (var k0 = 0u; k0 < p.lk; k0 += KT) {
-        for (var e = lid; e < KT * D; e += 64u) {
-            let kj = k0 + e / D;
+        for (var e = lid; e < KT * D4; e += 64u) {
+            let kj = k0 + e / D4;
             if (kj < p.lk) {
-                let g = (bi * p.lk + kj) * hd + hi * D + e % D;
-                ks[e] = k[g];
-                vs[e] = v[g];
+                let g = (bi * p.lk + kj) * hd + hi * D;
+                ks[e] = ld4k(g, e % D4);
+                vs[e] = ld4v(g, e % D4);
             }
         }
         workgroupBarrier();
         let kn = min(KT, p.lk - k0);
         for (var j = 0u; j < kn; j++) {
-            var s = 0.0;
-            for (var d = 0u; d < D; d++) { s += qv[d] * ks[j * D + d]; }
+            var s4 = vec4<f32>(0.0);
+            for (var d = 0u; d < D4; d++) { s4 += qv[d] * ks[j * D4 + d]; }
+            var s = s4.x + s4.y + s4.z + s4.w;
             if (p.has_bias != 0u) { s += bias[bi * p.lk + k0 + j]; }
             if (s > m) {
                 let corr = exp(m - s);
                 l *= corr;
-                for (var d = 0u; d < D; d++) { acc[d] *= corr; }
+                for (var d = 0u; d < D4; d++) { acc[d] *= corr; }
                 m = s;
             }
             let pj = exp(s - m);
             l += pj;
-            for (var d = 0u; d < D; d++) { acc[d] += pj * vs[j * D + d]; }
+            for (var d = 0u; d < D4; d++) { acc[d] += pj * vs[j * D4 + d]; }
         }
         workgroupBarrier();
     }
     if (qi < p.lq) {
         let inv = 1.0 / l;
-        for (var d = 0u; d < D; d++) { o[qbase + d] = acc[d] * inv; }
+        for (var d = 0u; d < D; d++) { o[qbase + d] = acc[d / 4u][d % 4u] * inv; }
         lse[bh * p.lq + qi] = m + log(l);
     }
 }

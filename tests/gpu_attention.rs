@@ -6,19 +6,23 @@ use gpu_support::rnd;
 
 #[test]
 fn attention_forward_cross_lengths() {
-    parity!("attention 77x1374 h2 d64 + 13x4112 h1 d40 bias", 1e-5, |be| {
-        let q = be.upload(&[1, 77, 128], &rnd(77 * 128, 1))?;
-        let k = be.upload(&[1, 1374, 128], &rnd(1374 * 128, 2))?;
-        let v = be.upload(&[1, 1374, 128], &rnd(1374 * 128, 3))?;
-        let o1 = be.attention(&q, &k, &v, 2, None, 0.125)?;
-        let q2 = be.upload(&[2, 13, 40], &rnd(2 * 13 * 40, 4))?;
-        let k2 = be.upload(&[2, 4112, 40], &rnd(2 * 4112 * 40, 5))?;
-        let v2 = be.upload(&[2, 4112, 40], &rnd(2 * 4112 * 40, 6))?;
-        let bias: Vec<f32> = rnd(2 * 4112, 7).iter().map(|x| x * 4.0).collect();
-        let bb = be.upload(&[2, 4112], &bias)?;
-        let o2 = be.attention(&q2, &k2, &v2, 1, Some(&bb), 0.3)?;
-        Ok(vec![be.download(&o1)?, be.download(&o2)?])
-    });
+    parity!(
+        "attention 77x1374 h2 d64 + 13x4112 h1 d40 bias",
+        1e-5,
+        |be| {
+            let q = be.upload(&[1, 77, 128], &rnd(77 * 128, 1))?;
+            let k = be.upload(&[1, 1374, 128], &rnd(1374 * 128, 2))?;
+            let v = be.upload(&[1, 1374, 128], &rnd(1374 * 128, 3))?;
+            let o1 = be.attention(&q, &k, &v, 2, None, 0.125)?;
+            let q2 = be.upload(&[2, 13, 40], &rnd(2 * 13 * 40, 4))?;
+            let k2 = be.upload(&[2, 4112, 40], &rnd(2 * 4112 * 40, 5))?;
+            let v2 = be.upload(&[2, 4112, 40], &rnd(2 * 4112 * 40, 6))?;
+            let bias: Vec<f32> = rnd(2 * 4112, 7).iter().map(|x| x * 4.0).collect();
+            let bb = be.upload(&[2, 4112], &bias)?;
+            let o2 = be.attention(&q2, &k2, &v2, 1, Some(&bb), 0.3)?;
+            Ok(vec![be.download(&o1)?, be.download(&o2)?])
+        }
+    );
 }
 
 #[test]

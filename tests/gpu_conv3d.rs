@@ -15,13 +15,21 @@ fn conv3d_forward_backward() {
             let (b, ci, co, d, h, w) = (2, 5, 3, 4, 6, 2);
             let k = kind.kernel();
             let x = be.upload(&[b, ci, d, h, w], &rnd(b * ci * d * h * w, 1))?;
-            let wt = be.upload_weight(&[co, ci, k, k, k], HostData::F16(&f16s(&rnd(co * ci * k * k * k, 2))))?;
+            let wt = be.upload_weight(
+                &[co, ci, k, k, k],
+                HostData::F16(&f16s(&rnd(co * ci * k * k * k, 2))),
+            )?;
             let bias = be.upload_weight(&[co], HostData::F32(&rnd(co, 3)))?;
             let y = be.conv3d(kind, &x, &wt, Some(&bias))?;
             let dy = be.upload(y.shape(), &rnd(y.numel(), 4))?;
             let dx = be.conv3d_backward(kind, &dy, &wt, x.shape())?;
             let (dw, db) = be.conv3d_backward_weight(kind, &dy, &x)?;
-            Ok(vec![be.download(&y)?, be.download(&dx)?, be.download(&dw)?, be.download(&db)?])
+            Ok(vec![
+                be.download(&y)?,
+                be.download(&dx)?,
+                be.download(&dw)?,
+                be.download(&db)?,
+            ])
         });
         KIND.with(|k| k.set(Conv3dKind::K2S2));
     }

@@ -73,7 +73,12 @@ fn layout_ops() {
         let s = be.slice_last(&x, 11, 29)?;
         let c = be.concat_last(&[&x, &y, &s])?;
         let r = be.reshape(&t, &[2 * 53, 37])?;
-        Ok(vec![be.download(&t)?, be.download(&s)?, be.download(&c)?, be.download(&r)?])
+        Ok(vec![
+            be.download(&t)?,
+            be.download(&s)?,
+            be.download(&c)?,
+            be.download(&r)?,
+        ])
     });
 }
 
@@ -95,7 +100,9 @@ fn oversized_requests_are_err() {
     use contactgen::Backend;
     let be = gpu_support::gpu();
     // beyond max_buffer_size
-    let e = be.zeros(&[1 << 20, 1 << 12]).err().expect("16 GiB request must fail");
+    let e = be
+        .zeros(&[1 << 20, 1 << 12])
+        .expect_err("16 GiB request must fail");
     assert!(e.to_string().contains("max_buffer_size"), "{e}");
     // overflowing element count
     assert!(be.zeros(&[usize::MAX / 2, 4]).is_err());
@@ -104,7 +111,10 @@ fn oversized_requests_are_err() {
     let n = maxb / 4 + 64;
     if (n as u64) * 4 <= be.ctx.limits.max_buffer_size {
         let x = be.zeros(&[n]).unwrap();
-        let e = be.scale(&x, 2.0).err().expect("oversized binding must fail");
-        assert!(e.to_string().contains("max_storage_buffer_binding_size"), "{e}");
+        let e = be.scale(&x, 2.0).expect_err("oversized binding must fail");
+        assert!(
+            e.to_string().contains("max_storage_buffer_binding_size"),
+            "{e}"
+        );
     }
 }

@@ -17,24 +17,39 @@ fn case(path: MatmulPath, m: usize, k: usize, n: usize, f16: bool, bias: bool) {
     let g = {
         let x = be.upload(&[1, m, k], &xs).unwrap();
         let w = if f16 {
-            be.upload_weight(&[n, k], contactgen::HostData::F16(&f16s(&ws))).unwrap()
+            be.upload_weight(&[n, k], contactgen::HostData::F16(&f16s(&ws)))
+                .unwrap()
         } else {
-            be.upload_weight(&[n, k], contactgen::HostData::F32(&ws)).unwrap()
+            be.upload_weight(&[n, k], contactgen::HostData::F32(&ws))
+                .unwrap()
         };
-        let b = be.upload_weight(&[n], contactgen::HostData::F16(&f16s(&bs))).unwrap();
-        be.download(&be.linear(&x, &w, bias.then_some(&b)).unwrap()).unwrap()
+        let b = be
+            .upload_weight(&[n], contactgen::HostData::F16(&f16s(&bs)))
+            .unwrap();
+        be.download(&be.linear(&x, &w, bias.then_some(&b)).unwrap())
+            .unwrap()
     };
     let c = {
         let x = cpu.upload(&[1, m, k], &xs).unwrap();
         let w = if f16 {
-            cpu.upload_weight(&[n, k], contactgen::HostData::F16(&f16s(&ws))).unwrap()
+            cpu.upload_weight(&[n, k], contactgen::HostData::F16(&f16s(&ws)))
+                .unwrap()
         } else {
-            cpu.upload_weight(&[n, k], contactgen::HostData::F32(&ws)).unwrap()
+            cpu.upload_weight(&[n, k], contactgen::HostData::F32(&ws))
+                .unwrap()
         };
-        let b = cpu.upload_weight(&[n], contactgen::HostData::F16(&f16s(&bs))).unwrap();
-        cpu.download(&cpu.linear(&x, &w, bias.then_some(&b)).unwrap()).unwrap()
+        let b = cpu
+            .upload_weight(&[n], contactgen::HostData::F16(&f16s(&bs)))
+            .unwrap();
+        cpu.download(&cpu.linear(&x, &w, bias.then_some(&b)).unwrap())
+            .unwrap()
     };
-    common::assert_close(&format!("linear {path:?} m{m} k{k} n{n} f16 {f16} bias {bias}"), &g, &c, 1e-5);
+    common::assert_close(
+        &format!("linear {path:?} m{m} k{k} n{n} f16 {f16} bias {bias}"),
+        &g,
+        &c,
+        1e-5,
+    );
 }
 
 fn paths() -> Vec<MatmulPath> {

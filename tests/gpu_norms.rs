@@ -70,7 +70,9 @@ fn embeddings() {
         ])
     });
     let be = gpu_support::gpu();
-    let g = be.download_f32(&be.abs_pos_embedding(6, 64).unwrap()).unwrap();
+    let g = be
+        .download_f32(&be.abs_pos_embedding(6, 64).unwrap())
+        .unwrap();
     let c = contactgen::ops::embeddings::abs_pos_embedding(6, 64);
     common::assert_close("abs_pos_embedding 6^3 x 64", &g, &c, 1e-5);
 }

@@ -177,7 +177,7 @@ impl GpuBackend {
     }
 
     pub fn max_binding(&self) -> u64 {
-        self.ctx.limits.max_storage_buffer_binding_size as u64
+        self.ctx.limits.max_storage_buffer_binding_size
     }
 
     fn usage() -> wgpu::BufferUsages {

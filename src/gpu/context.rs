@@ -47,7 +47,7 @@ fn summarize(a: &wgpu::Adapter) -> AdapterSummary {
         subgroup: f.contains(wgpu::Features::SUBGROUP),
         shader_f16: f.contains(wgpu::Features::SHADER_F16),
         timestamp_query: f.contains(wgpu::Features::TIMESTAMP_QUERY),
-        max_storage_buffer_binding_size: l.max_storage_buffer_binding_size as u64,
+        max_storage_buffer_binding_size: l.max_storage_buffer_binding_size,
         max_buffer_size: l.max_buffer_size,
         max_compute_workgroup_storage_size: l.max_compute_workgroup_storage_size,
         max_compute_invocations_per_workgroup: l.max_compute_invocations_per_workgroup,
@@ -183,7 +183,7 @@ impl GpuContext {
     /// The subgroup size if it is fixed (min == max) and subgroups are enabled.
     pub fn fixed_subgroup_size(&self) -> Option<u32> {
         let (a, b) = (self.info.subgroup_min_size, self.info.subgroup_max_size);
-        (self.has(wgpu::Features::SUBGROUP) && a == b && a >= 4 && a <= 64).then_some(a)
+        (self.has(wgpu::Features::SUBGROUP) && a == b && (4..=64).contains(&a)).then_some(a)
     }
 
     /// Turn an error the uncaptured handler recorded into `Err`.

@@ -112,7 +112,7 @@ impl GpuTensor {
     /// Rows = product of all dims but the last; cols = the last dim (1 for a scalar).
     pub fn rows_cols(&self) -> (usize, usize) {
         let c = self.shape.last().copied().unwrap_or(1);
-        (if c == 0 { 0 } else { self.numel() / c }, c)
+        (self.numel().checked_div(c).unwrap_or(0), c)
     }
     /// Same buffer, other shape (caller checks the element count).
     pub(crate) fn with_shape(&self, shape: &[usize]) -> GpuTensor {

@@ -180,7 +180,7 @@ fn shuffle(be: &GpuBackend, op: &str, x: &GpuTensor, dir: usize) -> Result<GpuTe
     }
     // small-side dims (C = channels / 8 on the small side)
     let (c, d, h, w, os) = if dir == 0 {
-        if s[1] % 8 != 0 {
+        if !s[1].is_multiple_of(8) {
             return Err(Error::shape(
                 op,
                 format!("x {s:?}: channels must be a multiple of 8"),
@@ -194,7 +194,7 @@ fn shuffle(be: &GpuBackend, op: &str, x: &GpuTensor, dir: usize) -> Result<GpuTe
             vec![s[0], s[1] / 8, s[2] * 2, s[3] * 2, s[4] * 2],
         )
     } else {
-        if s[2] % 2 != 0 || s[3] % 2 != 0 || s[4] % 2 != 0 {
+        if !s[2].is_multiple_of(2) || !s[3].is_multiple_of(2) || !s[4].is_multiple_of(2) {
             return Err(Error::shape(op, format!("x {s:?}: D, H, W must be even")));
         }
         (

@@ -18,7 +18,9 @@ pub fn timestep_embedding(be: &GpuBackend, t: &[f32], dim: usize) -> Result<GpuT
     // frequencies rounded on the host exactly like the CPU reference (f32 exp of (−ln 1e4·i)/half)
     let half = dim / 2;
     let nl = -(10000f64.ln()) as f32;
-    let freqs: Vec<f32> = (0..half).map(|i| ((nl * i as f32) / half as f32).exp()).collect();
+    let freqs: Vec<f32> = (0..half)
+        .map(|i| ((nl * i as f32) / half as f32).exp())
+        .collect();
     let ff = be.upload_host(&[half], crate::HostData::F32(&freqs))?;
     let y = be.alloc("timestep_embedding", &[t.len(), dim])?;
     let k = Kernel::new(

@@ -62,7 +62,7 @@ pub fn slice_last(be: &GpuBackend, x: &GpuTensor, start: usize, len: usize) -> R
         ));
     }
     be.require_f32("slice_last", &[("x", x)])?;
-    let rows = if c == 0 { 0 } else { x.numel() / c };
+    let rows = x.numel().checked_div(c).unwrap_or(0);
     let mut os = s.to_vec();
     *os.last_mut().expect("rank ≥ 1") = len;
     let y = be.alloc("slice_last", &os)?;

@@ -222,6 +222,7 @@ fn subgroup_source(sg: usize, rm: usize, cn: usize, f16: bool, vec: bool) -> Str
     s
 }
 
+#[allow(clippy::too_many_arguments)]
 fn linear_subgroup(
     be: &GpuBackend,
     sg: usize,
@@ -235,7 +236,7 @@ fn linear_subgroup(
 ) -> Result<()> {
     let (rm, cn) = sg_tile();
     let f16 = w.dtype == DType::F16;
-    let vec = k % sg == 0 && sg % 8 == 0;
+    let vec = k.is_multiple_of(sg) && sg.is_multiple_of(8);
     let src = subgroup_source(sg, rm, cn, f16, vec);
     let tag = format!("// sg{sg} rm{rm} cn{cn} f16 {f16} vec {vec}\n");
     let defs = tag + &f16_const("BIAS_F16", b);
@@ -285,11 +286,7 @@ pub fn linear_with(
             ));
         }
     }
-    let m = if k == 0 {
-        xs[..xs.len() - 1].iter().product()
-    } else {
-        x.numel() / k
-    };
+    let m: usize = xs[..xs.len() - 1].iter().product();
     let mut os = xs.to_vec();
     *os.last_mut().expect("rank ≥ 1") = n;
     let y = be.alloc(op, &os)?;
@@ -346,7 +343,7 @@ pub fn linear_backward(be: &GpuBackend, dy: &GpuTensor, w: &GpuTensor) -> Result
         ));
     }
     let (n, k) = (ws[0], ws[1]);
-    let m = if n == 0 { 0 } else { dy.numel() / n };
+    let m = dy.numel().checked_div(n).unwrap_or(0);
     let mut os = ds.to_vec();
     *os.last_mut().expect("rank ≥ 1") = k;
     let y = be.alloc(op, &os)?;
