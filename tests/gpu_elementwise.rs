@@ -102,8 +102,7 @@ fn oversized_requests_are_err() {
     // beyond max_buffer_size
     let e = be
         .zeros(&[1 << 20, 1 << 12])
-        .err()
-        .expect("16 GiB request must fail");
+        .expect_err("16 GiB request must fail");
     assert!(e.to_string().contains("max_buffer_size"), "{e}");
     // overflowing element count
     assert!(be.zeros(&[usize::MAX / 2, 4]).is_err());
@@ -112,10 +111,7 @@ fn oversized_requests_are_err() {
     let n = maxb / 4 + 64;
     if (n as u64) * 4 <= be.ctx.limits.max_buffer_size {
         let x = be.zeros(&[n]).unwrap();
-        let e = be
-            .scale(&x, 2.0)
-            .err()
-            .expect("oversized binding must fail");
+        let e = be.scale(&x, 2.0).expect_err("oversized binding must fail");
         assert!(
             e.to_string().contains("max_storage_buffer_binding_size"),
             "{e}"
