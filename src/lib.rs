@@ -9,6 +9,7 @@
 
 pub mod backend;
 pub mod cli;
+pub mod conditioning;
 pub mod error;
 pub mod flow;
 pub mod geometry;

@@ -61,16 +61,8 @@ impl ModelDir {
         let need = |key: &str| -> Result<Checkpoint> {
             let p =
                 named(key).ok_or_else(|| Error::format(&pj, format!("models.{key} is missing")))?;
-            Checkpoint::open(&p).map_err(|e| match e {
-                Error::Io { path, source } => Error::format(
-                    &pj,
-                    format!(
-                        "models.{key} names {}, which cannot be read: {path}: {source}",
-                        p.display()
-                    ),
-                ),
-                other => other,
-            })
+            Checkpoint::open(&p)
+                .map_err(|e| Error::format(&pj, format!("models.{key} names {}: {e}", p.display())))
         };
         let flow = need("sparse_structure_flow_model")?;
         let decoder = need("sparse_structure_decoder")?;
@@ -154,6 +146,8 @@ pub struct Reconstruction {
     pub guidance: GuidanceParams,
     pub seed: u64,
     pub timings: Vec<(String, f64)>,
+    /// What the image preprocessing did (filled by the caller that built the condition).
+    pub preprocessing: serde_json::Value,
 }
 
 /// A loaded model folder on a backend.
@@ -349,6 +343,7 @@ impl<'b, B: Backend> Reconstructor<'b, B> {
                 guidance: self.options.guidance.clone(),
                 seed: self.options.seed,
                 timings,
+                preprocessing: serde_json::Value::Null,
             });
         }
 
@@ -483,6 +478,7 @@ impl<'b, B: Backend> Reconstructor<'b, B> {
             guidance: gp,
             seed: self.options.seed,
             timings,
+            preprocessing: serde_json::Value::Null,
         })
     }
 

@@ -2,19 +2,39 @@
 
 use super::args::Args;
 use super::backend_choice::BackendKind;
+use crate::conditioning::{
+    find_dinov2, image_condition, prepare_image_inputs, ImageInputs, ImageOptions, MaskSource,
+};
 use crate::flow::SamplerParams;
 use crate::guidance::{GuidanceKind, GuidanceParams};
+use crate::models::dinov2::{Dinov2, Dinov2Weights};
 use crate::pipeline::{ModelDir, ReconstructOptions, Reconstruction, Reconstructor};
 use crate::weights::safetensors::{write_f32, SafeTensors};
 use crate::{Error, Result};
 use serde_json::json;
 use std::path::{Path, PathBuf};
 
+/// Where the condition tokens come from.
+enum Source {
+    Tokens(Vec<f32>, Vec<usize>),
+    Image(Box<ImageInputs>, Box<Dinov2Weights>),
+}
+
 pub const HELP: &str = "\
-contactgen reconstruct [--model DIR] (--cond COND.safetensors) [--contacts FILE] --out DIR
+contactgen reconstruct [--model DIR] (--image RGB --mask MASK | --cond COND.safetensors)
+                       [--contacts FILE] --out DIR
   --model DIR            folder with pipeline.json + the checkpoints it names
                          (default: the embedded assets/default-model)
-  --cond FILE            safetensors holding `cond` [1, N, C]
+  --image FILE           the RGB (or RGBA) image
+  --mask FILE            Amodal3R gray mask: < 127 occluded, > 230 background, else visible
+  --visible-mask FILE    instead of --mask: visible part (> 127) [--occluder-mask FILE]
+  --crop visible|none    the visible-part crop of method.md §4 (default visible)
+  --crop-fraction F      longest visible side / output side (default 0.68)
+  --crop-left-offset F   left shift of the centred mask, fraction of the side (default 0)
+  --erode-kernel N       dilation of the occluded mask (default 3; 0 = none)
+  --dinov2 PATH          DINOv2 weights (.pth, .safetensors or HF folder; default: in --model)
+  --save-inputs          write the 518² image and masks fed to the networks into --out
+  --cond FILE            instead of an image: safetensors holding `cond` [1, N, C]
   --contacts FILE        text, one `x y z` per line (unit frame), # comments; none = unguided
   --guidance KIND        none | voxel | latent | feature (default feature)
   --seed N               noise seed (default 42)      --noise FILE   `noise` [1,8,R,R,R] instead
@@ -47,7 +67,7 @@ pub fn default_model_dir() -> PathBuf {
 }
 
 pub fn run(argv: &[String]) -> Result<i32> {
-    let a = Args::parse(argv, &["quiet", "help"])?;
+    let a = Args::parse(argv, &["quiet", "help", "save-inputs"])?;
     if a.flag("help") {
         print!("{HELP}");
         return Ok(0);
@@ -79,6 +99,17 @@ pub fn run(argv: &[String]) -> Result<i32> {
     }
     let quiet = a.flag("quiet");
     let cond_path = a.get("cond").map(PathBuf::from);
+    let image = a.get("image").map(PathBuf::from);
+    let mask = a.get("mask").map(PathBuf::from);
+    let visible_mask = a.get("visible-mask").map(PathBuf::from);
+    let occluder_mask = a.get("occluder-mask").map(PathBuf::from);
+    let crop_mode = a.get("crop").unwrap_or("visible").to_string();
+    let mut crop = crate::vision::crop::CropParams::default();
+    crop.fraction = a.parse_or("crop-fraction", crop.fraction)?;
+    crop.left_offset = a.parse_or("crop-left-offset", crop.left_offset)?;
+    let kernel_size: usize = a.parse_or("erode-kernel", 3)?;
+    let dinov2 = a.get("dinov2").map(PathBuf::from);
+    let save_inputs = a.flag("save-inputs");
     let contacts_path = a.get("contacts").map(PathBuf::from);
     let noise_path = a.get("noise").map(PathBuf::from);
     let steps: Option<usize> = a.parse_opt("steps")?;
@@ -110,19 +141,81 @@ pub fn run(argv: &[String]) -> Result<i32> {
         sampler.sigma_min = s;
     }
     sampler.validate()?;
-    let cond_path = cond_path
-        .ok_or_else(|| Error::usage("missing --cond COND.safetensors (the condition tokens)"))?;
-    let (cond, cond_shape) = read_tensor(&cond_path, "cond")?;
-    let want_c = match &md.flow.config {
-        crate::weights::config::ModelConfig::Flow(f) => f.cond_channels,
-        _ => unreachable!("ModelDir checks the flow class"),
+    let (want_c, amodal) = match &md.flow.config {
+        crate::weights::config::ModelConfig::Flow(f) => (f.cond_channels, f.amodal),
+        _ => {
+            return Err(Error::invalid(
+                "pipeline.json's sparse_structure_flow_model is not a flow model",
+            ))
+        }
     };
-    if cond_shape.len() != 3 || cond_shape[0] != 1 || cond_shape[2] != want_c {
-        return Err(Error::format(
-            &cond_path,
-            format!("tensor cond: shape {cond_shape:?} where [1, N, {want_c}] was expected (the model's cond_channels)"),
-        ));
-    }
+    // the condition: from a file, or image + masks (host preprocessing and DINOv2 weights are
+    // read and checked here, before any GPU work)
+    let source = match (&cond_path, &image) {
+        (Some(_), Some(_)) => return Err(Error::usage("give either --cond or --image, not both")),
+        (None, None) => {
+            return Err(Error::usage(
+                "missing --image IMAGE --mask MASK (or --cond COND.safetensors)",
+            ))
+        }
+        (Some(cp), None) => {
+            let (cond, cond_shape) = read_tensor(cp, "cond")?;
+            if cond_shape.len() != 3 || cond_shape[0] != 1 || cond_shape[2] != want_c {
+                return Err(Error::format(
+                    cp,
+                    format!("tensor cond: shape {cond_shape:?} where [1, N, {want_c}] was expected (the model's cond_channels)"),
+                ));
+            }
+            Source::Tokens(cond, cond_shape)
+        }
+        (None, Some(img)) => {
+            let masks = match (&mask, &visible_mask) {
+                (Some(m), None) => MaskSource::Gray(m.clone()),
+                (None, Some(v)) => MaskSource::Separate {
+                    visible: v.clone(),
+                    occluder: occluder_mask.clone(),
+                },
+                (Some(_), Some(_)) => {
+                    return Err(Error::usage(
+                        "give either --mask or --visible-mask, not both",
+                    ))
+                }
+                (None, None) => {
+                    return Err(Error::usage(
+                        "--image needs --mask MASK (or --visible-mask)",
+                    ))
+                }
+            };
+            let crop = match crop_mode.as_str() {
+                "visible" => Some(crop),
+                "none" => None,
+                o => {
+                    return Err(Error::usage(format!(
+                        "--crop {o:?}: expected visible or none"
+                    )))
+                }
+            };
+            let opts = ImageOptions {
+                image: img.clone(),
+                masks,
+                crop,
+                kernel_size,
+            };
+            let inputs = prepare_image_inputs(&opts, amodal)?;
+            let dpath = find_dinov2(&model, md.image_cond_model.as_deref(), dinov2.as_deref())?;
+            let w = Dinov2Weights::open(&dpath)?;
+            if w.config.embed_dim != want_c {
+                return Err(Error::format(
+                    &dpath,
+                    format!(
+                        "DINOv2 width {} does not match the flow model's cond_channels {want_c}",
+                        w.config.embed_dim
+                    ),
+                ));
+            }
+            Source::Image(Box::new(inputs), Box::new(w))
+        }
+    };
     let contacts: Vec<[f32; 3]> = match &contacts_path {
         Some(p) => crate::geometry::read_contacts(p)?
             .iter()
@@ -143,10 +236,29 @@ pub fn run(argv: &[String]) -> Result<i32> {
     };
     std::fs::create_dir_all(&out).map_err(|e| Error::io(&out, e))?;
     let t0 = std::time::Instant::now();
-    let rec = crate::with_backend!(backend, |be| {
+    let mut preprocessing = serde_json::Value::Null;
+    if let Source::Image(inputs, _) = &source {
+        preprocessing = inputs.report.clone();
+        if save_inputs {
+            crate::conditioning::save_inputs(inputs, &out)?;
+        }
+    }
+    let mut rec = crate::with_backend!(backend, |be| {
+        let t_enc = std::time::Instant::now();
+        let (cond, cond_shape) = match &source {
+            Source::Tokens(c, s) => (c.clone(), s.clone()),
+            Source::Image(inputs, w) => {
+                let dino = Dinov2::load(be, w)?;
+                image_condition(be, &dino, inputs)?
+            }
+        };
+        let enc_secs = t_enc.elapsed().as_secs_f64();
         let r = Reconstructor::from_dir(be, &md, opts.clone())?;
-        r.reconstruct(&cond, &cond_shape, &contacts)
+        let mut rec = r.reconstruct(&cond, &cond_shape, &contacts)?;
+        rec.timings.insert(0, ("condition".to_string(), enc_secs));
+        Ok::<_, Error>(rec)
     })?;
+    rec.preprocessing = preprocessing;
     write_outputs(
         &out,
         &rec,
@@ -211,6 +323,7 @@ pub fn write_outputs(
     let report = json!({
         "model": model.display().to_string(),
         "seed": rec.seed,
+        "preprocessing": rec.preprocessing,
         "sampler": {"steps": s.steps, "cfg_strength": s.cfg_strength, "cfg_interval": s.cfg_interval,
                     "rescale_t": s.rescale_t, "sigma_min": s.sigma_min},
         "guidance": {"kind": g.kind.name(), "lambda": g.lambda, "repetitions": g.repetitions,

@@ -186,9 +186,10 @@ mod tests {
     fn pairs_skip_offsets_leaving_the_grid() {
         let p = neighbourhood_pairs([0, 5, 5], [5, 5, 5], 2, 16, 0);
         assert_eq!(p.len(), 3 * 25, "dx ∈ {{0,1,2}} only");
-        let q = neighbourhood_pairs([8, 8, 8], [8, 8, 8], 10, 64, 100);
+        let q = neighbourhood_pairs([20, 30, 40], [12, 50, 40], 10, 64, 100);
         assert_eq!(q.len(), 21 * 21 * 21);
-        assert!(q.iter().all(|&(i, j)| j as usize == i as usize + 100));
+        let shift = (row([12, 50, 40], 64) as i64) - (row([20, 30, 40], 64) as i64);
+        assert!(q.iter().all(|&(i, j)| j as i64 == i as i64 + 100 + shift));
     }
 
     #[test]

@@ -330,6 +330,25 @@ impl Dinov2Weights {
         }
     }
 
+    /// Write the weights in the hub layout: `<stem>.safetensors` (F32) and `<stem>.json`
+    /// (`{"args": {...}}`, read back by [`Dinov2Weights::open`]).
+    pub fn save_hub(&self, stem: &Path) -> Result<()> {
+        let views: Vec<(&str, &[usize], HostData<'_>)> = self
+            .tensors
+            .iter()
+            .map(|(k, (s, h))| (k.as_str(), s.as_slice(), h.as_host_data()))
+            .collect();
+        crate::weights::safetensors::write(&stem.with_extension("safetensors"), &views)?;
+        let c = &self.config;
+        let j = serde_json::json!({"args": {"img_size": c.img_size, "patch_size": c.patch_size,
+            "embed_dim": c.embed_dim, "depth": c.depth, "num_heads": c.num_heads,
+            "mlp_ratio": c.mlp_hidden as f64 / c.embed_dim as f64,
+            "num_register_tokens": c.num_register_tokens}});
+        let jp = stem.with_extension("json");
+        std::fs::write(&jp, serde_json::to_string_pretty(&j).expect("json"))
+            .map_err(|e| Error::io(&jp, e))
+    }
+
     /// Every expected key present with its shape, nothing else.
     fn check(&self) -> Result<()> {
         let exp = self.config.expected();

@@ -1,0 +1,265 @@
+//! `contactgen reconstruct` end to end on tiny model folders (the test writes `pipeline.json`
+//! next to random tiny checkpoints): from a condition file and from a PNG + mask (with a tiny
+//! random DINOv2 at 518²), writing a readable mesh, `occupancy.safetensors` and `report.json`;
+//! and the clear errors for bad inputs.
+
+mod common;
+
+use common::{fixture, scratch_dir};
+use contactgen::flow::rng::Rng;
+use contactgen::models::dinov2::{Dinov2Config, Dinov2Weights};
+use contactgen::models::random::write_tiny_model_dir;
+use contactgen::weights::safetensors::{write_f32, SafeTensors};
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_contactgen"))
+}
+
+/// Amodal3R tiny folder (flow at 8³, cond width 16) with a tiny DINOv2 at 518² of width 16.
+fn amodal_dir(name: &str) -> PathBuf {
+    let d = scratch_dir(name);
+    write_tiny_model_dir(&d, true, 8, 32, 16, &[16, 8, 8], 11).unwrap();
+    let cfg = Dinov2Config {
+        embed_dim: 16,
+        depth: 1,
+        num_heads: 2,
+        mlp_hidden: 32,
+        ..Dinov2Config::vitl14_reg()
+    };
+    Dinov2Weights::random(cfg, 5)
+        .save_hub(&d.join("dinov2_vitl14_reg"))
+        .unwrap();
+    d
+}
+
+fn contacts(d: &Path) -> PathBuf {
+    let p = d.join("contacts.txt");
+    std::fs::write(
+        &p,
+        "# three contacts\n0.30 -0.20 0.10\n-0.25 0.30 -0.30\n\n0.1 0.35 0.3  # trailing comment\n",
+    )
+    .unwrap();
+    p
+}
+
+fn run(args: &[&str]) -> (bool, String) {
+    let o = bin().args(args).output().unwrap();
+    (
+        o.status.success(),
+        String::from_utf8_lossy(&o.stderr).to_string(),
+    )
+}
+
+#[test]
+fn reconstruct_from_image_and_mask_writes_mesh_report_and_inputs() {
+    let d = amodal_dir("rec_image");
+    let out = d.join("out");
+    let c = contacts(&d);
+    let (ok, err) = run(&[
+        "reconstruct",
+        "--model",
+        d.to_str().unwrap(),
+        "--image",
+        fixture("amodal_preprocess.rgb.png").to_str().unwrap(),
+        "--mask",
+        fixture("amodal_preprocess.mask.png").to_str().unwrap(),
+        "--contacts",
+        c.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--backend",
+        "cpu",
+        "--steps",
+        "4",
+        "--save-inputs",
+        "--quiet",
+    ]);
+    assert!(ok, "{err}");
+    let mesh = contactgen::geometry::read_mesh(&out.join("mesh.ply")).unwrap();
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    assert_eq!(
+        report["mesh"]["faces"].as_u64().unwrap() as usize,
+        mesh.faces.len()
+    );
+    assert_eq!(report["guidance"]["kind"], "feature");
+    assert_eq!(report["sampler"]["steps"], 4);
+    assert_eq!(report["energies_per_step"].as_array().unwrap().len(), 4);
+    assert_eq!(report["contacts"].as_array().unwrap().len(), 3);
+    assert!(
+        report["preprocessing"]["crop"]["scale"].is_array(),
+        "crop recorded: {}",
+        report["preprocessing"]
+    );
+    for k in [
+        "condition",
+        "reference_pass",
+        "guided_pass",
+        "decode",
+        "mesh",
+        "total",
+    ] {
+        assert!(
+            report["timings_s"][k].is_number(),
+            "timing {k} missing: {}",
+            report["timings_s"]
+        );
+    }
+    let occ = SafeTensors::open(&out.join("occupancy.safetensors")).unwrap();
+    assert_eq!(occ.tensor("logits").unwrap().shape, &[1, 1, 32, 32, 32]);
+    assert_eq!(
+        occ.tensor("reference.latent").unwrap().shape,
+        &[1, 8, 8, 8, 8]
+    );
+    for f in ["input_image.png", "input_visible.png", "input_occluded.png"] {
+        let img = contactgen::vision::image_io::load_image(&out.join(f)).unwrap();
+        assert_eq!((img.width, img.height), (518, 518), "{f}");
+    }
+}
+
+#[test]
+fn reconstruct_from_condition_file_all_guidance_kinds_and_formats() {
+    let d = scratch_dir("rec_cond");
+    write_tiny_model_dir(&d, false, 8, 32, 16, &[16, 8, 8], 3).unwrap();
+    let cond = d.join("cond.safetensors");
+    write_f32(
+        &cond,
+        &[("cond", &[1, 9, 16], &Rng::new(1).normals(9 * 16))],
+    )
+    .unwrap();
+    let c = contacts(&d);
+    for (kind, fmt) in [("none", "obj"), ("voxel", "glb"), ("latent", "ply")] {
+        let out = d.join(format!("out_{kind}"));
+        let (ok, err) = run(&[
+            "reconstruct",
+            "--model",
+            d.to_str().unwrap(),
+            "--cond",
+            cond.to_str().unwrap(),
+            "--contacts",
+            c.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--backend",
+            "cpu",
+            "--guidance",
+            kind,
+            "--steps",
+            "3",
+            "--mesh-format",
+            fmt,
+            "--quiet",
+            "--fine-radius",
+            "3",
+        ]);
+        assert!(ok, "{kind}: {err}");
+        let m = contactgen::geometry::read_mesh(&out.join(format!("mesh.{fmt}"))).unwrap();
+        let r: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap())
+                .unwrap();
+        assert_eq!(
+            r["mesh"]["faces"].as_u64().unwrap() as usize,
+            m.faces.len(),
+            "{kind}"
+        );
+        assert_eq!(r["guidance"]["applied"], kind != "none");
+    }
+}
+
+#[test]
+fn bad_inputs_give_clear_errors() {
+    let d = amodal_dir("rec_bad");
+    let out = d.join("out");
+    let rgb = fixture("amodal_preprocess.rgb.png");
+    let mask = fixture("amodal_preprocess.mask.png");
+    let base = |extra: &[&str]| -> (bool, String) {
+        let mut a = vec![
+            "reconstruct",
+            "--model",
+            d.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--backend",
+            "cpu",
+            "--steps",
+            "2",
+            "--quiet",
+        ];
+        a.extend_from_slice(extra);
+        run(&a)
+    };
+    // a contact file with a bad line: the error names the file and the line
+    let bad = d.join("bad_contacts.txt");
+    std::fs::write(&bad, "0 0 0\n0.1 zero 0.2\n").unwrap();
+    let (ok, err) = base(&[
+        "--image",
+        rgb.to_str().unwrap(),
+        "--mask",
+        mask.to_str().unwrap(),
+        "--contacts",
+        bad.to_str().unwrap(),
+    ]);
+    assert!(
+        !ok && err.contains("bad_contacts.txt") && err.contains('2'),
+        "{err}"
+    );
+    // a mask whose size differs from the image
+    let small = d.join("small_mask.png");
+    contactgen::vision::image_io::save_png(
+        &contactgen::vision::image_io::Image8::from_vec(10, 10, 1, vec![188; 100]).unwrap(),
+        &small,
+    )
+    .unwrap();
+    let (ok, err) = base(&[
+        "--image",
+        rgb.to_str().unwrap(),
+        "--mask",
+        small.to_str().unwrap(),
+    ]);
+    assert!(
+        !ok && err.contains("small_mask.png") && err.contains("10×10"),
+        "{err}"
+    );
+    // an empty visible region
+    let empty = d.join("empty_mask.png");
+    contactgen::vision::image_io::save_png(
+        &contactgen::vision::image_io::Image8::from_vec(200, 160, 1, vec![255; 200 * 160]).unwrap(),
+        &empty,
+    )
+    .unwrap();
+    let (ok, err) = base(&[
+        "--image",
+        rgb.to_str().unwrap(),
+        "--mask",
+        empty.to_str().unwrap(),
+    ]);
+    assert!(!ok && err.contains("visible"), "{err}");
+    // a non-image file
+    let junk = d.join("junk.png");
+    std::fs::write(&junk, b"this is not a png").unwrap();
+    let (ok, err) = base(&[
+        "--image",
+        junk.to_str().unwrap(),
+        "--mask",
+        mask.to_str().unwrap(),
+    ]);
+    assert!(!ok && err.contains("junk.png"), "{err}");
+    // a condition of the wrong width
+    let cond = d.join("cond.safetensors");
+    write_f32(&cond, &[("cond", &[1, 4112, 24], &vec![0.0; 4112 * 24])]).unwrap();
+    let (ok, err) = base(&["--cond", cond.to_str().unwrap()]);
+    assert!(!ok && err.contains("cond") && err.contains("16"), "{err}");
+    // a checkpoint named by pipeline.json that does not exist
+    let pj = d.join("pipeline.json");
+    let text = std::fs::read_to_string(&pj)
+        .unwrap()
+        .replace("ckpts/ss_dec", "ckpts/missing_dec");
+    std::fs::write(&pj, text).unwrap();
+    let (ok, err) = base(&["--cond", cond.to_str().unwrap()]);
+    assert!(
+        !ok && err.contains("missing_dec") && err.contains("sparse_structure_decoder"),
+        "{err}"
+    );
+}
