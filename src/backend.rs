@@ -123,6 +123,10 @@ pub trait Backend {
     fn flush(&self) -> Result<()> {
         Ok(())
     }
+    /// Submit pending work and wait until the device has finished it (for stage timings).
+    fn sync(&self) -> Result<()> {
+        self.flush()
+    }
     /// The same data under another shape with the same element count (no copy where possible).
     fn reshape(&self, t: &Self::Tensor, shape: &[usize]) -> Result<Self::Tensor>;
 

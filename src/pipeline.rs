@@ -255,6 +255,7 @@ impl<'b, B: Backend> Reconstructor<'b, B> {
                 }
             },
         )?;
+        self.be.sync()?;
         Ok((out, t0.elapsed().as_secs_f64()))
     }
 

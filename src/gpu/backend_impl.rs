@@ -243,6 +243,10 @@ impl Backend for GpuBackend {
         crate::ops::guidance::gpu::pair_energy(self, kind, x, y, pairs)
     }
 
+    fn sync(&self) -> Result<()> {
+        GpuBackend::sync(self)
+    }
+
     fn memory_stats(&self) -> Option<(u64, u64)> {
         Some(self.memory())
     }
