@@ -218,7 +218,8 @@ fn gpu_energy_gradients_match_cpu() {
             be.download(&g.grad).unwrap(),
         )
     }
-    let pairs: [(&str, (f32, Vec<f32>), (f32, Vec<f32>)); 3] = [
+    type EnergyGrad = (f32, Vec<f32>);
+    let pairs: [(&str, EnergyGrad, EnergyGrad); 3] = [
         (
             "J_feat",
             grad(&cpu, &sc, &mut feature_hook(&cpu, &sc), &x_h),

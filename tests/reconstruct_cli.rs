@@ -77,7 +77,7 @@ fn reconstruct_from_image_and_mask_writes_mesh_report_and_inputs() {
         "--quiet",
     ]);
     assert!(ok, "{err}");
-    let mesh = contactgen::geometry::read_mesh(&out.join("mesh.ply")).unwrap();
+    let mesh = contactgen::geometry::read_mesh(out.join("mesh.ply")).unwrap();
     let report: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
     assert_eq!(
@@ -155,7 +155,7 @@ fn reconstruct_from_condition_file_all_guidance_kinds_and_formats() {
             "3",
         ]);
         assert!(ok, "{kind}: {err}");
-        let m = contactgen::geometry::read_mesh(&out.join(format!("mesh.{fmt}"))).unwrap();
+        let m = contactgen::geometry::read_mesh(out.join(format!("mesh.{fmt}"))).unwrap();
         let r: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap())
                 .unwrap();

@@ -114,7 +114,7 @@ impl SamplerParams {
         if self.steps == 0 {
             return Err(Error::invalid("sampler steps must be at least 1"));
         }
-        if !(self.rescale_t > 0.0) {
+        if self.rescale_t.is_nan() || self.rescale_t <= 0.0 {
             return Err(Error::invalid(format!(
                 "rescale_t must be > 0, got {}",
                 self.rescale_t

@@ -379,7 +379,7 @@ impl Dinov2Weights {
                 format!("unexpected tensor {k:?} for this DINOv2 config"),
             ));
         }
-        if self.config.embed_dim % self.config.num_heads != 0 {
+        if !self.config.embed_dim.is_multiple_of(self.config.num_heads) {
             return Err(Error::invalid(format!(
                 "DINOv2 embed_dim {} is not divisible by num_heads {}",
                 self.config.embed_dim, self.config.num_heads

@@ -519,7 +519,7 @@ impl<B: Backend> FlowModel<B> {
         let mut block_out = vec![None; self.cfg.num_blocks];
         let mut block_in = Vec::new();
         let mut mods = Vec::new();
-        for i in 0..self.cfg.num_blocks {
+        for (i, out) in block_out.iter_mut().enumerate() {
             let m = self.mods(be, &temb_act, &self.blocks[i])?;
             if record {
                 block_in.push(h.clone());
@@ -527,7 +527,7 @@ impl<B: Backend> FlowModel<B> {
             let (h_next, _) = self.block_fwd(be, i, &h, &m, cond, false)?;
             h = h_next;
             if taps.contains(&i) {
-                block_out[i] = Some(h.clone());
+                *out = Some(h.clone());
             }
             if record {
                 mods.push(m);
