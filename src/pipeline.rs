@@ -245,10 +245,16 @@ impl<'b, B: Backend> Reconstructor<'b, B> {
             hook,
             &mut rng,
             false,
-            |k, t| {
+            |k, t, e: &[B::Tensor]| {
                 if !quiet {
+                    // reading J back syncs the device once per step; --quiet avoids it
+                    let energy = e
+                        .last()
+                        .and_then(|j| self.be.download(j).ok())
+                        .map(|v| format!(" J={:.6}", v[0]))
+                        .unwrap_or_default();
                     eprintln!(
-                        "{label} step {}/{steps} t={t:.4} {:.2}s",
+                        "{label} step {}/{steps} t={t:.4}{energy} {:.2}s",
                         k + 1,
                         t0.elapsed().as_secs_f64()
                     );

@@ -49,7 +49,7 @@ fn run<B: Backend>(be: &B, tol: f32) {
         &mut NoHook,
         &mut Rng::new(0),
         true,
-        |_, _| {},
+        |_, _, _| {},
     )
     .unwrap();
     for (k, s) in out.steps.iter().enumerate() {

@@ -225,7 +225,8 @@ pub struct SampleOutput<B: Backend> {
 }
 
 /// Run the Euler sampler from `noise` (x at t = 1). `neg` is the all-zero condition (only used
-/// on CFG steps). `rng` draws the re-noising noise of recurrent guidance.
+/// on CFG steps). `rng` draws the re-noising noise of recurrent guidance. `progress(k, t, J)` is
+/// called after each step with that step's energies (device tensors; reading them syncs).
 #[allow(clippy::too_many_arguments)]
 pub fn sample<B: Backend>(
     be: &B,
@@ -237,7 +238,7 @@ pub fn sample<B: Backend>(
     hook: &mut dyn StepHook<B>,
     rng: &mut Rng,
     keep_steps: bool,
-    mut progress: impl FnMut(usize, f64),
+    mut progress: impl FnMut(usize, f64, &[B::Tensor]),
 ) -> Result<SampleOutput<B>> {
     params.validate()?;
     let ts = params.schedule();
@@ -298,7 +299,7 @@ pub fn sample<B: Backend>(
                 x = x_prev;
             }
         }
-        progress(k, t);
+        progress(k, t, &energies);
         steps.push(StepRecord {
             t,
             model_t,
