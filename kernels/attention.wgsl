@@ -86,6 +86,7 @@ fn fwd(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) l
 
 // @section bwd_dq
 // di_i = dO_i·O_i; dq_i = scale·Σ_j p_ij (dO_i·v_j − di_i) k_j, p_ij = exp(s_ij − lse_i).
+// Head vectors as D4 vec4s (see fwd: plain f32 arrays of D ≥ 48 went wrong on llvmpipe).
 struct P { b: u32, h: u32, lq: u32, lk: u32, has_bias: u32, scale: f32 }
 @group(0) @binding(0) var<uniform> p: P;
 @group(0) @binding(1) var<storage, read> q: array<f32>;
@@ -97,8 +98,25 @@ struct P { b: u32, h: u32, lq: u32, lk: u32, has_bias: u32, scale: f32 }
 @group(0) @binding(7) var<storage, read> lse: array<f32>;
 @group(0) @binding(8) var<storage, read_write> di: array<f32>;
 @group(0) @binding(9) var<storage, read_write> dq: array<f32>;
-var<workgroup> ks: array<f32, KT * D>;
-var<workgroup> vs: array<f32, KT * D>;
+const D4: u32 = (D + 3u) / 4u;
+var<workgroup> ks: array<vec4<f32>, KT * D4>;
+var<workgroup> vs: array<vec4<f32>, KT * D4>;
+fn ld4(which: u32, base: u32, c4: u32) -> vec4<f32> {
+    var r = vec4<f32>(0.0);
+    for (var c = 0u; c < 4u; c++) {
+        if (c4 * 4u + c < D) {
+            let i = base + c4 * 4u + c;
+            switch which {
+                case 0u: { r[c] = q[i]; }
+                case 1u: { r[c] = k[i]; }
+                case 2u: { r[c] = v[i]; }
+                case 3u: { r[c] = o[i]; }
+                default: { r[c] = dout[i]; }
+            }
+        }
+    }
+    return r;
+}
 @compute @workgroup_size(64)
 fn bwd_dq(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let bh = wid.y;
@@ -108,49 +126,52 @@ fn bwd_dq(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index
     let qc = min(qi, p.lq - 1u);
     let hd = p.h * D;
     let qbase = (bi * p.lq + qc) * hd + hi * D;
-    var qv: array<f32, D>;
-    var dov: array<f32, D>;
-    var acc: array<f32, D>;
-    var dsum = 0.0;
-    for (var d = 0u; d < D; d++) {
-        qv[d] = q[qbase + d] * p.scale;
-        dov[d] = dout[qbase + d];
-        dsum += dov[d] * o[qbase + d];
-        acc[d] = 0.0;
+    var qv: array<vec4<f32>, D4>;
+    var dov: array<vec4<f32>, D4>;
+    var acc: array<vec4<f32>, D4>;
+    var dsum4 = vec4<f32>(0.0);
+    for (var d = 0u; d < D4; d++) {
+        qv[d] = ld4(0u, qbase, d) * p.scale;
+        dov[d] = ld4(4u, qbase, d);
+        dsum4 += dov[d] * ld4(3u, qbase, d);
+        acc[d] = vec4<f32>(0.0);
     }
+    let dsum = dsum4.x + dsum4.y + dsum4.z + dsum4.w;
     let ls = lse[bh * p.lq + qc];
     for (var k0 = 0u; k0 < p.lk; k0 += KT) {
-        for (var e = lid; e < KT * D; e += 64u) {
-            let kj = k0 + e / D;
+        for (var e = lid; e < KT * D4; e += 64u) {
+            let kj = k0 + e / D4;
             if (kj < p.lk) {
-                let g = (bi * p.lk + kj) * hd + hi * D + e % D;
-                ks[e] = k[g];
-                vs[e] = v[g];
+                let g = (bi * p.lk + kj) * hd + hi * D;
+                ks[e] = ld4(1u, g, e % D4);
+                vs[e] = ld4(2u, g, e % D4);
             }
         }
         workgroupBarrier();
         let kn = min(KT, p.lk - k0);
         for (var j = 0u; j < kn; j++) {
-            var s = 0.0;
-            var dp = 0.0;
-            for (var d = 0u; d < D; d++) {
-                s += qv[d] * ks[j * D + d];
-                dp += dov[d] * vs[j * D + d];
+            var s4 = vec4<f32>(0.0);
+            var dp4 = vec4<f32>(0.0);
+            for (var d = 0u; d < D4; d++) {
+                s4 += qv[d] * ks[j * D4 + d];
+                dp4 += dov[d] * vs[j * D4 + d];
             }
+            var s = s4.x + s4.y + s4.z + s4.w;
+            let dp = dp4.x + dp4.y + dp4.z + dp4.w;
             if (p.has_bias != 0u) { s += bias[bi * p.lk + k0 + j]; }
             let ds = exp(s - ls) * (dp - dsum);
-            for (var d = 0u; d < D; d++) { acc[d] += ds * ks[j * D + d]; }
+            for (var d = 0u; d < D4; d++) { acc[d] += ds * ks[j * D4 + d]; }
         }
         workgroupBarrier();
     }
     if (qi < p.lq) {
-        for (var d = 0u; d < D; d++) { dq[qbase + d] = acc[d] * p.scale; }
+        for (var d = 0u; d < D; d++) { dq[qbase + d] = acc[d / 4u][d % 4u] * p.scale; }
         di[bh * p.lq + qi] = dsum;
     }
 }
 
 // @section bwd_dkdv
-// dv_j = Σ_i p_ij dO_i; dk_j = Σ_i p_ij (dO_i·v_j − di_i)·scale·q_i.
+// dv_j = Σ_i p_ij dO_i; dk_j = Σ_i p_ij (dO_i·v_j − di_i)·scale·q_i. Head vectors as vec4s.
 struct P { b: u32, h: u32, lq: u32, lk: u32, has_bias: u32, scale: f32 }
 @group(0) @binding(0) var<uniform> p: P;
 @group(0) @binding(1) var<storage, read> q: array<f32>;
@@ -162,10 +183,26 @@ struct P { b: u32, h: u32, lq: u32, lk: u32, has_bias: u32, scale: f32 }
 @group(0) @binding(7) var<storage, read> di: array<f32>;
 @group(0) @binding(8) var<storage, read_write> dk: array<f32>;
 @group(0) @binding(9) var<storage, read_write> dv: array<f32>;
-var<workgroup> qs: array<f32, KT * D>;
-var<workgroup> dos: array<f32, KT * D>;
+const D4: u32 = (D + 3u) / 4u;
+var<workgroup> qs: array<vec4<f32>, KT * D4>;
+var<workgroup> dos: array<vec4<f32>, KT * D4>;
 var<workgroup> ls: array<f32, KT>;
 var<workgroup> dis: array<f32, KT>;
+fn ld4(which: u32, base: u32, c4: u32) -> vec4<f32> {
+    var r = vec4<f32>(0.0);
+    for (var c = 0u; c < 4u; c++) {
+        if (c4 * 4u + c < D) {
+            let i = base + c4 * 4u + c;
+            switch which {
+                case 0u: { r[c] = q[i]; }
+                case 1u: { r[c] = k[i]; }
+                case 2u: { r[c] = v[i]; }
+                default: { r[c] = dout[i]; }
+            }
+        }
+    }
+    return r;
+}
 @compute @workgroup_size(64)
 fn bwd_dkdv(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let bh = wid.y;
@@ -175,20 +212,25 @@ fn bwd_dkdv(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_ind
     let kc = min(kj, p.lk - 1u);
     let hd = p.h * D;
     let kbase = (bi * p.lk + kc) * hd + hi * D;
-    var kv: array<f32, D>;
-    var vv: array<f32, D>;
-    var ak: array<f32, D>;
-    var av: array<f32, D>;
-    for (var d = 0u; d < D; d++) { kv[d] = k[kbase + d]; vv[d] = v[kbase + d]; ak[d] = 0.0; av[d] = 0.0; }
+    var kv: array<vec4<f32>, D4>;
+    var vv: array<vec4<f32>, D4>;
+    var ak: array<vec4<f32>, D4>;
+    var av: array<vec4<f32>, D4>;
+    for (var d = 0u; d < D4; d++) {
+        kv[d] = ld4(1u, kbase, d);
+        vv[d] = ld4(2u, kbase, d);
+        ak[d] = vec4<f32>(0.0);
+        av[d] = vec4<f32>(0.0);
+    }
     var bj = 0.0;
     if (p.has_bias != 0u) { bj = bias[bi * p.lk + kc]; }
     for (var i0 = 0u; i0 < p.lq; i0 += KT) {
-        for (var e = lid; e < KT * D; e += 64u) {
-            let qi = i0 + e / D;
+        for (var e = lid; e < KT * D4; e += 64u) {
+            let qi = i0 + e / D4;
             if (qi < p.lq) {
-                let g = (bi * p.lq + qi) * hd + hi * D + e % D;
-                qs[e] = q[g] * p.scale;
-                dos[e] = dout[g];
+                let g = (bi * p.lq + qi) * hd + hi * D;
+                qs[e] = ld4(0u, g, e % D4) * p.scale;
+                dos[e] = ld4(3u, g, e % D4);
             }
         }
         for (var e = lid; e < KT; e += 64u) {
@@ -200,22 +242,27 @@ fn bwd_dkdv(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_ind
         workgroupBarrier();
         let qn = min(KT, p.lq - i0);
         for (var i = 0u; i < qn; i++) {
-            var s = 0.0;
-            var dp = 0.0;
-            for (var d = 0u; d < D; d++) {
-                s += qs[i * D + d] * kv[d];
-                dp += dos[i * D + d] * vv[d];
+            var s4 = vec4<f32>(0.0);
+            var dp4 = vec4<f32>(0.0);
+            for (var d = 0u; d < D4; d++) {
+                s4 += qs[i * D4 + d] * kv[d];
+                dp4 += dos[i * D4 + d] * vv[d];
             }
+            let s = s4.x + s4.y + s4.z + s4.w;
+            let dp = dp4.x + dp4.y + dp4.z + dp4.w;
             let pij = exp(s + bj - ls[i]);
             let ds = pij * (dp - dis[i]);
-            for (var d = 0u; d < D; d++) {
-                av[d] += pij * dos[i * D + d];
-                ak[d] += ds * qs[i * D + d];
+            for (var d = 0u; d < D4; d++) {
+                av[d] += pij * dos[i * D4 + d];
+                ak[d] += ds * qs[i * D4 + d];
             }
         }
         workgroupBarrier();
     }
     if (kj < p.lk) {
-        for (var d = 0u; d < D; d++) { dk[kbase + d] = ak[d]; dv[kbase + d] = av[d]; }
+        for (var d = 0u; d < D; d++) {
+            dk[kbase + d] = ak[d / 4u][d % 4u];
+            dv[kbase + d] = av[d / 4u][d % 4u];
+        }
     }
 }

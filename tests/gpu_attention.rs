@@ -74,3 +74,33 @@ fn attention_shape_errors() {
     let big = be.upload(&[1, 2, 258], &rnd(516, 1)).unwrap();
     assert!(be.attention(&big, &big, &big, 1, None, 1.0).is_err());
 }
+
+#[test]
+fn attention_backward_d64_long_keys() {
+    parity!(
+        "attention_backward 77x1374 h2 d64 bias + self 300x300 h1 d64",
+        1e-5,
+        |be| {
+            let (lq, lk, h, d) = (77, 1374, 2, 64);
+            let q = be.upload(&[1, lq, h * d], &rnd(lq * h * d, 21))?;
+            let k = be.upload(&[1, lk, h * d], &rnd(lk * h * d, 22))?;
+            let v = be.upload(&[1, lk, h * d], &rnd(lk * h * d, 23))?;
+            let dy = be.upload(&[1, lq, h * d], &rnd(lq * h * d, 24))?;
+            let bias: Vec<f32> = rnd(lk, 25).iter().map(|x| x * 3.0).collect();
+            let bb = be.upload(&[1, lk], &bias)?;
+            let (dq, dk, dv) = be.attention_backward(&q, &k, &v, h, Some(&bb), 0.125, &dy)?;
+            let n = 300;
+            let x = be.upload(&[1, n, 64], &rnd(n * 64, 26))?;
+            let dy2 = be.upload(&[1, n, 64], &rnd(n * 64, 27))?;
+            let (dq2, dk2, dv2) = be.attention_backward(&x, &x, &x, 1, None, 0.125, &dy2)?;
+            Ok(vec![
+                be.download(&dq)?,
+                be.download(&dk)?,
+                be.download(&dv)?,
+                be.download(&dq2)?,
+                be.download(&dk2)?,
+                be.download(&dv2)?,
+            ])
+        }
+    );
+}
