@@ -96,6 +96,23 @@ fn forward(
         return Ok((o, lse));
     }
     let dummy = be.dummy()?;
+    let p = Params::new()
+        .u(dm.b)
+        .u(dm.h)
+        .u(dm.lq)
+        .u(dm.lk)
+        .u(bias.is_some() as usize)
+        .f(scale);
+    if let Some(sg) = sg_for(be, dm.d) {
+        let (qb, cn) = attn_tile();
+        let src = fwd_source(sg, dm.d, qb, cn);
+        let kern = Kernel::new("attention", &src, "fwd_sg", &[R, R, R, R, W, W])
+            .defs(format!("// sg{sg} d{} qb{qb} cn{cn}\n", dm.d))
+            .section(None);
+        let g = [dm.lq.div_ceil(qb) as u32, (dm.b * dm.h) as u32, 1];
+        be.dispatch(&kern, &p, &[q, k, v, bias.unwrap_or(&dummy), &o, &lse], g)?;
+        return Ok((o, lse));
+    }
     let kern = Kernel::new("attention", SRC, "fwd", &[R, R, R, R, W, W]).defs(defs(dm.d));
     let p = Params::new()
         .u(dm.b)
@@ -182,4 +199,212 @@ pub fn attention_backward(
     let g = [dm.lk.div_ceil(64) as u32, (dm.b * dm.h) as u32, 1];
     be.dispatch(&kern, &p, &[q, k, v, bb, dy, &lse, &di, &dk, &dv], g)?;
     Ok((dq, dk, dv))
+}
+
+// ---------------------------------------------------------------------------------------------
+// Subgroup path (llvmpipe-like adapters, chosen with the matmul path `Subgroup`): generated,
+// fully unrolled kernels in which one subgroup of SG lanes owns a block of QB rows (queries for
+// the forward and dQ, keys for dK/dV). Scores are computed with lanes ↔ columns (each lane owns
+// CN keys of a block of SG·CN keys, loading them as vec4) and the row's head vector reaching all
+// lanes by `subgroupBroadcast` (each lane holds D/SG of its elements); the second product
+// (P·V, dS·K, …) runs with lanes ↔ head-dim columns, the probabilities broadcast from the lane
+// that computed them. Every gathered value then feeds QB (or 4·QB) FMAs.
+
+/// Queries per subgroup and keys per lane (`CONTACTGEN_ATTN_TILE=QBxCN` overrides, for tuning).
+fn attn_tile() -> (usize, usize) {
+    if let Ok(s) = std::env::var("CONTACTGEN_ATTN_TILE") {
+        if let Some((a, b)) = s.split_once('x') {
+            if let (Ok(a), Ok(b)) = (a.parse::<usize>(), b.parse::<usize>()) {
+                if (1..=16).contains(&a) && (1..=8).contains(&b) {
+                    return (a, b);
+                }
+            }
+        }
+    }
+    (8, 2)
+}
+
+/// The subgroup size when the subgroup path applies to head dim `d`.
+fn sg_for(be: &GpuBackend, d: usize) -> Option<usize> {
+    if be.matmul_path() != crate::gpu::MatmulPath::Subgroup
+        || std::env::var("CONTACTGEN_ATTN").is_ok_and(|s| s == "tiled")
+    {
+        return None;
+    }
+    let sg = be.ctx.fixed_subgroup_size()? as usize;
+    (sg % 4 == 0 && d % sg == 0).then_some(sg)
+}
+
+/// Emits the generated WGSL text line by line.
+struct Gen(String);
+impl Gen {
+    fn l(&mut self, s: impl AsRef<str>) {
+        self.0.push_str(s.as_ref());
+        self.0.push('\n');
+    }
+}
+
+/// Second-product column layout: `true` = each lane owns vec4 column groups
+/// (`4·lane + 4·SG·e .. +4`), `false` = scalar columns `lane + SG·e`.
+fn vec_cols(sg: usize, d: usize) -> bool {
+    d % (4 * sg) == 0
+}
+
+/// Forward: o, lse for QB queries per subgroup.
+fn fwd_source(sg: usize, d: usize, qb: usize, cn: usize) -> String {
+    let dc = d / sg; // row chunks per lane
+    let vc = vec_cols(sg, d);
+    let ne = if vc { d / (4 * sg) } else { d / sg };
+    let mut g = Gen(String::new());
+    g.l("struct P { b: u32, h: u32, lq: u32, lk: u32, has_bias: u32, scale: f32 }");
+    g.l("@group(0) @binding(0) var<uniform> p: P;");
+    g.l("@group(0) @binding(1) var<storage, read> q: array<f32>;");
+    g.l("@group(0) @binding(2) var<storage, read> k: array<vec4<f32>>;");
+    if vc {
+        g.l("@group(0) @binding(3) var<storage, read> v: array<vec4<f32>>;");
+    } else {
+        g.l("@group(0) @binding(3) var<storage, read> v: array<f32>;");
+    }
+    g.l("@group(0) @binding(4) var<storage, read> bias: array<f32>;");
+    g.l("@group(0) @binding(5) var<storage, read_write> o: array<f32>;");
+    g.l("@group(0) @binding(6) var<storage, read_write> lse: array<f32>;");
+    g.l(format!("@compute @workgroup_size({sg})"));
+    g.l("fn fwd_sg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {");
+    g.l("  let bh = wid.y; let bi = bh / p.h; let hi = bh % p.h;");
+    g.l(format!("  let i0 = wid.x * {qb}u; let hd = p.h * {d}u;"));
+    let ty = if vc { "vec4<f32>" } else { "f32" };
+    for r in 0..qb {
+        g.l(format!(
+            "  let qr{r} = (bi * p.lq + min(i0 + {r}u, p.lq - 1u)) * hd + hi * {d}u;"
+        ));
+        for c in 0..dc {
+            g.l(format!(
+                "  let q{r}_{c} = q[qr{r} + {}u + lane] * p.scale;",
+                c * sg
+            ));
+        }
+        g.l(format!("  var m{r} = -3.0e38; var l{r} = 0.0;"));
+        for e in 0..ne {
+            g.l(format!("  var o{r}_{e} = {ty}(0.0);"));
+        }
+    }
+    g.l(format!(
+        "  for (var j0 = 0u; j0 < p.lk; j0 += {}u) {{",
+        sg * cn
+    ));
+    for c in 0..cn {
+        g.l(format!("    let kj{c} = j0 + {}u + lane;", c * sg));
+        g.l(format!(
+            "    let kr{c} = ((bi * p.lk + min(kj{c}, p.lk - 1u)) * hd + hi * {d}u) / 4u;"
+        ));
+        g.l(format!(
+            "    var bj{c} = select(-3.0e38, 0.0, kj{c} < p.lk);"
+        ));
+        g.l(format!(
+            "    if (p.has_bias != 0u) {{ bj{c} += bias[bi * p.lk + min(kj{c}, p.lk - 1u)]; }}"
+        ));
+        for r in 0..qb {
+            g.l(format!("    var s{r}_{c} = bj{c};"));
+        }
+    }
+    for ch in 0..dc {
+        for c in 0..cn {
+            for v4 in 0..sg / 4 {
+                g.l(format!(
+                    "    let k{c}_{ch}_{v4} = k[kr{c} + {}u];",
+                    (ch * sg) / 4 + v4
+                ));
+            }
+        }
+        for r in 0..qb {
+            for t in 0..sg {
+                g.l(format!(
+                    "    let b{r}_{ch}_{t} = subgroupBroadcast(q{r}_{ch}, {t}u);"
+                ));
+                for c in 0..cn {
+                    let comp = ["x", "y", "z", "w"][t % 4];
+                    g.l(format!(
+                        "    s{r}_{c} = fma(b{r}_{ch}_{t}, k{c}_{ch}_{}.{comp}, s{r}_{c});",
+                        t / 4
+                    ));
+                }
+            }
+        }
+    }
+    for r in 0..qb {
+        let mx = (0..cn)
+            .map(|c| format!("s{r}_{c}"))
+            .reduce(|a, b| format!("max({a}, {b})"))
+            .unwrap_or_default();
+        g.l(format!("    let mn{r} = max(m{r}, subgroupMax({mx}));"));
+        g.l(format!("    let cr{r} = exp(m{r} - mn{r}); m{r} = mn{r};"));
+        let mut sum = String::new();
+        for c in 0..cn {
+            g.l(format!("    let p{r}_{c} = exp(s{r}_{c} - mn{r});"));
+            sum += &format!(" + p{r}_{c}");
+        }
+        g.l(format!("    l{r} = l{r} * cr{r}{sum};"));
+        for e in 0..ne {
+            g.l(format!("    o{r}_{e} *= cr{r};"));
+        }
+    }
+    for c in 0..cn {
+        for t in 0..sg {
+            g.l(format!(
+                "    let vr{c}_{t} = (bi * p.lk + min(j0 + {}u, p.lk - 1u)) * hd + hi * {d}u;",
+                c * sg + t
+            ));
+            for e in 0..ne {
+                if vc {
+                    g.l(format!(
+                        "    let vv{c}_{t}_{e} = v[vr{c}_{t} / 4u + lane + {}u];",
+                        e * sg
+                    ));
+                } else {
+                    g.l(format!(
+                        "    let vv{c}_{t}_{e} = v[vr{c}_{t} + lane + {}u];",
+                        e * sg
+                    ));
+                }
+            }
+            for r in 0..qb {
+                g.l(format!(
+                    "    let pb{r}_{c}_{t} = subgroupBroadcast(p{r}_{c}, {t}u);"
+                ));
+                for e in 0..ne {
+                    g.l(format!(
+                        "    o{r}_{e} = fma({ty}(pb{r}_{c}_{t}), vv{c}_{t}_{e}, o{r}_{e});"
+                    ));
+                }
+            }
+        }
+    }
+    g.l("  }");
+    for r in 0..qb {
+        g.l(format!("  let lt{r} = subgroupAdd(l{r});"));
+        g.l(format!("  if (i0 + {r}u < p.lq) {{"));
+        g.l(format!("    let inv = 1.0 / lt{r};"));
+        for e in 0..ne {
+            if vc {
+                g.l(format!("    let ov{e} = o{r}_{e} * inv;"));
+                for comp in 0..4 {
+                    g.l(format!(
+                        "    o[qr{r} + 4u * lane + {}u] = ov{e}[{comp}];",
+                        e * 4 * sg + comp
+                    ));
+                }
+            } else {
+                g.l(format!(
+                    "    o[qr{r} + lane + {}u] = o{r}_{e} * inv;",
+                    e * sg
+                ));
+            }
+        }
+        g.l(format!(
+            "    if (lane == 0u) {{ lse[bh * p.lq + i0 + {r}u] = m{r} + log(lt{r}); }}"
+        ));
+        g.l("  }");
+    }
+    g.l("}");
+    g.0
 }
