@@ -188,6 +188,39 @@ pub fn attention_backward(
         .f(scale);
     let di = be.alloc(op, &[dm.b * dm.h, dm.lq])?;
     let dq = be.alloc(op, q.shape())?;
+    if let Some(sg) =
+        sg_for(be, dm.d).filter(|_| be.ctx.limits.max_storage_buffers_per_shader_stage >= 14)
+    {
+        let (qb, cn) = attn_tile();
+        let tag = format!("// sg{sg} d{} qb{qb} cn{cn}\n", dm.d);
+        let binds = [R, R, R, R, R, R, R, R, R, R, R, W, W, W];
+        let src = dq_source(sg, dm.d, qb, cn);
+        let scratch = be.alloc(op, &[1])?;
+        let kern = Kernel::new("attention", &src, "bwd_dq_sg", &binds)
+            .defs(tag.clone())
+            .section(None);
+        let g = [dm.lq.div_ceil(qb) as u32, (dm.b * dm.h) as u32, 1];
+        be.dispatch(
+            &kern,
+            &p,
+            &[q, q, k, k, v, v, dy, dy, bb, &o, &lse, &di, &dq, &scratch],
+            g,
+        )?;
+        let dk = be.alloc(op, k.shape())?;
+        let dv = be.alloc(op, v.shape())?;
+        let src = dkdv_source(sg, dm.d, qb, cn);
+        let kern = Kernel::new("attention", &src, "bwd_dkdv_sg", &binds)
+            .defs(tag)
+            .section(None);
+        let g = [dm.lk.div_ceil(qb) as u32, (dm.b * dm.h) as u32, 1];
+        be.dispatch(
+            &kern,
+            &p,
+            &[q, q, k, k, v, v, dy, dy, bb, &o, &lse, &di, &dk, &dv],
+            g,
+        )?;
+        return Ok((dq, dk, dv));
+    }
     let kern =
         Kernel::new("attention", SRC, "bwd_dq", &[R, R, R, R, R, R, R, W, W]).defs(defs(dm.d));
     let g = [dm.lq.div_ceil(64) as u32, (dm.b * dm.h) as u32, 1];
@@ -403,6 +436,295 @@ fn fwd_source(sg: usize, d: usize, qb: usize, cn: usize) -> String {
         g.l(format!(
             "    if (lane == 0u) {{ lse[bh * p.lq + i0 + {r}u] = m{r} + log(lt{r}); }}"
         ));
+        g.l("  }");
+    }
+    g.l("}");
+    g.0
+}
+
+/// Emits `acc{r}_{c} += Σ_d a{r}_{ch}[lane d]·buf[col c row, d]` for `rows` rows held as D/SG
+/// lane chunks named `{a}{r}_{ch}` and CN column rows at vec4 index `{base}{c}`.
+#[allow(clippy::too_many_arguments)]
+fn emit_dots(
+    g: &mut Gen,
+    sg: usize,
+    d: usize,
+    rows: usize,
+    cn: usize,
+    a: &str,
+    buf: &str,
+    base: &str,
+    acc: &str,
+) {
+    for ch in 0..d / sg {
+        for c in 0..cn {
+            for v4 in 0..sg / 4 {
+                g.l(format!(
+                    "    let {buf}{c}_{ch}_{v4} = {buf}[{base}{c} + {}u];",
+                    (ch * sg) / 4 + v4
+                ));
+            }
+        }
+        for r in 0..rows {
+            for t in 0..sg {
+                g.l(format!(
+                    "    let {a}b{r}_{ch}_{t} = subgroupBroadcast({a}{r}_{ch}, {t}u);"
+                ));
+                for c in 0..cn {
+                    let comp = ["x", "y", "z", "w"][t % 4];
+                    g.l(format!(
+                        "    {acc}{r}_{c} = fma({a}b{r}_{ch}_{t}, {buf}{c}_{ch}_{}.{comp}, {acc}{r}_{c});",
+                        t / 4
+                    ));
+                }
+            }
+        }
+    }
+}
+
+/// Emits `out{r}_{e} += Σ_{c,t} bcast(w{r}_{c}, t)·buf[row of column (c, t), lane columns e]`,
+/// the row index of column (c, t) being `{row}(c·SG + t)` (an expression).
+#[allow(clippy::too_many_arguments)]
+fn emit_accum(
+    g: &mut Gen,
+    sg: usize,
+    d: usize,
+    rows: usize,
+    cn: usize,
+    w: &str,
+    buf: &str,
+    row: &dyn Fn(usize) -> String,
+    out: &str,
+) {
+    let vc = vec_cols(sg, d);
+    let ne = if vc { d / (4 * sg) } else { d / sg };
+    let ty = if vc { "vec4<f32>" } else { "f32" };
+    for c in 0..cn {
+        for t in 0..sg {
+            let j = c * sg + t;
+            g.l(format!("    let {out}r{j} = {};", row(j)));
+            for e in 0..ne {
+                if vc {
+                    g.l(format!(
+                        "    let {out}v{j}_{e} = {buf}[{out}r{j} / 4u + lane + {}u];",
+                        e * sg
+                    ));
+                } else {
+                    g.l(format!(
+                        "    let {out}v{j}_{e} = {buf}s[{out}r{j} + lane + {}u];",
+                        e * sg
+                    ));
+                }
+            }
+            for r in 0..rows {
+                g.l(format!(
+                    "    let {out}b{r}_{j} = subgroupBroadcast({w}{r}_{c}, {t}u);"
+                ));
+                for e in 0..ne {
+                    g.l(format!(
+                        "    {out}{r}_{e} = fma({ty}({out}b{r}_{j}), {out}v{j}_{e}, {out}{r}_{e});"
+                    ));
+                }
+            }
+        }
+    }
+}
+
+/// Emits the store of `{acc}{r}_{e}·{mul}` into `buf[{row}{r} + lane columns]`.
+fn emit_store(
+    g: &mut Gen,
+    sg: usize,
+    d: usize,
+    r: usize,
+    acc: &str,
+    mul: &str,
+    buf: &str,
+    row: &str,
+) {
+    let vc = vec_cols(sg, d);
+    let ne = if vc { d / (4 * sg) } else { d / sg };
+    for e in 0..ne {
+        if vc {
+            g.l(format!("    let {acc}w{r}_{e} = {acc}{r}_{e} * {mul};"));
+            for comp in 0..4 {
+                g.l(format!(
+                    "    {buf}[{row}{r} + 4u * lane + {}u] = {acc}w{r}_{e}[{comp}];",
+                    e * 4 * sg + comp
+                ));
+            }
+        } else {
+            g.l(format!(
+                "    {buf}[{row}{r} + lane + {}u] = {acc}{r}_{e} * {mul};",
+                e * sg
+            ));
+        }
+    }
+}
+
+fn decl_acc(g: &mut Gen, sg: usize, d: usize, r: usize, acc: &str) {
+    let vc = vec_cols(sg, d);
+    let ne = if vc { d / (4 * sg) } else { d / sg };
+    let ty = if vc { "vec4<f32>" } else { "f32" };
+    for e in 0..ne {
+        g.l(format!("  var {acc}{r}_{e} = {ty}(0.0);"));
+    }
+}
+
+const BWD_HEAD: &str = "struct P { b: u32, h: u32, lq: u32, lk: u32, has_bias: u32, scale: f32 }
+@group(0) @binding(0) var<uniform> p: P;
+@group(0) @binding(1) var<storage, read> q: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> qs: array<f32>;
+@group(0) @binding(3) var<storage, read> k: array<vec4<f32>>;
+@group(0) @binding(4) var<storage, read> ks: array<f32>;
+@group(0) @binding(5) var<storage, read> v: array<vec4<f32>>;
+@group(0) @binding(6) var<storage, read> vs: array<f32>;
+@group(0) @binding(7) var<storage, read> dout: array<vec4<f32>>;
+@group(0) @binding(8) var<storage, read> douts: array<f32>;
+@group(0) @binding(9) var<storage, read> bias: array<f32>;
+@group(0) @binding(10) var<storage, read> o: array<f32>;
+@group(0) @binding(11) var<storage, read> lse: array<f32>;
+@group(0) @binding(12) var<storage, read_write> di: array<f32>;
+@group(0) @binding(13) var<storage, read_write> out0: array<f32>;
+@group(0) @binding(14) var<storage, read_write> out1: array<f32>;
+";
+
+/// dQ (and di = dO·O) for QB queries per subgroup; out0 = dq.
+fn dq_source(sg: usize, d: usize, qb: usize, cn: usize) -> String {
+    let dc = d / sg;
+    let mut g = Gen(BWD_HEAD.to_string());
+    g.l(format!("@compute @workgroup_size({sg})"));
+    g.l("fn bwd_dq_sg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {");
+    g.l("  let bh = wid.y; let bi = bh / p.h; let hi = bh % p.h;");
+    g.l(format!("  let i0 = wid.x * {qb}u; let hd = p.h * {d}u;"));
+    for r in 0..qb {
+        g.l(format!(
+            "  let qr{r} = (bi * p.lq + min(i0 + {r}u, p.lq - 1u)) * hd + hi * {d}u;"
+        ));
+        let mut dsum = String::from("0.0");
+        for c in 0..dc {
+            g.l(format!(
+                "  let q{r}_{c} = qs[qr{r} + {}u + lane] * p.scale;",
+                c * sg
+            ));
+            g.l(format!(
+                "  let g{r}_{c} = douts[qr{r} + {}u + lane];",
+                c * sg
+            ));
+            dsum += &format!(" + g{r}_{c} * o[qr{r} + {}u + lane]", c * sg);
+        }
+        g.l(format!("  let di{r} = subgroupAdd({dsum});"));
+        g.l(format!(
+            "  let ls{r} = lse[bh * p.lq + min(i0 + {r}u, p.lq - 1u)];"
+        ));
+        decl_acc(&mut g, sg, d, r, "a");
+    }
+    g.l(format!(
+        "  for (var j0 = 0u; j0 < p.lk; j0 += {}u) {{",
+        sg * cn
+    ));
+    for c in 0..cn {
+        g.l(format!("    let kj{c} = j0 + {}u + lane;", c * sg));
+        g.l(format!(
+            "    let kr{c} = ((bi * p.lk + min(kj{c}, p.lk - 1u)) * hd + hi * {d}u) / 4u;"
+        ));
+        g.l(format!(
+            "    var bj{c} = select(-3.0e38, 0.0, kj{c} < p.lk);"
+        ));
+        g.l(format!(
+            "    if (p.has_bias != 0u) {{ bj{c} += bias[bi * p.lk + min(kj{c}, p.lk - 1u)]; }}"
+        ));
+        for r in 0..qb {
+            g.l(format!("    var s{r}_{c} = bj{c};"));
+            g.l(format!("    var t{r}_{c} = 0.0;"));
+        }
+    }
+    emit_dots(&mut g, sg, d, qb, cn, "q", "k", "kr", "s");
+    emit_dots(&mut g, sg, d, qb, cn, "g", "v", "kr", "t");
+    for r in 0..qb {
+        for c in 0..cn {
+            g.l(format!(
+                "    let w{r}_{c} = exp(s{r}_{c} - ls{r}) * (t{r}_{c} - di{r});"
+            ));
+        }
+    }
+    let row = |j: usize| format!("(bi * p.lk + min(j0 + {j}u, p.lk - 1u)) * hd + hi * {d}u");
+    emit_accum(&mut g, sg, d, qb, cn, "w", "k", &row, "a");
+    g.l("  }");
+    for r in 0..qb {
+        g.l(format!("  if (i0 + {r}u < p.lq) {{"));
+        emit_store(&mut g, sg, d, r, "a", "p.scale", "out0", "qr");
+        g.l(format!(
+            "    if (lane == 0u) {{ di[bh * p.lq + i0 + {r}u] = di{r}; }}"
+        ));
+        g.l("  }");
+    }
+    g.l("}");
+    g.0
+}
+
+/// dK (out0), dV (out1) for QB keys per subgroup (needs di from `bwd_dq_sg`).
+fn dkdv_source(sg: usize, d: usize, kb: usize, cn: usize) -> String {
+    let dc = d / sg;
+    let mut g = Gen(BWD_HEAD.to_string());
+    g.l(format!("@compute @workgroup_size({sg})"));
+    g.l("fn bwd_dkdv_sg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {");
+    g.l("  let bh = wid.y; let bi = bh / p.h; let hi = bh % p.h;");
+    g.l(format!("  let j0 = wid.x * {kb}u; let hd = p.h * {d}u;"));
+    for r in 0..kb {
+        g.l(format!(
+            "  let kr{r} = (bi * p.lk + min(j0 + {r}u, p.lk - 1u)) * hd + hi * {d}u;"
+        ));
+        for c in 0..dc {
+            g.l(format!(
+                "  let k{r}_{c} = ks[kr{r} + {}u + lane] * p.scale;",
+                c * sg
+            ));
+            g.l(format!("  let v{r}_{c} = vs[kr{r} + {}u + lane];", c * sg));
+        }
+        g.l(format!("  var bj{r} = 0.0;"));
+        g.l(format!(
+            "  if (p.has_bias != 0u) {{ bj{r} = bias[bi * p.lk + min(j0 + {r}u, p.lk - 1u)]; }}"
+        ));
+        decl_acc(&mut g, sg, d, r, "ak");
+        decl_acc(&mut g, sg, d, r, "av");
+    }
+    g.l(format!(
+        "  for (var i0 = 0u; i0 < p.lq; i0 += {}u) {{",
+        sg * cn
+    ));
+    for c in 0..cn {
+        g.l(format!("    let qi{c} = i0 + {}u + lane;", c * sg));
+        g.l(format!("    let qc{c} = min(qi{c}, p.lq - 1u);"));
+        g.l(format!(
+            "    let qr{c} = ((bi * p.lq + qc{c}) * hd + hi * {d}u) / 4u;"
+        ));
+        g.l(format!(
+            "    let ls{c} = select(3.0e38, lse[bh * p.lq + qc{c}], qi{c} < p.lq);"
+        ));
+        g.l(format!("    let di{c} = di[bh * p.lq + qc{c}];"));
+        for r in 0..kb {
+            g.l(format!("    var s{r}_{c} = bj{r};"));
+            g.l(format!("    var t{r}_{c} = 0.0;"));
+        }
+    }
+    emit_dots(&mut g, sg, d, kb, cn, "k", "q", "qr", "s");
+    emit_dots(&mut g, sg, d, kb, cn, "v", "dout", "qr", "t");
+    for r in 0..kb {
+        for c in 0..cn {
+            g.l(format!("    let pp{r}_{c} = exp(s{r}_{c} - ls{c});"));
+            g.l(format!(
+                "    let w{r}_{c} = pp{r}_{c} * (t{r}_{c} - di{c}) * p.scale;"
+            ));
+        }
+    }
+    let row = |j: usize| format!("(bi * p.lq + min(i0 + {j}u, p.lq - 1u)) * hd + hi * {d}u");
+    emit_accum(&mut g, sg, d, kb, cn, "pp", "dout", &row, "av");
+    emit_accum(&mut g, sg, d, kb, cn, "w", "q", &row, "ak");
+    g.l("  }");
+    for r in 0..kb {
+        g.l(format!("  if (j0 + {r}u < p.lk) {{"));
+        emit_store(&mut g, sg, d, r, "ak", "1.0", "out0", "kr");
+        emit_store(&mut g, sg, d, r, "av", "1.0", "out1", "kr");
         g.l("  }");
     }
     g.l("}");
