@@ -112,23 +112,41 @@ pub fn run(rest: &[String]) -> Result<i32> {
         );
     }
 
-    // attention Lq × Lk, 16 heads of 64
-    let at: &[(usize, usize)] = if quick {
-        &[(512, 512), (512, 1374)]
+    // attention Lq × Lk × heads × head dim (forward; `bwd`: forward + dq, dk, dv)
+    let at: &[(usize, usize, usize, usize, bool)] = if quick {
+        &[
+            (512, 512, 16, 64, false),
+            (512, 1374, 16, 64, false),
+            (1024, 1024, 4, 16, false),
+            (256, 1374, 16, 64, true),
+        ]
     } else {
-        &[(4096, 4096), (4096, 1374), (4096, 4112)]
+        &[
+            (4096, 4096, 16, 64, false),
+            (4096, 1374, 16, 64, false),
+            (4096, 4112, 16, 64, false),
+            (4096, 4096, 4, 16, false),
+            (4096, 1374, 16, 64, true),
+            (4096, 4096, 4, 16, true),
+        ]
     };
-    for &(lq, lk) in at {
-        let (h, d) = (16, 64);
+    for &(lq, lk, h, d, bwd) in at {
         let q = be.upload(&[1, lq, h * d], &rand_vec(lq * h * d, 4))?;
         let k = be.upload(&[1, lk, h * d], &rand_vec(lk * h * d, 5))?;
         let v = be.upload(&[1, lk, h * d], &rand_vec(lk * h * d, 6))?;
-        let ms = time_it(&be, iters, &|| be.attention(&q, &k, &v, h, None, 0.125))?;
-        let fl = 4.0 * (lq * lk * h * d) as f64;
-        let by = ((2 * lq + 2 * lk) * h * d * 4) as f64;
+        let ms = if bwd {
+            time_it(&be, iters, &|| {
+                Ok(be.attention_backward(&q, &k, &v, h, None, 0.125, &q)?.0)
+            })?
+        } else {
+            time_it(&be, iters, &|| be.attention(&q, &k, &v, h, None, 0.125))?
+        };
+        // forward 2 products; backward recomputes the forward and does 5 more
+        let fl = if bwd { 14.0 } else { 4.0 } * (lq * lk * h * d) as f64;
+        let by = ((2 * lq + 2 * lk) * h * d * 4) as f64 * if bwd { 3.0 } else { 1.0 };
         push(
             Row {
-                kernel: "attention".into(),
+                kernel: if bwd { "attention_bwd" } else { "attention" }.into(),
                 shape: format!("{lq}x{lk} h{h} d{d}"),
                 median_ms: ms,
                 gflops: fl / ms / 1e6,

@@ -248,13 +248,13 @@ fn attn_tile() -> (usize, usize) {
     if let Ok(s) = std::env::var("CONTACTGEN_ATTN_TILE") {
         if let Some((a, b)) = s.split_once('x') {
             if let (Ok(a), Ok(b)) = (a.parse::<usize>(), b.parse::<usize>()) {
-                if (1..=16).contains(&a) && (1..=8).contains(&b) {
+                if (1..=32).contains(&a) && (1..=8).contains(&b) {
                     return (a, b);
                 }
             }
         }
     }
-    (8, 2)
+    (16, 1)
 }
 
 /// The subgroup size when the subgroup path applies to head dim `d`.
