@@ -81,21 +81,24 @@ fn subgroup_path_unavailable_is_err_or_works() {
 
 #[test]
 fn linear_backward_parity() {
-    for p in [MatmulPath::Naive, MatmulPath::Tiled] {
+    // k = 37: strided fallback on every path; k = 72, 136: the subgroup column kernel (partial
+    // column tiles, contraction lengths 45 and 77 not multiples of the subgroup size)
+    for p in paths() {
         gpu().set_matmul_path(p).unwrap();
         parity!(format!("linear_backward {p:?}"), 1e-5, |be| {
-            let (m, k, n) = (77, 37, 45);
-            let x = be.upload(&[1, m, k], &rnd(m * k, 4))?;
-            let dy = be.upload(&[1, m, n], &rnd(m * n, 5))?;
-            let w = be.upload_weight(&[n, k], HostData::F16(&f16s(&rnd(n * k, 6))))?;
-            let wf = be.upload_weight(&[n, k], HostData::F32(&rnd(n * k, 7)))?;
-            let (dw, db) = be.linear_backward_weight(&dy, &x)?;
-            Ok(vec![
-                be.download(&be.linear_backward(&dy, &w)?)?,
-                be.download(&be.linear_backward(&dy, &wf)?)?,
-                be.download(&dw)?,
-                be.download(&db)?,
-            ])
+            let mut out = Vec::new();
+            for (m, k, n) in [(77, 37, 45), (77, 72, 45), (45, 136, 77)] {
+                let x = be.upload(&[1, m, k], &rnd(m * k, 4))?;
+                let dy = be.upload(&[1, m, n], &rnd(m * n, 5))?;
+                let w = be.upload_weight(&[n, k], HostData::F16(&f16s(&rnd(n * k, 6))))?;
+                let wf = be.upload_weight(&[n, k], HostData::F32(&rnd(n * k, 7)))?;
+                let (dw, db) = be.linear_backward_weight(&dy, &x)?;
+                out.push(be.download(&be.linear_backward(&dy, &w)?)?);
+                out.push(be.download(&be.linear_backward(&dy, &wf)?)?);
+                out.push(be.download(&dw)?);
+                out.push(be.download(&db)?);
+            }
+            Ok(out)
         });
     }
 }

@@ -9,8 +9,9 @@
 //! - `Tiled`: 64×64 workgroup tiles through workgroup memory (real GPUs).
 //! - `Naive`: one invocation per output.
 //!
-//! Backward: `dX = dY·W` and `dW = dYᵀ·X` run the tiled (or naive) kernel with strides; `db` is a
-//! column sum.
+//! Backward: `dX = dY·W` and `dW = dYᵀ·X` run the generated subgroup column kernel on the
+//! subgroup path when the output width is a multiple of 4 (f32 B) / 8 (f16 B), else the tiled
+//! (or naive) kernel with strides; `db` is a column sum.
 
 use crate::backend::{DType, TensorInfo};
 use crate::gpu::{f16_const, Access, GpuBackend, GpuTensor, Kernel, MatmulPath, Params};
@@ -222,6 +223,144 @@ fn subgroup_source(sg: usize, rm: usize, cn: usize, f16: bool, vec: bool) -> Str
     s
 }
 
+/// Generated subgroup kernel for `C[m, n] = A·B` with A element (i, k) at `x[i·sai + k·sak]`
+/// and B row-major `[k, n]` (f32, or packed f16 when `f16`): lane l owns G consecutive columns
+/// (G = 4 f32 / 8 f16, one vec4 load) in each of CN groups of SG·G columns; the x values reach
+/// the lanes by `subgroupBroadcast` as in the linear kernel. Needs n % G == 0.
+fn subgroup_cols_source(sg: usize, rm: usize, cn: usize, f16: bool) -> String {
+    let gw = if f16 { 8 } else { 4 };
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "struct P {{ m: u32, n: u32, k: u32, sai: u32, sak: u32, tiles_m: u32 }}"
+    );
+    let _ = writeln!(s, "@group(0) @binding(0) var<uniform> p: P;");
+    let _ = writeln!(s, "@group(0) @binding(1) var<storage, read> x: array<f32>;");
+    let _ = writeln!(
+        s,
+        "@group(0) @binding(2) var<storage, read> w: array<vec4<u32>>;"
+    );
+    let _ = writeln!(
+        s,
+        "@group(0) @binding(3) var<storage, read_write> y: array<f32>;"
+    );
+    let _ = writeln!(s, "@compute @workgroup_size({sg})");
+    let _ = writeln!(s, "fn subgroup_cols(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {{");
+    let _ = writeln!(s, "  let g = wid.x + wid.y * nwg.x;");
+    let _ = writeln!(s, "  let i0 = (g % p.tiles_m) * {rm}u;");
+    let _ = writeln!(s, "  let j0 = (g / p.tiles_m) * {}u;", sg * cn * gw);
+    let _ = writeln!(s, "  if (j0 >= p.n) {{ return; }}");
+    for r in 0..rm {
+        let _ = writeln!(s, "  let xr{r} = min(i0 + {r}u, p.m - 1u) * p.sai;");
+    }
+    for c in 0..cn {
+        let _ = writeln!(
+            s,
+            "  let cu{c} = j0 + {gw}u * lane + {}u; let cl{c} = min(cu{c}, p.n - {gw}u);",
+            c * sg * gw
+        );
+    }
+    for r in 0..rm {
+        for c in 0..cn {
+            for e in 0..gw {
+                let _ = writeln!(s, "  var a{r}_{c}_{e} = 0.0;");
+            }
+        }
+    }
+    let _ = writeln!(s, "  for (var k0 = 0u; k0 < p.k; k0 += {sg}u) {{");
+    let _ = writeln!(
+        s,
+        "    let kl = k0 + lane; let inb = kl < p.k; let klc = min(kl, p.k - 1u) * p.sak;"
+    );
+    for r in 0..rm {
+        let _ = writeln!(s, "    let x{r} = select(0.0, x[xr{r} + klc], inb);");
+    }
+    for kk in 0..sg {
+        let _ = writeln!(s, "    let wr{kk} = min(k0 + {kk}u, p.k - 1u) * p.n;");
+        for c in 0..cn {
+            let _ = writeln!(s, "    let q{kk}_{c} = w[(wr{kk} + cl{c}) / {gw}u];");
+            for e in 0..gw {
+                if f16 {
+                    let comp = ["x", "y", "z", "w"][e / 2];
+                    let h = if e % 2 == 0 { "x" } else { "y" };
+                    if e % 2 == 0 {
+                        let _ = writeln!(
+                            s,
+                            "    let u{kk}_{c}_{} = unpack2x16float(q{kk}_{c}.{comp});",
+                            e / 2
+                        );
+                    }
+                    let _ = writeln!(s, "    let w{kk}_{c}_{e} = u{kk}_{c}_{}.{h};", e / 2);
+                } else {
+                    let comp = ["x", "y", "z", "w"][e];
+                    let _ = writeln!(s, "    let w{kk}_{c}_{e} = bitcast<f32>(q{kk}_{c}.{comp});");
+                }
+            }
+        }
+        for r in 0..rm {
+            let _ = writeln!(s, "    let b{r}_{kk} = subgroupBroadcast(x{r}, {kk}u);");
+            for c in 0..cn {
+                for e in 0..gw {
+                    let _ = writeln!(
+                        s,
+                        "    a{r}_{c}_{e} = fma(b{r}_{kk}, w{kk}_{c}_{e}, a{r}_{c}_{e});"
+                    );
+                }
+            }
+        }
+    }
+    let _ = writeln!(s, "  }}");
+    for r in 0..rm {
+        let _ = writeln!(s, "  if (i0 + {r}u < p.m) {{");
+        for c in 0..cn {
+            let _ = writeln!(s, "    if (cu{c} < p.n) {{");
+            for e in 0..gw {
+                let _ = writeln!(
+                    s,
+                    "      y[(i0 + {r}u) * p.n + cu{c} + {e}u] = a{r}_{c}_{e};"
+                );
+            }
+            let _ = writeln!(s, "    }}");
+        }
+        let _ = writeln!(s, "  }}");
+    }
+    let _ = writeln!(s, "}}");
+    s
+}
+
+/// `C = A·B` through [`subgroup_cols_source`] if the subgroup path applies, B's columns are a
+/// multiple of its vec4 group and B is bound from element 0; `Ok(false)` if not.
+fn gemm_cols(
+    be: &GpuBackend,
+    g: &Gemm,
+    a: &GpuTensor,
+    b: &GpuTensor,
+    y: &GpuTensor,
+) -> Result<bool> {
+    let Some(sg) = (be.matmul_path() == MatmulPath::Subgroup)
+        .then(|| be.ctx.fixed_subgroup_size())
+        .flatten()
+    else {
+        return Ok(false);
+    };
+    let f16 = b.dtype == DType::F16;
+    let gw = if f16 { 8 } else { 4 };
+    if g.sbj != 1 || g.sbk != g.n || !g.n.is_multiple_of(gw) || b.offset != 0 {
+        return Ok(false);
+    }
+    let sg = sg as usize;
+    let (rm, cn) = (8, 1);
+    let src = subgroup_cols_source(sg, rm, cn, f16);
+    let kern = Kernel::new("matmul", &src, "subgroup_cols", &[R, R, W])
+        .defs(format!("// sg{sg} rm{rm} cn{cn} f16 {f16}\n"))
+        .section(None);
+    let tm = g.m.div_ceil(rm);
+    let tn = g.n.div_ceil(sg * cn * gw);
+    let p = Params::new().u(g.m).u(g.n).u(g.k).u(g.sai).u(g.sak).u(tm);
+    be.dispatch(&kern, &p, &[a, b, y], be.groups(tm * tn))?;
+    Ok(true)
+}
+
 #[allow(clippy::too_many_arguments)]
 fn linear_subgroup(
     be: &GpuBackend,
@@ -359,7 +498,9 @@ pub fn linear_backward(be: &GpuBackend, dy: &GpuTensor, w: &GpuTensor) -> Result
         sbk: k,
         sbj: 1,
     };
-    gemm(be, bwd_path(be), &g, dy, w, None, &y)?;
+    if !gemm_cols(be, &g, dy, w, &y)? {
+        gemm(be, bwd_path(be), &g, dy, w, None, &y)?;
+    }
     Ok(y)
 }
 
@@ -398,7 +539,9 @@ pub fn linear_backward_weight(
             sbk: k,
             sbj: 1,
         };
-        gemm(be, bwd_path(be), &g, dy, x, None, &dw)?;
+        if !gemm_cols(be, &g, dy, x, &dw)? {
+            gemm(be, bwd_path(be), &g, dy, x, None, &dw)?;
+        }
     }
     let kern = Kernel::new("matmul", SRC, "colsum", &[R, W])
         .defs(f16_const("B_F16", None) + &f16_const("BIAS_F16", None));
