@@ -96,6 +96,23 @@ fn forward(
         return Ok((o, lse));
     }
     let dummy = be.dummy()?;
+    let p = Params::new()
+        .u(dm.b)
+        .u(dm.h)
+        .u(dm.lq)
+        .u(dm.lk)
+        .u(bias.is_some() as usize)
+        .f(scale);
+    if let Some(sg) = sg_for(be, dm.d) {
+        let (qb, cn) = attn_tile();
+        let src = fwd_source(sg, dm.d, qb, cn);
+        let kern = Kernel::new("attention", &src, "fwd_sg", &[R, R, R, R, W, W])
+            .defs(format!("// sg{sg} d{} qb{qb} cn{cn}\n", dm.d))
+            .section(None);
+        let g = [dm.lq.div_ceil(qb) as u32, (dm.b * dm.h) as u32, 1];
+        be.dispatch(&kern, &p, &[q, k, v, bias.unwrap_or(&dummy), &o, &lse], g)?;
+        return Ok((o, lse));
+    }
     let kern = Kernel::new("attention", SRC, "fwd", &[R, R, R, R, W, W]).defs(defs(dm.d));
     let p = Params::new()
         .u(dm.b)
@@ -171,6 +188,39 @@ pub fn attention_backward(
         .f(scale);
     let di = be.alloc(op, &[dm.b * dm.h, dm.lq])?;
     let dq = be.alloc(op, q.shape())?;
+    if let Some(sg) =
+        sg_for(be, dm.d).filter(|_| be.ctx.limits.max_storage_buffers_per_shader_stage >= 14)
+    {
+        let (qb, cn) = attn_tile();
+        let tag = format!("// sg{sg} d{} qb{qb} cn{cn}\n", dm.d);
+        let binds = [R, R, R, R, R, R, R, R, R, R, R, W, W, W];
+        let src = dq_source(sg, dm.d, qb, cn);
+        let scratch = be.alloc(op, &[1])?;
+        let kern = Kernel::new("attention", &src, "bwd_dq_sg", &binds)
+            .defs(tag.clone())
+            .section(None);
+        let g = [dm.lq.div_ceil(qb) as u32, (dm.b * dm.h) as u32, 1];
+        be.dispatch(
+            &kern,
+            &p,
+            &[q, q, k, k, v, v, dy, dy, bb, &o, &lse, &di, &dq, &scratch],
+            g,
+        )?;
+        let dk = be.alloc(op, k.shape())?;
+        let dv = be.alloc(op, v.shape())?;
+        let src = dkdv_source(sg, dm.d, qb, cn);
+        let kern = Kernel::new("attention", &src, "bwd_dkdv_sg", &binds)
+            .defs(tag)
+            .section(None);
+        let g = [dm.lk.div_ceil(qb) as u32, (dm.b * dm.h) as u32, 1];
+        be.dispatch(
+            &kern,
+            &p,
+            &[q, q, k, k, v, v, dy, dy, bb, &o, &lse, &di, &dk, &dv],
+            g,
+        )?;
+        return Ok((dq, dk, dv));
+    }
     let kern =
         Kernel::new("attention", SRC, "bwd_dq", &[R, R, R, R, R, R, R, W, W]).defs(defs(dm.d));
     let g = [dm.lq.div_ceil(64) as u32, (dm.b * dm.h) as u32, 1];
@@ -182,4 +232,501 @@ pub fn attention_backward(
     let g = [dm.lk.div_ceil(64) as u32, (dm.b * dm.h) as u32, 1];
     be.dispatch(&kern, &p, &[q, k, v, bb, dy, &lse, &di, &dk, &dv], g)?;
     Ok((dq, dk, dv))
+}
+
+// ---------------------------------------------------------------------------------------------
+// Subgroup path (llvmpipe-like adapters, chosen with the matmul path `Subgroup`): generated,
+// fully unrolled kernels in which one subgroup of SG lanes owns a block of QB rows (queries for
+// the forward and dQ, keys for dK/dV). Scores are computed with lanes ↔ columns (each lane owns
+// CN keys of a block of SG·CN keys, loading them as vec4) and the row's head vector reaching all
+// lanes by `subgroupBroadcast` (each lane holds D/SG of its elements); the second product
+// (P·V, dS·K, …) runs with lanes ↔ head-dim columns, the probabilities broadcast from the lane
+// that computed them. Every gathered value then feeds QB (or 4·QB) FMAs.
+
+/// Queries per subgroup and keys per lane (`CONTACTGEN_ATTN_TILE=QBxCN` overrides, for tuning).
+fn attn_tile() -> (usize, usize) {
+    if let Ok(s) = std::env::var("CONTACTGEN_ATTN_TILE") {
+        if let Some((a, b)) = s.split_once('x') {
+            if let (Ok(a), Ok(b)) = (a.parse::<usize>(), b.parse::<usize>()) {
+                if (1..=32).contains(&a) && (1..=8).contains(&b) {
+                    return (a, b);
+                }
+            }
+        }
+    }
+    (16, 1)
+}
+
+/// The subgroup size when the subgroup path applies to head dim `d`.
+fn sg_for(be: &GpuBackend, d: usize) -> Option<usize> {
+    if be.matmul_path() != crate::gpu::MatmulPath::Subgroup
+        || std::env::var("CONTACTGEN_ATTN").is_ok_and(|s| s == "tiled")
+    {
+        return None;
+    }
+    let sg = be.ctx.fixed_subgroup_size()? as usize;
+    (sg % 4 == 0 && d % sg == 0).then_some(sg)
+}
+
+/// Emits the generated WGSL text line by line.
+struct Gen(String);
+impl Gen {
+    fn l(&mut self, s: impl AsRef<str>) {
+        self.0.push_str(s.as_ref());
+        self.0.push('\n');
+    }
+}
+
+/// Second-product column layout: `true` = each lane owns vec4 column groups
+/// (`4·lane + 4·SG·e .. +4`), `false` = scalar columns `lane + SG·e`.
+fn vec_cols(sg: usize, d: usize) -> bool {
+    d % (4 * sg) == 0
+}
+
+/// Forward: o, lse for QB queries per subgroup.
+fn fwd_source(sg: usize, d: usize, qb: usize, cn: usize) -> String {
+    let dc = d / sg; // row chunks per lane
+    let vc = vec_cols(sg, d);
+    let ne = if vc { d / (4 * sg) } else { d / sg };
+    let mut g = Gen(String::new());
+    g.l("struct P { b: u32, h: u32, lq: u32, lk: u32, has_bias: u32, scale: f32 }");
+    g.l("@group(0) @binding(0) var<uniform> p: P;");
+    g.l("@group(0) @binding(1) var<storage, read> q: array<f32>;");
+    g.l("@group(0) @binding(2) var<storage, read> k: array<vec4<f32>>;");
+    if vc {
+        g.l("@group(0) @binding(3) var<storage, read> v: array<vec4<f32>>;");
+    } else {
+        g.l("@group(0) @binding(3) var<storage, read> v: array<f32>;");
+    }
+    g.l("@group(0) @binding(4) var<storage, read> bias: array<f32>;");
+    g.l("@group(0) @binding(5) var<storage, read_write> o: array<f32>;");
+    g.l("@group(0) @binding(6) var<storage, read_write> lse: array<f32>;");
+    g.l(format!("@compute @workgroup_size({sg})"));
+    g.l("fn fwd_sg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {");
+    g.l("  let bh = wid.y; let bi = bh / p.h; let hi = bh % p.h;");
+    g.l(format!("  let i0 = wid.x * {qb}u; let hd = p.h * {d}u;"));
+    let ty = if vc { "vec4<f32>" } else { "f32" };
+    for r in 0..qb {
+        g.l(format!(
+            "  let qr{r} = (bi * p.lq + min(i0 + {r}u, p.lq - 1u)) * hd + hi * {d}u;"
+        ));
+        for c in 0..dc {
+            g.l(format!(
+                "  let q{r}_{c} = q[qr{r} + {}u + lane] * p.scale;",
+                c * sg
+            ));
+        }
+        g.l(format!("  var m{r} = -3.0e38; var l{r} = 0.0;"));
+        for e in 0..ne {
+            g.l(format!("  var o{r}_{e} = {ty}(0.0);"));
+        }
+    }
+    g.l(format!(
+        "  for (var j0 = 0u; j0 < p.lk; j0 += {}u) {{",
+        sg * cn
+    ));
+    for c in 0..cn {
+        g.l(format!("    let kj{c} = j0 + {}u + lane;", c * sg));
+        g.l(format!(
+            "    let kr{c} = ((bi * p.lk + min(kj{c}, p.lk - 1u)) * hd + hi * {d}u) / 4u;"
+        ));
+        g.l(format!(
+            "    var bj{c} = select(-3.0e38, 0.0, kj{c} < p.lk);"
+        ));
+        g.l(format!(
+            "    if (p.has_bias != 0u) {{ bj{c} += bias[bi * p.lk + min(kj{c}, p.lk - 1u)]; }}"
+        ));
+        for r in 0..qb {
+            g.l(format!("    var s{r}_{c} = bj{c};"));
+        }
+    }
+    for ch in 0..dc {
+        for c in 0..cn {
+            for v4 in 0..sg / 4 {
+                g.l(format!(
+                    "    let k{c}_{ch}_{v4} = k[kr{c} + {}u];",
+                    (ch * sg) / 4 + v4
+                ));
+            }
+        }
+        for r in 0..qb {
+            for t in 0..sg {
+                g.l(format!(
+                    "    let b{r}_{ch}_{t} = subgroupBroadcast(q{r}_{ch}, {t}u);"
+                ));
+                for c in 0..cn {
+                    let comp = ["x", "y", "z", "w"][t % 4];
+                    g.l(format!(
+                        "    s{r}_{c} = fma(b{r}_{ch}_{t}, k{c}_{ch}_{}.{comp}, s{r}_{c});",
+                        t / 4
+                    ));
+                }
+            }
+        }
+    }
+    for r in 0..qb {
+        let mx = (0..cn)
+            .map(|c| format!("s{r}_{c}"))
+            .reduce(|a, b| format!("max({a}, {b})"))
+            .unwrap_or_default();
+        g.l(format!("    let mn{r} = max(m{r}, subgroupMax({mx}));"));
+        g.l(format!("    let cr{r} = exp(m{r} - mn{r}); m{r} = mn{r};"));
+        let mut sum = String::new();
+        for c in 0..cn {
+            g.l(format!("    let p{r}_{c} = exp(s{r}_{c} - mn{r});"));
+            sum += &format!(" + p{r}_{c}");
+        }
+        g.l(format!("    l{r} = l{r} * cr{r}{sum};"));
+        for e in 0..ne {
+            g.l(format!("    o{r}_{e} *= cr{r};"));
+        }
+    }
+    for c in 0..cn {
+        for t in 0..sg {
+            g.l(format!(
+                "    let vr{c}_{t} = (bi * p.lk + min(j0 + {}u, p.lk - 1u)) * hd + hi * {d}u;",
+                c * sg + t
+            ));
+            for e in 0..ne {
+                if vc {
+                    g.l(format!(
+                        "    let vv{c}_{t}_{e} = v[vr{c}_{t} / 4u + lane + {}u];",
+                        e * sg
+                    ));
+                } else {
+                    g.l(format!(
+                        "    let vv{c}_{t}_{e} = v[vr{c}_{t} + lane + {}u];",
+                        e * sg
+                    ));
+                }
+            }
+            for r in 0..qb {
+                g.l(format!(
+                    "    let pb{r}_{c}_{t} = subgroupBroadcast(p{r}_{c}, {t}u);"
+                ));
+                for e in 0..ne {
+                    g.l(format!(
+                        "    o{r}_{e} = fma({ty}(pb{r}_{c}_{t}), vv{c}_{t}_{e}, o{r}_{e});"
+                    ));
+                }
+            }
+        }
+    }
+    g.l("  }");
+    for r in 0..qb {
+        g.l(format!("  let lt{r} = subgroupAdd(l{r});"));
+        g.l(format!("  if (i0 + {r}u < p.lq) {{"));
+        g.l(format!("    let inv = 1.0 / lt{r};"));
+        for e in 0..ne {
+            if vc {
+                g.l(format!("    let ov{e} = o{r}_{e} * inv;"));
+                for comp in 0..4 {
+                    g.l(format!(
+                        "    o[qr{r} + 4u * lane + {}u] = ov{e}[{comp}];",
+                        e * 4 * sg + comp
+                    ));
+                }
+            } else {
+                g.l(format!(
+                    "    o[qr{r} + lane + {}u] = o{r}_{e} * inv;",
+                    e * sg
+                ));
+            }
+        }
+        g.l(format!(
+            "    if (lane == 0u) {{ lse[bh * p.lq + i0 + {r}u] = m{r} + log(lt{r}); }}"
+        ));
+        g.l("  }");
+    }
+    g.l("}");
+    g.0
+}
+
+/// Emits `acc{r}_{c} += Σ_d a{r}_{ch}[lane d]·buf[col c row, d]` for `rows` rows held as D/SG
+/// lane chunks named `{a}{r}_{ch}` and CN column rows at vec4 index `{base}{c}`.
+#[allow(clippy::too_many_arguments)]
+fn emit_dots(
+    g: &mut Gen,
+    sg: usize,
+    d: usize,
+    rows: usize,
+    cn: usize,
+    a: &str,
+    buf: &str,
+    base: &str,
+    acc: &str,
+) {
+    for ch in 0..d / sg {
+        for c in 0..cn {
+            for v4 in 0..sg / 4 {
+                g.l(format!(
+                    "    let {buf}{c}_{ch}_{v4} = {buf}[{base}{c} + {}u];",
+                    (ch * sg) / 4 + v4
+                ));
+            }
+        }
+        for r in 0..rows {
+            for t in 0..sg {
+                g.l(format!(
+                    "    let {a}b{r}_{ch}_{t} = subgroupBroadcast({a}{r}_{ch}, {t}u);"
+                ));
+                for c in 0..cn {
+                    let comp = ["x", "y", "z", "w"][t % 4];
+                    g.l(format!(
+                        "    {acc}{r}_{c} = fma({a}b{r}_{ch}_{t}, {buf}{c}_{ch}_{}.{comp}, {acc}{r}_{c});",
+                        t / 4
+                    ));
+                }
+            }
+        }
+    }
+}
+
+/// Emits `out{r}_{e} += Σ_{c,t} bcast(w{r}_{c}, t)·buf[row of column (c, t), lane columns e]`,
+/// the row index of column (c, t) being `{row}(c·SG + t)` (an expression).
+#[allow(clippy::too_many_arguments)]
+fn emit_accum(
+    g: &mut Gen,
+    sg: usize,
+    d: usize,
+    rows: usize,
+    cn: usize,
+    w: &str,
+    buf: &str,
+    row: &dyn Fn(usize) -> String,
+    out: &str,
+) {
+    let vc = vec_cols(sg, d);
+    let ne = if vc { d / (4 * sg) } else { d / sg };
+    let ty = if vc { "vec4<f32>" } else { "f32" };
+    for c in 0..cn {
+        for t in 0..sg {
+            let j = c * sg + t;
+            g.l(format!("    let {out}r{j} = {};", row(j)));
+            for e in 0..ne {
+                if vc {
+                    g.l(format!(
+                        "    let {out}v{j}_{e} = {buf}[{out}r{j} / 4u + lane + {}u];",
+                        e * sg
+                    ));
+                } else {
+                    g.l(format!(
+                        "    let {out}v{j}_{e} = {buf}s[{out}r{j} + lane + {}u];",
+                        e * sg
+                    ));
+                }
+            }
+            for r in 0..rows {
+                g.l(format!(
+                    "    let {out}b{r}_{j} = subgroupBroadcast({w}{r}_{c}, {t}u);"
+                ));
+                for e in 0..ne {
+                    g.l(format!(
+                        "    {out}{r}_{e} = fma({ty}({out}b{r}_{j}), {out}v{j}_{e}, {out}{r}_{e});"
+                    ));
+                }
+            }
+        }
+    }
+}
+
+/// Emits the store of `{acc}{r}_{e}·{mul}` into `buf[{row}{r} + lane columns]`.
+fn emit_store(
+    g: &mut Gen,
+    sg: usize,
+    d: usize,
+    r: usize,
+    acc: &str,
+    mul: &str,
+    buf: &str,
+    row: &str,
+) {
+    let vc = vec_cols(sg, d);
+    let ne = if vc { d / (4 * sg) } else { d / sg };
+    for e in 0..ne {
+        if vc {
+            g.l(format!("    let {acc}w{r}_{e} = {acc}{r}_{e} * {mul};"));
+            for comp in 0..4 {
+                g.l(format!(
+                    "    {buf}[{row}{r} + 4u * lane + {}u] = {acc}w{r}_{e}[{comp}];",
+                    e * 4 * sg + comp
+                ));
+            }
+        } else {
+            g.l(format!(
+                "    {buf}[{row}{r} + lane + {}u] = {acc}{r}_{e} * {mul};",
+                e * sg
+            ));
+        }
+    }
+}
+
+fn decl_acc(g: &mut Gen, sg: usize, d: usize, r: usize, acc: &str) {
+    let vc = vec_cols(sg, d);
+    let ne = if vc { d / (4 * sg) } else { d / sg };
+    let ty = if vc { "vec4<f32>" } else { "f32" };
+    for e in 0..ne {
+        g.l(format!("  var {acc}{r}_{e} = {ty}(0.0);"));
+    }
+}
+
+const BWD_HEAD: &str = "struct P { b: u32, h: u32, lq: u32, lk: u32, has_bias: u32, scale: f32 }
+@group(0) @binding(0) var<uniform> p: P;
+@group(0) @binding(1) var<storage, read> q: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> qs: array<f32>;
+@group(0) @binding(3) var<storage, read> k: array<vec4<f32>>;
+@group(0) @binding(4) var<storage, read> ks: array<f32>;
+@group(0) @binding(5) var<storage, read> v: array<vec4<f32>>;
+@group(0) @binding(6) var<storage, read> vs: array<f32>;
+@group(0) @binding(7) var<storage, read> dout: array<vec4<f32>>;
+@group(0) @binding(8) var<storage, read> douts: array<f32>;
+@group(0) @binding(9) var<storage, read> bias: array<f32>;
+@group(0) @binding(10) var<storage, read> o: array<f32>;
+@group(0) @binding(11) var<storage, read> lse: array<f32>;
+@group(0) @binding(12) var<storage, read_write> di: array<f32>;
+@group(0) @binding(13) var<storage, read_write> out0: array<f32>;
+@group(0) @binding(14) var<storage, read_write> out1: array<f32>;
+";
+
+/// dQ (and di = dO·O) for QB queries per subgroup; out0 = dq.
+fn dq_source(sg: usize, d: usize, qb: usize, cn: usize) -> String {
+    let dc = d / sg;
+    let mut g = Gen(BWD_HEAD.to_string());
+    g.l(format!("@compute @workgroup_size({sg})"));
+    g.l("fn bwd_dq_sg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {");
+    g.l("  let bh = wid.y; let bi = bh / p.h; let hi = bh % p.h;");
+    g.l(format!("  let i0 = wid.x * {qb}u; let hd = p.h * {d}u;"));
+    for r in 0..qb {
+        g.l(format!(
+            "  let qr{r} = (bi * p.lq + min(i0 + {r}u, p.lq - 1u)) * hd + hi * {d}u;"
+        ));
+        let mut dsum = String::from("0.0");
+        for c in 0..dc {
+            g.l(format!(
+                "  let q{r}_{c} = qs[qr{r} + {}u + lane] * p.scale;",
+                c * sg
+            ));
+            g.l(format!(
+                "  let g{r}_{c} = douts[qr{r} + {}u + lane];",
+                c * sg
+            ));
+            dsum += &format!(" + g{r}_{c} * o[qr{r} + {}u + lane]", c * sg);
+        }
+        g.l(format!("  let di{r} = subgroupAdd({dsum});"));
+        g.l(format!(
+            "  let ls{r} = lse[bh * p.lq + min(i0 + {r}u, p.lq - 1u)];"
+        ));
+        decl_acc(&mut g, sg, d, r, "a");
+    }
+    g.l(format!(
+        "  for (var j0 = 0u; j0 < p.lk; j0 += {}u) {{",
+        sg * cn
+    ));
+    for c in 0..cn {
+        g.l(format!("    let kj{c} = j0 + {}u + lane;", c * sg));
+        g.l(format!(
+            "    let kr{c} = ((bi * p.lk + min(kj{c}, p.lk - 1u)) * hd + hi * {d}u) / 4u;"
+        ));
+        g.l(format!(
+            "    var bj{c} = select(-3.0e38, 0.0, kj{c} < p.lk);"
+        ));
+        g.l(format!(
+            "    if (p.has_bias != 0u) {{ bj{c} += bias[bi * p.lk + min(kj{c}, p.lk - 1u)]; }}"
+        ));
+        for r in 0..qb {
+            g.l(format!("    var s{r}_{c} = bj{c};"));
+            g.l(format!("    var t{r}_{c} = 0.0;"));
+        }
+    }
+    emit_dots(&mut g, sg, d, qb, cn, "q", "k", "kr", "s");
+    emit_dots(&mut g, sg, d, qb, cn, "g", "v", "kr", "t");
+    for r in 0..qb {
+        for c in 0..cn {
+            g.l(format!(
+                "    let w{r}_{c} = exp(s{r}_{c} - ls{r}) * (t{r}_{c} - di{r});"
+            ));
+        }
+    }
+    let row = |j: usize| format!("(bi * p.lk + min(j0 + {j}u, p.lk - 1u)) * hd + hi * {d}u");
+    emit_accum(&mut g, sg, d, qb, cn, "w", "k", &row, "a");
+    g.l("  }");
+    for r in 0..qb {
+        g.l(format!("  if (i0 + {r}u < p.lq) {{"));
+        emit_store(&mut g, sg, d, r, "a", "p.scale", "out0", "qr");
+        g.l(format!(
+            "    if (lane == 0u) {{ di[bh * p.lq + i0 + {r}u] = di{r}; }}"
+        ));
+        g.l("  }");
+    }
+    g.l("}");
+    g.0
+}
+
+/// dK (out0), dV (out1) for QB keys per subgroup (needs di from `bwd_dq_sg`).
+fn dkdv_source(sg: usize, d: usize, kb: usize, cn: usize) -> String {
+    let dc = d / sg;
+    let mut g = Gen(BWD_HEAD.to_string());
+    g.l(format!("@compute @workgroup_size({sg})"));
+    g.l("fn bwd_dkdv_sg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {");
+    g.l("  let bh = wid.y; let bi = bh / p.h; let hi = bh % p.h;");
+    g.l(format!("  let j0 = wid.x * {kb}u; let hd = p.h * {d}u;"));
+    for r in 0..kb {
+        g.l(format!(
+            "  let kr{r} = (bi * p.lk + min(j0 + {r}u, p.lk - 1u)) * hd + hi * {d}u;"
+        ));
+        for c in 0..dc {
+            g.l(format!(
+                "  let k{r}_{c} = ks[kr{r} + {}u + lane] * p.scale;",
+                c * sg
+            ));
+            g.l(format!("  let v{r}_{c} = vs[kr{r} + {}u + lane];", c * sg));
+        }
+        g.l(format!("  var bj{r} = 0.0;"));
+        g.l(format!(
+            "  if (p.has_bias != 0u) {{ bj{r} = bias[bi * p.lk + min(j0 + {r}u, p.lk - 1u)]; }}"
+        ));
+        decl_acc(&mut g, sg, d, r, "ak");
+        decl_acc(&mut g, sg, d, r, "av");
+    }
+    g.l(format!(
+        "  for (var i0 = 0u; i0 < p.lq; i0 += {}u) {{",
+        sg * cn
+    ));
+    for c in 0..cn {
+        g.l(format!("    let qi{c} = i0 + {}u + lane;", c * sg));
+        g.l(format!("    let qc{c} = min(qi{c}, p.lq - 1u);"));
+        g.l(format!(
+            "    let qr{c} = ((bi * p.lq + qc{c}) * hd + hi * {d}u) / 4u;"
+        ));
+        g.l(format!(
+            "    let ls{c} = select(3.0e38, lse[bh * p.lq + qc{c}], qi{c} < p.lq);"
+        ));
+        g.l(format!("    let di{c} = di[bh * p.lq + qc{c}];"));
+        for r in 0..kb {
+            g.l(format!("    var s{r}_{c} = bj{r};"));
+            g.l(format!("    var t{r}_{c} = 0.0;"));
+        }
+    }
+    emit_dots(&mut g, sg, d, kb, cn, "k", "q", "qr", "s");
+    emit_dots(&mut g, sg, d, kb, cn, "v", "dout", "qr", "t");
+    for r in 0..kb {
+        for c in 0..cn {
+            g.l(format!("    let pp{r}_{c} = exp(s{r}_{c} - ls{c});"));
+            g.l(format!(
+                "    let w{r}_{c} = pp{r}_{c} * (t{r}_{c} - di{c}) * p.scale;"
+            ));
+        }
+    }
+    let row = |j: usize| format!("(bi * p.lq + min(i0 + {j}u, p.lq - 1u)) * hd + hi * {d}u");
+    emit_accum(&mut g, sg, d, kb, cn, "pp", "dout", &row, "av");
+    emit_accum(&mut g, sg, d, kb, cn, "w", "q", &row, "ak");
+    g.l("  }");
+    for r in 0..kb {
+        g.l(format!("  if (j0 + {r}u < p.lk) {{"));
+        emit_store(&mut g, sg, d, r, "ak", "1.0", "out0", "kr");
+        emit_store(&mut g, sg, d, r, "av", "1.0", "out1", "kr");
+        g.l("  }");
+    }
+    g.l("}");
+    g.0
 }
