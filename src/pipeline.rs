@@ -15,6 +15,7 @@
 use crate::backend::{Act, Backend, TensorInfo};
 use crate::flow::rng::Rng;
 use crate::flow::{sample, NoHook, SampleOutput, SamplerParams, StepHook};
+use crate::gpu::profiler;
 use crate::guidance::energy::{FeatureCache, FeatureGuide, LatentGuide, VoxelGuide};
 use crate::guidance::sources::{
     drag_sources, latent_shift, neighbourhood_pairs, point_index, shift_grid,
@@ -288,6 +289,7 @@ impl<'b, B: Backend> Reconstructor<'b, B> {
                 format!("condition {cond_shape:?}: batch must be 1"),
             ));
         }
+        profiler::set_stage("condition");
         let pc = self.flow.prepare_cond(be, cond, cond_shape)?;
         let neg = self.flow.zero_cond(be, 1)?;
         let noise = self.noise()?;
@@ -297,6 +299,7 @@ impl<'b, B: Backend> Reconstructor<'b, B> {
         let feat_blocks = self.flow.feature_blocks().to_vec();
 
         // reference (or only) pass
+        profiler::set_stage("reference pass");
         let mut cache = FeatureCache::<B>::new(feat_blocks.clone());
         let mut nohook = NoHook;
         let hook: &mut dyn StepHook<B> = if guided && kind == GuidanceKind::Feature {
@@ -316,6 +319,7 @@ impl<'b, B: Backend> Reconstructor<'b, B> {
             if guided { "reference_pass" } else { "sample" }.to_string(),
             ref_secs,
         ));
+        profiler::set_stage("decoder");
         let t1 = Instant::now();
         let ref_logits = self.decoder.forward(be, &ref_out.x0)?;
         let ref_logits_h = be.download(&ref_logits)?;
@@ -349,6 +353,7 @@ impl<'b, B: Backend> Reconstructor<'b, B> {
         }
 
         // drag sources on the binary reference
+        profiler::set_stage("guided pass");
         let fine = logits_shape[2];
         let coarse = self.flow.cfg.resolution;
         let occ: Vec<bool> = ref_logits_h.iter().map(|&l| l > 0.0).collect();
@@ -454,6 +459,7 @@ impl<'b, B: Backend> Reconstructor<'b, B> {
         }
         timings.push(("guided_pass".to_string(), secs));
         let _ = t2;
+        profiler::set_stage("decoder");
         let t3 = Instant::now();
         let logits = self.decoder.forward(be, &guided_out.x0)?;
         let logits_h = be.download(&logits)?;

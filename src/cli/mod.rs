@@ -8,6 +8,7 @@ pub mod devices;
 pub mod forward;
 pub mod geometry;
 pub mod inspect;
+pub mod profile;
 pub mod reconstruct;
 
 use crate::{Error, Result};
@@ -26,6 +27,7 @@ commands:
   mesh          occupancy logits → mesh
   devices       list GPU adapters
   bench         benchmarks (kernels, model, eval, reconstruct)
+  profile       run another command with per-kernel GPU timing (table, --trace FILE.json)
 ";
 
 /// Run the command line `args` (without the program name); returns the exit code.
@@ -45,6 +47,7 @@ pub fn run(args: &[String]) -> Result<i32> {
         "inspect" => inspect::run(rest),
         "devices" => devices::run(rest),
         "bench" => bench(rest),
+        "profile" => profile::run(rest),
         "eval" => geometry::eval(rest),
         "contacts" => geometry::contacts(rest),
         "mesh" => geometry::mesh(rest),

@@ -243,6 +243,7 @@ pub fn run(argv: &[String]) -> Result<i32> {
             crate::conditioning::save_inputs(inputs, &out)?;
         }
     }
+    crate::gpu::profiler::set_stage("condition");
     let mut rec = crate::with_backend!(backend, |be| {
         let t_enc = std::time::Instant::now();
         let (cond, cond_shape) = match &source {
@@ -253,12 +254,14 @@ pub fn run(argv: &[String]) -> Result<i32> {
             }
         };
         let enc_secs = t_enc.elapsed().as_secs_f64();
+        crate::gpu::profiler::set_stage("load");
         let r = Reconstructor::from_dir(be, &md, opts.clone())?;
         let mut rec = r.reconstruct(&cond, &cond_shape, &contacts)?;
         rec.timings.insert(0, ("condition".to_string(), enc_secs));
         Ok::<_, Error>(rec)
     })?;
     rec.preprocessing = preprocessing;
+    crate::gpu::profiler::set_stage("mesh");
     write_outputs(
         &out,
         &rec,
@@ -267,6 +270,7 @@ pub fn run(argv: &[String]) -> Result<i32> {
         &model,
         t0.elapsed().as_secs_f64(),
     )?;
+    crate::gpu::profiler::end_stage();
     if !quiet {
         eprintln!("wrote {}", out.display());
     }

@@ -4,6 +4,7 @@
 
 use super::context::GpuContext;
 use super::pipeline::{Kernel, PipelineCache};
+use super::profiler::{Cost, GpuProfiler};
 use super::tensor::{bucket, storage_bytes, BufferPool, GpuTensor, PooledBuffer};
 use crate::backend::{DType, HostData};
 use crate::{Error, Result};
@@ -63,6 +64,8 @@ pub struct GpuBackend {
     /// Submits so far (for tests/bench).
     pub submits: Cell<usize>,
     dummy: RefCell<Option<GpuTensor>>,
+    /// Present only while profiling ([`super::profiler::enable`] before creation).
+    prof: Option<RefCell<GpuProfiler>>,
 }
 
 /// Split `groups` workgroups over x and y (each ≤ `max`); kernels recover the flat index as
@@ -140,7 +143,9 @@ impl GpuBackend {
                 mapped_at_creation: false,
             }),
         });
+        let prof = GpuProfiler::for_context(&ctx).map(RefCell::new);
         Ok(GpuBackend {
+            prof,
             ctx,
             pool: Arc::new(Mutex::new(BufferPool::default())),
             cache: RefCell::new(PipelineCache::default()),
@@ -348,6 +353,32 @@ impl GpuBackend {
         binds: &[&GpuTensor],
         groups: [u32; 3],
     ) -> Result<()> {
+        self.dispatch_inner(k, params, binds, groups, None)
+    }
+
+    /// [`dispatch`](Self::dispatch) declaring its work for the profiler: `flops` floating-point
+    /// operations (FMA = 2) and `bytes` moved. Costs nothing when not profiling.
+    pub fn dispatch_cost(
+        &self,
+        k: &Kernel<'_>,
+        params: &Params,
+        binds: &[&GpuTensor],
+        groups: [u32; 3],
+        flops: f64,
+        bytes: f64,
+    ) -> Result<()> {
+        let cost = self.prof.as_ref().map(|_| Cost { flops, bytes });
+        self.dispatch_inner(k, params, binds, groups, cost)
+    }
+
+    fn dispatch_inner(
+        &self,
+        k: &Kernel<'_>,
+        params: &Params,
+        binds: &[&GpuTensor],
+        groups: [u32; 3],
+        cost: Option<Cost>,
+    ) -> Result<()> {
         if binds.len() != k.binds.len() {
             return Err(Error::gpu(format!(
                 "kernel {}::{}: {} bindings given, {} declared",
@@ -415,8 +446,20 @@ impl GpuBackend {
                 entries: &entries,
             });
         let mut rec = self.rec.borrow_mut();
+        if let Some(p) = &self.prof {
+            // profiling: every dispatch in its own pass (bracketed by timestamp writes)
+            rec.pass = None;
+            if p.borrow().full() {
+                drop(rec);
+                self.submit()?;
+                rec = self.rec.borrow_mut();
+            }
+        }
         if rec.pass.is_none() {
-            let ts = if self.timed_pass.get() {
+            let prof = self.prof.as_ref().map(|p| p.borrow());
+            let ts = if let Some(p) = &prof {
+                p.timestamp_writes()
+            } else if self.timed_pass.get() {
                 self.timing
                     .as_ref()
                     .map(|t| wgpu::ComputePassTimestampWrites {
@@ -435,6 +478,7 @@ impl GpuBackend {
                     timestamp_writes: ts,
                 })
                 .forget_lifetime();
+            drop(prof);
             rec.pass = Some(pass);
         }
         let pass = rec.pass.as_mut().expect("pass just opened");
@@ -442,6 +486,14 @@ impl GpuBackend {
         pass.set_bind_group(0, &bg, &[]);
         pass.dispatch_workgroups(groups[0], groups[1], groups[2]);
         rec.dispatches += 1;
+        if let Some(p) = &self.prof {
+            p.borrow_mut().push(k, params, binds, cost);
+            rec.pass = None;
+            if p.borrow().submit_each() {
+                drop(rec);
+                self.submit()?;
+            }
+        }
         Ok(())
     }
 
@@ -449,9 +501,17 @@ impl GpuBackend {
     pub fn submit(&self) -> Result<()> {
         let mut rec = self.rec.borrow_mut();
         rec.pass = None;
-        if let Some(enc) = rec.encoder.take() {
+        if let Some(mut enc) = rec.encoder.take() {
+            let read = self
+                .prof
+                .as_ref()
+                .and_then(|p| p.borrow().resolve(&self.ctx.device, &mut enc));
+            let submitted = std::time::Instant::now();
             self.ctx.queue.submit([enc.finish()]);
             self.submits.set(self.submits.get() + 1);
+            if let Some(p) = &self.prof {
+                p.borrow_mut().collect(&self.ctx.device, read, submitted)?;
+            }
         }
         rec.dispatches = 0;
         drop(rec);
@@ -529,11 +589,13 @@ impl GpuBackend {
     /// Everything pending is submitted first; the result is synchronised.
     pub fn timed<T>(&self, f: impl FnOnce() -> Result<T>) -> Result<(T, Option<f64>)> {
         self.sync()?;
-        self.timed_pass.set(self.timing.is_some());
+        // (while profiling every dispatch has its own timed pass: fall back to the caller's clock)
+        let timing = self.timing.as_ref().filter(|_| self.prof.is_none());
+        self.timed_pass.set(timing.is_some());
         let out = f();
         self.timed_pass.set(false);
         let out = out?;
-        let Some(t) = self.timing.as_ref() else {
+        let Some(t) = timing else {
             self.sync()?;
             return Ok((out, None));
         };

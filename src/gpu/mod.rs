@@ -17,6 +17,7 @@ pub mod backend;
 pub mod backend_impl;
 pub mod context;
 pub mod pipeline;
+pub mod profiler;
 pub mod tensor;
 
 pub use backend::{f16_const, grid, GpuBackend, MatmulPath, Params};

@@ -50,12 +50,20 @@ pub fn pair_energy(
         .u(groups)
         .u(0);
     let partial = be.alloc("pair_energy", &[groups])?;
+    // profiler costs: per pair InvCos 3 dots (6c), SqDiff 3c; grad_rows adds ~4c per pair
+    let (pf, cf) = (p as f64, c as f64);
+    let term = match kind {
+        PairKind::InvCos => 6.0,
+        PairKind::SqDiff => 3.0,
+    };
     let k = Kernel::new("guidance", SRC, "energy_partial", &[R, R, R, W]);
-    be.dispatch(
+    be.dispatch_cost(
         &k,
         &params,
         &[x, y, &pairs.pairs, &partial],
         [groups as u32, 1, 1],
+        term * pf * cf,
+        pf * (8.0 * cf + 8.0),
     )?;
     let energy = be.alloc("pair_energy", &[1])?;
     let dummy = be.dummy()?;
@@ -63,11 +71,13 @@ pub fn pair_energy(
     be.dispatch(&k, &params, &[&partial, &dummy, &dummy, &energy], [1, 1, 1])?;
     let grad = be.zeros_f32(x.shape())?;
     let k = Kernel::new("guidance", SRC, "grad_rows", &[R, R, R, R, W]);
-    be.dispatch(
+    be.dispatch_cost(
         &k,
         &params,
         &[x, y, &pairs.pairs, &pairs.segs, &grad],
         [u.div_ceil(64) as u32, 1, 1],
+        (term + 4.0) * pf * cf,
+        pf * (8.0 * cf + 8.0) + u as f64 * (12.0 + 8.0 * cf),
     )?;
     Ok((energy, grad))
 }

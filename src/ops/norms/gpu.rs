@@ -57,11 +57,15 @@ pub fn layer_norm(
         .f(eps)
         .u(w.is_some() as usize)
         .u(b.is_some() as usize);
-    be.dispatch(
+    // profiler cost: mean, variance, normalise, affine ≈ 8 FLOPs per element; x read, y written
+    let e = (rows * c) as f64;
+    be.dispatch_cost(
         &k,
         &p,
         &[x, w.unwrap_or(&d), b.unwrap_or(&d), &y],
         be.groups(rows),
+        8.0 * e,
+        8.0 * e + 8.0 * c as f64,
     )?;
     Ok(y)
 }
@@ -150,11 +154,15 @@ pub fn channel_layer_norm(
     check_vec(op, "b", Some(b), c, x.shape())?;
     let y = be.alloc(op, x.shape())?;
     let k = Kernel::new("norms", SRC, "cln_fwd", &[R, R, R, W]).defs(defs(Some(w), Some(b)));
-    be.dispatch(
+    // profiler cost as layer_norm: ≈ 8 FLOPs per element
+    let e = (n * c) as f64;
+    be.dispatch_cost(
         &k,
         &Params::new().u(n).u(c).u(s).f(eps),
         &[x, w, b, &y],
         be.groups256(n),
+        8.0 * e,
+        8.0 * e + 8.0 * c as f64,
     )?;
     Ok(y)
 }
