@@ -1,8 +1,8 @@
 //! `contactgen profile reconstruct ...` on a tiny model: the table lists the kernels that ran with
 //! their calls, FLOP rates for matmul/attention, the stage totals, and `--trace` writes a
 //! Chrome/Perfetto JSON trace with one "X" event per dispatch (per kernel, as many as the table's
-//! calls). Once with GPU timestamps (where the adapter has them) and once with the wall-clock
-//! fallback forced.
+//! calls). Once with GPU timestamps (where the adapter has them; a tiny query set so it is resolved
+//! in many chunks) and once with the wall-clock fallback forced: both see the same dispatches.
 
 mod common;
 
@@ -72,6 +72,9 @@ fn profile_reconstruct(d: &Path, tag: &str, wall: bool) -> (Table, serde_json::V
     let mut c = Command::new(env!("CARGO_BIN_EXE_contactgen"));
     if wall {
         c.env("CONTACTGEN_PROFILE_CLOCK", "wall");
+    } else {
+        // a query set of 6 timestamps: resolved every 3 dispatches (exercises the chunking)
+        c.env("CONTACTGEN_PROFILE_QUERIES", "6");
     }
     let o = c
         .args(["profile", "reconstruct", "--model"])

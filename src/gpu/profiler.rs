@@ -29,7 +29,16 @@ use std::sync::Mutex;
 use std::time::Instant;
 
 /// Timestamp queries per query set (two per dispatch); a full set is resolved and read back.
+/// `CONTACTGEN_PROFILE_QUERIES=N` (even, 2..=4096) overrides it (tests exercise the chunking).
 pub const QUERIES: u32 = 2048;
+
+fn queries() -> u32 {
+    std::env::var("CONTACTGEN_PROFILE_QUERIES")
+        .ok()
+        .and_then(|v| v.parse::<u32>().ok())
+        .filter(|&n| (2..=wgpu::QUERY_SET_MAX_QUERIES).contains(&n) && n.is_multiple_of(2))
+        .unwrap_or(QUERIES)
+}
 
 static ENABLED: AtomicBool = AtomicBool::new(false);
 static STATE: Mutex<Option<Collector>> = Mutex::new(None);
@@ -230,6 +239,7 @@ struct Pending {
 pub(crate) struct GpuProfiler {
     clock: Clock,
     set: Option<wgpu::QuerySet>,
+    queries: u32,
     period_ns: f64,
     pending: Vec<Pending>,
     offset_us: Option<f64>,
@@ -247,13 +257,15 @@ impl GpuProfiler {
         if let Some(c) = state().as_mut() {
             c.clock = Some(clock);
         }
+        let queries = queries();
         Some(GpuProfiler {
             clock,
+            queries,
             set: ts.then(|| {
                 ctx.device.create_query_set(&wgpu::QuerySetDescriptor {
                     label: Some("profiler"),
                     ty: wgpu::QueryType::Timestamp,
-                    count: QUERIES,
+                    count: queries,
                 })
             }),
             period_ns: ctx.queue.get_timestamp_period() as f64,
@@ -269,7 +281,7 @@ impl GpuProfiler {
 
     /// The query set is used up: submit before the next dispatch.
     pub(crate) fn full(&self) -> bool {
-        self.set.is_some() && (self.pending.len() as u32 + 1) * 2 > QUERIES
+        self.set.is_some() && (self.pending.len() as u32 + 1) * 2 > self.queries
     }
 
     /// Timestamp writes bracketing the pass of the next dispatch.
@@ -567,10 +579,16 @@ impl Report {
             "stage", "wall ms", "kernel ms", "dispatches"
         );
         for r in self.stage_rows() {
+            // dispatches outside any stage have no host span
+            let wall = if r.name == NO_STAGE && r.wall_ms == 0.0 {
+                "–".to_string()
+            } else {
+                format!("{:.3}", r.wall_ms)
+            };
             let _ = writeln!(
                 s,
-                "{:<28} {:>11.3} {:>11.3} {:>11}",
-                r.name, r.wall_ms, r.gpu_ms, r.dispatches
+                "{:<28} {:>11} {:>11.3} {:>11}",
+                r.name, wall, r.gpu_ms, r.dispatches
             );
         }
         s
