@@ -112,6 +112,37 @@ pub fn run(rest: &[String]) -> Result<i32> {
         );
     }
 
+    // linear backward at M×K×N: dX = dY·W (f16 W) and dW = dYᵀ·X
+    for &(m, k, n) in &mm[..1] {
+        let x = be.upload(&[m, k], &rand_vec(m * k, 1))?;
+        let dy = be.upload(&[m, n], &rand_vec(m * n, 10))?;
+        let w = f16_weight(&be, &[n, k], 2)?;
+        let fl = 2.0 * (m * k * n) as f64;
+        let by = (m * k * 4 + n * k * 2 + m * n * 4) as f64;
+        let ms = time_it(&be, iters, &|| be.linear_backward(&dy, &w))?;
+        push(
+            Row {
+                kernel: "matmul_dx_f16".into(),
+                shape: format!("{m}x{k}x{n}"),
+                median_ms: ms,
+                gflops: fl / ms / 1e6,
+                gbps: by / ms / 1e6,
+            },
+            json,
+        );
+        let ms = time_it(&be, iters, &|| Ok(be.linear_backward_weight(&dy, &x)?.0))?;
+        push(
+            Row {
+                kernel: "matmul_dw".into(),
+                shape: format!("{m}x{k}x{n}"),
+                median_ms: ms,
+                gflops: fl / ms / 1e6,
+                gbps: by / ms / 1e6,
+            },
+            json,
+        );
+    }
+
     // attention Lq × Lk × heads × head dim (forward; `bwd`: forward + dq, dk, dv)
     let at: &[(usize, usize, usize, usize, bool)] = if quick {
         &[
