@@ -59,3 +59,28 @@ fn conv3d_shape_errors() {
     assert!(be.conv3d(Conv3dKind::K3P1, &x, &w, None).is_err()); // wrong kernel size
     assert!(be.pixel_shuffle3d(&x).is_err());
 }
+
+#[test]
+fn conv3d_k3p1_wide_rows() {
+    // rows wider than two subgroups (partial x tiles), 19 output channels (partial channel
+    // tile), f32 weights without bias, and f16 weights with bias at 8 channels
+    parity!("conv3d K3P1 3->19 5x3x20 / 8->8 4^3", 1e-5, |be| {
+        let (b, ci, co, d, h, w) = (1, 3, 19, 5, 3, 20);
+        let x = be.upload(&[b, ci, d, h, w], &rnd(b * ci * d * h * w, 11))?;
+        let wt = be.upload_weight(&[co, ci, 3, 3, 3], HostData::F32(&rnd(co * ci * 27, 12)))?;
+        let y = be.conv3d(Conv3dKind::K3P1, &x, &wt, None)?;
+        let dy = be.upload(y.shape(), &rnd(y.numel(), 13))?;
+        let dx = be.conv3d_backward(Conv3dKind::K3P1, &dy, &wt, x.shape())?;
+        let x2 = be.upload(&[2, 8, 4, 4, 4], &rnd(2 * 8 * 64, 14))?;
+        let w2 = be.upload_weight(&[8, 8, 3, 3, 3], HostData::F16(&f16s(&rnd(8 * 8 * 27, 15))))?;
+        let b2 = be.upload_weight(&[8], HostData::F16(&f16s(&rnd(8, 16))))?;
+        let y2 = be.conv3d(Conv3dKind::K3P1, &x2, &w2, Some(&b2))?;
+        let dx2 = be.conv3d_backward(Conv3dKind::K3P1, &y2, &w2, x2.shape())?;
+        Ok(vec![
+            be.download(&y)?,
+            be.download(&dx)?,
+            be.download(&y2)?,
+            be.download(&dx2)?,
+        ])
+    });
+}

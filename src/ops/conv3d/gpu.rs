@@ -92,6 +92,9 @@ pub fn conv3d(
     let os = [dm[0], co, dm[5], dm[6], dm[7]];
     let n: usize = os.iter().product();
     let y = be.alloc(op, &os)?;
+    if kind == Conv3dKind::K3P1 && n > 0 && k3_subgroup(be, x, w, b, &y, &dm, co, false)? {
+        return Ok(y);
+    }
     let d = be.dummy()?;
     let k = Kernel::new("conv3d", SRC, "fwd", &[R, R, R, W]).defs(kdefs(kind, Some(w), b));
     be.dispatch(
@@ -123,6 +126,13 @@ pub fn conv3d_backward(
     }
     let n: usize = in_shape.iter().product();
     let dx = be.alloc(op, in_shape)?;
+    if kind == Conv3dKind::K3P1 && n > 0 {
+        // dx = K3P1 conv of dy with channels swapped and taps flipped
+        let dmb = [dm[0], co, dm[2], dm[3], dm[4], dm[2], dm[3], dm[4]];
+        if k3_subgroup(be, dy, w, None, &dx, &dmb, dm[1], true)? {
+            return Ok(dx);
+        }
+    }
     let k = Kernel::new("conv3d", SRC, "bwd_in", &[R, R, W]).defs(kdefs(kind, Some(w), None));
     be.dispatch(
         &k,
@@ -226,4 +236,162 @@ pub fn pixel_shuffle3d(be: &GpuBackend, x: &GpuTensor) -> Result<GpuTensor> {
 /// `[B, C, 2D, 2H, 2W] → [B, 8C, D, H, W]`.
 pub fn pixel_unshuffle3d(be: &GpuBackend, x: &GpuTensor) -> Result<GpuTensor> {
     shuffle(be, "pixel_unshuffle3d", x, 1)
+}
+
+/// Generated subgroup kernel for a 3×3×3, padding 1 convolution (llvmpipe-like adapters): one
+/// subgroup computes RM output channels × SG·CN consecutive x positions of one (z, y) row; for
+/// each input channel the lanes load the RM rows' 27 tap weights and `subgroupBroadcast` them,
+/// each lane gathers its positions' 27 shifted inputs, so every gathered input feeds RM FMAs.
+/// Weight (out row r, in channel c, tap t) is `w[(r·wr + c·wc)·27 + t]` (`flip`: tap 26 − t),
+/// so the input gradient runs the same kernel with wr = 1, wc = Ci and flipped taps.
+fn k3_source(sg: usize, rm: usize, cn: usize, w_f16: bool, flip: bool) -> String {
+    use std::fmt::Write;
+    let mut s = String::new();
+    let mut l = |t: String| {
+        s.push_str(&t);
+        s.push('\n');
+    };
+    l("struct P { b: u32, ci: u32, co: u32, d: u32, h: u32, w: u32, has_bias: u32, wr: u32, wc: u32, tiles_x: u32, tiles_c: u32 }".into());
+    l("@group(0) @binding(0) var<uniform> p: P;".into());
+    l("@group(0) @binding(1) var<storage, read> x: array<f32>;".into());
+    l("@group(0) @binding(2) var<storage, read> wt: array<u32>;".into());
+    l("@group(0) @binding(3) var<storage, read> bias: array<u32>;".into());
+    l("@group(0) @binding(4) var<storage, read_write> y: array<f32>;".into());
+    let ld = |f16: bool, name: &str, buf: &str| {
+        if f16 {
+            format!("fn {name}(i: u32) -> f32 {{ let v = unpack2x16float({buf}[i >> 1u]); return select(v.x, v.y, (i & 1u) == 1u); }}")
+        } else {
+            format!("fn {name}(i: u32) -> f32 {{ return bitcast<f32>({buf}[i]); }}")
+        }
+    };
+    l(ld(w_f16, "ldw", "wt"));
+    l("fn ldb(i: u32) -> f32 { if (B_F16) { let v = unpack2x16float(bias[i >> 1u]); return select(v.x, v.y, (i & 1u) == 1u); } return bitcast<f32>(bias[i]); }".into());
+    l(format!("@compute @workgroup_size({sg})"));
+    l("fn k3(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {".into());
+    l("  let g = wid.x + wid.y * nwg.x;".into());
+    l("  let tx = g % p.tiles_x; var t = g / p.tiles_x;".into());
+    l("  let yy = t % p.h; t /= p.h; let zz = t % p.d; t /= p.d;".into());
+    l("  let c0 = (t % p.tiles_c) * RMu; let bi = t / p.tiles_c;".replace("RM", &rm.to_string()));
+    l("  if (bi >= p.b) { return; }".into());
+    l("  let hw = p.h * p.w;".into());
+    for c in 0..cn {
+        l(format!(
+            "  let xp{c} = tx * {}u + {}u + lane;",
+            sg * cn,
+            c * sg
+        ));
+    }
+    for r in 0..rm {
+        for c in 0..cn {
+            l(format!("  var a{r}_{c} = 0.0;"));
+        }
+    }
+    let nch = 27usize.div_ceil(sg);
+    l("  for (var ci = 0u; ci < p.ci; ci++) {".into());
+    l("    let xb = (bi * p.ci + ci) * p.d * hw;".into());
+    for r in 0..rm {
+        l(format!(
+            "    let wr{r} = (min(c0 + {r}u, p.co - 1u) * p.wr + ci * p.wc) * 27u;"
+        ));
+        for q in 0..nch {
+            let tap = format!("min(lane + {}u, 26u)", q * sg);
+            let tap = if flip { format!("(26u - {tap})") } else { tap };
+            l(format!(
+                "    let wl{r}_{q} = select(0.0, ldw(wr{r} + {tap}), lane + {}u < 27u);",
+                q * sg
+            ));
+        }
+    }
+    for dz in 0..3 {
+        l(format!("    let iz{dz} = i32(zz) + {};", dz as i32 - 1));
+        for dy in 0..3 {
+            l(format!("    let iy{dz}{dy} = i32(yy) + {};", dy as i32 - 1));
+            l(format!("    let ok{dz}{dy} = iz{dz} >= 0 && iz{dz} < i32(p.d) && iy{dz}{dy} >= 0 && iy{dz}{dy} < i32(p.h);"));
+            l(format!("    let rb{dz}{dy} = xb + u32(clamp(iz{dz}, 0, i32(p.d) - 1)) * hw + u32(clamp(iy{dz}{dy}, 0, i32(p.h) - 1)) * p.w;"));
+            for dx in 0..3 {
+                let tap = (dz * 3 + dy) * 3 + dx;
+                for c in 0..cn {
+                    l(format!(
+                        "    let ix{tap}_{c} = i32(xp{c}) + {};",
+                        dx as i32 - 1
+                    ));
+                    l(format!("    let xv{tap}_{c} = select(0.0, x[rb{dz}{dy} + u32(clamp(ix{tap}_{c}, 0, i32(p.w) - 1))], ok{dz}{dy} && ix{tap}_{c} >= 0 && ix{tap}_{c} < i32(p.w));"));
+                }
+                for r in 0..rm {
+                    l(format!(
+                        "    let b{r}_{tap} = subgroupBroadcast(wl{r}_{}, {}u);",
+                        tap / sg,
+                        tap % sg
+                    ));
+                    for c in 0..cn {
+                        l(format!(
+                            "    a{r}_{c} = fma(b{r}_{tap}, xv{tap}_{c}, a{r}_{c});"
+                        ));
+                    }
+                }
+            }
+        }
+    }
+    l("  }".into());
+    for r in 0..rm {
+        l(format!("  if (c0 + {r}u < p.co) {{"));
+        l(format!(
+            "    var bb = 0.0; if (p.has_bias != 0u) {{ bb = ldb(c0 + {r}u); }}"
+        ));
+        for c in 0..cn {
+            l(format!("    if (xp{c} < p.w) {{ y[((bi * p.co + c0 + {r}u) * p.d + zz) * hw + yy * p.w + xp{c}] = a{r}_{c} + bb; }}"));
+        }
+        l("  }".into());
+    }
+    l("}".into());
+    let _ = write!(s, "");
+    s
+}
+
+/// Runs [`k3_source`] if the subgroup path applies: `x [B, ci, D, H, W]` → `y [B, co, D, H, W]`.
+#[allow(clippy::too_many_arguments)]
+fn k3_subgroup(
+    be: &GpuBackend,
+    x: &GpuTensor,
+    w: &GpuTensor,
+    b: Option<&GpuTensor>,
+    y: &GpuTensor,
+    dm: &[usize; 8],
+    co: usize,
+    flip: bool,
+) -> Result<bool> {
+    if be.matmul_path() != crate::gpu::MatmulPath::Subgroup {
+        return Ok(false);
+    }
+    let Some(sg) = be.ctx.fixed_subgroup_size() else {
+        return Ok(false);
+    };
+    let sg = sg as usize;
+    let (bn, ci, d, h, wd) = (dm[0], dm[1], dm[2], dm[3], dm[4]);
+    let rm = if co <= 8 { 8 } else { 16 };
+    let cn = if wd >= 2 * sg { 2 } else { 1 };
+    let f16 = w.dtype == crate::backend::DType::F16;
+    let src = k3_source(sg, rm, cn, f16, flip);
+    let kern = Kernel::new("conv3d", &src, "k3", &[R, R, R, W])
+        .defs(format!("// sg{sg} rm{rm} cn{cn} flip {flip}\n") + &f16_const("B_F16", b))
+        .section(None);
+    let tiles_x = wd.div_ceil(sg * cn);
+    let tiles_c = co.div_ceil(rm);
+    let (wr, wc) = if flip { (1, co) } else { (ci, 1) };
+    let p = Params::new()
+        .u(bn)
+        .u(ci)
+        .u(co)
+        .u(d)
+        .u(h)
+        .u(wd)
+        .u(b.is_some() as usize)
+        .u(wr)
+        .u(wc)
+        .u(tiles_x)
+        .u(tiles_c);
+    let dd = be.dummy()?;
+    let groups = tiles_x * h * d * tiles_c * bn;
+    be.dispatch(&kern, &p, &[x, w, b.unwrap_or(&dd), y], be.groups(groups))?;
+    Ok(true)
 }
