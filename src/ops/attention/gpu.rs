@@ -265,7 +265,7 @@ fn sg_for(be: &GpuBackend, d: usize) -> Option<usize> {
         return None;
     }
     let sg = be.ctx.fixed_subgroup_size()? as usize;
-    (sg % 4 == 0 && d % sg == 0).then_some(sg)
+    (sg.is_multiple_of(4) && d.is_multiple_of(sg)).then_some(sg)
 }
 
 /// Emits the generated WGSL text line by line.
@@ -280,7 +280,7 @@ impl Gen {
 /// Second-product column layout: `true` = each lane owns vec4 column groups
 /// (`4·lane + 4·SG·e .. +4`), `false` = scalar columns `lane + SG·e`.
 fn vec_cols(sg: usize, d: usize) -> bool {
-    d % (4 * sg) == 0
+    d.is_multiple_of(4 * sg)
 }
 
 /// Forward: o, lse for QB queries per subgroup.
@@ -531,6 +531,7 @@ fn emit_accum(
 }
 
 /// Emits the store of `{acc}{r}_{e}·{mul}` into `buf[{row}{r} + lane columns]`.
+#[allow(clippy::too_many_arguments)]
 fn emit_store(
     g: &mut Gen,
     sg: usize,
