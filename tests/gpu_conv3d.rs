@@ -76,11 +76,20 @@ fn conv3d_k3p1_wide_rows() {
         let b2 = be.upload_weight(&[8], HostData::F16(&f16s(&rnd(8, 16))))?;
         let y2 = be.conv3d(Conv3dKind::K3P1, &x2, &w2, Some(&b2))?;
         let dx2 = be.conv3d_backward(Conv3dKind::K3P1, &y2, &w2, x2.shape())?;
+        let x3 = be.upload(&[1, 32, 6, 5, 16], &rnd(32 * 480, 17))?;
+        let w3 = be.upload_weight(
+            &[16, 32, 3, 3, 3],
+            HostData::F16(&f16s(&rnd(16 * 32 * 27, 18))),
+        )?;
+        let y3 = be.conv3d(Conv3dKind::K3P1, &x3, &w3, None)?;
+        let dx3 = be.conv3d_backward(Conv3dKind::K3P1, &y3, &w3, x3.shape())?;
         Ok(vec![
             be.download(&y)?,
             be.download(&dx)?,
             be.download(&y2)?,
             be.download(&dx2)?,
+            be.download(&y3)?,
+            be.download(&dx3)?,
         ])
     });
 }

@@ -348,7 +348,7 @@ fn k3_source(sg: usize, rm: usize, cn: usize, w_f16: bool, flip: bool) -> String
     s
 }
 
-/// Runs [`k3_source`] if the subgroup path applies: `x [B, ci, D, H, W]` → `y [B, co, D, H, W]`.
+/// Runs [`k3_source`] if the subgroup path applies (`CONTACTGEN_CONV=direct` turns it off): `x [B, ci, D, H, W]` → `y [B, co, D, H, W]`.
 #[allow(clippy::too_many_arguments)]
 fn k3_subgroup(
     be: &GpuBackend,
@@ -360,7 +360,9 @@ fn k3_subgroup(
     co: usize,
     flip: bool,
 ) -> Result<bool> {
-    if be.matmul_path() != crate::gpu::MatmulPath::Subgroup {
+    if be.matmul_path() != crate::gpu::MatmulPath::Subgroup
+        || std::env::var("CONTACTGEN_CONV").is_ok_and(|s| s == "direct")
+    {
         return Ok(false);
     }
     let Some(sg) = be.ctx.fixed_subgroup_size() else {
@@ -373,7 +375,7 @@ fn k3_subgroup(
     let f16 = w.dtype == crate::backend::DType::F16;
     let src = k3_source(sg, rm, cn, f16, flip);
     let kern = Kernel::new("conv3d", &src, "k3", &[R, R, R, W])
-        .defs(format!("// sg{sg} rm{rm} cn{cn} flip {flip}\n") + &f16_const("B_F16", b))
+        .defs(format!("// sg{sg} rm{rm} cn{cn} flip {flip} w_f16 {f16}\n") + &f16_const("B_F16", b))
         .section(None);
     let tiles_x = wd.div_ceil(sg * cn);
     let tiles_c = co.div_ceil(rm);
