@@ -23,7 +23,10 @@ fn fd_check(what: &str, f: impl Fn(&[f32]) -> f64, x: &[f32], grad: &[f32], seed
     let fd = (f(&xp) - f(&xm)) / (2.0 * h as f64);
     let an = dot(grad, &u);
     assert!(an.abs() > 1e-6, "{what}: zero gradient");
-    assert!((fd - an).abs() <= 1e-2 * fd.abs().max(an.abs()), "{what}: finite difference {fd} vs backward {an}");
+    assert!(
+        (fd - an).abs() <= 1e-2 * fd.abs().max(an.abs()),
+        "{what}: finite difference {fd} vs backward {an}"
+    );
 }
 
 fn flow_case(amodal: bool) {
@@ -47,14 +50,30 @@ fn flow_case(amodal: bool) {
     let j = |xh: &[f32]| -> f64 {
         let xt = be.upload(&shape, xh).unwrap();
         let o = m.forward(&be, &xt, &[700.0], &pc, &[1], false).unwrap();
-        dot(&be.download(&o.v).unwrap(), &seed_v) + dot(&be.download(o.block_out[1].as_ref().unwrap()).unwrap(), &seed_b)
+        dot(&be.download(&o.v).unwrap(), &seed_v)
+            + dot(
+                &be.download(o.block_out[1].as_ref().unwrap()).unwrap(),
+                &seed_b,
+            )
     };
     let xt = be.upload(&shape, &x).unwrap();
     let o = m.forward(&be, &xt, &[700.0], &pc, &[1], true).unwrap();
     let gv = be.upload(&shape, &seed_v).unwrap();
     let gb = be.upload(&[1, 64, 24], &seed_b).unwrap();
-    let g = m.backward_input(&be, o.tape.as_ref().unwrap(), &pc, Some(&gv), &[(1, gb)]).unwrap();
-    fd_check(if amodal { "Amodal3R flow backward_input" } else { "TRELLIS flow backward_input" }, j, &x, &be.download(&g).unwrap(), 9);
+    let g = m
+        .backward_input(&be, o.tape.as_ref().unwrap(), &pc, Some(&gv), &[(1, gb)])
+        .unwrap();
+    fd_check(
+        if amodal {
+            "Amodal3R flow backward_input"
+        } else {
+            "TRELLIS flow backward_input"
+        },
+        j,
+        &x,
+        &be.download(&g).unwrap(),
+        9,
+    );
 }
 
 #[test]
@@ -82,5 +101,11 @@ fn decoder_backward_input_matches_finite_differences() {
     let zt = be.upload(&shape, &z).unwrap();
     let gs = be.upload(&[1, 1, 16, 16, 16], &seed).unwrap();
     let g = d.backward_input(&be, &zt, &gs).unwrap();
-    fd_check("decoder backward_input", j, &z, &be.download(&g).unwrap(), 10);
+    fd_check(
+        "decoder backward_input",
+        j,
+        &z,
+        &be.download(&g).unwrap(),
+        10,
+    );
 }

@@ -105,8 +105,17 @@ fn profile_reconstruct(d: &Path, tag: &str, wall: bool) -> (Table, serde_json::V
 
 fn check(t: &Table, j: &serde_json::Value) {
     // kernels that must have run in a feature-guided reconstruct
-    for k in ["attention::fwd", "attention::bwd_dq", "conv3d::fwd"] {
-        assert!(t.kernels.contains_key(k), "{k} missing: {:?}", t.kernels);
+    // (the subgroup kernels of llvmpipe-like adapters carry an `_sg` suffix; conv3d's is `k3`)
+    for ks in [
+        ["attention::fwd", "attention::fwd_sg"],
+        ["attention::bwd_dq", "attention::bwd_dq_sg"],
+        ["conv3d::fwd", "conv3d::k3"],
+    ] {
+        assert!(
+            ks.iter().any(|k| t.kernels.contains_key(*k)),
+            "{ks:?} missing: {:?}",
+            t.kernels
+        );
     }
     let mm: Vec<_> = t
         .kernels
@@ -119,6 +128,7 @@ fn check(t: &Table, j: &serde_json::Value) {
         .iter()
         .copied()
         .chain(t.kernels.get_key_value("attention::fwd"))
+        .chain(t.kernels.get_key_value("attention::fwd_sg"))
     {
         if !k.ends_with("::colsum") {
             let v: f64 = gf.parse().unwrap_or_else(|_| panic!("{k}: GFLOP/s {gf:?}"));

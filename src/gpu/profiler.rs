@@ -183,7 +183,7 @@ pub fn estimate_flops(k: &Kernel<'_>, params: &Params, binds: &[&GpuTensor]) -> 
     let numel = |t: &GpuTensor| t.shape.iter().product::<usize>() as f64;
     let p = |i: usize| params.0.get(i).map(|&v| v as f64);
     match (k.family, k.entry) {
-        ("matmul", "naive" | "tiled" | "subgroup") => {
+        ("matmul", "naive" | "tiled" | "subgroup" | "subgroup_cols") => {
             let (Some(m), Some(n), Some(kk), Some(y)) = (p(0), p(1), p(2), binds.last()) else {
                 return 0.0;
             };
@@ -197,14 +197,23 @@ pub fn estimate_flops(k: &Kernel<'_>, params: &Params, binds: &[&GpuTensor]) -> 
             (Some(m), Some(n)) => m * n,
             _ => 0.0,
         },
-        ("attention", e @ ("fwd" | "bwd_dq" | "bwd_dkdv")) => {
-            let (Some(q), Some(kt)) = (binds.first(), binds.get(1)) else {
+        (
+            "attention",
+            e @ ("fwd" | "bwd_dq" | "bwd_dkdv" | "fwd_sg" | "bwd_dq_sg" | "bwd_dkdv_sg"),
+        ) => {
+            // the subgroup backward kernels bind (q, q, k, k, ...): the keys are binding 3
+            let kb = if e.starts_with("bwd") && e.ends_with("_sg") {
+                2
+            } else {
+                1
+            };
+            let (Some(q), Some(kt)) = (binds.first(), binds.get(kb)) else {
                 return 0.0;
             };
             if q.shape.len() != 3 || kt.shape.len() != 3 {
                 return 0.0;
             }
-            let f = match e {
+            let f = match e.trim_end_matches("_sg") {
                 "fwd" => 4.0,
                 "bwd_dq" => 6.0,
                 _ => 8.0,
@@ -224,6 +233,13 @@ pub fn estimate_flops(k: &Kernel<'_>, params: &Params, binds: &[&GpuTensor]) -> 
                 _ => 0.0,
             }
         }
+        // generated subgroup K3P1 kernel: params (batch, ci, co, d, h, w, ..)
+        ("conv3d", "k3") => match (p(0), p(1), p(2), p(3), p(4), p(5)) {
+            (Some(b), Some(ci), Some(co), Some(d), Some(h), Some(w)) => {
+                2.0 * 27.0 * b * ci * co * d * h * w
+            }
+            _ => 0.0,
+        },
         ("conv3d", "bwd_b") => binds.first().map(|t| numel(t)).unwrap_or(0.0),
         _ => 0.0,
     }
