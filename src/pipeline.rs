@@ -370,7 +370,6 @@ impl<'b, B: Backend> Reconstructor<'b, B> {
             .collect();
         let gp = self.options.guidance.clone();
         let ratio = (fine / coarse) as i32;
-        let t2 = Instant::now();
         let (guided_out, secs, e_ref, e_fin);
         match kind {
             GuidanceKind::Feature => {
@@ -464,7 +463,6 @@ impl<'b, B: Backend> Reconstructor<'b, B> {
             GuidanceKind::None => unreachable!("guided implies a kind"),
         }
         timings.push(("guided_pass".to_string(), secs));
-        let _ = t2;
         profiler::set_stage("decoder");
         let t3 = Instant::now();
         let logits = self.decoder.forward(be, &guided_out.x0)?;

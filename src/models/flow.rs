@@ -118,7 +118,6 @@ pub struct PreparedCond<B: Backend> {
 /// What one block's forward keeps for its backward (recomputed from the block input).
 struct BlockTape<B: Backend> {
     x0: B::Tensor,
-    h1: B::Tensor,
     q: B::Tensor,
     k: B::Tensor,
     qn: B::Tensor,
@@ -398,7 +397,6 @@ impl<B: Backend> FlowModel<B> {
         let x4 = be.gated_residual(&x3, &m.gate_mlp, &f2)?;
         let tape = keep.then(|| BlockTape {
             x0: x0.clone(),
-            h1,
             q,
             k,
             qn,
@@ -467,7 +465,6 @@ impl<B: Backend> FlowModel<B> {
         let dqkv = be.concat_last(&[&dq, &dk, &dv])?;
         let dm1 = blk.to_qkv.bwd(be, &dqkv)?;
         let dh1 = be.modulate_backward(&dm1, &m.scale_msa)?;
-        let _ = &tp.h1;
         be.add(&dx, &be.layer_norm_backward(&tp.x0, None, &dh1, 1e-6)?)
     }
 
