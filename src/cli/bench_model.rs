@@ -9,7 +9,7 @@ use crate::flow::rng::Rng;
 use crate::flow::SamplerParams;
 use crate::guidance::{GuidanceKind, GuidanceParams};
 use crate::models::dinov2::{Dinov2, Dinov2Config, Dinov2Weights};
-use crate::models::random::{full_flow_json, random_checkpoint, vae_json};
+use crate::models::random::{full_flow_json, random_checkpoint, random_checkpoint_with, vae_json};
 use crate::models::{Decoder, FlowModel};
 use crate::pipeline::{ReconstructOptions, Reconstructor};
 use crate::Result;
@@ -130,7 +130,14 @@ fn bench_reconstruct<B: Backend>(be: &B, steps: usize, k: usize) -> Result<Vec<s
     let dir = std::env::temp_dir().join(format!("contactgen-bench-{}", std::process::id()));
     std::fs::create_dir_all(&dir).map_err(|e| crate::Error::io(&dir, e))?;
     let flow = random_checkpoint(&full_flow_json(true), 1, "random_amodal_flow_L")?;
-    let dec = random_checkpoint(&vae_json(true, &[512, 128, 32]), 4, "random_ss_dec")?;
+    // a positive output bias keeps the random reference shape from being empty (contacts need a
+    // surface to drag from)
+    let dec = random_checkpoint_with(
+        &vae_json(true, &[512, 128, 32]),
+        4,
+        "random_ss_dec",
+        &[("out_layer.2.bias", 0.5)],
+    )?;
     let md = crate::pipeline::ModelDir {
         dir: dir.clone(),
         pipeline: json!({}),
@@ -168,9 +175,12 @@ fn bench_reconstruct<B: Backend>(be: &B, steps: usize, k: usize) -> Result<Vec<s
         let r = Reconstructor::from_dir(be, &md, opts)?;
         let t0 = Instant::now();
         let out = r.reconstruct(&cond, &[1, 4112, 1024], &cts)?;
-        rows.push(json!({"what": format!("{label} sample, Amodal3R L, {steps} steps, {} contacts [{name}]", cts.len()),
+        let row = json!({"what": format!("{label} sample, Amodal3R L, {steps} steps, {} contacts [{name}]", cts.len()),
                          "seconds": t0.elapsed().as_secs_f64(), "peak_mib": peak(be),
-                         "timings": out.timings.iter().map(|(a, b)| json!([a, b])).collect::<Vec<_>>()}));
+                         "timings": out.timings.iter().map(|(a, b)| json!([a, b])).collect::<Vec<_>>()});
+        // print each row as it completes (full-size samples take long on CPU adapters)
+        eprintln!("{row}");
+        rows.push(row);
     }
     let _ = std::fs::remove_dir_all(&dir);
     Ok(rows)

@@ -18,6 +18,7 @@ use std::path::Path;
 fn random_tensors(
     config: &ModelConfig,
     seed: u64,
+    constants: &[(&str, f32)],
 ) -> Vec<(String, Vec<usize>, FileDType, Vec<f32>)> {
     let mut rng = Rng::new(seed);
     expected_layout(config)
@@ -25,7 +26,10 @@ fn random_tensors(
         .map(|e| {
             let n = e.numel();
             let k = e.key.as_str();
-            let data: Vec<f32> = if k == "pos_emb" {
+            let data: Vec<f32> = if let Some((_, c)) = constants.iter().find(|(name, _)| *name == k)
+            {
+                vec![*c; n]
+            } else if k == "pos_emb" {
                 let (res, c) = (e.shape[0], e.shape[1]);
                 let r = (res as f64).cbrt().round() as usize;
                 crate::ops::embeddings::abs_pos_embedding(r, c)
@@ -71,9 +75,20 @@ fn serialise(t: &[(String, Vec<usize>, FileDType, Vec<f32>)]) -> Result<Vec<u8>>
 
 /// A random checkpoint held in memory (`name` is used in messages).
 pub fn random_checkpoint(config_json: &Value, seed: u64, name: &str) -> Result<Checkpoint> {
+    random_checkpoint_with(config_json, seed, name, &[])
+}
+
+/// [`random_checkpoint`] with some tensors set to constants (e.g. a decoder's output bias, so
+/// that a benchmark's random reference shape is not empty).
+pub fn random_checkpoint_with(
+    config_json: &Value,
+    seed: u64,
+    name: &str,
+    constants: &[(&str, f32)],
+) -> Result<Checkpoint> {
     let path = Path::new(name);
     let config = ModelConfig::from_json(path, config_json)?;
-    let t = random_tensors(&config, seed);
+    let t = random_tensors(&config, seed, constants);
     let st = SafeTensors::from_bytes(&path.with_extension("safetensors"), serialise(&t)?)?;
     Ok(Checkpoint {
         json_path: path.with_extension("json"),
@@ -86,7 +101,7 @@ pub fn random_checkpoint(config_json: &Value, seed: u64, name: &str) -> Result<C
 /// Write `<ckpt>.json` + `<ckpt>.safetensors` with random weights.
 pub fn write_random_checkpoint(ckpt: &Path, config_json: &Value, seed: u64) -> Result<()> {
     let config = ModelConfig::from_json(ckpt, config_json)?;
-    let t = random_tensors(&config, seed);
+    let t = random_tensors(&config, seed, &[]);
     if let Some(d) = ckpt.parent() {
         std::fs::create_dir_all(d).map_err(|e| Error::io(d, e))?;
     }
