@@ -302,16 +302,22 @@ pub fn write_outputs(
         .iter()
         .map(|p| glam::Vec3::from_array(*p))
         .collect();
-    let dist = |logits: &[f32]| -> Result<serde_json::Value> {
+    // contact distances to a mesh (the result's mesh is reused; the reference's is extracted only
+    // when a guided pass ran)
+    let dist = |m: &crate::geometry::Mesh| -> Result<serde_json::Value> {
         if pts.is_empty() {
             return Ok(serde_json::Value::Null);
         }
-        let m = crate::geometry::marching_cubes(logits, res, 0.0)?;
         if m.faces.is_empty() {
             return Ok(json!({"error": "empty mesh (no occupied voxel)"}));
         }
-        let s = crate::geometry::contact_distance(&m, &pts)?;
+        let s = crate::geometry::contact_distance(m, &pts)?;
         Ok(json!({"mean": s.mean, "max": s.max, "signed_mean": s.signed_mean}))
+    };
+    let result_distance = dist(&mesh)?;
+    let reference_distance = match &rec.reference {
+        Some(r) if !pts.is_empty() => dist(&crate::geometry::marching_cubes(&r.logits, res, 0.0)?)?,
+        _ => result_distance.clone(),
     };
     let mut tensors: Vec<(&str, &[usize], &[f32])> = vec![
         ("logits", &rec.logits_shape, &rec.logits),
@@ -338,8 +344,8 @@ pub fn write_outputs(
         "energies_per_step": rec.guided.energies,
         "final_energy": {"reference": rec.final_energy_reference, "guided": rec.final_energy_guided},
         "contact_distance": {
-            "reference": dist(rec.reference.as_ref().map(|r| r.logits.as_slice()).unwrap_or(&rec.logits))?,
-            "result": dist(&rec.logits)?,
+            "reference": reference_distance,
+            "result": result_distance,
         },
         "occupied_voxels": rec.logits.iter().filter(|&&l| l > 0.0).count(),
         "mesh": {"path": mesh_path.display().to_string(), "vertices": mesh.vertices.len(), "faces": mesh.faces.len()},

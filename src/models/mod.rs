@@ -53,9 +53,10 @@ impl Taps {
     }
 }
 
-fn take<'a>(inputs: &'a BTreeMap<String, Named>, name: &str, ctx: &str) -> Result<&'a Named> {
+fn take<'a>(inputs: &BTreeMap<&str, &'a Named>, name: &str, ctx: &str) -> Result<&'a Named> {
     inputs
         .get(name)
+        .copied()
         .ok_or_else(|| Error::invalid(format!("{ctx}: missing input tensor {name:?}")))
 }
 
@@ -73,10 +74,10 @@ pub fn run_forward<B: Backend>(
     inputs: &[Named],
     taps: &Taps,
 ) -> Result<Vec<Named>> {
-    let map: BTreeMap<String, Named> = inputs.iter().map(|n| (n.name.clone(), n.clone())).collect();
+    let map: BTreeMap<&str, &Named> = inputs.iter().map(|n| (n.name.as_str(), n)).collect();
     let seeds: Vec<(&str, &Named)> = map
         .iter()
-        .filter_map(|(k, v)| k.strip_prefix("grad_seed.").map(|n| (n, v)))
+        .filter_map(|(k, v)| k.strip_prefix("grad_seed.").map(|n| (n, *v)))
         .collect();
     let up = |n: &Named| be.upload(&n.shape, &n.data);
     let mut out = Vec::new();
@@ -94,7 +95,7 @@ pub fn run_forward<B: Backend>(
         ModelConfig::Encoder(_) => &["occupancy"],
     };
     for k in map.keys() {
-        if !k.starts_with("grad_seed.") && !allowed.contains(&k.as_str()) {
+        if !k.starts_with("grad_seed.") && !allowed.contains(k) {
             return Err(Error::invalid(format!(
                 "unexpected input tensor {k:?} (this model reads {})",
                 allowed.join(", ")
