@@ -67,6 +67,9 @@ fn linear_all_paths() {
         case(p, 77, 67, 45, true, false);
         case(p, 13, 136, 70, false, true);
         case(p, 130, 33, 129, false, false);
+        // K a multiple of 32: the subgroup kernel reads x as vec4 (f32 and f16 weights)
+        case(p, 45, 96, 37, false, true);
+        case(p, 19, 128, 70, true, true);
     }
 }
 

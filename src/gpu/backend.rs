@@ -38,9 +38,9 @@ impl MatmulPath {
 }
 
 #[derive(Default)]
-struct Recording {
+pub(super) struct Recording {
     // Field order matters: the pass must drop (end) before the encoder is used.
-    pass: Option<wgpu::ComputePass<'static>>,
+    pub(super) pass: Option<wgpu::ComputePass<'static>>,
     encoder: Option<wgpu::CommandEncoder>,
     dispatches: usize,
 }
@@ -57,7 +57,9 @@ pub struct GpuBackend {
     pub ctx: GpuContext,
     pool: Arc<Mutex<BufferPool>>,
     cache: RefCell<PipelineCache>,
-    rec: RefCell<Recording>,
+    pub(super) rec: RefCell<Recording>,
+    /// A lower binding limit for tests (see `chunked.rs`).
+    pub(super) binding_limit: Cell<Option<u64>>,
     matmul_path: Cell<MatmulPath>,
     timing: Option<Timing>,
     timed_pass: Cell<bool>,
@@ -150,6 +152,7 @@ impl GpuBackend {
             pool: Arc::new(Mutex::new(BufferPool::default())),
             cache: RefCell::new(PipelineCache::default()),
             rec: RefCell::new(Recording::default()),
+            binding_limit: Cell::new(None),
             matmul_path: Cell::new(path),
             timing,
             timed_pass: Cell::new(false),
@@ -179,10 +182,6 @@ impl GpuBackend {
     /// Number of pipelines compiled so far.
     pub fn pipelines_compiled(&self) -> usize {
         self.cache.borrow().compiled
-    }
-
-    pub fn max_binding(&self) -> u64 {
-        self.ctx.limits.max_storage_buffer_binding_size
     }
 
     fn usage() -> wgpu::BufferUsages {
@@ -336,7 +335,7 @@ impl GpuBackend {
         Ok(d)
     }
 
-    fn encoder<'a>(&self, rec: &'a mut Recording) -> &'a mut wgpu::CommandEncoder {
+    pub(super) fn encoder<'a>(&self, rec: &'a mut Recording) -> &'a mut wgpu::CommandEncoder {
         rec.encoder.get_or_insert_with(|| {
             self.ctx
                 .device
@@ -393,7 +392,7 @@ impl GpuBackend {
             if t.byte_len() > maxb {
                 return Err(Error::gpu(format!(
                     "{}::{}: tensor {:?} is {} bytes, more than this adapter's \
-                     max_storage_buffer_binding_size {maxb} ({}); the op cannot be split",
+                     max_storage_buffer_binding_size {maxb} ({}); this op is not split into chunks",
                     k.family,
                     k.entry,
                     t.shape,

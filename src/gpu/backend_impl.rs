@@ -61,30 +61,78 @@ impl Backend for GpuBackend {
     }
 
     fn add(&self, a: &GpuTensor, b: &GpuTensor) -> Result<GpuTensor> {
+        if a.shape() == b.shape() && self.oversized(&[a]) {
+            let c = a.rows_cols().1;
+            return self.by_rows("add", &[a, b], c, &|v| ew::gpu::add(self, &v[0], &v[1]));
+        }
         ew::gpu::add(self, a, b)
     }
     fn axpby(&self, alpha: f32, a: &GpuTensor, beta: f32, b: &GpuTensor) -> Result<GpuTensor> {
+        if a.shape() == b.shape() && self.oversized(&[a]) {
+            let c = a.rows_cols().1;
+            return self.by_rows("axpby", &[a, b], c, &|v| {
+                ew::gpu::axpby(self, alpha, &v[0], beta, &v[1])
+            });
+        }
         ew::gpu::axpby(self, alpha, a, beta, b)
     }
     fn mul(&self, a: &GpuTensor, b: &GpuTensor) -> Result<GpuTensor> {
+        if a.shape() == b.shape() && self.oversized(&[a]) {
+            let c = a.rows_cols().1;
+            return self.by_rows("mul", &[a, b], c, &|v| ew::gpu::mul(self, &v[0], &v[1]));
+        }
         ew::gpu::mul(self, a, b)
     }
     fn scale(&self, x: &GpuTensor, s: f32) -> Result<GpuTensor> {
+        if self.oversized(&[x]) {
+            let c = x.rows_cols().1;
+            return self.by_rows("scale", &[x], c, &|v| ew::gpu::scale(self, &v[0], s));
+        }
         ew::gpu::scale(self, x, s)
     }
     fn act(&self, act: Act, x: &GpuTensor) -> Result<GpuTensor> {
+        if self.oversized(&[x]) {
+            let c = x.rows_cols().1;
+            return self.by_rows("act", &[x], c, &|v| ew::gpu::act(self, act, &v[0]));
+        }
         ew::gpu::act(self, act, x)
     }
     fn act_backward(&self, act: Act, x: &GpuTensor, dy: &GpuTensor) -> Result<GpuTensor> {
+        if x.shape() == dy.shape() && self.oversized(&[x]) {
+            let c = x.rows_cols().1;
+            return self.by_rows("act_backward", &[x, dy], c, &|v| {
+                ew::gpu::act_backward(self, act, &v[0], &v[1])
+            });
+        }
         ew::gpu::act_backward(self, act, x, dy)
     }
     fn modulate(&self, x: &GpuTensor, shift: &GpuTensor, scale: &GpuTensor) -> Result<GpuTensor> {
+        // one batch element ([1, L, C] with [1, C] shift/scale): rows are independent
+        if x.shape().first() == Some(&1) && x.shape().len() == 3 && self.oversized(&[x]) {
+            let c = x.rows_cols().1;
+            return self.by_rows("modulate", &[x], c, &|v| {
+                let n = v[0].rows_cols().0;
+                ew::gpu::modulate(self, &v[0].with_shape(&[1, n, c]), shift, scale)
+            });
+        }
         ew::gpu::modulate(self, x, shift, scale)
     }
     fn modulate_backward(&self, dy: &GpuTensor, scale: &GpuTensor) -> Result<GpuTensor> {
         ew::gpu::modulate_backward(self, dy, scale)
     }
     fn gated_residual(&self, x: &GpuTensor, gate: &GpuTensor, h: &GpuTensor) -> Result<GpuTensor> {
+        if x.shape().first() == Some(&1)
+            && x.shape().len() == 3
+            && x.shape() == h.shape()
+            && self.oversized(&[x])
+        {
+            let c = x.rows_cols().1;
+            return self.by_rows("gated_residual", &[x, h], c, &|v| {
+                let n = v[0].rows_cols().0;
+                let s = [1, n, c];
+                ew::gpu::gated_residual(self, &v[0].with_shape(&s), gate, &v[1].with_shape(&s))
+            });
+        }
         ew::gpu::gated_residual(self, x, gate, h)
     }
     fn gate_backward(&self, dy: &GpuTensor, gate: &GpuTensor) -> Result<GpuTensor> {
@@ -95,9 +143,29 @@ impl Backend for GpuBackend {
     }
 
     fn linear(&self, x: &GpuTensor, w: &GpuTensor, b: Option<&GpuTensor>) -> Result<GpuTensor> {
+        let ws = w.shape();
+        if ws.len() == 2 && x.shape().last() == Some(&ws[1]) && !self.oversized(&[w]) {
+            let mut os = x.shape().to_vec();
+            *os.last_mut().expect("rank ≥ 1") = ws[0];
+            if self.oversized(&[x]) || self.oversized_shape(&os) {
+                return self.by_rows("linear", &[x], ws[0], &|v| {
+                    matmul::gpu::linear(self, &v[0], w, b)
+                });
+            }
+        }
         matmul::gpu::linear(self, x, w, b)
     }
     fn linear_backward(&self, dy: &GpuTensor, w: &GpuTensor) -> Result<GpuTensor> {
+        let ws = w.shape();
+        if ws.len() == 2 && dy.shape().last() == Some(&ws[0]) && !self.oversized(&[w]) {
+            let mut os = dy.shape().to_vec();
+            *os.last_mut().expect("rank ≥ 1") = ws[1];
+            if self.oversized(&[dy]) || self.oversized_shape(&os) {
+                return self.by_rows("linear_backward", &[dy], ws[1], &|v| {
+                    matmul::gpu::linear_backward(self, &v[0], w)
+                });
+            }
+        }
         matmul::gpu::linear_backward(self, dy, w)
     }
     fn linear_backward_weight(
@@ -105,6 +173,15 @@ impl Backend for GpuBackend {
         dy: &GpuTensor,
         x: &GpuTensor,
     ) -> Result<(GpuTensor, GpuTensor)> {
+        if dy.rows_cols().0 == x.rows_cols().0 && self.oversized(&[dy, x]) {
+            let mut p = self.sum_by_rows("linear_backward_weight", &[dy, x], &|v| {
+                let (dw, db) = matmul::gpu::linear_backward_weight(self, &v[0], &v[1])?;
+                Ok(vec![dw, db])
+            })?;
+            let db = p.pop().expect("two parts");
+            let dw = p.pop().expect("two parts");
+            return Ok((dw, db));
+        }
         matmul::gpu::linear_backward_weight(self, dy, x)
     }
 
@@ -115,6 +192,12 @@ impl Backend for GpuBackend {
         b: Option<&GpuTensor>,
         eps: f32,
     ) -> Result<GpuTensor> {
+        if self.oversized(&[x]) {
+            let c = x.rows_cols().1;
+            return self.by_rows("layer_norm", &[x], c, &|v| {
+                norms::gpu::layer_norm(self, &v[0], w, b, eps)
+            });
+        }
         norms::gpu::layer_norm(self, x, w, b, eps)
     }
     fn layer_norm_backward(
@@ -124,6 +207,12 @@ impl Backend for GpuBackend {
         dy: &GpuTensor,
         eps: f32,
     ) -> Result<GpuTensor> {
+        if x.shape() == dy.shape() && self.oversized(&[x]) {
+            let c = x.rows_cols().1;
+            return self.by_rows("layer_norm_backward", &[x, dy], c, &|v| {
+                norms::gpu::layer_norm_backward(self, &v[0], w, &v[1], eps)
+            });
+        }
         norms::gpu::layer_norm_backward(self, x, w, dy, eps)
     }
     fn layer_norm_backward_weight(
@@ -132,6 +221,15 @@ impl Backend for GpuBackend {
         dy: &GpuTensor,
         eps: f32,
     ) -> Result<(GpuTensor, GpuTensor)> {
+        if x.shape() == dy.shape() && self.oversized(&[x]) {
+            let mut p = self.sum_by_rows("layer_norm_backward_weight", &[x, dy], &|v| {
+                let (dw, db) = norms::gpu::layer_norm_backward_weight(self, &v[0], &v[1], eps)?;
+                Ok(vec![dw, db])
+            })?;
+            let db = p.pop().expect("two parts");
+            let dw = p.pop().expect("two parts");
+            return Ok((dw, db));
+        }
         norms::gpu::layer_norm_backward_weight(self, x, dy, eps)
     }
     fn channel_layer_norm(
@@ -161,6 +259,12 @@ impl Backend for GpuBackend {
         norms::gpu::channel_layer_norm_backward_weight(self, x, dy, eps)
     }
     fn head_l2_norm(&self, x: &GpuTensor, gamma: &GpuTensor) -> Result<GpuTensor> {
+        if self.oversized(&[x]) {
+            let c = x.rows_cols().1;
+            return self.by_rows("head_l2_norm", &[x], c, &|v| {
+                norms::gpu::head_l2_norm(self, &v[0], gamma)
+            });
+        }
         norms::gpu::head_l2_norm(self, x, gamma)
     }
     fn head_l2_norm_backward(
@@ -169,6 +273,12 @@ impl Backend for GpuBackend {
         gamma: &GpuTensor,
         dy: &GpuTensor,
     ) -> Result<GpuTensor> {
+        if x.shape() == dy.shape() && self.oversized(&[x]) {
+            let c = x.rows_cols().1;
+            return self.by_rows("head_l2_norm_backward", &[x, dy], c, &|v| {
+                norms::gpu::head_l2_norm_backward(self, &v[0], gamma, &v[1])
+            });
+        }
         norms::gpu::head_l2_norm_backward(self, x, gamma, dy)
     }
 
@@ -181,6 +291,9 @@ impl Backend for GpuBackend {
         key_bias: Option<&GpuTensor>,
         scale: f32,
     ) -> Result<GpuTensor> {
+        if self.oversized(&[q, k, v]) {
+            return self.attention_chunked(q, k, v, heads, key_bias, scale);
+        }
         attention::gpu::attention(self, q, k, v, heads, key_bias, scale)
     }
     fn attention_backward(

@@ -15,6 +15,7 @@
 
 pub mod backend;
 pub mod backend_impl;
+pub mod chunked;
 pub mod context;
 pub mod pipeline;
 pub mod profiler;

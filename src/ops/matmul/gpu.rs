@@ -223,6 +223,122 @@ fn subgroup_source(sg: usize, rm: usize, cn: usize, f16: bool, vec: bool) -> Str
     s
 }
 
+/// The generated subgroup kernel with x read as `vec4<f32>`: K advances by 4·SG per iteration,
+/// lane l holds `x[i, k0 + 4l .. k0 + 4l + 4]` of each of its RM rows and element `4l + e` reaches
+/// every lane by `subgroupBroadcast(x.e, l)`; each lane's CN columns load their 4·SG weights as
+/// vec4<u32> (8 f16 or 4 f32 each). Needs K % (4·SG) == 0 (and SG even for f16). On llvmpipe every
+/// buffer load is a loop over the lanes, so loading 4 x values per load halves the load count of
+/// [`subgroup_source`] per FMA.
+fn subgroup_xvec_source(sg: usize, rm: usize, cn: usize, f16: bool) -> String {
+    let kc = 4 * sg;
+    let per_vec = if f16 { 8 } else { 4 };
+    let nq = kc / per_vec;
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "struct P {{ m: u32, n: u32, k: u32, has_bias: u32, tiles_m: u32 }}"
+    );
+    let _ = writeln!(s, "@group(0) @binding(0) var<uniform> p: P;");
+    let _ = writeln!(
+        s,
+        "@group(0) @binding(1) var<storage, read> x: array<vec4<f32>>;"
+    );
+    let _ = writeln!(
+        s,
+        "@group(0) @binding(2) var<storage, read> w: array<vec4<u32>>;"
+    );
+    let _ = writeln!(
+        s,
+        "@group(0) @binding(3) var<storage, read> bias: array<u32>;"
+    );
+    let _ = writeln!(
+        s,
+        "@group(0) @binding(4) var<storage, read_write> y: array<f32>;"
+    );
+    let _ = writeln!(s, "fn ldbias(i: u32) -> f32 {{ if (BIAS_F16) {{ let v = unpack2x16float(bias[i >> 1u]); return select(v.x, v.y, (i & 1u) == 1u); }} return bitcast<f32>(bias[i]); }}");
+    let _ = writeln!(s, "@compute @workgroup_size({sg})");
+    let _ = writeln!(s, "fn subgroup(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {{");
+    let _ = writeln!(s, "  let g = wid.x + wid.y * nwg.x;");
+    let _ = writeln!(s, "  let i0 = (g % p.tiles_m) * {rm}u;");
+    let _ = writeln!(s, "  let j0 = (g / p.tiles_m) * {}u;", sg * cn);
+    let _ = writeln!(s, "  if (j0 >= p.n) {{ return; }}");
+    let _ = writeln!(s, "  let k4 = p.k / 4u;");
+    for r in 0..rm {
+        let _ = writeln!(s, "  let xr{r} = min(i0 + {r}u, p.m - 1u) * k4 + lane;");
+    }
+    for c in 0..cn {
+        let _ = writeln!(
+            s,
+            "  let wc{c} = min(j0 + {}u + lane, p.n - 1u) * (p.k / {per_vec}u);",
+            c * sg
+        );
+    }
+    for r in 0..rm {
+        for c in 0..cn {
+            let _ = writeln!(s, "  var a{r}_{c} = 0.0;");
+        }
+    }
+    let _ = writeln!(s, "  for (var k0 = 0u; k0 < p.k; k0 += {kc}u) {{");
+    for r in 0..rm {
+        let _ = writeln!(s, "    let x{r} = x[xr{r} + k0 / 4u];");
+    }
+    for q in 0..nq {
+        for c in 0..cn {
+            let _ = writeln!(s, "    let q{c}_{q} = w[wc{c} + k0 / {per_vec}u + {q}u];");
+        }
+        for e in 0..per_vec {
+            let kk = q * per_vec + e;
+            for c in 0..cn {
+                let comp = if f16 {
+                    ["x", "y", "z", "w"][e / 2]
+                } else {
+                    ["x", "y", "z", "w"][e]
+                };
+                if f16 {
+                    let h = if e % 2 == 0 { "x" } else { "y" };
+                    let _ = writeln!(
+                        s,
+                        "    let w{c}_{kk} = unpack2x16float(q{c}_{q}.{comp}).{h};"
+                    );
+                } else {
+                    let _ = writeln!(s, "    let w{c}_{kk} = bitcast<f32>(q{c}_{q}.{comp});");
+                }
+            }
+            let comp = ["x", "y", "z", "w"][kk % 4];
+            for r in 0..rm {
+                let _ = writeln!(
+                    s,
+                    "    let b{r}_{kk} = subgroupBroadcast(x{r}.{comp}, {}u);",
+                    kk / 4
+                );
+                for c in 0..cn {
+                    let _ = writeln!(s, "    a{r}_{c} = fma(b{r}_{kk}, w{c}_{kk}, a{r}_{c});");
+                }
+            }
+        }
+    }
+    let _ = writeln!(s, "  }}");
+    for c in 0..cn {
+        let _ = writeln!(s, "  let jj{c} = j0 + {}u + lane;", c * sg);
+        let _ = writeln!(
+            s,
+            "  var bb{c} = 0.0; if (p.has_bias != 0u && jj{c} < p.n) {{ bb{c} = ldbias(jj{c}); }}"
+        );
+    }
+    for r in 0..rm {
+        let _ = writeln!(s, "  if (i0 + {r}u < p.m) {{");
+        for c in 0..cn {
+            let _ = writeln!(
+                s,
+                "    if (jj{c} < p.n) {{ y[(i0 + {r}u) * p.n + jj{c}] = a{r}_{c} + bb{c}; }}"
+            );
+        }
+        let _ = writeln!(s, "  }}");
+    }
+    let _ = writeln!(s, "}}");
+    s
+}
+
 /// Generated subgroup kernel for `C[m, n] = A·B` with A element (i, k) at `x[i·sai + k·sak]`
 /// and B row-major `[k, n]` (f32, or packed f16 when `f16`): lane l owns G consecutive columns
 /// (G = 4 f32 / 8 f16, one vec4 load) in each of CN groups of SG·G columns; the x values reach
@@ -376,8 +492,16 @@ fn linear_subgroup(
     let (rm, cn) = sg_tile();
     let f16 = w.dtype == DType::F16;
     let vec = k.is_multiple_of(sg) && sg.is_multiple_of(8);
-    let src = subgroup_source(sg, rm, cn, f16, vec);
-    let tag = format!("// sg{sg} rm{rm} cn{cn} f16 {f16} vec {vec}\n");
+    let xvec = k.is_multiple_of(4 * sg)
+        && sg.is_multiple_of(2)
+        && x.offset.is_multiple_of(4)
+        && std::env::var("CONTACTGEN_SG_XVEC").map_or(true, |v| v != "0");
+    let src = if xvec {
+        subgroup_xvec_source(sg, rm, cn, f16)
+    } else {
+        subgroup_source(sg, rm, cn, f16, vec)
+    };
+    let tag = format!("// sg{sg} rm{rm} cn{cn} f16 {f16} vec {vec} xvec {xvec}\n");
     let defs = tag + &f16_const("BIAS_F16", b);
     let d = be.dummy()?;
     let kern = Kernel::new("matmul", &src, "subgroup", &[R, R, R, W])
