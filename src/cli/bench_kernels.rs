@@ -41,6 +41,59 @@ fn f16_weight(be: &GpuBackend, shape: &[usize], seed: u64) -> Result<GpuTensor> 
     be.upload_weight(shape, HostData::F16(&v))
 }
 
+/// Threads the CPU sgemm uses: `$MATMUL_NUM_THREADS` (matrixmultiply's own variable), else
+/// all available cores.
+fn sgemm_threads() -> usize {
+    std::env::var("MATMUL_NUM_THREADS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+}
+
+/// Median ms of `C[m, n] = A[m, k]·Bᵀ` (B `[n, k]`, the layout of our linear weights) with
+/// matrixmultiply's multithreaded sgemm, the optimised CPU reference of issue 4.
+fn cpu_sgemm_ms(m: usize, k: usize, n: usize, iters: usize) -> f64 {
+    if std::env::var("MATMUL_NUM_THREADS").is_err() {
+        // matrixmultiply reads this once; set it before the first call
+        std::env::set_var("MATMUL_NUM_THREADS", sgemm_threads().to_string());
+    }
+    let a = rand_vec(m * k, 1);
+    let b = rand_vec(n * k, 2);
+    let mut c = vec![0f32; m * n];
+    let run = |c: &mut [f32]| {
+        // SAFETY: a is m×k row-major (strides k, 1), b is n×k row-major read as its k×n
+        // transpose (strides 1, k), c is m×n row-major; all slices hold exactly that many values.
+        unsafe {
+            matrixmultiply::sgemm(
+                m,
+                k,
+                n,
+                1.0,
+                a.as_ptr(),
+                k as isize,
+                1,
+                b.as_ptr(),
+                1,
+                k as isize,
+                0.0,
+                c.as_mut_ptr(),
+                n as isize,
+                1,
+            )
+        }
+    };
+    run(&mut c);
+    let mut ts: Vec<f64> = (0..iters.max(1))
+        .map(|_| {
+            let t0 = Instant::now();
+            run(&mut c);
+            t0.elapsed().as_secs_f64() * 1e3
+        })
+        .collect();
+    ts.sort_by(|a, b| a.total_cmp(b));
+    ts[ts.len() / 2]
+}
+
 /// Median ms of `iters` runs of `f` (after one warm-up run that also compiles the pipelines).
 fn time_it(be: &GpuBackend, iters: usize, f: &dyn Fn() -> Result<GpuTensor>) -> Result<f64> {
     let (warm, _) = be.timed(f)?;
@@ -110,6 +163,27 @@ pub fn run(rest: &[String]) -> Result<i32> {
             },
             json,
         );
+        // the same product on the CPU with an optimised sgemm (f32 weights), in the same run
+        let cpu_ms = cpu_sgemm_ms(m, k, n, iters);
+        push(
+            Row {
+                kernel: "sgemm_cpu".into(),
+                shape: format!("{m}x{k}x{n}"),
+                median_ms: cpu_ms,
+                gflops: fl / cpu_ms / 1e6,
+                gbps: (m * k * 4 + n * k * 4 + m * n * 4) as f64 / cpu_ms / 1e6,
+            },
+            json,
+        );
+        if !json {
+            println!(
+                "{:<12} {:<28} GPU matmul_f16 / CPU sgemm = {:.3} (matrixmultiply, {} threads)",
+                "ratio",
+                format!("{m}x{k}x{n}"),
+                cpu_ms / ms,
+                sgemm_threads()
+            );
+        }
     }
 
     // linear backward at M×K×N: dX = dY·W (f16 W) and dW = dYᵀ·X

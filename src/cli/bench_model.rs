@@ -46,10 +46,19 @@ fn report(rows: &[serde_json::Value], as_json: bool) {
     }
 }
 
-/// `bench model [--backend gpu|cpu] [--amodal] [--skip dinov2,flow,decoder] [--json]`.
+/// `bench model [--backend gpu|cpu|both] [--amodal] [--skip dinov2,flow,decoder] [--json]`;
+/// `both` runs every model on the GPU adapter and then on the CPU path and adds a row with the
+/// CPU / GPU time ratio per model (issue 4's same-run comparison).
 pub fn run_model(argv: &[String]) -> Result<i32> {
     let a = Args::parse(argv, &["json", "amodal"])?;
-    let kind = BackendKind::parse(a.get("backend").unwrap_or("gpu"))?;
+    let backend = a.get("backend").unwrap_or("gpu").to_string();
+    let kinds = if backend == "both" {
+        vec![BackendKind::Gpu, BackendKind::Cpu]
+    } else {
+        vec![BackendKind::parse(&backend).map_err(|_| {
+            crate::Error::usage(format!("--backend {backend:?}: expected gpu, cpu or both"))
+        })?]
+    };
     let as_json = a.flag("json");
     let amodal = a.flag("amodal");
     let skip: Vec<String> = a
@@ -59,8 +68,31 @@ pub fn run_model(argv: &[String]) -> Result<i32> {
         .map(|s| s.trim().to_string())
         .collect();
     a.finish()?;
-    let rows = crate::with_backend!(kind, |be| bench_model(be, amodal, &skip))?;
-    report(&rows, as_json);
+    let mut per_kind = Vec::new();
+    for kind in kinds {
+        let rows = crate::with_backend!(kind, |be| bench_model(be, amodal, &skip))?;
+        if !as_json {
+            report(&rows, false);
+        }
+        per_kind.push(rows);
+    }
+    let mut rows: Vec<serde_json::Value> = per_kind.concat();
+    if let [gpu, cpu] = per_kind.as_slice() {
+        for (g, c) in gpu.iter().zip(cpu) {
+            let (gs, cs) = (g["seconds"].as_f64(), c["seconds"].as_f64());
+            if let (Some(gs), Some(cs)) = (gs, cs) {
+                let r = json!({"what": format!("CPU / GPU time: {}", g["model"].as_str().unwrap_or("")),
+                               "ratio": cs / gs, "gpu_seconds": gs, "cpu_seconds": cs});
+                if !as_json {
+                    println!("{:<60} {:>8.2}×", r["what"].as_str().unwrap_or(""), cs / gs);
+                }
+                rows.push(r);
+            }
+        }
+    }
+    if as_json {
+        report(&rows, true);
+    }
     Ok(0)
 }
 
@@ -84,7 +116,8 @@ fn bench_model<B: Backend>(
         let t0 = Instant::now();
         let v = m.forward(be, &x, &[500.0], &pc, &[], false)?.v;
         be.download(&v)?;
-        rows.push(json!({"what": format!("DiT forward ({}, L, 4096 tok, {n} cond) [{name}]", if amodal {"Amodal3R"} else {"TRELLIS"}),
+        let model = format!("DiT forward ({}, L, 4096 tok, {n} cond)", if amodal {"Amodal3R"} else {"TRELLIS"});
+        rows.push(json!({"what": format!("{model} [{name}]"), "model": model,
                          "seconds": t0.elapsed().as_secs_f64(), "peak_mib": peak(be)}));
     }
     if !skip.iter().any(|s| s == "decoder") {
@@ -96,7 +129,7 @@ fn bench_model<B: Backend>(
         let t0 = Instant::now();
         let y = d.forward(be, &z)?;
         be.download(&y)?;
-        rows.push(json!({"what": format!("decoder forward 16³×8 → 64³ [{name}]"), "seconds": t0.elapsed().as_secs_f64(), "peak_mib": peak(be)}));
+        rows.push(json!({"what": format!("decoder forward 16³×8 → 64³ [{name}]"), "model": "decoder forward 16³×8 → 64³", "seconds": t0.elapsed().as_secs_f64(), "peak_mib": peak(be)}));
     }
     if !skip.iter().any(|s| s == "dinov2") {
         let w = Dinov2Weights::random(Dinov2Config::vitl14_reg(), 6);
@@ -107,7 +140,7 @@ fn bench_model<B: Backend>(
         let t0 = Instant::now();
         let c = m.condition(be, &img, 518)?;
         be.download(&c)?;
-        rows.push(json!({"what": format!("DINOv2 ViT-L/14-reg forward 518² [{name}]"), "seconds": t0.elapsed().as_secs_f64(), "peak_mib": peak(be)}));
+        rows.push(json!({"what": format!("DINOv2 ViT-L/14-reg forward 518² [{name}]"), "model": "DINOv2 ViT-L/14-reg forward 518²", "seconds": t0.elapsed().as_secs_f64(), "peak_mib": peak(be)}));
     }
     Ok(rows)
 }

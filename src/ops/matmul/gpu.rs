@@ -74,13 +74,15 @@ fn sg_tile() -> (usize, usize) {
     if let Ok(s) = std::env::var("CONTACTGEN_SG_TILE") {
         if let Some((a, b)) = s.split_once('x') {
             if let (Ok(a), Ok(b)) = (a.parse::<usize>(), b.parse::<usize>()) {
-                if (1..=16).contains(&a) && (1..=8).contains(&b) {
+                if (1..=32).contains(&a) && (1..=8).contains(&b) {
                     return (a, b);
                 }
             }
         }
     }
-    (8, 4)
+    // 16 rows × 4 columns per lane: 37–38 GFLOP/s at 4096×1024×1024 f16 on llvmpipe (2 cores)
+    // against 31–32 for 8×4 in the same quiet run; 12×4 ties, 24×4 and ×6/×8 columns spill
+    (16, 4)
 }
 
 /// The generated subgroup kernel: SG lanes, RM rows, CN columns per lane; `vec` = K is a
