@@ -25,7 +25,10 @@ fn every_family_is_closed_outward_and_fitted() {
             let m = place(&mut rng, &raw, &params).unwrap();
             let what = format!("{} seed {seed}", kind.name());
             m.validate(&what).unwrap();
-            assert!(m.is_closed(), "{what}: not closed / not consistently oriented");
+            assert!(
+                m.is_closed(),
+                "{what}: not closed / not consistently oriented"
+            );
             let v = m.signed_volume();
             assert!(v > 0.0, "{what}: signed volume {v} (inward faces?)");
             // posing is a rotation and uniform scale: the raw mesh must be outward too
@@ -41,9 +44,37 @@ fn every_family_is_closed_outward_and_fitted() {
                 "{what}: bounds {lo:?} {hi:?} leave the unit cube"
             );
             let centre = (lo + hi) * 0.5;
-            assert!(centre.abs().max_element() < 1e-5, "{what}: centre {centre:?}");
+            assert!(
+                centre.abs().max_element() < 1e-5,
+                "{what}: centre {centre:?}"
+            );
         }
     }
+}
+
+#[test]
+fn lying_shapes_are_turned_onto_their_side() {
+    let params = ShapeParams {
+        kinds: vec![ShapeKind::Bottle],
+        lying_prob: 1.0,
+        ..Default::default()
+    };
+    for seed in 0..3 {
+        let (kind, m) = random_shape(&mut Rng::new(seed), &params).unwrap();
+        assert_eq!(kind, ShapeKind::Bottle);
+        assert!(m.is_closed() && m.signed_volume() > 0.0);
+        let (lo, hi) = m.bounds().unwrap();
+        let e = hi - lo;
+        // a bottle is several times longer than wide: lying, its height is the short side
+        assert!(e.z < 0.6 * e.max_element(), "seed {seed}: extents {e:?}");
+    }
+    let upright = ShapeParams {
+        kinds: vec![ShapeKind::Bottle],
+        ..Default::default()
+    };
+    let (_, m) = random_shape(&mut Rng::new(0), &upright).unwrap();
+    let (lo, hi) = m.bounds().unwrap();
+    assert_eq!((hi - lo).max_element(), hi.z - lo.z);
 }
 
 #[test]
@@ -68,7 +99,11 @@ fn multi_part_families_are_closed_per_part() {
     // the handle's tube reaches `reach` beyond the widest outer wall it spans
     let (_, hi) = parts[1].bounds().unwrap();
     let want = outer_at(&d, d.handle_height + d.handle_radius) + d.handle_reach + d.handle_tube;
-    assert!((hi.x - want).abs() < 0.01, "handle reaches x = {} (want {want})", hi.x);
+    assert!(
+        (hi.x - want).abs() < 0.01,
+        "handle reaches x = {} (want {want})",
+        hi.x
+    );
     let carton = carton_parts(&CartonDims {
         width: 0.5,
         depth: 0.45,
@@ -96,7 +131,7 @@ fn analytic_volumes() {
     let size = Vec3::new(0.4, 0.7, 0.55);
     let b = cuboid(size, 0.0).unwrap();
     assert!(b.is_closed());
-    assert!(rel(b.signed_volume(), (0.4 * 0.7 * 0.55) as f64) < 1e-5);
+    assert!(rel(b.signed_volume(), 0.4 * 0.7 * 0.55) < 1e-5);
     for sides in [3, 6] {
         let p = prism(sides, 0.45, 0.8).unwrap();
         assert!(p.is_closed(), "prism {sides}");
@@ -107,12 +142,20 @@ fn analytic_volumes() {
     let c = cylinder(0.3, 0.9, 48).unwrap();
     assert!(c.is_closed());
     let want = PI * 0.09 * 0.9;
-    assert!(rel(c.signed_volume(), want) < 0.01, "cylinder {} vs {want}", c.signed_volume());
+    assert!(
+        rel(c.signed_volume(), want) < 0.01,
+        "cylinder {} vs {want}",
+        c.signed_volume()
+    );
     let semi = Vec3::new(0.4, 0.3, 0.25);
     let e = ellipsoid(semi, 48).unwrap();
     assert!(e.is_closed());
     let want = 4.0 / 3.0 * PI * 0.4 * 0.3 * 0.25;
-    assert!(rel(e.signed_volume(), want) < 0.02, "ellipsoid {} vs {want}", e.signed_volume());
+    assert!(
+        rel(e.signed_volume(), want) < 0.02,
+        "ellipsoid {} vs {want}",
+        e.signed_volume()
+    );
     // chamfered box against a Monte Carlo estimate of its defining inequalities:
     // d_a = h_a − |p_a| ≥ 0, d_a + d_b ≥ bevel, d_x + d_y + d_z ≥ 2·bevel
     let bevel = 0.08;
@@ -129,13 +172,20 @@ fn analytic_volumes() {
             (rng.next_f64() as f32 * 2.0 - 1.0) * h.z,
         );
         let d = h - p.abs();
-        if d.x + d.y >= bevel && d.y + d.z >= bevel && d.x + d.z >= bevel && d.x + d.y + d.z >= 2.0 * bevel
+        if d.x + d.y >= bevel
+            && d.y + d.z >= bevel
+            && d.x + d.z >= bevel
+            && d.x + d.y + d.z >= 2.0 * bevel
         {
             hit += 1;
         }
     }
     let mc = hit as f64 / n as f64 * (size.x * size.y * size.z) as f64;
-    assert!(rel(m.signed_volume(), mc) < 0.01, "bevelled box {} vs MC {mc}", m.signed_volume());
+    assert!(
+        rel(m.signed_volume(), mc) < 0.01,
+        "bevelled box {} vs MC {mc}",
+        m.signed_volume()
+    );
 }
 
 #[test]
@@ -156,7 +206,11 @@ fn occupancy_layout_matches_the_grid_convention() {
             for z in 0..r {
                 let p = Vec3::new(c(x), c(y), c(z));
                 let inside = p.cmpgt(lo).all() && p.cmplt(hi).all();
-                assert_eq!(occ[x * r * r + y * r + z] == 1.0, inside, "voxel {x} {y} {z}");
+                assert_eq!(
+                    occ[x * r * r + y * r + z] == 1.0,
+                    inside,
+                    "voxel {x} {y} {z}"
+                );
                 n += inside as usize;
             }
         }
@@ -183,7 +237,7 @@ fn occupancy_fraction_matches_volume_at_64() {
             let frac = occ.iter().map(|&v| v as f64).sum::<f64>() / (res * res * res) as f64;
             let what = format!("{} seed {seed}", kind.name());
             // single closed part: the parity test agrees and the fraction is the volume
-            // within a fraction of a voxel layer over the surface
+            // within half a voxel layer over the surface
             let multi = matches!(kind, ShapeKind::Cup | ShapeKind::Carton);
             if !multi {
                 let parity = inside_centres(&m, res);
@@ -192,15 +246,24 @@ fn occupancy_fraction_matches_volume_at_64() {
                     .zip(&occ)
                     .filter(|(&p, &o)| p != (o == 1.0))
                     .count();
-                assert!(diff <= 2, "{what}: {diff} voxels differ from the parity test");
+                assert!(
+                    diff <= 2,
+                    "{what}: {diff} voxels differ from the parity test"
+                );
                 let v = m.signed_volume();
-                let tol = 0.25 * m.area() * h;
+                // centre sampling misplaces a face by at most half a voxel: |Δ| ≤ area·h/2
+                // (reached by faces on the voxel planes, e.g. upright shapes' flat tops;
+                // observed up to 0.23·area·h, and 0.01 for curved shapes)
+                let tol = 0.5 * m.area() * h;
                 assert!(
                     (frac - v).abs() <= tol,
                     "{what}: occupancy {frac:.5} vs volume {v:.5} (tol {tol:.5})"
                 );
             } else {
-                assert!(frac > 0.0 && frac <= m.signed_volume() + 0.5 * m.area() * h, "{what}");
+                assert!(
+                    frac > 0.0 && frac <= m.signed_volume() + 0.5 * m.area() * h,
+                    "{what}"
+                );
             }
         }
     }
@@ -222,7 +285,10 @@ fn overlapping_parts_occupy_their_union() {
     let parts = cup_parts(&d, 48).unwrap();
     // into the unit frame with one common transform
     let shift = Vec3::new(-0.15, 0.0, -0.4);
-    let parts: Vec<Mesh> = parts.iter().map(|p| p.map_vertices(|v| v + shift)).collect();
+    let parts: Vec<Mesh> = parts
+        .iter()
+        .map(|p| p.map_vertices(|v| v + shift))
+        .collect();
     let whole = merge(&parts);
     let res = 64;
     let occ = occupancy_bool(&whole, res).unwrap();
@@ -231,11 +297,17 @@ fn overlapping_parts_occupy_their_union() {
     let both = a.iter().zip(&b).filter(|(&x, &y)| x && y).count();
     assert!(both > 0, "the handle's ends should be buried in the wall");
     let diff = (0..occ.len()).filter(|&i| occ[i] != (a[i] || b[i])).count();
-    assert!(diff <= 4, "{diff} voxels differ from the union of the parts");
+    assert!(
+        diff <= 4,
+        "{diff} voxels differ from the union of the parts"
+    );
     // the parity of the merged mesh would cut the overlap out; the winding number does not
     let parity = inside_centres(&whole, res);
     let holes = (0..occ.len()).filter(|&i| occ[i] && !parity[i]).count();
-    assert!(holes >= both / 2, "parity should lose the overlap ({holes} vs {both})");
+    assert!(
+        holes >= both / 2,
+        "parity should lose the overlap ({holes} vs {both})"
+    );
     // the cavity is empty: the voxel at the cup's axis half way up
     let idx = |p: Vec3| {
         let i = |c: f32| ((c + 0.5) * res as f32).floor() as usize;
@@ -258,14 +330,22 @@ fn deterministic_by_seed() {
     let c = random_object(&mut Rng::new(1000), &params).unwrap();
     assert!(a.iter().all(|s| s.mesh != c.mesh));
     for s in &a {
-        assert!(s.colour.iter().all(|&c| (0.03..=0.95).contains(&c)), "{:?}", s.colour);
+        assert!(
+            s.colour.iter().all(|&c| (0.03..=0.95).contains(&c)),
+            "{:?}",
+            s.colour
+        );
     }
     // a stream of draws covers several families
     let mut rng = Rng::new(5);
     let kinds: std::collections::HashSet<ShapeKind> = (0..40)
         .map(|_| random_shape(&mut rng, &params).unwrap().0)
         .collect();
-    assert!(kinds.len() >= 8, "only {} families in 40 draws", kinds.len());
+    assert!(
+        kinds.len() >= 8,
+        "only {} families in 40 draws",
+        kinds.len()
+    );
 }
 
 #[test]
@@ -312,7 +392,10 @@ fn invalid_inputs_are_errors() {
     assert!(cup_parts(&cup, 32).is_err(), "wall thicker than the radius");
     cup.wall = 0.05;
     cup.handle_reach = 0.5;
-    assert!(cup_parts(&cup, 32).is_err(), "handle too far out to reach the wall");
+    assert!(
+        cup_parts(&cup, 32).is_err(),
+        "handle too far out to reach the wall"
+    );
     assert!(ShapeKind::from_name("cup").is_ok() && ShapeKind::from_name("mug").is_err());
     assert!(fit_unit(&Mesh::default(), 0.9).is_err());
 }
@@ -344,13 +427,14 @@ fn occluders_respect_the_hidden_range_and_the_mask_convention() {
         assert_eq!(hidden + visible, total);
         assert!((o.hidden_fraction - hidden as f32 / total as f32).abs() < 1e-6);
         assert!(
-            o.hidden_fraction >= params.hidden_range.0 && o.hidden_fraction <= params.hidden_range.1,
+            o.hidden_fraction >= params.hidden_range.0
+                && o.hidden_fraction <= params.hidden_range.1,
             "seed {seed}: hidden {}",
             o.hidden_fraction
         );
-        for i in 0..w * h {
-            assert_eq!(o.visible[i], object[i] && !o.occluder[i]);
-            assert_eq!(o.occluded[i], object[i] && o.occluder[i]);
+        for (i, &ob) in object.iter().enumerate() {
+            assert_eq!(o.visible[i], ob && !o.occluder[i]);
+            assert_eq!(o.occluded[i], ob && o.occluder[i]);
         }
         let g = o.gray_mask().unwrap();
         assert_eq!((g.width, g.height, g.channels), (w, h, 1));
@@ -361,7 +445,10 @@ fn occluders_respect_the_hidden_range_and_the_mask_convention() {
             assert_eq!(!occ && !bg, o.visible[i], "pixel {i}: value {v}");
         }
         // same seed, same draw
-        assert_eq!(occlude(&mut Rng::new(seed), &object, w, h, &params).unwrap(), o);
+        assert_eq!(
+            occlude(&mut Rng::new(seed), &object, w, h, &params).unwrap(),
+            o
+        );
     }
     assert_eq!(seen.len(), 3, "kinds drawn: {seen:?}");
     // a narrow range is honoured too

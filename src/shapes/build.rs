@@ -27,7 +27,10 @@ pub fn lathe(profile: &[[f32; 2]], segments: usize) -> Result<Mesh> {
             "lathe: {segments} segments (need at least 3)"
         )));
     }
-    if let Some(p) = profile.iter().find(|p| !(p[0].is_finite() && p[1].is_finite())) {
+    if let Some(p) = profile
+        .iter()
+        .find(|p| !(p[0].is_finite() && p[1].is_finite()))
+    {
         return Err(Error::invalid(format!(
             "lathe: non-finite profile point {p:?}"
         )));

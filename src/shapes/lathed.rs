@@ -99,7 +99,12 @@ pub fn bottle(d: &BottleDims, segments: usize) -> Result<Mesh> {
         )));
     }
     let c = (0.06 * d.radius).min(0.5 * d.body);
-    let mut p = vec![[0.0, 0.0], [d.radius - c, 0.0], [d.radius, c], [d.radius, d.body]];
+    let mut p = vec![
+        [0.0, 0.0],
+        [d.radius - c, 0.0],
+        [d.radius, c],
+        [d.radius, d.body],
+    ];
     let m = arc_steps(segments) / 2;
     for k in 1..=m {
         let u = k as f32 / m as f32;

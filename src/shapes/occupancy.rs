@@ -30,7 +30,10 @@ pub fn occupancy(mesh: &Mesh, res: usize) -> Result<Vec<f32>> {
 
 /// The same occupancy as booleans.
 pub fn occupancy_bool(mesh: &Mesh, res: usize) -> Result<Vec<bool>> {
-    Ok(winding_grid(mesh, res)?.into_iter().map(|w| w > 0).collect())
+    Ok(winding_grid(mesh, res)?
+        .into_iter()
+        .map(|w| w > 0)
+        .collect())
 }
 
 /// Surface voxels (TRELLIS's dataset voxelisation keeps the voxels a triangle touches, not the
