@@ -220,6 +220,28 @@ fn occupancy_layout_matches_the_grid_convention() {
     assert!(occupancy(&m, MAX_RES_PLUS).is_err());
 }
 
+#[test]
+fn a_hole_does_not_fill_its_column() {
+    // a box without its bottom face: nothing below the box may be occupied
+    let mut m = cuboid(Vec3::new(0.4, 0.4, 0.4), 0.0)
+        .unwrap()
+        .map_vertices(|p| p - Vec3::new(0.0, 0.0, 0.2));
+    m.faces.retain(|f| {
+        let c = (m.vertices[f[0] as usize][2]
+            + m.vertices[f[1] as usize][2]
+            + m.vertices[f[2] as usize][2])
+            / 3.0;
+        c > -0.2 + 1e-6
+    });
+    assert!(!m.is_closed());
+    let r = 16;
+    let occ = occupancy(&m, r).unwrap();
+    let below = (0..r * r * r)
+        .filter(|&i| occ[i] == 1.0 && ((i % r) as f32 + 0.5) / r as f32 - 0.5 < -0.2)
+        .count();
+    assert_eq!(below, 0);
+}
+
 const MAX_RES_PLUS: usize = contactgen::shapes::occupancy::MAX_RES + 1;
 
 #[test]

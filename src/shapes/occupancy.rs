@@ -56,6 +56,10 @@ fn check(mesh: &Mesh, res: usize) -> Result<()> {
 }
 
 /// Winding number about every voxel centre, `[res³]`, index `x·res² + y·res + z`.
+///
+/// For a mesh with holes a column's crossings may not balance (Σ signs ≠ 0); the number is then
+/// counted both from above and from below and the smaller is kept, so a missing face does not
+/// fill the rest of its column.
 pub fn winding_grid(mesh: &Mesh, res: usize) -> Result<Vec<i32>> {
     check(mesh, res)?;
     let rf = res as f32;
@@ -108,7 +112,8 @@ pub fn winding_grid(mesh: &Mesh, res: usize) -> Result<Vec<i32>> {
         let run = &hits[k..end];
         // winding below every crossing = Σ signs (0 for closed meshes); passing a crossing
         // upwards removes it from the crossings above the point
-        let mut w: i32 = run.iter().map(|h| h.2).sum();
+        let total: i32 = run.iter().map(|h| h.2).sum();
+        let mut w = total;
         let mut next = 0;
         let cells = &mut grid[col * res..(col + 1) * res];
         for (z, cell) in cells.iter_mut().enumerate() {
@@ -117,7 +122,8 @@ pub fn winding_grid(mesh: &Mesh, res: usize) -> Result<Vec<i32>> {
                 w -= run[next].2;
                 next += 1;
             }
-            *cell = w;
+            // counted from above (w) and from below (w − total); equal for a closed mesh
+            *cell = w.min(w - total);
         }
         k = end;
     }
