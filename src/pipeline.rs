@@ -102,6 +102,9 @@ pub struct ReconstructOptions {
     /// Initial noise `[1, 8, R, R, R]` (overrides the seed).
     pub noise: Option<Vec<f32>>,
     pub quiet: bool,
+    /// Keep the reference pass's cached DiT features in host memory (`None`: when the backend
+    /// accounts device memory, i.e. on GPUs), so peak device memory does not grow with steps.
+    pub features_on_host: Option<bool>,
 }
 
 impl Default for ReconstructOptions {
@@ -112,6 +115,7 @@ impl Default for ReconstructOptions {
             seed: 42,
             noise: None,
             quiet: true,
+            features_on_host: None,
         }
     }
 }
@@ -306,7 +310,12 @@ impl<'b, B: Backend> Reconstructor<'b, B> {
 
         // reference (or only) pass
         profiler::set_stage("reference pass");
-        let mut cache = FeatureCache::<B>::new(feat_blocks.clone());
+        // backends that account device memory keep the reference features on the host
+        let on_host = self
+            .options
+            .features_on_host
+            .unwrap_or(be.memory_stats().is_some());
+        let mut cache = FeatureCache::<B>::new(feat_blocks.clone(), on_host);
         let mut nohook = NoHook;
         let hook: &mut dyn StepHook<B> = if guided && kind == GuidanceKind::Feature {
             &mut cache
@@ -391,7 +400,8 @@ impl<'b, B: Backend> Reconstructor<'b, B> {
                 let last = g.reference.last().expect("steps ≥ 1");
                 let mut er = 0.0;
                 for f in last {
-                    er += be.download(&be.pair_energy(PairKind::InvCos, f, f, &g.pairs)?.0)?[0]
+                    let f = f.get(be)?;
+                    er += be.download(&be.pair_energy(PairKind::InvCos, &f, &f, &g.pairs)?.0)?[0]
                         as f64;
                 }
                 let eg = o

@@ -118,3 +118,38 @@ fn oversized_requests_are_err() {
         );
     }
 }
+
+#[test]
+fn upload_into_a_reused_buffer_keeps_pending_work_correct() {
+    use contactgen::Backend;
+    let be = gpu_support::gpu();
+    let d1 = gpu_support::rnd(1000, 41);
+    let d2 = gpu_support::rnd(1000, 42);
+    be.sync().unwrap();
+    let (now0, _) = be.memory_stats().unwrap();
+    let a = be.upload(&[1000], &d1).unwrap();
+    let b = be.scale(&a, 2.0).unwrap(); // recorded, not yet submitted
+    drop(a); // its buffer goes back to the pool while the scale still has to read it
+    let c = be.upload(&[1000], &d2).unwrap(); // reuses that buffer
+    let (now1, _) = be.memory_stats().unwrap();
+    let want: Vec<f32> = d1.iter().map(|v| v * 2.0).collect();
+    assert_eq!(
+        be.download(&b).unwrap(),
+        want,
+        "pending work saw the new upload"
+    );
+    assert_eq!(be.download(&c).unwrap(), d2);
+    // a and c shared one buffer: only b's buffer (and at most a's, if the pool was cold) is new
+    assert!(
+        now1 - now0 <= 2 * 4096,
+        "uploads grew device memory by {}",
+        now1 - now0
+    );
+    drop(c);
+    for _ in 0..50 {
+        let t = be.upload(&[1000], &d2).unwrap();
+        drop(t);
+    }
+    let (now2, _) = be.memory_stats().unwrap();
+    assert_eq!(now2, now1, "repeated uploads must reuse pooled buffers");
+}

@@ -7,7 +7,7 @@ mod common;
 use contactgen::backend::Backend;
 use contactgen::flow::rng::Rng;
 use contactgen::flow::{StepCtx, StepHook};
-use contactgen::guidance::energy::{FeatureGuide, LatentGuide, VoxelGuide};
+use contactgen::guidance::energy::{Cached, FeatureGuide, LatentGuide, VoxelGuide};
 use contactgen::guidance::sources::neighbourhood_pairs;
 use contactgen::guidance::{GuidanceKind, GuidanceParams};
 use contactgen::models::random::write_tiny_model_dir;
@@ -132,11 +132,11 @@ fn feature_hook<B: Backend>(be: &B, s: &Setup<B>) -> FeatureGuide<B> {
         .flow
         .forward(be, &x, &[800.0], &s.cond, &blocks, false)
         .unwrap();
-    let refs: Vec<B::Tensor> = blocks
+    let refs: Vec<Cached<B>> = blocks
         .iter()
         .map(|&b| {
             let f = out.block_out[b].as_ref().unwrap();
-            be.reshape(f, &[512, 32]).unwrap()
+            Cached::Device(be.reshape(f, &[512, 32]).unwrap())
         })
         .collect();
     FeatureGuide {
@@ -288,4 +288,44 @@ fn guided_sampling_lowers_each_energy() {
         );
         assert_eq!(out.guided.energies.len(), 12);
     }
+}
+
+/// Peak device memory of a feature-guided reconstruction (GPU) at `steps`, with the reference
+/// features cached on the host or on the device.
+fn guided_peak(md: &ModelDir, steps: usize, on_host: bool) -> u64 {
+    let be = contactgen::gpu::GpuBackend::new().unwrap();
+    let (c, s) = cond_host(1);
+    let mut sp = md.sampler.clone();
+    sp.steps = steps;
+    let opts = ReconstructOptions {
+        sampler: Some(sp),
+        features_on_host: Some(on_host),
+        seed: 3,
+        ..Default::default()
+    };
+    let r = Reconstructor::from_dir(&be, md, opts).unwrap();
+    be.reset_peak_memory();
+    r.reconstruct(&c, &s, &[[0.3f32, -0.2, 0.1], [-0.25, 0.3, -0.3]])
+        .unwrap();
+    be.memory_stats().unwrap().1
+}
+
+#[test]
+fn host_feature_cache_keeps_peak_memory_independent_of_steps() {
+    let dir = tiny_dir("guidance_peak");
+    let md = ModelDir::open(&dir).unwrap();
+    // one step's cached maps: 2 blocks × 512 tokens × 32 channels × 4 bytes = 128 KiB
+    let per_step = 2 * 512 * 32 * 4u64;
+    let (h2, h8) = (guided_peak(&md, 2, true), guided_peak(&md, 8, true));
+    let (d2, d8) = (guided_peak(&md, 2, false), guided_peak(&md, 8, false));
+    eprintln!("peak bytes: host cache {h2} / {h8}, device cache {d2} / {d8}");
+    assert!(
+        h8 <= h2 + per_step / 2,
+        "host cache: peak grew from {h2} (2 steps) to {h8} (8 steps)"
+    );
+    // the measurement can see the growth: on the device the 6 extra steps' maps stay resident
+    assert!(
+        d8 >= d2 + 5 * per_step,
+        "device cache: peak {d2} (2 steps) → {d8} (8 steps) should grow by ≥ 5 steps' maps"
+    );
 }

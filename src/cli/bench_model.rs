@@ -116,7 +116,10 @@ fn bench_model<B: Backend>(
         let t0 = Instant::now();
         let v = m.forward(be, &x, &[500.0], &pc, &[], false)?.v;
         be.download(&v)?;
-        let model = format!("DiT forward ({}, L, 4096 tok, {n} cond)", if amodal {"Amodal3R"} else {"TRELLIS"});
+        let model = format!(
+            "DiT forward ({}, L, 4096 tok, {n} cond)",
+            if amodal { "Amodal3R" } else { "TRELLIS" }
+        );
         rows.push(json!({"what": format!("{model} [{name}]"), "model": model,
                          "seconds": t0.elapsed().as_secs_f64(), "peak_mib": peak(be)}));
     }

@@ -233,6 +233,7 @@ pub fn run(argv: &[String]) -> Result<i32> {
         seed,
         noise,
         quiet,
+        features_on_host: None,
     };
     std::fs::create_dir_all(&out).map_err(|e| Error::io(&out, e))?;
     let t0 = std::time::Instant::now();

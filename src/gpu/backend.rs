@@ -265,6 +265,40 @@ impl GpuBackend {
     ) -> Result<GpuTensor> {
         let bytes = (words.len().max(1) * 4) as u64;
         let size = self.check_size(what, shape, bytes)?;
+        // A free pooled buffer of this size is reused: the data goes through a mapped staging
+        // buffer and a copy recorded in order with the pending dispatches (a queue write would
+        // land before work recorded earlier that may still read the buffer's old contents).
+        // Without this, every upload (e.g. per-step reference features) would grow the pool.
+        let taken = self.pool.lock().ok().and_then(|mut p| p.take(size));
+        if let Some(buf) = taken {
+            let padded = words.len().max(1).div_ceil(4) * 16;
+            let staging = self.ctx.device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some("upload staging"),
+                size: padded as u64,
+                usage: wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::MAP_WRITE,
+                mapped_at_creation: true,
+            });
+            {
+                let mut view = staging
+                    .slice(..)
+                    .get_mapped_range_mut()
+                    .map_err(|e| Error::gpu(format!("{what}: mapping upload buffer: {e}")))?;
+                let src: &[u8] = bytemuck::cast_slice(words);
+                view.slice(..src.len()).copy_from_slice(src);
+            }
+            staging.unmap();
+            let mut rec = self.rec.borrow_mut();
+            rec.pass = None;
+            let enc = self.encoder(&mut rec);
+            enc.copy_buffer_to_buffer(&staging, 0, &buf, 0, (padded as u64).min(size));
+            drop(rec);
+            return Ok(GpuTensor {
+                buf: Arc::new(PooledBuffer::new(buf, Some(self.pool.clone()))),
+                offset: 0,
+                shape: shape.to_vec(),
+                dtype,
+            });
+        }
         self.note_created(size);
         let buf = self.ctx.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some(what),

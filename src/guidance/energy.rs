@@ -25,18 +25,39 @@ fn reps_of(p: &GuidanceParams, k: usize, steps: usize) -> usize {
     p.repetitions[GuidanceParams::third(k, steps)]
 }
 
+/// A cached reference feature map: on the device, or downloaded to host memory so the GPU holds
+/// only the current step's (peak device memory then does not grow with the step count).
+pub enum Cached<B: Backend> {
+    Device(B::Tensor),
+    Host { shape: Vec<usize>, data: Vec<f32> },
+}
+
+impl<B: Backend> Cached<B> {
+    /// The map as a device tensor (uploaded again when it lives on the host).
+    pub fn get(&self, be: &B) -> Result<B::Tensor> {
+        match self {
+            Cached::Device(t) => Ok(t.clone()),
+            Cached::Host { shape, data } => be.upload(shape, data),
+        }
+    }
+}
+
 /// Reference pass hook: caches the conditional branch's outputs of `blocks` at every step, as
-/// `[N, C]` (batch 1).
+/// `[N, C]` (batch 1). With `on_host` the maps are downloaded as they are produced (one readback
+/// of 2 × N·C floats per step, 32 MiB for the L model) and uploaded again by [`FeatureGuide`]
+/// at their step: the GPU then holds 2 maps instead of 2 × steps.
 pub struct FeatureCache<B: Backend> {
     pub blocks: Vec<usize>,
+    pub on_host: bool,
     /// `per_step[k][i]` = output of `blocks[i]` at step k.
-    pub per_step: Vec<Vec<B::Tensor>>,
+    pub per_step: Vec<Vec<Cached<B>>>,
 }
 
 impl<B: Backend> FeatureCache<B> {
-    pub fn new(blocks: Vec<usize>) -> Self {
+    pub fn new(blocks: Vec<usize>, on_host: bool) -> Self {
         FeatureCache {
             blocks,
+            on_host,
             per_step: Vec::new(),
         }
     }
@@ -59,7 +80,15 @@ impl<B: Backend> StepHook<B> for FeatureCache<B> {
                 let f = ctx.cond_out.block_out[b]
                     .as_ref()
                     .expect("tapped block output present");
-                v.push(as_rows(be, f)?);
+                let f = as_rows(be, f)?;
+                v.push(if self.on_host {
+                    Cached::Host {
+                        shape: f.shape().to_vec(),
+                        data: be.download(&f)?,
+                    }
+                } else {
+                    Cached::Device(f)
+                });
             }
             self.per_step.push(v);
         }
@@ -71,7 +100,8 @@ impl<B: Backend> StepHook<B> for FeatureCache<B> {
 pub struct FeatureGuide<B: Backend> {
     pub params: GuidanceParams,
     pub blocks: Vec<usize>,
-    pub reference: Vec<Vec<B::Tensor>>,
+    /// `reference[k][i]`: the reference pass's map of `blocks[i]` at step k.
+    pub reference: Vec<Vec<Cached<B>>>,
     pub pairs: PairSet<B::Tensor>,
 }
 
@@ -98,7 +128,7 @@ impl<B: Backend> StepHook<B> for FeatureGuide<B> {
             let (j, df) = be.pair_energy(
                 PairKind::InvCos,
                 &as_rows(be, f)?,
-                &self.reference[ctx.k][bi],
+                &self.reference[ctx.k][bi].get(be)?,
                 &self.pairs,
             )?;
             grads.push((b, be.reshape(&df, f.shape())?));
