@@ -18,6 +18,8 @@ pub mod guidance;
 pub mod models;
 pub mod ops;
 pub mod pipeline;
+pub mod render;
+pub mod synthetic;
 pub mod vision;
 pub mod weights;
 
