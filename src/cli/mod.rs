@@ -4,6 +4,7 @@ pub mod args;
 pub mod backend_choice;
 pub mod bench_kernels;
 pub mod bench_model;
+pub mod bench_synthetic;
 pub mod devices;
 pub mod forward;
 pub mod geometry;
@@ -26,7 +27,7 @@ commands:
   contacts      contact point tools (fps, transform)
   mesh          occupancy logits → mesh
   devices       list GPU adapters
-  bench         benchmarks (kernels, model, eval, reconstruct)
+  bench         benchmarks (kernels, model, eval, reconstruct, synthetic)
   profile       run another command with per-kernel GPU timing (table, --trace FILE.json)
 ";
 
@@ -57,12 +58,13 @@ pub fn run(args: &[String]) -> Result<i32> {
 
 /// `bench <what>`: dispatch on the first positional word.
 fn bench(rest: &[String]) -> Result<i32> {
-    const KNOWN: &str = "kernels, model, reconstruct, eval";
+    const KNOWN: &str = "kernels, model, reconstruct, eval, synthetic";
     match rest.first().map(|s| s.as_str()) {
         Some("kernels") => bench_kernels::run(&rest[1..]),
         Some("model") => bench_model::run_model(&rest[1..]),
         Some("reconstruct") => bench_model::run_reconstruct(&rest[1..]),
         Some("eval") => geometry::bench_eval(&rest[1..]),
+        Some("synthetic") => bench_synthetic::run(&rest[1..]),
         Some(other) => Err(Error::usage(format!(
             "unknown bench {other:?}; known: {KNOWN}"
         ))),
