@@ -134,7 +134,11 @@ fn gpu_matches_cpu_reference_on_shared_meshes_and_a_sphere() {
         ];
         let g = gpu.render(&cam, &scene).unwrap();
         let r = render_cpu(&cam, &scene).unwrap();
-        compare(&g, &r, &format!("view {seed} (yaw {yaw:.3}, pitch {pitch:.3})"));
+        compare(
+            &g,
+            &r,
+            &format!("view {seed} (yaw {yaw:.3}, pitch {pitch:.3})"),
+        );
         assert!(g.count(7) > 0 && r.count(1) > 0);
     }
 }
@@ -180,7 +184,11 @@ fn sphere_silhouette_area_and_centre_depth_are_analytic() {
         );
         // the centre pixel's surface point lies on the sphere
         let p = f.point(&cam, side / 2, side / 2).unwrap();
-        assert!((p.length() - rho).abs() < 2e-3, "{name}: |p| = {}", p.length());
+        assert!(
+            (p.length() - rho).abs() < 2e-3,
+            "{name}: |p| = {}",
+            p.length()
+        );
     }
 }
 
@@ -191,8 +199,15 @@ fn sphere_silhouette_area_and_centre_depth_are_analytic() {
 fn box_silhouette_area_and_centre_depth_are_analytic() {
     let (h, d, side) = (0.3f32, 2.0f32, 128usize);
     let cube = shapes::box_mesh([-h; 3], [h; 3]);
-    let cam = Camera::look_at(Vec3::new(d, 0.0, 0.0), Vec3::ZERO, Vec3::Z, 40.0, side, side)
-        .unwrap();
+    let cam = Camera::look_at(
+        Vec3::new(d, 0.0, 0.0),
+        Vec3::ZERO,
+        Vec3::Z,
+        40.0,
+        side,
+        side,
+    )
+    .unwrap();
     let (tx, _) = cam.tan_half();
     let half = h / (d - h) / tx * side as f32 / 2.0;
     let area = (2.0 * half) * (2.0 * half);

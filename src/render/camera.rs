@@ -197,7 +197,11 @@ pub fn trellis_view(seed: u64) -> (f32, f32) {
     let mut rng = crate::geometry::rng::Rng::new(seed ^ 0x7EE1_15CA_3E7A);
     let yaw = (rng.next_f64() * std::f64::consts::TAU) as f32;
     let u = rng.next_f64();
-    let u2 = if u < 0.25 { 2.0 * u } else { u * 2.0 / 3.0 + 1.0 / 3.0 };
+    let u2 = if u < 0.25 {
+        2.0 * u
+    } else {
+        u * 2.0 / 3.0 + 1.0 / 3.0
+    };
     let pitch = ((1.0 - 2.0 * u2).clamp(-1.0, 1.0).acos() - std::f64::consts::FRAC_PI_2) as f32;
     let lim = 85f32.to_radians();
     (yaw, pitch.clamp(-lim, lim))

@@ -76,11 +76,17 @@ pub fn render_cpu(cam: &Camera, objects: &[SceneObject<'_>]) -> Result<Frame> {
             top_left(s[0], s[1]),
         ];
         let k = shade(f.normal, light);
-        let rgb = f.colour.map(|c| ((c * k).clamp(0.0, 1.0) * 255.0).round() as u8);
+        let rgb = f
+            .colour
+            .map(|c| ((c * k).clamp(0.0, 1.0) * 255.0).round() as u8);
         for y in y0..=y1 as usize {
             for x in x0..=x1 as usize {
                 let p = Vec2::new(x as f32 + 0.5, y as f32 + 0.5);
-                let e = [edge(s[1], s[2], p), edge(s[2], s[0], p), edge(s[0], s[1], p)];
+                let e = [
+                    edge(s[1], s[2], p),
+                    edge(s[2], s[0], p),
+                    edge(s[0], s[1], p),
+                ];
                 if (0..3).any(|i| e[i] < 0.0 || (e[i] == 0.0 && !tl[i])) {
                     continue;
                 }

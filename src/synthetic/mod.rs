@@ -38,7 +38,9 @@ pub mod scene;
 pub mod table;
 
 use crate::backend::Backend;
-use crate::conditioning::{find_dinov2, image_condition, prepare_image_inputs, ImageOptions, MaskSource};
+use crate::conditioning::{
+    find_dinov2, image_condition, prepare_image_inputs, ImageOptions, MaskSource,
+};
 use crate::geometry::{contact_distance, evaluate, marching_cubes, read_mesh, write_mesh, Mesh};
 use crate::guidance::{GuidanceKind, GuidanceParams};
 use crate::models::dinov2::{Dinov2, Dinov2Weights};
@@ -300,7 +302,9 @@ impl Progress {
 /// `results.json`'s content. All files and options are checked before any GPU work.
 pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) -> Result<Value> {
     if o.methods.is_empty() || o.conditions.is_empty() {
-        return Err(Error::usage("synthetic: --methods and --conditions must not be empty"));
+        return Err(Error::usage(
+            "synthetic: --methods and --conditions must not be empty",
+        ));
     }
     if o.side < 16 || o.side > 4096 {
         return Err(Error::usage(format!(
@@ -309,7 +313,9 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
         )));
     }
     if o.contacts == 0 || o.samples == 0 {
-        return Err(Error::usage("synthetic: --contacts and --samples must be ≥ 1"));
+        return Err(Error::usage(
+            "synthetic: --contacts and --samples must be ≥ 1",
+        ));
     }
     Occluder::parse(&o.occluder, 0)?;
     let kinds: Vec<GuidanceKind> = o
@@ -364,7 +370,11 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
                 o.model.display()
             )));
         }
-        let dpath = find_dinov2(&o.model, md.image_cond_model.as_deref(), o.dinov2.as_deref())?;
+        let dpath = find_dinov2(
+            &o.model,
+            md.image_cond_model.as_deref(),
+            o.dinov2.as_deref(),
+        )?;
         let w = Dinov2Weights::open(&dpath)?;
         if w.config.embed_dim != want_c {
             return Err(Error::format(
@@ -458,7 +468,12 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
             }
         };
         if visible == 0 {
-            skip(&mut obj, "no visible pixel after occlusion".into(), &mut objects, &mut prog);
+            skip(
+                &mut obj,
+                "no visible pixel after occlusion".into(),
+                &mut objects,
+                &mut prog,
+            );
             continue;
         }
         let contacts = match scene::sample_contacts(
@@ -485,7 +500,10 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
         crate::geometry::write_contacts(
             dir.join("contacts.txt"),
             &contacts,
-            &format!("{id}: contacts ({}) in the unit frame", o.contacts_on.name()),
+            &format!(
+                "{id}: contacts ({}) in the unit frame",
+                o.contacts_on.name()
+            ),
         )?;
         // the box baseline, shared by every condition
         let box_row = if o.methods.contains(&Method::Box) {
@@ -527,7 +545,9 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
                             .as_array()
                             .map(|a| a.iter().filter_map(|x| x.as_i64()).collect::<Vec<_>>())
                             .filter(|a| a.len() == 4)
-                            .ok_or_else(|| Error::invalid("TRELLIS preprocessing reported no crop box"))?;
+                            .ok_or_else(|| {
+                                Error::invalid("TRELLIS preprocessing reported no crop box")
+                            })?;
                         scene::box_crop_similarity(
                             &cam,
                             [b[0], b[1], b[2], b[3]],
@@ -544,8 +564,11 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
                     contacts.iter().map(|p| sim.apply(*p).to_array()).collect();
                 rec.options.seed = si;
                 // guided kinds first: their reference pass is the unguided result
-                let mut order: Vec<GuidanceKind> =
-                    kinds.iter().copied().filter(|k| *k != GuidanceKind::None).collect();
+                let mut order: Vec<GuidanceKind> = kinds
+                    .iter()
+                    .copied()
+                    .filter(|k| *k != GuidanceKind::None)
+                    .collect();
                 if kinds.contains(&GuidanceKind::None) {
                     order.push(GuidanceKind::None);
                 }
@@ -583,7 +606,12 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
                     };
                     v["seconds"] = json!(t.elapsed().as_secs_f64());
                     rows.push(row(id, i, Method::Net(k).name(), c.name(), v));
-                    prog.step(&format!("object {}/{n_obj} {id} · {} · {}", i + 1, c.name(), k.name()));
+                    prog.step(&format!(
+                        "object {}/{n_obj} {id} · {} · {}",
+                        i + 1,
+                        c.name(),
+                        k.name()
+                    ));
                 }
             }
             if let Some((v, secs)) = &box_row {
@@ -592,7 +620,12 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
                 rows.push(row(id, i, "box", c.name(), v));
             }
             // the panel
-            let pick = |k: GuidanceKind| preds.iter().find(|(m, _)| *m == Method::Net(k)).map(|(_, m)| m);
+            let pick = |k: GuidanceKind| {
+                preds
+                    .iter()
+                    .find(|(m, _)| *m == Method::Net(k))
+                    .map(|(_, m)| m)
+            };
             let mut input_tile = rgb.clone();
             panel::draw_contacts(&mut input_tile, &cam, &contacts);
             let mut tiles = vec![input_tile];
@@ -666,7 +699,8 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
 }
 
 fn row(object: &str, index: usize, method: &str, condition: &str, v: Value) -> Value {
-    let mut r = json!({"object": object, "object_index": index, "method": method, "condition": condition});
+    let mut r =
+        json!({"object": object, "object_index": index, "method": method, "condition": condition});
     if let (Some(m), Value::Object(extra)) = (r.as_object_mut(), v) {
         m.extend(extra);
     }

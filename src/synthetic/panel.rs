@@ -2,7 +2,7 @@
 //! 1. the input image (occluder black);
 //! 2. the unguided prediction's error heatmap;
 //! 3. the feature-guided prediction's error heatmap;
-//! 4. a ×4 zoom around one contact (the first) on the feature-guided heatmap (the unguided one
+//! 4. a ×4 zoom (less when needed to fit the segment) around one contact (the first) on the feature-guided heatmap (the unguided one
 //!    when feature guidance was not run), with the segment from the contact to its nearest
 //!    predicted surface point (white; nearest point magenta).
 //!
@@ -31,7 +31,11 @@ pub fn colour_map(t: f32) -> [u8; 3] {
         [1.0, 0.9, 0.0],
         [0.9, 0.0, 0.0],
     ];
-    let t = if t.is_finite() { t.clamp(0.0, 1.0) } else { 1.0 } * 4.0;
+    let t = if t.is_finite() {
+        t.clamp(0.0, 1.0)
+    } else {
+        1.0
+    } * 4.0;
     let k = (t.floor() as usize).min(3);
     let f = t - k as f32;
     let c: Vec<u8> = (0..3)
@@ -120,13 +124,8 @@ pub fn draw_contacts(img: &mut Image8, cam: &Camera, contacts: &[Vec3]) {
     }
 }
 
-/// The ×4 zoom tile around `contact` of `heat`, with the segment to the nearest point of `pred`.
-pub fn zoom_tile(
-    heat: &Image8,
-    cam: &Camera,
-    pred: &Mesh,
-    contact: Vec3,
-) -> Result<Image8> {
+/// The zoom tile (×4, or less to fit both ends) around `contact` of `heat`, with the segment to the nearest point of `pred`.
+pub fn zoom_tile(heat: &Image8, cam: &Camera, pred: &Mesh, contact: Vec3) -> Result<Image8> {
     let side = heat.width;
     let mut out = blank(side);
     let tm = pred.to_trimesh("prediction")?;
@@ -135,8 +134,11 @@ pub fn zoom_tile(
         return Ok(out);
     };
     let (a, b) = (Vec2::new(a.x, a.y), Vec2::new(b.x, b.y));
-    let zoom = 4.0f32;
-    let win = side as f32 / zoom;
+    // ×4, or less so that both ends fit with a margin
+    let win = (side as f32 / 4.0)
+        .max(1.5 * (a - b).abs().max_element())
+        .min(side as f32);
+    let zoom = side as f32 / win;
     let centre = 0.5 * (a + b);
     let origin = centre - Vec2::splat(0.5 * win);
     for y in 0..side {

@@ -49,7 +49,10 @@ impl Occluder {
         let mut m = vec![false; w * h];
         for y in 0..h {
             for x in 0..w {
-                let (cx, cy) = (x as f32 + 0.5 - 0.5 * w as f32, y as f32 + 0.5 - 0.5 * h as f32);
+                let (cx, cy) = (
+                    x as f32 + 0.5 - 0.5 * w as f32,
+                    y as f32 + 0.5 - 0.5 * h as f32,
+                );
                 m[y * w + x] = match *self {
                     Occluder::RightHalf => cx >= 0.0,
                     Occluder::HalfPlane { angle } => cx * angle.cos() + cy * angle.sin() > 0.0,
@@ -67,8 +70,8 @@ pub fn input_image(frame: &Frame, occ: &[bool], id: u32) -> (Image8, Image8, usi
     let mut rgb = frame.image();
     let mut mask = Image8::filled(w, h, 1, MASK_BACKGROUND);
     let mut visible = 0;
-    for i in 0..w * h {
-        if occ[i] {
+    for (i, &o) in occ.iter().enumerate().take(w * h) {
+        if o {
             rgb.data[i * 3..i * 3 + 3].fill(0);
             mask.data[i] = MASK_OCCLUDED;
         } else if frame.mask[i] == id {
@@ -187,7 +190,13 @@ pub fn sample_contacts(
 /// and a shift of `t` image widths. At the camera distance `D` one image width is `2·D·tx`
 /// world units, so the 3D map is `P' = s̄'·P + 2D·(tx·t_u·right − ty·t_v·up)` (`v` grows
 /// downwards; `s̄'` = the mean of the two axes' `s'`). Rotation is the identity.
-pub fn crop_similarity(cam: &Camera, scale: (f64, f64), shift: (f64, f64), n: (usize, usize), m: usize) -> Similarity {
+pub fn crop_similarity(
+    cam: &Camera,
+    scale: (f64, f64),
+    shift: (f64, f64),
+    n: (usize, usize),
+    m: usize,
+) -> Similarity {
     let (r, u, _) = cam.basis();
     let (tx, ty) = cam.tan_half();
     let dist = (cam.eye - cam.target).length();

@@ -96,7 +96,7 @@ pub fn table_md(rows: &[Value], methods: &[&str], conditions: &[&str], notes: &[
     );
     for (m, v) in PAPER {
         s.push_str(&format!(
-            "| {m} | {} | {} | {} | {} | {} |\n",
+            "| {m} | {:.4} | {:.3} | {:.3} | {:.3} | {:.4} |\n",
             v[0], v[1], v[2], v[3], v[4]
         ));
     }
