@@ -399,3 +399,54 @@ fn synthetic_protocol_on_the_gpu() {
     .unwrap();
     assert_eq!((p.width, p.height), (4 * 48, 48));
 }
+
+/// A flat folder of meshes (any frame) works: meshes are listed in name order and normalised to
+/// the unit frame when they are not in it (the box baseline needs no model).
+#[test]
+fn flat_mesh_folder_with_a_non_unit_mesh() {
+    use contactgen::geometry::{write_mesh, Mesh};
+    let d = scratch_dir("synthetic_flat");
+    let src = shared_dir().join("data/meshes/unit/pybullet_duck.ply");
+    std::fs::copy(&src, d.join("b_duck.ply")).unwrap();
+    let big = Mesh::new(
+        vec![
+            [0.0, 0.0, 0.0],
+            [3.0, 0.0, 0.0],
+            [0.0, 2.0, 0.0],
+            [0.0, 0.0, 1.5],
+        ],
+        vec![[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]],
+    );
+    write_mesh(d.join("a_tet.obj"), &big).unwrap();
+    let l = contactgen::synthetic::list_meshes(&d).unwrap();
+    let ids: Vec<&str> = l.iter().map(|(i, _)| i.as_str()).collect();
+    assert_eq!(ids, ["a_tet", "b_duck"]);
+    let out = d.join("out");
+    let o = Command::new(env!("CARGO_BIN_EXE_contactgen"))
+        .args([
+            "bench",
+            "synthetic",
+            "--model",
+            "/nonexistent",
+            "--meshes",
+            d.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--backend",
+            "cpu",
+            "--side",
+            "48",
+            "--samples",
+            "500",
+            "--methods",
+            "box",
+            "--quiet",
+        ])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let res = json(&out.join("results.json"));
+    assert_eq!(res["objects"][0]["normalized"], true);
+    assert_eq!(res["objects"][1]["normalized"], false);
+    assert_eq!(res["rows"].as_array().unwrap().len(), 4);
+}

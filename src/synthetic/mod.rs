@@ -526,92 +526,103 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
         for &c in &o.conditions {
             let mut preds: Vec<(Method, Mesh)> = Vec::new();
             let mut cinfo = json!({});
-            if let Some((dino, rec)) = loaded.as_mut() {
-                let opts = ImageOptions {
-                    image: img_path.clone(),
-                    masks: MaskSource::Gray(mask_path.clone()),
-                    crop: (c == Condition::Visible).then(|| o.crop.clone()),
-                    kernel_size: o.kernel_size,
-                };
-                let inputs = prepare_image_inputs(&opts, amodal)?;
-                let sim = match (c, &inputs.amodal) {
-                    (Condition::Oracle, _) => crate::geometry::Similarity::IDENTITY,
-                    (Condition::Visible, Some(a)) => match &a.crop {
-                        Some(ci) => scene::visible_crop_similarity(&cam, ci),
-                        None => crate::geometry::Similarity::IDENTITY,
-                    },
-                    (Condition::Visible, None) => {
-                        let b = inputs.report["crop_box"]
-                            .as_array()
-                            .map(|a| a.iter().filter_map(|x| x.as_i64()).collect::<Vec<_>>())
-                            .filter(|a| a.len() == 4)
-                            .ok_or_else(|| {
-                                Error::invalid("TRELLIS preprocessing reported no crop box")
-                            })?;
-                        scene::box_crop_similarity(
-                            &cam,
-                            [b[0], b[1], b[2], b[3]],
-                            (o.side, o.side),
-                            crate::vision::SIDE,
-                        )
-                    }
-                };
-                let inv = sim.inverse();
-                cinfo = json!({"similarity": {"scale": sim.scale, "translation": v3(sim.translation)},
-                               "preprocessing": inputs.report});
-                let (cond, cond_shape) = image_condition(be, dino, &inputs)?;
-                let gen_contacts: Vec<[f32; 3]> =
-                    contacts.iter().map(|p| sim.apply(*p).to_array()).collect();
-                rec.options.seed = si;
-                // guided kinds first: their reference pass is the unguided result
-                let mut order: Vec<GuidanceKind> = kinds
-                    .iter()
-                    .copied()
-                    .filter(|k| *k != GuidanceKind::None)
-                    .collect();
-                if kinds.contains(&GuidanceKind::None) {
-                    order.push(GuidanceKind::None);
-                }
-                let mut reference: Option<(Vec<f32>, f64)> = None;
-                for k in order {
-                    let t = Instant::now();
-                    rec.options.guidance = GuidanceParams::defaults(k);
-                    let logits = if k == GuidanceKind::None {
-                        match reference.take() {
-                            Some((l, _)) => Ok(l),
-                            None => rec.reconstruct(&cond, &cond_shape, &[]).map(|r| r.logits),
-                        }
-                    } else {
-                        rec.reconstruct(&cond, &cond_shape, &gen_contacts).map(|r| {
-                            if reference.is_none() {
-                                if let Some(p) = &r.reference {
-                                    reference = Some((p.logits.clone(), p.seconds));
+            'net: {
+                if let Some((dino, rec)) = loaded.as_mut() {
+                    let opts = ImageOptions {
+                        image: img_path.clone(),
+                        masks: MaskSource::Gray(mask_path.clone()),
+                        crop: (c == Condition::Visible).then(|| o.crop.clone()),
+                        kernel_size: o.kernel_size,
+                    };
+                    let (report, sim, cond, cond_shape) =
+                        match condition_inputs(be, dino, &opts, amodal, c, &cam) {
+                            Ok(v) => v,
+                            Err(e) => {
+                                // this object's condition fails (e.g. nothing visible is left after
+                                // dilating the occluded mask): error rows, the run goes on
+                                let msg = e.to_string();
+                                if !o.quiet {
+                                    eprintln!("[synthetic] {id} · {}: {msg}", c.name());
                                 }
+                                cinfo = json!({"error": msg});
+                                for k in &kinds {
+                                    rows.push(row(
+                                        id,
+                                        i,
+                                        k.name(),
+                                        c.name(),
+                                        json!({"error": msg}),
+                                    ));
+                                    prog.step(&format!(
+                                        "object {}/{n_obj} {id} · {} · {} (failed)",
+                                        i + 1,
+                                        c.name(),
+                                        k.name()
+                                    ));
+                                }
+                                break 'net;
                             }
-                            r.logits
-                        })
-                    };
-                    let mut v = match logits {
-                        Ok(l) => {
-                            let res = (l.len() as f64).cbrt().round() as usize;
-                            let m = marching_cubes(&l, res, 0.0)?.map_vertices(|p| inv.apply(p));
-                            if !m.faces.is_empty() {
-                                write_mesh(dir.join(format!("{}_{}.ply", c.name(), k.name())), &m)?;
+                        };
+                    let inv = sim.inverse();
+                    cinfo = json!({"similarity": {"scale": sim.scale, "translation": v3(sim.translation)},
+                               "preprocessing": report});
+                    let gen_contacts: Vec<[f32; 3]> =
+                        contacts.iter().map(|p| sim.apply(*p).to_array()).collect();
+                    rec.options.seed = si;
+                    // guided kinds first: their reference pass is the unguided result
+                    let mut order: Vec<GuidanceKind> = kinds
+                        .iter()
+                        .copied()
+                        .filter(|k| *k != GuidanceKind::None)
+                        .collect();
+                    if kinds.contains(&GuidanceKind::None) {
+                        order.push(GuidanceKind::None);
+                    }
+                    let mut reference: Option<(Vec<f32>, f64)> = None;
+                    for k in order {
+                        let t = Instant::now();
+                        rec.options.guidance = GuidanceParams::defaults(k);
+                        let logits = if k == GuidanceKind::None {
+                            match reference.take() {
+                                Some((l, _)) => Ok(l),
+                                None => rec.reconstruct(&cond, &cond_shape, &[]).map(|r| r.logits),
                             }
-                            let v = score(&m, gt, &contacts, o.samples, o.seed);
-                            preds.push((Method::Net(k), m));
-                            v
-                        }
-                        Err(e) => json!({"error": e.to_string()}),
-                    };
-                    v["seconds"] = json!(t.elapsed().as_secs_f64());
-                    rows.push(row(id, i, Method::Net(k).name(), c.name(), v));
-                    prog.step(&format!(
-                        "object {}/{n_obj} {id} · {} · {}",
-                        i + 1,
-                        c.name(),
-                        k.name()
-                    ));
+                        } else {
+                            rec.reconstruct(&cond, &cond_shape, &gen_contacts).map(|r| {
+                                if reference.is_none() {
+                                    if let Some(p) = &r.reference {
+                                        reference = Some((p.logits.clone(), p.seconds));
+                                    }
+                                }
+                                r.logits
+                            })
+                        };
+                        let mut v = match logits {
+                            Ok(l) => {
+                                let res = (l.len() as f64).cbrt().round() as usize;
+                                let m =
+                                    marching_cubes(&l, res, 0.0)?.map_vertices(|p| inv.apply(p));
+                                if !m.faces.is_empty() {
+                                    write_mesh(
+                                        dir.join(format!("{}_{}.ply", c.name(), k.name())),
+                                        &m,
+                                    )?;
+                                }
+                                let v = score(&m, gt, &contacts, o.samples, o.seed);
+                                preds.push((Method::Net(k), m));
+                                v
+                            }
+                            Err(e) => json!({"error": e.to_string()}),
+                        };
+                        v["seconds"] = json!(t.elapsed().as_secs_f64());
+                        rows.push(row(id, i, Method::Net(k).name(), c.name(), v));
+                        prog.step(&format!(
+                            "object {}/{n_obj} {id} · {} · {}",
+                            i + 1,
+                            c.name(),
+                            k.name()
+                        ));
+                    }
                 }
             }
             if let Some((v, secs)) = &box_row {
@@ -696,6 +707,41 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
     std::fs::write(&rp, serde_json::to_string_pretty(&results).expect("json"))
         .map_err(|e| Error::io(&rp, e))?;
     Ok(results)
+}
+
+/// The flow condition of one input condition: preprocessing report, the crop's 3D similarity
+/// (generator frame = `S(GT frame)`), the condition tokens and their shape.
+fn condition_inputs<B: Backend>(
+    be: &B,
+    dino: &Dinov2<B>,
+    opts: &ImageOptions,
+    amodal: bool,
+    c: Condition,
+    cam: &Camera,
+) -> Result<(Value, crate::geometry::Similarity, Vec<f32>, Vec<usize>)> {
+    let inputs = prepare_image_inputs(opts, amodal)?;
+    let sim = match (c, &inputs.amodal) {
+        (Condition::Oracle, _) => crate::geometry::Similarity::IDENTITY,
+        (Condition::Visible, Some(a)) => match &a.crop {
+            Some(ci) => scene::visible_crop_similarity(cam, ci),
+            None => crate::geometry::Similarity::IDENTITY,
+        },
+        (Condition::Visible, None) => {
+            let b = inputs.report["crop_box"]
+                .as_array()
+                .map(|a| a.iter().filter_map(|x| x.as_i64()).collect::<Vec<_>>())
+                .filter(|a| a.len() == 4)
+                .ok_or_else(|| Error::invalid("TRELLIS preprocessing reported no crop box"))?;
+            scene::box_crop_similarity(
+                cam,
+                [b[0], b[1], b[2], b[3]],
+                (cam.width, cam.height),
+                crate::vision::SIDE,
+            )
+        }
+    };
+    let (cond, shape) = image_condition(be, dino, &inputs)?;
+    Ok((inputs.report, sim, cond, shape))
 }
 
 fn row(object: &str, index: usize, method: &str, condition: &str, v: Value) -> Value {
