@@ -18,7 +18,9 @@ pub mod guidance;
 pub mod models;
 pub mod ops;
 pub mod pipeline;
+pub mod render;
 pub mod shapes;
+pub mod synthetic;
 pub mod vision;
 pub mod weights;
 
