@@ -407,6 +407,7 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
                 seed: o.seed,
                 noise: None,
                 quiet: true,
+                features_on_host: None,
             };
             Some((dino, Reconstructor::from_dir(be, md, opts)?))
         }
