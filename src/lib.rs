@@ -10,6 +10,7 @@
 pub mod backend;
 pub mod cli;
 pub mod conditioning;
+pub mod dataset;
 pub mod error;
 pub mod flow;
 pub mod geometry;
