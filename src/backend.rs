@@ -251,6 +251,77 @@ pub trait Backend {
         dy: &Self::Tensor,
     ) -> Result<Self::Tensor>;
 
+    /// Gradient w.r.t. gamma `[H, D]` of [`Backend::head_l2_norm`]:
+    /// `dgamma[h, j] = Σ_rows dy[.., h·D + j] · x[.., h·D + j] / max(‖x_h‖, 1e-12) · √D`.
+    /// The default computes it on the host (download, sum in f64, upload).
+    fn head_l2_norm_backward_gamma(
+        &self,
+        x: &Self::Tensor,
+        gamma: &Self::Tensor,
+        dy: &Self::Tensor,
+    ) -> Result<Self::Tensor> {
+        let gs = gamma.shape().to_vec();
+        let c = x.shape().last().copied().unwrap_or(0);
+        if gs.len() != 2 || gs[0] * gs[1] != c || dy.shape() != x.shape() {
+            return Err(crate::shape_err!(
+                "head_l2_norm_backward_gamma",
+                "x {:?}, gamma {:?}, dy {:?}",
+                x.shape(),
+                gs,
+                dy.shape()
+            ));
+        }
+        let (heads, d) = (gs[0], gs[1]);
+        let (xv, gv) = (self.download(x)?, self.download(dy)?);
+        let sd = (d as f64).sqrt();
+        let mut acc = vec![0f64; c];
+        for (xr, gr) in xv.chunks(c.max(1)).zip(gv.chunks(c.max(1))) {
+            for h in 0..heads {
+                let xs = &xr[h * d..(h + 1) * d];
+                let n = (xs.iter().map(|&v| v as f64 * v as f64).sum::<f64>().sqrt())
+                    .max(1e-12f32 as f64);
+                for j in 0..d {
+                    acc[h * d + j] += gr[h * d + j] as f64 * xs[j] as f64 / n * sd;
+                }
+            }
+        }
+        let out: Vec<f32> = acc.iter().map(|&v| v as f32).collect();
+        self.upload(&gs, &out)
+    }
+
+    /// Per-sample sums over tokens for the weight side of adaLN: with `x`, `dy` `[B, L, C]`,
+    /// returns `(Σ_L dy, Σ_L dy ⊙ x)`, each `[B, C]` — the gradients of [`Backend::modulate`]
+    /// w.r.t. shift and scale (pass the un-modulated input as `x`), and of
+    /// [`Backend::gated_residual`] w.r.t. the gate (pass `h` as `x`; use the second output).
+    /// The default computes them on the host (download, sum in f64, upload).
+    fn token_sums(&self, x: &Self::Tensor, dy: &Self::Tensor) -> Result<(Self::Tensor, Self::Tensor)> {
+        let s = x.shape().to_vec();
+        if s.len() != 3 || dy.shape() != s.as_slice() {
+            return Err(crate::shape_err!(
+                "token_sums",
+                "x {:?} and dy {:?} must both be [B, L, C]",
+                s,
+                dy.shape()
+            ));
+        }
+        let (b, l, c) = (s[0], s[1], s[2]);
+        let (xv, gv) = (self.download(x)?, self.download(dy)?);
+        let mut s1 = vec![0f64; b * c];
+        let mut s2 = vec![0f64; b * c];
+        for bi in 0..b {
+            for li in 0..l {
+                let o = (bi * l + li) * c;
+                for j in 0..c {
+                    let g = gv[o + j] as f64;
+                    s1[bi * c + j] += g;
+                    s2[bi * c + j] += g * xv[o + j] as f64;
+                }
+            }
+        }
+        let f = |v: Vec<f64>| v.into_iter().map(|x| x as f32).collect::<Vec<f32>>();
+        Ok((self.upload(&[b, c], &f(s1))?, self.upload(&[b, c], &f(s2))?))
+    }
+
     // ---- attention -----------------------------------------------------------------------
     /// Multi-head softmax attention: `q [B, Lq, H·D]`, `k`, `v [B, Lk, H·D]`, optional additive
     /// per-key bias `[B, Lk]` (the same for every head and query) →

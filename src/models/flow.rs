@@ -22,6 +22,7 @@
 //! intermediates during backward, so memory stays bounded by one block.
 
 use crate::backend::{Act, Backend, TensorInfo};
+use crate::models::{accumulate, ParamGrads};
 use crate::weights::config::FlowConfig;
 use crate::weights::Checkpoint;
 use crate::{Error, Result};
@@ -35,7 +36,9 @@ pub const AMODAL_UNWEIGHTED_KEYS: usize = AMODAL_IMAGE_TOKENS - AMODAL_MASK_TOKE
 /// Timestep frequency-embedding size.
 pub const T_FREQ_DIM: usize = 256;
 
-struct Linear<B: Backend> {
+pub(crate) struct Linear<B: Backend> {
+    /// Checkpoint prefix (`blocks.0.self_attn.to_qkv`).
+    name: String,
     w: B::Tensor,
     b: Option<B::Tensor>,
 }
@@ -43,6 +46,7 @@ struct Linear<B: Backend> {
 impl<B: Backend> Linear<B> {
     fn load(be: &B, ck: &Checkpoint, prefix: &str, bias: bool) -> Result<Self> {
         Ok(Linear {
+            name: prefix.to_string(),
             w: load_tensor(be, ck, &format!("{prefix}.weight"))?,
             b: if bias {
                 Some(load_tensor(be, ck, &format!("{prefix}.bias"))?)
@@ -56,6 +60,15 @@ impl<B: Backend> Linear<B> {
     }
     fn bwd(&self, be: &B, dy: &B::Tensor) -> Result<B::Tensor> {
         be.linear_backward(dy, &self.w)
+    }
+    /// Add `<name>.weight` (and `.bias`) gradients of `y = x·Wᵀ + b` given dy.
+    fn grad(&self, be: &B, dy: &B::Tensor, x: &B::Tensor, g: &mut ParamGrads<B>) -> Result<()> {
+        let (dw, db) = be.linear_backward_weight(dy, x)?;
+        accumulate(be, g, &format!("{}.weight", self.name), dw)?;
+        if self.b.is_some() {
+            accumulate(be, g, &format!("{}.bias", self.name), db)?;
+        }
+        Ok(())
     }
 }
 
@@ -112,12 +125,28 @@ pub struct PreparedCond<B: Backend> {
     mask_kv: Vec<(B::Tensor, B::Tensor)>,
     /// `[B, 1374]` = ln(w + 1e-6) (Amodal3R).
     key_bias: Option<B::Tensor>,
+    /// The image-token context the `cross_attn.to_kv` layers read, `[B, M, Cc]` (M = N for
+    /// TRELLIS, 1374 for Amodal3R), and the occlusion context `[B, 1369, Cc]` (Amodal3R).
+    ctx: B::Tensor,
+    occ_ctx: Option<B::Tensor>,
     pub batch: usize,
 }
 
 /// What one block's forward keeps for its backward (recomputed from the block input).
 struct BlockTape<B: Backend> {
     x0: B::Tensor,
+    h1: B::Tensor,
+    m1: B::Tensor,
+    a: B::Tensor,
+    o: B::Tensor,
+    h2: B::Tensor,
+    ca: B::Tensor,
+    h3: Option<B::Tensor>,
+    mo: Option<B::Tensor>,
+    h4: B::Tensor,
+    m4: B::Tensor,
+    g: B::Tensor,
+    f2: B::Tensor,
     q: B::Tensor,
     k: B::Tensor,
     qn: B::Tensor,
@@ -158,6 +187,31 @@ pub struct FlowTape<B: Backend> {
     h_final: B::Tensor,
     mods: Vec<Mods<B>>,
     batch: usize,
+    /// Input tokens `[B, N, Cin]`, the timesteps, `temb` and SiLU(`temb`) `[B, C]`.
+    xt: B::Tensor,
+    t: Vec<f32>,
+    temb: B::Tensor,
+    temb_act: B::Tensor,
+}
+
+/// What a parameter backward collects across blocks.
+struct TrainAcc<'a, B: Backend> {
+    grads: &'a mut ParamGrads<B>,
+    temb_act: &'a B::Tensor,
+    dctx: Option<B::Tensor>,
+    dtemb_act: Option<B::Tensor>,
+}
+
+/// Output of [`FlowModel::backward_params`].
+pub struct FlowGrads<B: Backend> {
+    /// dL/dθ for every trainable parameter under its checkpoint key (all but the fixed
+    /// `pos_emb` buffer), f32.
+    pub params: ParamGrads<B>,
+    /// dL/dx `[B, Cin, R, R, R]`.
+    pub x: B::Tensor,
+    /// dL/d(image-token context) `[B, M, Cc]`: the condition rows the image cross-attention
+    /// reads (M = N for TRELLIS, the first 1374 rows for Amodal3R; the ratio rows are constants).
+    pub cond: B::Tensor,
 }
 
 /// A loaded flow DiT.
@@ -274,6 +328,8 @@ impl<B: Backend> FlowModel<B> {
         let mut cross_kv = Vec::new();
         let mut mask_kv = Vec::new();
         let mut key_bias = None;
+        let ctx;
+        let mut occ_ctx = None;
         if self.cfg.amodal {
             let want = AMODAL_IMAGE_TOKENS + 2 * AMODAL_MASK_TOKENS;
             if n != want {
@@ -306,19 +362,26 @@ impl<B: Backend> FlowModel<B> {
             key_bias = Some(be.upload(&[b, AMODAL_IMAGE_TOKENS], &bias)?);
             for blk in &self.blocks {
                 cross_kv.push(blk.cross.kv(be, &img, c)?);
-                let m = blk.mask.as_ref().expect("amodal block has cross_attn_mask");
+                let m = blk.mask.as_ref().ok_or_else(|| {
+                    Error::invalid("Amodal3R flow block without cross_attn_mask")
+                })?;
                 mask_kv.push(m.kv(be, &occ, c)?);
             }
+            ctx = img;
+            occ_ctx = Some(occ);
         } else {
             let t = be.upload(shape, cond)?;
             for blk in &self.blocks {
                 cross_kv.push(blk.cross.kv(be, &t, c)?);
             }
+            ctx = t;
         }
         Ok(PreparedCond {
             cross_kv,
             mask_kv,
             key_bias,
+            ctx,
+            occ_ctx,
             batch: b,
         })
     }
@@ -378,15 +441,20 @@ impl<B: Backend> FlowModel<B> {
         let ca = be.attention(&cq, ck, cv, heads, cond.key_bias.as_ref(), scale)?;
         let x2 = be.add(&x1, &blk.cross.to_out.fwd(be, &ca)?)?;
         // occlusion cross-attention (Amodal3R)
-        let (x3, mq) = match &blk.mask {
+        let (x3, mq, h3, mo) = match &blk.mask {
             Some(ma) => {
                 let h3 = be.layer_norm(&x2, None, None, 1e-6)?;
                 let mq = ma.to_q.fwd(be, &h3)?;
                 let (mk, mv) = &cond.mask_kv[i];
                 let mo = be.attention(&mq, mk, mv, heads, None, scale)?;
-                (be.add(&x2, &ma.to_out.fwd(be, &mo)?)?, Some(mq))
+                (
+                    be.add(&x2, &ma.to_out.fwd(be, &mo)?)?,
+                    Some(mq),
+                    Some(h3),
+                    Some(mo),
+                )
             }
-            None => (x2.clone(), None),
+            None => (x2.clone(), None, None, None),
         };
         // MLP
         let h4 = be.layer_norm(&x3, None, None, 1e-6)?;
@@ -397,6 +465,18 @@ impl<B: Backend> FlowModel<B> {
         let x4 = be.gated_residual(&x3, &m.gate_mlp, &f2)?;
         let tape = keep.then(|| BlockTape {
             x0: x0.clone(),
+            h1,
+            m1,
+            a,
+            o,
+            h2,
+            ca,
+            h3,
+            mo,
+            h4,
+            m4,
+            g,
+            f2,
             q,
             k,
             qn,
@@ -412,7 +492,10 @@ impl<B: Backend> FlowModel<B> {
         Ok((x4, tape))
     }
 
-    /// Gradient of one block w.r.t. its input, given the gradient on its output.
+    /// Gradient of one block w.r.t. its input, given the gradient on its output. With `acc`,
+    /// also adds the block's parameter gradients, the gradient on the image context (`dctx`)
+    /// and on the SiLU'd timestep embedding (`dtemb_act`, through adaLN).
+    #[allow(clippy::too_many_arguments)]
     fn block_bwd(
         &self,
         be: &B,
@@ -421,31 +504,66 @@ impl<B: Backend> FlowModel<B> {
         m: &Mods<B>,
         cond: &PreparedCond<B>,
         dx4: &B::Tensor,
+        mut acc: Option<&mut TrainAcc<'_, B>>,
     ) -> Result<B::Tensor> {
         let blk = &self.blocks[i];
         let heads = self.cfg.num_heads;
         let scale = 1.0 / (self.head_dim() as f32).sqrt();
+        let p = format!("blocks.{i}");
         // MLP
         let df2 = be.gate_backward(dx4, &m.gate_mlp)?;
         let dg = blk.mlp2.bwd(be, &df2)?;
         let df1 = be.act_backward(Act::GeluTanh, &tp.f1, &dg)?;
         let dm4 = blk.mlp0.bwd(be, &df1)?;
         let dh4 = be.modulate_backward(&dm4, &m.scale_mlp)?;
+        let mut dmod_mlp = None;
+        if let Some(a) = acc.as_deref_mut() {
+            blk.mlp2.grad(be, &df2, &tp.g, a.grads)?;
+            blk.mlp0.grad(be, &df1, &tp.m4, a.grads)?;
+            let (_, dgate) = be.token_sums(&tp.f2, dx4)?;
+            let (dshift, dscale) = be.token_sums(&tp.h4, &dm4)?;
+            dmod_mlp = Some((dshift, dscale, dgate));
+        }
         let mut dx = be.add(dx4, &be.layer_norm_backward(&tp.x3, None, &dh4, 1e-6)?)?;
         // occlusion cross-attention
         if let (Some(ma), Some(mq)) = (&blk.mask, &tp.mq) {
             let dmo = ma.to_out.bwd(be, &dx)?;
             let (mk, mv) = &cond.mask_kv[i];
-            let (dmq, _, _) = be.attention_backward(mq, mk, mv, heads, None, scale, &dmo)?;
+            let (dmq, dmk, dmv) = be.attention_backward(mq, mk, mv, heads, None, scale, &dmo)?;
             let dh3 = ma.to_q.bwd(be, &dmq)?;
+            if let Some(a) = acc.as_deref_mut() {
+                let (Some(mo), Some(h3), Some(occ)) = (&tp.mo, &tp.h3, &cond.occ_ctx) else {
+                    return Err(Error::invalid(
+                        "flow backward: Amodal3R block without its occlusion tape",
+                    ));
+                };
+                ma.to_out.grad(be, &dx, mo, a.grads)?;
+                ma.to_q.grad(be, &dmq, h3, a.grads)?;
+                let dkv = be.concat_last(&[&dmk, &dmv])?;
+                ma.to_kv.grad(be, &dkv, occ, a.grads)?;
+            }
             dx = be.add(&dx, &be.layer_norm_backward(&tp.x2, None, &dh3, 1e-6)?)?;
         }
         // image cross-attention
         let dca = blk.cross.to_out.bwd(be, &dx)?;
         let (ck, cv) = &cond.cross_kv[i];
-        let (dcq, _, _) =
+        let (dcq, dck, dcv) =
             be.attention_backward(&tp.cq, ck, cv, heads, cond.key_bias.as_ref(), scale, &dca)?;
         let dh2 = blk.cross.to_q.bwd(be, &dcq)?;
+        if let Some(a) = acc.as_deref_mut() {
+            blk.cross.to_out.grad(be, &dx, &tp.ca, a.grads)?;
+            blk.cross.to_q.grad(be, &dcq, &tp.h2, a.grads)?;
+            let dkv = be.concat_last(&[&dck, &dcv])?;
+            blk.cross.to_kv.grad(be, &dkv, &cond.ctx, a.grads)?;
+            let dctx = blk.cross.to_kv.bwd(be, &dkv)?;
+            a.dctx = Some(match a.dctx.take() {
+                Some(d) => be.add(&d, &dctx)?,
+                None => dctx,
+            });
+            let (dw, db) = be.layer_norm_backward_weight(&tp.x1, &dh2, 1e-6)?;
+            accumulate(be, a.grads, &format!("{p}.norm2.weight"), dw)?;
+            accumulate(be, a.grads, &format!("{p}.norm2.bias"), db)?;
+        }
         dx = be.add(
             &dx,
             &be.layer_norm_backward(&tp.x1, Some(&blk.norm2_w), &dh2, 1e-6)?,
@@ -456,15 +574,45 @@ impl<B: Backend> FlowModel<B> {
         let (dqn, dkn, dv) =
             be.attention_backward(&tp.qn, &tp.kn, &tp.v, heads, None, scale, &da)?;
         let (dq, dk) = match (&blk.q_gamma, &blk.k_gamma) {
-            (Some(gq), Some(gk)) => (
-                be.head_l2_norm_backward(&tp.q, gq, &dqn)?,
-                be.head_l2_norm_backward(&tp.k, gk, &dkn)?,
-            ),
+            (Some(gq), Some(gk)) => {
+                if let Some(a) = acc.as_deref_mut() {
+                    let dgq = be.head_l2_norm_backward_gamma(&tp.q, gq, &dqn)?;
+                    let dgk = be.head_l2_norm_backward_gamma(&tp.k, gk, &dkn)?;
+                    accumulate(be, a.grads, &format!("{p}.self_attn.q_rms_norm.gamma"), dgq)?;
+                    accumulate(be, a.grads, &format!("{p}.self_attn.k_rms_norm.gamma"), dgk)?;
+                }
+                (
+                    be.head_l2_norm_backward(&tp.q, gq, &dqn)?,
+                    be.head_l2_norm_backward(&tp.k, gk, &dkn)?,
+                )
+            }
             _ => (dqn, dkn),
         };
         let dqkv = be.concat_last(&[&dq, &dk, &dv])?;
         let dm1 = blk.to_qkv.bwd(be, &dqkv)?;
         let dh1 = be.modulate_backward(&dm1, &m.scale_msa)?;
+        if let Some(a) = acc {
+            blk.sa_out.grad(be, &do_, &tp.a, a.grads)?;
+            blk.to_qkv.grad(be, &dqkv, &tp.m1, a.grads)?;
+            let (_, dgate_msa) = be.token_sums(&tp.o, &dx)?;
+            let (dshift_msa, dscale_msa) = be.token_sums(&tp.h1, &dm1)?;
+            let (dshift_mlp, dscale_mlp, dgate_mlp) =
+                dmod_mlp.ok_or_else(|| Error::invalid("flow backward: missing MLP gradients"))?;
+            let dmods = be.concat_last(&[
+                &dshift_msa,
+                &dscale_msa,
+                &dgate_msa,
+                &dshift_mlp,
+                &dscale_mlp,
+                &dgate_mlp,
+            ])?;
+            blk.ada.grad(be, &dmods, a.temb_act, a.grads)?;
+            let dt = blk.ada.bwd(be, &dmods)?;
+            a.dtemb_act = Some(match a.dtemb_act.take() {
+                Some(d) => be.add(&d, &dt)?,
+                None => dt,
+            });
+        }
         be.add(&dx, &be.layer_norm_backward(&tp.x0, None, &dh1, 1e-6)?)
     }
 
@@ -536,6 +684,10 @@ impl<B: Backend> FlowModel<B> {
             h_final: h,
             mods,
             batch: b,
+            xt,
+            t: t.to_vec(),
+            temb,
+            temb_act,
         });
         Ok(FlowOutput { v, block_out, tape })
     }
@@ -554,6 +706,75 @@ impl<B: Backend> FlowModel<B> {
             .fwd(be, &be.layer_norm(h, None, None, 1e-5)?)?;
         let y = be.transpose_last2(&y)?;
         be.reshape(&y, &[b, cout, r, r, r])
+    }
+
+    /// Hand-written gradient of `L` with `dL/dv = grad_v` `[B, Cout, R, R, R]` w.r.t. every
+    /// parameter, the input `x` and the image-token context (see [`FlowGrads`]); t is constant.
+    /// Same recomputation scheme as [`FlowModel::backward_input`].
+    pub fn backward_params(
+        &self,
+        be: &B,
+        tape: &FlowTape<B>,
+        cond: &PreparedCond<B>,
+        grad_v: &B::Tensor,
+    ) -> Result<FlowGrads<B>> {
+        let r = self.cfg.resolution;
+        let n = self.tokens();
+        let b = tape.batch;
+        let cout = self.cfg.out_channels;
+        let cin = self.cfg.in_channels;
+        if grad_v.shape() != [b, cout, r, r, r] {
+            return Err(Error::shape(
+                "flow backward_params",
+                format!(
+                    "gradient on v has shape {:?}, expected [{b}, {cout}, {r}, {r}, {r}]",
+                    grad_v.shape()
+                ),
+            ));
+        }
+        let mut grads = ParamGrads::<B>::new();
+        // head
+        let gt = be.transpose_last2(&be.reshape(grad_v, &[b, cout, n])?)?;
+        let hn = be.layer_norm(&tape.h_final, None, None, 1e-5)?;
+        self.out_layer.grad(be, &gt, &hn, &mut grads)?;
+        let d = self.out_layer.bwd(be, &gt)?;
+        let mut dh = be.layer_norm_backward(&tape.h_final, None, &d, 1e-5)?;
+        let mut acc = TrainAcc {
+            grads: &mut grads,
+            temb_act: &tape.temb_act,
+            dctx: None,
+            dtemb_act: None,
+        };
+        for i in (0..self.cfg.num_blocks).rev() {
+            let (_, tp) = self.block_fwd(be, i, &tape.block_in[i], &tape.mods[i], cond, true)?;
+            let tp = tp.ok_or_else(|| Error::invalid("flow backward: block tape missing"))?;
+            dh = self.block_bwd(be, i, &tp, &tape.mods[i], cond, &dh, Some(&mut acc))?;
+        }
+        let (dctx, dtemb_act) = (acc.dctx.take(), acc.dtemb_act.take());
+        // input layer (pos_emb is a fixed buffer)
+        self.input_layer.grad(be, &dh, &tape.xt, &mut grads)?;
+        let dxt = self.input_layer.bwd(be, &dh)?;
+        let dx = be.reshape(&be.transpose_last2(&dxt)?, &[b, cin, r, r, r])?;
+        // timestep embedder
+        if let Some(dta) = dtemb_act {
+            let dtemb = be.act_backward(Act::Silu, &tape.temb, &dta)?;
+            let f = be.timestep_embedding(&tape.t, T_FREQ_DIM)?;
+            let h0 = self.t_mlp0.fwd(be, &f)?;
+            let h0a = be.act(Act::Silu, &h0)?;
+            self.t_mlp2.grad(be, &dtemb, &h0a, &mut grads)?;
+            let dh0a = self.t_mlp2.bwd(be, &dtemb)?;
+            let dh0 = be.act_backward(Act::Silu, &h0, &dh0a)?;
+            self.t_mlp0.grad(be, &dh0, &f, &mut grads)?;
+        }
+        let cond_grad = match dctx {
+            Some(d) => d,
+            None => be.zeros(cond.ctx.shape())?,
+        };
+        Ok(FlowGrads {
+            params: grads,
+            x: dx,
+            cond: cond_grad,
+        })
     }
 
     /// Hand-written gradient w.r.t. `x` of `Σ ⟨grad_v, v⟩ + Σ_i ⟨grad_block[i], block_out[i]⟩`
@@ -616,7 +837,7 @@ impl<B: Backend> FlowModel<B> {
             let Some(d) = dh.take() else { continue };
             let (_, tp) = self.block_fwd(be, i, &tape.block_in[i], &tape.mods[i], cond, true)?;
             let tp = tp.expect("kept");
-            dh = Some(self.block_bwd(be, i, &tp, &tape.mods[i], cond, &d)?);
+            dh = Some(self.block_bwd(be, i, &tp, &tape.mods[i], cond, &d, None)?);
         }
         let cin = self.cfg.in_channels;
         let d = match dh {

@@ -19,6 +19,34 @@ use std::collections::BTreeMap;
 pub use flow::FlowModel;
 pub use vae::{Decoder, Encoder};
 
+/// Parameter gradients under their checkpoint keys (f32 tensors of the parameter's shape).
+pub type ParamGrads<B> = BTreeMap<String, <B as Backend>::Tensor>;
+
+/// Add `g` to the gradient stored under `name` (reshaped to the existing one's shape when both
+/// hold the same number of elements), or store it.
+pub fn accumulate<B: Backend>(
+    be: &B,
+    grads: &mut ParamGrads<B>,
+    name: &str,
+    g: B::Tensor,
+) -> Result<()> {
+    match grads.remove(name) {
+        Some(old) => {
+            let g = if g.shape() == old.shape() {
+                g
+            } else {
+                be.reshape(&g, old.shape())?
+            };
+            let sum = be.add(&old, &g)?;
+            grads.insert(name.to_string(), sum);
+        }
+        None => {
+            grads.insert(name.to_string(), g);
+        }
+    }
+    Ok(())
+}
+
 /// A named host tensor (f32), as read from or written to a safetensors file.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Named {

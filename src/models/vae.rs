@@ -16,6 +16,7 @@
 
 use crate::backend::{Act, Backend, Conv3dKind, TensorInfo};
 use crate::models::flow::load_tensor;
+use crate::models::{accumulate, ParamGrads};
 use crate::weights::config::{ModelConfig, VaeConfig};
 use crate::weights::Checkpoint;
 use crate::{Error, Result};
@@ -23,13 +24,38 @@ use crate::{Error, Result};
 const CLN_EPS: f32 = 1e-5;
 
 struct Conv<B: Backend> {
+    name: String,
     w: B::Tensor,
     b: B::Tensor,
 }
 
+/// Add `<name>.weight` / `<name>.bias` gradients.
+fn add_wb<B: Backend>(
+    be: &B,
+    g: &mut ParamGrads<B>,
+    name: &str,
+    (dw, db): (B::Tensor, B::Tensor),
+) -> Result<()> {
+    accumulate(be, g, &format!("{name}.weight"), dw)?;
+    accumulate(be, g, &format!("{name}.bias"), db)
+}
+
 impl<B: Backend> Conv<B> {
+    /// Weight gradients of this conv given its input `x` and output gradient `dy`.
+    fn grad(
+        &self,
+        be: &B,
+        kind: Conv3dKind,
+        dy: &B::Tensor,
+        x: &B::Tensor,
+        g: &mut ParamGrads<B>,
+    ) -> Result<()> {
+        add_wb(be, g, &self.name, be.conv3d_backward_weight(kind, dy, x)?)
+    }
+
     fn load(be: &B, ck: &Checkpoint, prefix: &str) -> Result<Self> {
         Ok(Conv {
+            name: prefix.to_string(),
             w: load_tensor(be, ck, &format!("{prefix}.weight"))?,
             b: load_tensor(be, ck, &format!("{prefix}.bias"))?,
         })
@@ -37,13 +63,25 @@ impl<B: Backend> Conv<B> {
 }
 
 struct Norm<B: Backend> {
+    name: String,
     w: B::Tensor,
     b: B::Tensor,
 }
 
 impl<B: Backend> Norm<B> {
+    /// Affine gradients of a channel LayerNorm given its input and output gradient.
+    fn grad(&self, be: &B, x: &B::Tensor, dy: &B::Tensor, g: &mut ParamGrads<B>) -> Result<()> {
+        add_wb(
+            be,
+            g,
+            &self.name,
+            be.channel_layer_norm_backward_weight(x, dy, CLN_EPS)?,
+        )
+    }
+
     fn load(be: &B, ck: &Checkpoint, prefix: &str) -> Result<Self> {
         Ok(Norm {
+            name: prefix.to_string(),
             w: load_tensor(be, ck, &format!("{prefix}.weight"))?,
             b: load_tensor(be, ck, &format!("{prefix}.bias"))?,
         })
@@ -87,7 +125,13 @@ impl<B: Backend> ResBlock<B> {
         Ok((y, if keep { vec![a1, c1, a2] } else { vec![] }))
     }
 
-    fn bwd(&self, be: &B, x: &B::Tensor, dy: &B::Tensor) -> Result<B::Tensor> {
+    fn bwd(
+        &self,
+        be: &B,
+        x: &B::Tensor,
+        dy: &B::Tensor,
+        mut grads: Option<&mut ParamGrads<B>>,
+    ) -> Result<B::Tensor> {
         let (_, kept) = self.fwd(be, x, true)?;
         let (a1, c1, a2) = (&kept[0], &kept[1], &kept[2]);
         let ds2 = be.conv3d_backward(Conv3dKind::K3P1, dy, &self.conv2.w, a2.shape())?;
@@ -95,6 +139,14 @@ impl<B: Backend> ResBlock<B> {
         let dc1 = be.channel_layer_norm_backward(c1, &self.norm2.w, &da2, CLN_EPS)?;
         let ds1 = be.conv3d_backward(Conv3dKind::K3P1, &dc1, &self.conv1.w, a1.shape())?;
         let da1 = be.act_backward(Act::Silu, a1, &ds1)?;
+        if let Some(g) = grads.as_deref_mut() {
+            let s2 = be.act(Act::Silu, a2)?;
+            self.conv2.grad(be, Conv3dKind::K3P1, dy, &s2, g)?;
+            self.norm2.grad(be, c1, &da2, g)?;
+            let s1 = be.act(Act::Silu, a1)?;
+            self.conv1.grad(be, Conv3dKind::K3P1, &dc1, &s1, g)?;
+            self.norm1.grad(be, x, &da1, g)?;
+        }
         let dx = be.channel_layer_norm_backward(x, &self.norm1.w, &da1, CLN_EPS)?;
         be.add(dy, &dx)
     }
@@ -118,14 +170,28 @@ impl<B: Backend> Stage<B> {
             Stage::Down(c) => be.conv3d(Conv3dKind::K2S2, x, &c.w, Some(&c.b)),
         }
     }
-    fn bwd(&self, be: &B, x: &B::Tensor, dy: &B::Tensor) -> Result<B::Tensor> {
+    fn bwd(
+        &self,
+        be: &B,
+        x: &B::Tensor,
+        dy: &B::Tensor,
+        grads: Option<&mut ParamGrads<B>>,
+    ) -> Result<B::Tensor> {
         match self {
-            Stage::Res(r) => r.bwd(be, x, dy),
+            Stage::Res(r) => r.bwd(be, x, dy, grads),
             Stage::Up(c) => {
                 let dc = be.pixel_unshuffle3d(dy)?;
+                if let Some(g) = grads {
+                    c.grad(be, Conv3dKind::K3P1, &dc, x, g)?;
+                }
                 be.conv3d_backward(Conv3dKind::K3P1, &dc, &c.w, x.shape())
             }
-            Stage::Down(c) => be.conv3d_backward(Conv3dKind::K2S2, dy, &c.w, x.shape()),
+            Stage::Down(c) => {
+                if let Some(g) = grads {
+                    c.grad(be, Conv3dKind::K2S2, dy, x, g)?;
+                }
+                be.conv3d_backward(Conv3dKind::K2S2, dy, &c.w, x.shape())
+            }
         }
     }
 }
@@ -168,6 +234,45 @@ impl<B: Backend> ConvNet<B> {
             kept.push(a);
         }
         Ok((y, kept))
+    }
+
+    /// Gradient w.r.t. the input of `⟨dy, net(x)⟩` (and, with `grads`, every parameter's).
+    fn backward(
+        &self,
+        be: &B,
+        x: &B::Tensor,
+        dy: &B::Tensor,
+        what: &str,
+        mut grads: Option<&mut ParamGrads<B>>,
+    ) -> Result<B::Tensor> {
+        let (y, kept) = self.forward(be, x, true)?;
+        if dy.shape() != y.shape() {
+            return Err(Error::shape(
+                what,
+                format!(
+                    "gradient on the output has shape {:?}, expected {:?}",
+                    dy.shape(),
+                    y.shape()
+                ),
+            ));
+        }
+        let n = self.stages.len();
+        let (h_last, a) = (&kept[n], &kept[n + 1]);
+        let ds = be.conv3d_backward(Conv3dKind::K3P1, dy, &self.out_conv.w, a.shape())?;
+        let da = be.act_backward(Act::Silu, a, &ds)?;
+        if let Some(g) = grads.as_deref_mut() {
+            let sa = be.act(Act::Silu, a)?;
+            self.out_conv.grad(be, Conv3dKind::K3P1, dy, &sa, g)?;
+            self.out_norm.grad(be, h_last, &da, g)?;
+        }
+        let mut dh = be.channel_layer_norm_backward(h_last, &self.out_norm.w, &da, CLN_EPS)?;
+        for (i, s) in self.stages.iter().enumerate().rev() {
+            dh = s.bwd(be, &kept[i], &dh, grads.as_deref_mut())?;
+        }
+        if let Some(g) = grads {
+            self.input_layer.grad(be, Conv3dKind::K3P1, &dh, x, g)?;
+        }
+        be.conv3d_backward(Conv3dKind::K3P1, &dh, &self.input_layer.w, x.shape())
     }
 
     fn check_input(&self, x: &B::Tensor, what: &str, res: Option<usize>) -> Result<()> {
@@ -265,27 +370,28 @@ impl<B: Backend> Decoder<B> {
         grad_logits: &B::Tensor,
     ) -> Result<B::Tensor> {
         self.net.check_input(z, "decoder backward", None)?;
-        let (y, kept) = self.net.forward(be, z, true)?;
-        if grad_logits.shape() != y.shape() {
-            return Err(Error::shape(
-                "decoder backward",
-                format!(
-                    "gradient on logits has shape {:?}, expected {:?}",
-                    grad_logits.shape(),
-                    y.shape()
-                ),
-            ));
-        }
-        let n = self.net.stages.len();
-        let (h_last, a) = (&kept[n], &kept[n + 1]);
-        let net = &self.net;
-        let ds = be.conv3d_backward(Conv3dKind::K3P1, grad_logits, &net.out_conv.w, a.shape())?;
-        let da = be.act_backward(Act::Silu, a, &ds)?;
-        let mut dh = be.channel_layer_norm_backward(h_last, &net.out_norm.w, &da, CLN_EPS)?;
-        for (i, s) in net.stages.iter().enumerate().rev() {
-            dh = s.bwd(be, &kept[i], &dh)?;
-        }
-        be.conv3d_backward(Conv3dKind::K3P1, &dh, &net.input_layer.w, z.shape())
+        self.net
+            .backward(be, z, grad_logits, "decoder backward", None)
+    }
+
+    /// Gradients of `L` with `dL/dlogits = grad_logits` w.r.t. every parameter (checkpoint
+    /// keys) and w.r.t. z.
+    pub fn backward_params(
+        &self,
+        be: &B,
+        z: &B::Tensor,
+        grad_logits: &B::Tensor,
+    ) -> Result<(ParamGrads<B>, B::Tensor)> {
+        self.net.check_input(z, "decoder backward_params", None)?;
+        let mut g = ParamGrads::<B>::new();
+        let dz = self.net.backward(
+            be,
+            z,
+            grad_logits,
+            "decoder backward_params",
+            Some(&mut g),
+        )?;
+        Ok((g, dz))
     }
 }
 
@@ -347,6 +453,44 @@ impl<B: Backend> Encoder<B> {
             ));
         }
         let y = self.net.forward(be, x, false)?.0;
+        split_mean_logvar(be, &y)
+    }
+
+    /// Gradients of `L` with `dL/dmean`, `dL/dlogvar` (each `[B, L, r, r, r]`) w.r.t. every
+    /// parameter (checkpoint keys) and w.r.t. the occupancy input.
+    pub fn backward_params(
+        &self,
+        be: &B,
+        x: &B::Tensor,
+        grad_mean: &B::Tensor,
+        grad_logvar: &B::Tensor,
+    ) -> Result<(ParamGrads<B>, B::Tensor)> {
+        self.net.check_input(x, "encoder backward_params", None)?;
+        let s = grad_mean.shape().to_vec();
+        if s.len() != 5 || grad_logvar.shape() != s.as_slice() {
+            return Err(Error::shape(
+                "encoder backward_params",
+                format!(
+                    "gradients on mean {s:?} and logvar {:?} must be equal [B, L, r, r, r]",
+                    grad_logvar.shape()
+                ),
+            ));
+        }
+        let lv = s[1] * s[2] * s[3] * s[4];
+        let dm = be.reshape(grad_mean, &[s[0], lv])?;
+        let dl = be.reshape(grad_logvar, &[s[0], lv])?;
+        let dy = be.reshape(&be.concat_last(&[&dm, &dl])?, &[s[0], 2 * s[1], s[2], s[3], s[4]])?;
+        let mut g = ParamGrads::<B>::new();
+        let dx = self
+            .net
+            .backward(be, x, &dy, "encoder backward_params", Some(&mut g))?;
+        Ok((g, dx))
+    }
+}
+
+/// `[B, 2L, r, r, r]` → (mean, logvar), the first and last L channels.
+fn split_mean_logvar<B: Backend>(be: &B, y: &B::Tensor) -> Result<(B::Tensor, B::Tensor)> {
+    {
         let s = y.shape().to_vec();
         let (b, l2) = (s[0], s[1]);
         let l = l2 / 2;
