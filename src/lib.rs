@@ -18,6 +18,7 @@ pub mod guidance;
 pub mod models;
 pub mod ops;
 pub mod pipeline;
+pub mod train;
 pub mod vision;
 pub mod weights;
 

@@ -15,7 +15,8 @@
 //! `config.json`; `encoder.layer.N.attention.attention.{query,key,value}` are concatenated into
 //! the hub's q | k | v rows). Both are mapped to the hub names and checked key by key.
 
-use crate::backend::{Act, Backend, HostData};
+use crate::backend::{Act, Backend, HostData, TensorInfo};
+use crate::models::{accumulate, ParamGrads};
 use crate::weights::safetensors::{HostTensor, SafeTensors};
 use crate::{Error, Result};
 use std::collections::BTreeMap;
@@ -349,6 +350,33 @@ impl Dinov2Weights {
             .map_err(|e| Error::io(&jp, e))
     }
 
+    /// Weights from named f32 tensors under the hub keys (e.g. a training run's parameters),
+    /// checked against `config` like a file.
+    pub fn from_tensors(
+        config: Dinov2Config,
+        tensors: Vec<(String, Vec<usize>, Vec<f32>)>,
+        source: &Path,
+    ) -> Result<Self> {
+        let w = Dinov2Weights {
+            config,
+            source: source.to_path_buf(),
+            tensors: tensors
+                .into_iter()
+                .map(|(k, s, d)| (k, (s, HostTensor::F32(d))))
+                .collect(),
+        };
+        w.check()?;
+        Ok(w)
+    }
+
+    /// Every tensor as `(hub key, shape, f32 data)`, in key order.
+    pub fn to_tensors(&self) -> Vec<(String, Vec<usize>, Vec<f32>)> {
+        self.tensors
+            .iter()
+            .map(|(k, (s, h))| (k.clone(), s.clone(), h.as_host_data().to_f32()))
+            .collect()
+    }
+
     /// Every expected key present with its shape, nothing else.
     fn check(&self) -> Result<()> {
         let exp = self.config.expected();
@@ -409,6 +437,14 @@ struct Dinov2Block<B: Backend> {
     fc2_w: B::Tensor,
     fc2_b: B::Tensor,
     ls2: B::Tensor,
+}
+
+/// What [`Dinov2::condition_backward_params`] needs: the im2col patches `[1, P, 3·p·p]`, each
+/// block's input and `x_prenorm`.
+pub struct Dinov2Tape<B: Backend> {
+    cols: B::Tensor,
+    block_in: Vec<B::Tensor>,
+    x_out: B::Tensor,
 }
 
 /// DINOv2 on a backend.
@@ -476,6 +512,130 @@ impl<B: Backend> Dinov2<B> {
     /// `x_prenorm [1, T, C]` of a normalised image `[3, S, S]` (S = img_size; another size
     /// would need position-embedding interpolation, which is refused).
     pub fn forward_prenorm(&self, be: &B, image: &[f32], size: usize) -> Result<B::Tensor> {
+        Ok(self.forward_tape(be, image, size, false)?.0)
+    }
+
+    /// The TRELLIS condition with what [`Dinov2::condition_backward_params`] needs.
+    pub fn condition_with_tape(
+        &self,
+        be: &B,
+        image: &[f32],
+        size: usize,
+    ) -> Result<(B::Tensor, Dinov2Tape<B>)> {
+        let (x, tape) = self.forward_tape(be, image, size, true)?;
+        let tape = tape.ok_or_else(|| Error::invalid("dinov2: tape missing"))?;
+        Ok((be.layer_norm(&x, None, None, 1e-5)?, tape))
+    }
+
+    /// Gradients w.r.t. every parameter the condition depends on (hub keys) of `L` with
+    /// `dL/dcondition = grad_cond` `[1, T, C]`. `mask_token` and the final `norm.*` are not used
+    /// by the condition and get no entry (their gradient is zero).
+    pub fn condition_backward_params(
+        &self,
+        be: &B,
+        tape: &Dinov2Tape<B>,
+        grad_cond: &B::Tensor,
+    ) -> Result<ParamGrads<B>> {
+        let cfg = &self.cfg;
+        let (c, t) = (cfg.embed_dim, cfg.tokens());
+        if grad_cond.shape() != [1, t, c] {
+            return Err(Error::shape(
+                "dinov2 backward",
+                format!(
+                    "gradient on the condition has shape {:?}, expected [1, {t}, {c}]",
+                    grad_cond.shape()
+                ),
+            ));
+        }
+        let heads = cfg.num_heads;
+        let scale = 1.0 / ((c / heads) as f32).sqrt();
+        let eps = cfg.ln_eps;
+        let mut g = ParamGrads::<B>::new();
+        let mut dx = be.layer_norm_backward(&tape.x_out, None, grad_cond, 1e-5)?;
+        let lin = |g: &mut ParamGrads<B>, name: String, dy: &B::Tensor, x: &B::Tensor| {
+            let (dw, db) = be.linear_backward_weight(dy, x)?;
+            accumulate(be, g, &format!("{name}.weight"), dw)?;
+            accumulate(be, g, &format!("{name}.bias"), db)
+        };
+        for (i, b) in self.blocks.iter().enumerate().rev() {
+            let p = format!("blocks.{i}");
+            let x = &tape.block_in[i];
+            // recompute the block
+            let h = be.layer_norm(x, Some(&b.n1w), Some(&b.n1b), eps)?;
+            let qkv = be.linear(&h, &b.qkv_w, Some(&b.qkv_b))?;
+            let q = be.slice_last(&qkv, 0, c)?;
+            let k = be.slice_last(&qkv, c, c)?;
+            let v = be.slice_last(&qkv, 2 * c, c)?;
+            let a = be.attention(&q, &k, &v, heads, None, scale)?;
+            let o = be.linear(&a, &b.proj_w, Some(&b.proj_b))?;
+            let x1 = be.gated_residual(x, &b.ls1, &o)?;
+            let h2 = be.layer_norm(&x1, Some(&b.n2w), Some(&b.n2b), eps)?;
+            let f1 = be.linear(&h2, &b.fc1_w, Some(&b.fc1_b))?;
+            let f = be.act(Act::GeluErf, &f1)?;
+            let o2 = be.linear(&f, &b.fc2_w, Some(&b.fc2_b))?;
+            // MLP half
+            let (_, dls2) = be.token_sums(&o2, &dx)?;
+            accumulate(be, &mut g, &format!("{p}.ls2.gamma"), be.reshape(&dls2, &[c])?)?;
+            let do2 = be.gate_backward(&dx, &b.ls2)?;
+            lin(&mut g, format!("{p}.mlp.fc2"), &do2, &f)?;
+            let df = be.linear_backward(&do2, &b.fc2_w)?;
+            let df1 = be.act_backward(Act::GeluErf, &f1, &df)?;
+            lin(&mut g, format!("{p}.mlp.fc1"), &df1, &h2)?;
+            let dh2 = be.linear_backward(&df1, &b.fc1_w)?;
+            let (dw, db) = be.layer_norm_backward_weight(&x1, &dh2, eps)?;
+            accumulate(be, &mut g, &format!("{p}.norm2.weight"), dw)?;
+            accumulate(be, &mut g, &format!("{p}.norm2.bias"), db)?;
+            let dx1 = be.add(&dx, &be.layer_norm_backward(&x1, Some(&b.n2w), &dh2, eps)?)?;
+            // attention half
+            let (_, dls1) = be.token_sums(&o, &dx1)?;
+            accumulate(be, &mut g, &format!("{p}.ls1.gamma"), be.reshape(&dls1, &[c])?)?;
+            let do_ = be.gate_backward(&dx1, &b.ls1)?;
+            lin(&mut g, format!("{p}.attn.proj"), &do_, &a)?;
+            let da = be.linear_backward(&do_, &b.proj_w)?;
+            let (dq, dk, dv) = be.attention_backward(&q, &k, &v, heads, None, scale, &da)?;
+            let dqkv = be.concat_last(&[&dq, &dk, &dv])?;
+            lin(&mut g, format!("{p}.attn.qkv"), &dqkv, &h)?;
+            let dh = be.linear_backward(&dqkv, &b.qkv_w)?;
+            let (dw, db) = be.layer_norm_backward_weight(x, &dh, eps)?;
+            accumulate(be, &mut g, &format!("{p}.norm1.weight"), dw)?;
+            accumulate(be, &mut g, &format!("{p}.norm1.bias"), db)?;
+            dx = be.add(&dx1, &be.layer_norm_backward(x, Some(&b.n1w), &dh, eps)?)?;
+        }
+        // token assembly: [cls + pos0, registers, patches + pos[1..]]
+        let d0 = be.download(&dx)?;
+        let r = cfg.num_register_tokens;
+        let g2 = cfg.grid() * cfg.grid();
+        let up = |shape: &[usize], v: &[f32]| be.upload(shape, v);
+        accumulate(be, &mut g, "cls_token", up(&[1, 1, c], &d0[..c])?)?;
+        accumulate(
+            be,
+            &mut g,
+            "register_tokens",
+            up(&[1, r, c], &d0[c..(1 + r) * c])?,
+        )?;
+        let mut dpos = d0[..c].to_vec();
+        dpos.extend_from_slice(&d0[(1 + r) * c..]);
+        accumulate(be, &mut g, "pos_embed", up(&[1, 1 + g2, c], &dpos)?)?;
+        let dpatch = up(&[1, g2, c], &d0[(1 + r) * c..])?;
+        let (dw, db) = be.linear_backward_weight(&dpatch, &tape.cols)?;
+        let p = cfg.patch_size;
+        accumulate(
+            be,
+            &mut g,
+            "patch_embed.proj.weight",
+            be.reshape(&dw, &[c, 3, p, p])?,
+        )?;
+        accumulate(be, &mut g, "patch_embed.proj.bias", db)?;
+        Ok(g)
+    }
+
+    fn forward_tape(
+        &self,
+        be: &B,
+        image: &[f32],
+        size: usize,
+        keep: bool,
+    ) -> Result<(B::Tensor, Option<Dinov2Tape<B>>)> {
         let cfg = &self.cfg;
         if size != cfg.img_size || image.len() != 3 * size * size {
             return Err(Error::shape(
@@ -512,7 +672,11 @@ impl<B: Backend> Dinov2<B> {
         let mut x = concat_tokens(be, &head, &patches)?;
         let heads = cfg.num_heads;
         let scale = 1.0 / ((c / heads) as f32).sqrt();
+        let mut block_in = Vec::new();
         for b in &self.blocks {
+            if keep {
+                block_in.push(x.clone());
+            }
             let h = be.layer_norm(&x, Some(&b.n1w), Some(&b.n1b), cfg.ln_eps)?;
             let qkv = be.linear(&h, &b.qkv_w, Some(&b.qkv_b))?;
             let q = be.slice_last(&qkv, 0, c)?;
@@ -526,7 +690,12 @@ impl<B: Backend> Dinov2<B> {
             let o = be.linear(&f, &b.fc2_w, Some(&b.fc2_b))?;
             x = be.gated_residual(&x, &b.ls2, &o)?;
         }
-        Ok(x)
+        let tape = keep.then(|| Dinov2Tape {
+            cols,
+            block_in,
+            x_out: x.clone(),
+        });
+        Ok((x, tape))
     }
 
     /// The TRELLIS condition: non-affine LayerNorm(x_prenorm, eps 1e-5), `[1, T, C]`.

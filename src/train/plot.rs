@@ -1,0 +1,84 @@
+//! A loss-curve PNG drawn by hand: white canvas, axes with tick marks (x: 10 even steps; y: one
+//! tick per power of ten, minor ticks at 2..9), the loss on a log₁₀ scale as a blue polyline.
+
+use crate::{Error, Result};
+use image::{Rgb, RgbImage};
+use std::path::Path;
+
+const W: u32 = 640;
+const H: u32 = 400;
+const M: i64 = 40;
+
+fn line(img: &mut RgbImage, (x0, y0): (i64, i64), (x1, y1): (i64, i64), c: Rgb<u8>) {
+    let (dx, dy) = ((x1 - x0).abs(), -(y1 - y0).abs());
+    let (sx, sy) = (if x0 < x1 { 1 } else { -1 }, if y0 < y1 { 1 } else { -1 });
+    let (mut x, mut y, mut err) = (x0, y0, dx + dy);
+    loop {
+        if x >= 0 && y >= 0 && (x as u32) < W && (y as u32) < H {
+            img.put_pixel(x as u32, y as u32, c);
+        }
+        if x == x1 && y == y1 {
+            break;
+        }
+        let e2 = 2 * err;
+        if e2 >= dy {
+            err += dy;
+            x += sx;
+        }
+        if e2 <= dx {
+            err += dx;
+            y += sy;
+        }
+    }
+}
+
+/// Draw `(step, loss)` points (non-positive or non-finite losses are skipped) to `path`.
+pub fn loss_curve(points: &[(u64, f64)], path: &Path) -> Result<()> {
+    let mut img = RgbImage::from_pixel(W, H, Rgb([255, 255, 255]));
+    let black = Rgb([0, 0, 0]);
+    let grey = Rgb([200, 200, 200]);
+    let (x_lo, x_hi, y_lo, y_hi) = (M, W as i64 - M / 2, H as i64 - M, M / 2);
+    line(&mut img, (x_lo, y_lo), (x_hi, y_lo), black);
+    line(&mut img, (x_lo, y_lo), (x_lo, y_hi), black);
+    let pts: Vec<(f64, f64)> = points
+        .iter()
+        .filter(|(_, l)| l.is_finite() && *l > 0.0)
+        .map(|&(s, l)| (s as f64, l.log10()))
+        .collect();
+    if !pts.is_empty() {
+        let (s0, s1) = pts
+            .iter()
+            .fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p.0), b.max(p.0)));
+        let (l0, l1) = pts
+            .iter()
+            .fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p.1), b.max(p.1)));
+        let (l0, l1) = (l0.floor(), l1.ceil().max(l0.floor() + 1.0));
+        let sx = |s: f64| x_lo + ((s - s0) / (s1 - s0).max(1.0) * (x_hi - x_lo) as f64) as i64;
+        let sy = |l: f64| y_lo - ((l - l0) / (l1 - l0) * (y_lo - y_hi) as f64) as i64;
+        for d in (l0 as i64)..=(l1 as i64) {
+            let y = sy(d as f64);
+            line(&mut img, (x_lo + 1, y), (x_hi, y), grey);
+            line(&mut img, (x_lo - 6, y), (x_lo, y), black);
+            for k in 2..10 {
+                let ym = sy(d as f64 + (k as f64).log10());
+                if d < l1 as i64 {
+                    line(&mut img, (x_lo - 3, ym), (x_lo, ym), black);
+                }
+            }
+        }
+        for i in 0..=10 {
+            let x = x_lo + (x_hi - x_lo) * i / 10;
+            line(&mut img, (x, y_lo), (x, y_lo + 5), black);
+        }
+        let blue = Rgb([30, 80, 200]);
+        for w in pts.windows(2) {
+            line(&mut img, (sx(w[0].0), sy(w[0].1)), (sx(w[1].0), sy(w[1].1)), blue);
+        }
+        if pts.len() == 1 {
+            let (x, y) = (sx(pts[0].0), sy(pts[0].1));
+            line(&mut img, (x - 2, y), (x + 2, y), blue);
+        }
+    }
+    img.save(path)
+        .map_err(|e| Error::format(path, format!("cannot write PNG: {e}")))
+}

@@ -1,0 +1,576 @@
+//! The training loop: [`TrainConfig`] (the JSON of `contactgen train --config`), the two tasks
+//! ([`Task::Vae`], [`Task::Flow`]) that turn a batch into a loss and named gradients, and
+//! [`train`], which runs steps with logging, resumable checkpoints and the final EMA export.
+
+use super::data::{Batch, Dataset};
+use super::loss::{flow_pair, kl_loss, logit_normal, mse, recon_loss, VaeLoss};
+use super::optim::{step_seed, AdamWConfig, TrainState};
+use super::store::ParamStore;
+use crate::backend::{Backend, TensorInfo};
+use crate::flow::rng::Rng;
+use crate::models::dinov2::{Dinov2, Dinov2Config, Dinov2Weights};
+use crate::models::random::random_checkpoint;
+use crate::models::{Decoder, Encoder, FlowModel};
+use crate::weights::{Checkpoint, ModelConfig};
+use crate::{Error, Result};
+use serde_json::{json, Value};
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+/// Model names inside the parameter store (and the checkpoint stems under `ckpts/`).
+pub const ENC: &str = "ss_enc";
+pub const DEC: &str = "ss_dec";
+pub const FLOW: &str = "ss_flow";
+pub const IMAGE_ENCODER: &str = "image_encoder";
+
+/// What is trained.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Kind {
+    Vae,
+    Flow,
+}
+
+/// A training run's settings (see the CLI doc for the JSON keys).
+#[derive(Clone, Debug)]
+pub struct TrainConfig {
+    pub kind: Kind,
+    /// `{"name", "args"}` of the encoder / decoder (vae) or of the flow model (flow).
+    pub encoder_json: Option<Value>,
+    pub decoder_json: Option<Value>,
+    pub flow_json: Option<Value>,
+    pub image_encoder: Option<Dinov2Config>,
+    /// Folder of a `train vae` run (flow).
+    pub vae_dir: Option<PathBuf>,
+    pub batch_size: usize,
+    pub steps: u64,
+    pub log_every: u64,
+    pub checkpoint_every: u64,
+    pub seed: u64,
+    pub opt: AdamWConfig,
+    pub vae_loss: VaeLoss,
+    pub lambda_kl: f64,
+    pub p_uncond: f64,
+    pub t_mean: f64,
+    pub t_std: f64,
+    pub sigma_min: f64,
+    /// Occupancy grid side for VAE training (flow: implied by the VAE and the flow resolution).
+    pub resolution: usize,
+    /// The raw JSON (stored in the training state).
+    pub raw: Value,
+}
+
+fn get_f(v: &Value, k: &str, d: f64, p: &Path) -> Result<f64> {
+    match v.get(k) {
+        None | Some(Value::Null) => Ok(d),
+        Some(x) => x
+            .as_f64()
+            .ok_or_else(|| Error::format(p, format!("{k:?} must be a number"))),
+    }
+}
+
+fn get_u(v: &Value, k: &str, d: u64, p: &Path) -> Result<u64> {
+    match v.get(k) {
+        None | Some(Value::Null) => Ok(d),
+        Some(x) => x
+            .as_u64()
+            .ok_or_else(|| Error::format(p, format!("{k:?} must be a non-negative integer"))),
+    }
+}
+
+impl TrainConfig {
+    /// Parse a config (`path` for messages; relative `vae_dir` is resolved against its folder).
+    pub fn from_json(kind: Kind, v: &Value, path: &Path) -> Result<TrainConfig> {
+        let known = [
+            "encoder", "decoder", "flow", "image_encoder", "vae_dir", "batch_size", "steps",
+            "log_every", "checkpoint_every", "seed", "lr", "weight_decay", "warmup_steps",
+            "grad_clip", "ema_rate", "loss_type", "lambda_kl", "p_uncond", "t_schedule",
+            "sigma_min", "resolution", "comment",
+        ];
+        let obj = v
+            .as_object()
+            .ok_or_else(|| Error::format(path, "train config must be a JSON object"))?;
+        if let Some(k) = obj.keys().find(|k| !known.contains(&k.as_str())) {
+            return Err(Error::format(
+                path,
+                format!("unknown key {k:?} (known: {})", known.join(", ")),
+            ));
+        }
+        let model = |k: &str| -> Result<Option<Value>> {
+            match v.get(k) {
+                None => Ok(None),
+                Some(j) => {
+                    ModelConfig::from_json(path, j)
+                        .map_err(|e| Error::format(path, format!("{k}: {e}")))?;
+                    Ok(Some(j.clone()))
+                }
+            }
+        };
+        let (encoder_json, decoder_json, flow_json) = (model("encoder")?, model("decoder")?, model("flow")?);
+        let need = |o: &Option<Value>, k: &str| -> Result<()> {
+            if o.is_none() {
+                return Err(Error::format(path, format!("train {}: missing {k:?}", if kind == Kind::Vae { "vae" } else { "flow" })));
+            }
+            Ok(())
+        };
+        let image_encoder = match v.get("image_encoder") {
+            None => None,
+            Some(a) => {
+                let c = get_u(a, "embed_dim", 0, path)? as usize;
+                let ratio = get_f(a, "mlp_ratio", 4.0, path)?;
+                Some(Dinov2Config {
+                    embed_dim: c,
+                    depth: get_u(a, "depth", 0, path)? as usize,
+                    num_heads: get_u(a, "num_heads", 1, path)? as usize,
+                    mlp_hidden: (c as f64 * ratio) as usize,
+                    patch_size: get_u(a, "patch_size", 14, path)? as usize,
+                    num_register_tokens: get_u(a, "num_register_tokens", 4, path)? as usize,
+                    img_size: get_u(a, "img_size", 518, path)? as usize,
+                    ln_eps: 1e-6,
+                })
+            }
+        };
+        match kind {
+            Kind::Vae => {
+                need(&encoder_json, "encoder")?;
+                need(&decoder_json, "decoder")?;
+            }
+            Kind::Flow => {
+                need(&flow_json, "flow")?;
+                let ie = image_encoder.as_ref().ok_or_else(|| {
+                    Error::format(path, "train flow: missing \"image_encoder\"")
+                })?;
+                if ie.embed_dim == 0 || ie.depth == 0 || ie.patch_size == 0 || ie.img_size % ie.patch_size != 0 || ie.embed_dim % ie.num_heads.max(1) != 0 {
+                    return Err(Error::format(path, "image_encoder: need embed_dim, depth > 0, img_size divisible by patch_size and embed_dim by num_heads"));
+                }
+            }
+        }
+        let loss = match v.get("loss_type").and_then(|x| x.as_str()).unwrap_or("dice") {
+            "dice" => VaeLoss::Dice,
+            "bce" => VaeLoss::Bce,
+            o => return Err(Error::format(path, format!("loss_type {o:?}: expected dice or bce"))),
+        };
+        let ts = v.get("t_schedule").cloned().unwrap_or(json!({}));
+        let ts = ts.get("args").cloned().unwrap_or(ts);
+        let clip = get_f(v, "grad_clip", 1.0, path)?;
+        let base = path.parent().unwrap_or(Path::new("."));
+        let cfg = TrainConfig {
+            kind,
+            encoder_json,
+            decoder_json,
+            flow_json,
+            image_encoder,
+            vae_dir: v.get("vae_dir").and_then(|x| x.as_str()).map(|s| base.join(s)),
+            batch_size: get_u(v, "batch_size", 4, path)?.max(1) as usize,
+            steps: get_u(v, "steps", 1000, path)?,
+            log_every: get_u(v, "log_every", 1, path)?.max(1),
+            checkpoint_every: get_u(v, "checkpoint_every", 100, path)?.max(1),
+            seed: get_u(v, "seed", 0, path)?,
+            opt: AdamWConfig {
+                lr: get_f(v, "lr", 1e-4, path)?,
+                weight_decay: get_f(v, "weight_decay", 0.0, path)?,
+                warmup_steps: get_u(v, "warmup_steps", 0, path)?,
+                grad_clip: (clip > 0.0).then_some(clip),
+                ema_rate: get_f(v, "ema_rate", 0.999, path)?,
+                ..AdamWConfig::default()
+            },
+            vae_loss: loss,
+            lambda_kl: get_f(v, "lambda_kl", 1e-3, path)?,
+            p_uncond: get_f(v, "p_uncond", 0.1, path)?,
+            t_mean: get_f(&ts, "mean", 1.0, path)?,
+            t_std: get_f(&ts, "std", 1.0, path)?,
+            sigma_min: get_f(v, "sigma_min", 1e-5, path)?,
+            resolution: get_u(v, "resolution", 64, path)? as usize,
+            raw: v.clone(),
+        };
+        Ok(cfg)
+    }
+}
+
+/// One step's result: total loss, named terms, and gradients under the store's keys.
+pub struct StepOut {
+    pub loss: f64,
+    pub terms: Vec<(String, f64)>,
+    pub grads: BTreeMap<String, Vec<f32>>,
+}
+
+/// What a step computes.
+pub enum Task {
+    Vae {
+        encoder_json: Value,
+        decoder_json: Value,
+        loss: VaeLoss,
+        lambda_kl: f64,
+    },
+    Flow {
+        flow_json: Value,
+        image_encoder: Dinov2Config,
+        /// The frozen VAE encoder (its posterior mean is x0).
+        vae_encoder: Checkpoint,
+        p_uncond: f64,
+        t_mean: f64,
+        t_std: f64,
+        sigma_min: f64,
+    },
+}
+
+fn download_grads<B: Backend>(
+    be: &B,
+    model: &str,
+    g: crate::models::ParamGrads<B>,
+    out: &mut BTreeMap<String, Vec<f32>>,
+) -> Result<()> {
+    for (k, t) in g {
+        let d = be.download(&t)?;
+        let key = format!("{model}/{k}");
+        match out.get_mut(&key) {
+            Some(acc) => acc.iter_mut().zip(&d).for_each(|(a, b)| *a += b),
+            None => {
+                out.insert(key, d);
+            }
+        }
+    }
+    Ok(())
+}
+
+impl Task {
+    /// The initial parameters (random, as [`crate::models::random`] draws them).
+    pub fn init_params(&self, seed: u64) -> Result<ParamStore> {
+        let mut s = ParamStore::default();
+        match self {
+            Task::Vae { encoder_json, decoder_json, .. } => {
+                s.add_checkpoint(ENC, &random_checkpoint(encoder_json, seed, ENC)?)?;
+                s.add_checkpoint(DEC, &random_checkpoint(decoder_json, seed + 1, DEC)?)?;
+            }
+            Task::Flow { flow_json, image_encoder, .. } => {
+                s.add_checkpoint(FLOW, &random_checkpoint(flow_json, seed, FLOW)?)?;
+                s.add_dinov2(IMAGE_ENCODER, &Dinov2Weights::random(image_encoder.clone(), seed + 1));
+            }
+        }
+        Ok(s)
+    }
+
+    /// Loss and gradients of one batch. All randomness (posterior noise, t, ε, condition drop)
+    /// comes from `rng`.
+    pub fn step<B: Backend>(
+        &self,
+        be: &B,
+        params: &ParamStore,
+        batch: &Batch,
+        rng: &mut Rng,
+    ) -> Result<StepOut> {
+        match self {
+            Task::Vae { encoder_json, decoder_json, loss, lambda_kl } => {
+                let enc = Encoder::load(be, &params.checkpoint(ENC, encoder_json)?)?;
+                let dec = Decoder::load(be, &params.checkpoint(DEC, decoder_json)?)?;
+                let (b, r) = (batch.batch, batch.resolution);
+                let x = be.upload(&[b, 1, r, r, r], &batch.occupancy)?;
+                let (mean_t, logvar_t) = enc.forward(be, &x)?;
+                let zs = mean_t.shape().to_vec();
+                let (mean, logvar) = (be.download(&mean_t)?, be.download(&logvar_t)?);
+                let eps = rng.normals(mean.len());
+                let std: Vec<f32> = logvar.iter().map(|&l| (0.5 * l).exp()).collect();
+                let z: Vec<f32> = (0..mean.len()).map(|i| mean[i] + std[i] * eps[i]).collect();
+                let zt = be.upload(&zs, &z)?;
+                let logits = dec.forward(be, &zt)?;
+                let (rec, dlog) = recon_loss(*loss, &be.download(&logits)?, &batch.occupancy);
+                let (kl, dkm, dkl) = kl_loss(&mean, &logvar);
+                let dlog_t = be.upload(logits.shape(), &dlog)?;
+                let (gdec, dz) = dec.backward_params(be, &zt, &dlog_t)?;
+                let dz = be.download(&dz)?;
+                let lk = *lambda_kl as f32;
+                let dmean: Vec<f32> = (0..z.len()).map(|i| dz[i] + lk * dkm[i]).collect();
+                let dlv: Vec<f32> = (0..z.len())
+                    .map(|i| dz[i] * eps[i] * 0.5 * std[i] + lk * dkl[i])
+                    .collect();
+                let (genc, _) = enc.backward_params(
+                    be,
+                    &x,
+                    &be.upload(&zs, &dmean)?,
+                    &be.upload(&zs, &dlv)?,
+                )?;
+                let mut grads = BTreeMap::new();
+                download_grads(be, ENC, genc, &mut grads)?;
+                download_grads(be, DEC, gdec, &mut grads)?;
+                let name = match loss { VaeLoss::Dice => "dice", VaeLoss::Bce => "bce" };
+                Ok(StepOut {
+                    loss: rec + lambda_kl * kl,
+                    terms: vec![(name.into(), rec), ("kl".into(), kl)],
+                    grads,
+                })
+            }
+            Task::Flow { flow_json, image_encoder, vae_encoder, p_uncond, t_mean, t_std, sigma_min } => {
+                let flow = FlowModel::load(be, &params.checkpoint(FLOW, flow_json)?)?;
+                let dino = Dinov2::load(be, &params.dinov2(IMAGE_ENCODER, image_encoder)?)?;
+                let venc = Encoder::load(be, vae_encoder)?;
+                let (b, r) = (batch.batch, batch.resolution);
+                let x = be.upload(&[b, 1, r, r, r], &batch.occupancy)?;
+                let (mean_t, _) = venc.forward(be, &x)?;
+                let xs = mean_t.shape().to_vec();
+                let fr = flow.cfg.resolution;
+                if xs[1..] != [flow.cfg.in_channels, fr, fr, fr] {
+                    return Err(Error::invalid(format!(
+                        "train flow: the VAE encodes the {r}³ grids to {:?} but the flow model reads [B, {}, {fr}, {fr}, {fr}]",
+                        xs, flow.cfg.in_channels
+                    )));
+                }
+                let x0 = be.download(&mean_t)?;
+                let per = x0.len() / b;
+                let s = image_encoder.img_size;
+                let cc = flow.cfg.cond_channels;
+                if batch.image_size != s || batch.images.len() != b * 3 * s * s {
+                    return Err(Error::invalid(format!(
+                        "train flow: batch has {} image values at size {}, expected [{b}, 3, {s}, {s}]",
+                        batch.images.len(), batch.image_size
+                    )));
+                }
+                if cc != image_encoder.embed_dim {
+                    return Err(Error::invalid(format!(
+                        "train flow: flow cond_channels {cc} != image_encoder embed_dim {}",
+                        image_encoder.embed_dim
+                    )));
+                }
+                let m_tok = image_encoder.tokens();
+                let n_tok = if flow.cfg.amodal { crate::models::flow::AMODAL_IMAGE_TOKENS + 2 * crate::models::flow::AMODAL_MASK_TOKENS } else { m_tok };
+                if flow.cfg.amodal && m_tok != crate::models::flow::AMODAL_IMAGE_TOKENS {
+                    return Err(Error::invalid(format!(
+                        "train flow: an Amodal3R model needs 1374 image tokens (518² images, patch 14, 4 registers); the image encoder gives {m_tok}"
+                    )));
+                }
+                let mut cond = Vec::with_capacity(b * n_tok * cc);
+                let mut tapes = Vec::with_capacity(b);
+                let (mut xt, mut target, mut ts) = (Vec::new(), Vec::new(), Vec::new());
+                for i in 0..b {
+                    let drop = rng.uniform() < *p_uncond;
+                    if drop {
+                        cond.extend(std::iter::repeat_n(0.0, n_tok * cc));
+                        tapes.push(None);
+                    } else {
+                        let img = &batch.images[i * 3 * s * s..(i + 1) * 3 * s * s];
+                        let (c, tape) = dino.condition_with_tape(be, img, s)?;
+                        let tokens = be.download(&c)?;
+                        if flow.cfg.amodal {
+                            let np = crate::models::flow::AMODAL_MASK_TOKENS;
+                            if batch.vis_ratio.len() != b * np || batch.occ_ratio.len() != b * np {
+                                return Err(Error::invalid("train flow: an Amodal3R model needs vis_ratio and occ_ratio [B, 1369] in the batch"));
+                            }
+                            cond.extend(crate::vision::amodal::assemble_condition(
+                                &tokens,
+                                &batch.vis_ratio[i * np..(i + 1) * np],
+                                &batch.occ_ratio[i * np..(i + 1) * np],
+                                cc,
+                            )?);
+                        } else {
+                            cond.extend(tokens);
+                        }
+                        tapes.push(Some(tape));
+                    }
+                    let t = logit_normal(rng, *t_mean, *t_std);
+                    let eps = rng.normals(per);
+                    let (a, v) = flow_pair(&x0[i * per..(i + 1) * per], &eps, t, *sigma_min);
+                    xt.extend(a);
+                    target.extend(v);
+                    ts.push((t * 1000.0) as f32);
+                }
+                let pc = flow.prepare_cond(be, &cond, &[b, n_tok, cc])?;
+                let xt_t = be.upload(&xs, &xt)?;
+                let o = flow.forward(be, &xt_t, &ts, &pc, &[], true)?;
+                let (l, dv) = mse(&be.download(&o.v)?, &target);
+                let tape = o.tape.ok_or_else(|| Error::invalid("flow forward kept no tape"))?;
+                let fg = flow.backward_params(be, &tape, &pc, &be.upload(&xs, &dv)?)?;
+                let mut grads = BTreeMap::new();
+                download_grads(be, FLOW, fg.params, &mut grads)?;
+                let dcond = be.download(&fg.cond)?;
+                for (i, tp) in tapes.iter().enumerate() {
+                    if let Some(tp) = tp {
+                        let gi = be.upload(&[1, m_tok, cc], &dcond[i * m_tok * cc..(i + 1) * m_tok * cc])?;
+                        let g = dino.condition_backward_params(be, tp, &gi)?;
+                        download_grads(be, IMAGE_ENCODER, g, &mut grads)?;
+                    }
+                }
+                Ok(StepOut { loss: l, terms: vec![("mse".into(), l)], grads })
+            }
+        }
+    }
+}
+
+/// Summary of a finished [`train`] call.
+#[derive(Clone, Debug)]
+pub struct RunSummary {
+    pub first_step: u64,
+    pub last_step: u64,
+    pub losses: Vec<(u64, f64)>,
+    /// Mean wall time of one step (data + forward + backward + update), seconds.
+    pub seconds_per_step: f64,
+}
+
+/// Set up the task of a config: for flow, the frozen VAE encoder from `vae_dir`
+/// (`<vae_dir>/ckpts/ss_enc`).
+pub fn make_task(cfg: &TrainConfig) -> Result<Task> {
+    Ok(match cfg.kind {
+        Kind::Vae => Task::Vae {
+            encoder_json: cfg.encoder_json.clone().ok_or_else(|| Error::invalid("no encoder config"))?,
+            decoder_json: cfg.decoder_json.clone().ok_or_else(|| Error::invalid("no decoder config"))?,
+            loss: cfg.vae_loss,
+            lambda_kl: cfg.lambda_kl,
+        },
+        Kind::Flow => {
+            let vd = cfg.vae_dir.as_ref().ok_or_else(|| {
+                Error::usage("train flow needs the VAE run's folder (--vae DIR or \"vae_dir\")")
+            })?;
+            Task::Flow {
+                flow_json: cfg.flow_json.clone().ok_or_else(|| Error::invalid("no flow config"))?,
+                image_encoder: cfg.image_encoder.clone().ok_or_else(|| Error::invalid("no image_encoder config"))?,
+                vae_encoder: Checkpoint::open(&vd.join("ckpts").join(ENC))?,
+                p_uncond: cfg.p_uncond,
+                t_mean: cfg.t_mean,
+                t_std: cfg.t_std,
+                sigma_min: cfg.sigma_min,
+            }
+        }
+    })
+}
+
+/// Occupancy resolution a run trains on.
+pub fn data_resolution(cfg: &TrainConfig, task: &Task) -> Result<usize> {
+    match task {
+        Task::Vae { .. } => Ok(cfg.resolution),
+        Task::Flow { vae_encoder, flow_json, .. } => {
+            let ModelConfig::Encoder(v) = &vae_encoder.config else {
+                return Err(Error::format(&vae_encoder.json_path, "not a SparseStructureEncoder"));
+            };
+            let ModelConfig::Flow(f) = ModelConfig::from_json(Path::new(FLOW), flow_json)? else {
+                return Err(Error::invalid("flow config is not a flow model"));
+            };
+            Ok(f.resolution << v.channels.len().saturating_sub(1))
+        }
+    }
+}
+
+/// The training-state stem in a run folder.
+pub fn state_stem(out: &Path) -> PathBuf {
+    out.join("train_state")
+}
+
+/// Run (or resume) training in `out` until `steps` steps are done in total: one line of JSON per
+/// step in `out/log.jsonl` (`step`, `loss`, the terms, `lr`, `grad_norm`, `seconds`), the
+/// resumable state `out/train_state.{json,safetensors}` every `checkpoint_every` steps and at
+/// the end, then the EMA weights as released checkpoints under `out/ckpts/` (plus, for flow, the
+/// image encoder and a `pipeline.json` that makes `out` a model folder) and `out/loss.png`.
+pub fn train<B: Backend>(
+    be: &B,
+    cfg: &TrainConfig,
+    task: &Task,
+    data: &mut dyn Dataset,
+    out: &Path,
+    resume: bool,
+    steps: u64,
+) -> Result<RunSummary> {
+    std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
+    let stem = state_stem(out);
+    let log_path = out.join("log.jsonl");
+    let mut state = if resume && stem.with_extension("json").exists() {
+        let s = TrainState::load(&stem)?;
+        if s.config != cfg.raw {
+            eprintln!("warning: resuming {} with a changed config", out.display());
+        }
+        s
+    } else {
+        TrainState::new(task.init_params(cfg.seed)?, cfg.seed, cfg.raw.clone())
+    };
+    // keep the log lines of the steps the state has
+    let mut kept = String::new();
+    let mut losses = Vec::new();
+    if state.step > 0 {
+        if let Ok(text) = std::fs::read_to_string(&log_path) {
+            for line in text.lines() {
+                let v: Value = serde_json::from_str(line).unwrap_or(Value::Null);
+                if let (Some(s), Some(l)) = (v["step"].as_u64(), v["loss"].as_f64()) {
+                    if s <= state.step {
+                        kept.push_str(line);
+                        kept.push('\n');
+                        losses.push((s, l));
+                    }
+                }
+            }
+        }
+    }
+    std::fs::write(&log_path, &kept).map_err(|e| Error::io(&log_path, e))?;
+    let mut log = std::fs::OpenOptions::new()
+        .append(true)
+        .open(&log_path)
+        .map_err(|e| Error::io(&log_path, e))?;
+    let first = state.step;
+    let t0 = std::time::Instant::now();
+    while state.step < steps {
+        let ts = std::time::Instant::now();
+        let mut rng = Rng::new(step_seed(state.seed, state.step));
+        let batch = data.sample(&mut rng, cfg.batch_size)?;
+        let mut so = task.step(be, &state.params, &batch, &mut rng)?;
+        let lr = cfg.opt.lr_at(state.step);
+        let norm = state.apply(&cfg.opt, &mut so.grads)?;
+        let mut line = json!({"step": state.step, "loss": so.loss, "lr": lr, "grad_norm": norm,
+            "seconds": ts.elapsed().as_secs_f64()});
+        for (k, v) in &so.terms {
+            line[k] = json!(v);
+        }
+        writeln!(log, "{line}").map_err(|e| Error::io(&log_path, e))?;
+        losses.push((state.step, so.loss));
+        if state.step % cfg.log_every == 0 {
+            println!("step {} loss {:.5} grad_norm {:.3e} ({:.3}s)", state.step, so.loss, norm, ts.elapsed().as_secs_f64());
+        }
+        if state.step % cfg.checkpoint_every == 0 {
+            state.save(&stem)?;
+        }
+    }
+    let done = state.step - first;
+    let sps = if done > 0 { t0.elapsed().as_secs_f64() / done as f64 } else { 0.0 };
+    state.save(&stem)?;
+    export(cfg, task, &state, out)?;
+    super::plot::loss_curve(&losses, &out.join("loss.png"))?;
+    Ok(RunSummary { first_step: first, last_step: state.step, losses, seconds_per_step: sps })
+}
+
+/// Write the EMA weights as released checkpoints (see [`train`]).
+pub fn export(cfg: &TrainConfig, task: &Task, state: &TrainState, out: &Path) -> Result<()> {
+    let ema = state.ema_store();
+    let ck = out.join("ckpts");
+    match task {
+        Task::Vae { encoder_json, decoder_json, .. } => {
+            ema.write_checkpoint(ENC, &ck.join(ENC), encoder_json)?;
+            ema.write_checkpoint(DEC, &ck.join(DEC), decoder_json)?;
+        }
+        Task::Flow { flow_json, image_encoder, .. } => {
+            ema.write_checkpoint(FLOW, &ck.join(FLOW), flow_json)?;
+            ema.dinov2(IMAGE_ENCODER, image_encoder)?.save_hub(&out.join(IMAGE_ENCODER))?;
+            let vd = cfg.vae_dir.as_ref().ok_or_else(|| Error::invalid("no vae_dir"))?;
+            for m in [ENC, DEC] {
+                for ext in ["json", "safetensors"] {
+                    let src = vd.join("ckpts").join(format!("{m}.{ext}"));
+                    let dst = ck.join(format!("{m}.{ext}"));
+                    std::fs::copy(&src, &dst).map_err(|e| Error::io(&src, e))?;
+                }
+            }
+            let amodal = matches!(ModelConfig::from_json(Path::new(FLOW), flow_json)?, ModelConfig::Flow(f) if f.amodal);
+            let p = json!({
+                "name": if amodal { "Amodal3RImageTo3DPipeline" } else { "TrellisImageTo3DPipeline" },
+                "args": {
+                    "models": {
+                        "sparse_structure_flow_model": format!("ckpts/{FLOW}"),
+                        "sparse_structure_decoder": format!("ckpts/{DEC}"),
+                        "sparse_structure_encoder": format!("ckpts/{ENC}")
+                    },
+                    "sparse_structure_sampler": {
+                        "name": "FlowEulerGuidanceIntervalSampler",
+                        "args": {"sigma_min": cfg.sigma_min},
+                        "params": {"steps": 25, "cfg_strength": 7.5, "cfg_interval": [0.5, 1.0], "rescale_t": 3.0}
+                    },
+                    "image_cond_model": IMAGE_ENCODER
+                }
+            });
+            let text = serde_json::to_string_pretty(&p).map_err(|e| Error::invalid(e.to_string()))?;
+            super::store::write_atomic(&out.join("pipeline.json"), text.as_bytes())?;
+        }
+    }
+    Ok(())
+}
