@@ -10,6 +10,7 @@ pub mod geometry;
 pub mod inspect;
 pub mod profile;
 pub mod reconstruct;
+pub mod train;
 
 use crate::{Error, Result};
 
@@ -28,6 +29,7 @@ commands:
   devices       list GPU adapters
   bench         benchmarks (kernels, model, eval, reconstruct)
   profile       run another command with per-kernel GPU timing (table, --trace FILE.json)
+  train         train the SS VAE or the flow DiT + image encoder (vae|flow --config --out)
 ";
 
 /// Run the command line `args` (without the program name); returns the exit code.
@@ -51,6 +53,7 @@ pub fn run(args: &[String]) -> Result<i32> {
         "eval" => geometry::eval(rest),
         "contacts" => geometry::contacts(rest),
         "mesh" => geometry::mesh(rest),
+        "train" => train::run(rest),
         other => Err(Error::usage(format!("unknown command {other:?}\n{USAGE}"))),
     }
 }
