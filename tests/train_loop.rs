@@ -1,0 +1,266 @@
+//! The training machinery: AdamW / clipping / warm-up / EMA against hand-computed values,
+//! checkpoint + resume reproducing an uninterrupted run, a few optimiser steps on a fixed batch
+//! lowering the loss of tiny VAE and flow models, and the `train` CLI writing checkpoints that
+//! the loaders open.
+
+mod common;
+
+use contactgen::flow::rng::Rng;
+use contactgen::models::random::write_random_checkpoint;
+use contactgen::ops::CpuBackend;
+use contactgen::pipeline::ModelDir;
+use contactgen::train::optim::{AdamWConfig, TrainState};
+use contactgen::train::run::{make_task, train, Kind, Task, TrainConfig};
+use contactgen::train::{Dataset, Param, ParamStore, ShapesDataset};
+use contactgen::weights::{Checkpoint, FileDType};
+use serde_json::{json, Value};
+use std::collections::BTreeMap;
+use std::path::Path;
+
+fn vae_config(extra: Value) -> Value {
+    let mut v = json!({
+        "encoder": {"name": "SparseStructureEncoder", "args": {"in_channels": 1, "latent_channels": 8,
+            "num_res_blocks": 1, "num_res_blocks_middle": 1, "channels": [4, 8], "use_fp16": true}},
+        "decoder": {"name": "SparseStructureDecoder", "args": {"out_channels": 1, "latent_channels": 8,
+            "num_res_blocks": 1, "num_res_blocks_middle": 1, "channels": [8, 4], "use_fp16": true}},
+        "resolution": 8, "batch_size": 2, "lr": 3e-3, "steps": 4, "checkpoint_every": 2,
+        "ema_rate": 0.9, "warmup_steps": 2, "weight_decay": 0.01
+    });
+    for (k, x) in extra.as_object().unwrap() {
+        v[k] = x.clone();
+    }
+    v
+}
+
+fn flow_config(amodal: bool, vae_dir: &Path) -> Value {
+    json!({
+        "flow": {"name": if amodal { "SparseStructureFlowModelMaskAsCondWeighted" } else { "SparseStructureFlowModel" },
+            "args": {"resolution": 4, "in_channels": 8, "out_channels": 8,
+            "model_channels": 32, "cond_channels": 16, "num_blocks": 2, "num_heads": 2, "mlp_ratio": 4,
+            "patch_size": 1, "pe_mode": "ape", "qk_rms_norm": true, "use_fp16": true}},
+        "image_encoder": {"embed_dim": 16, "depth": 1, "num_heads": 2, "mlp_ratio": 2, "patch_size": 14,
+            "num_register_tokens": 4, "img_size": if amodal { 518 } else { 28 }},
+        "vae_dir": vae_dir.to_str().unwrap(), "batch_size": 2, "lr": 2e-3, "steps": 3,
+        "checkpoint_every": 2, "ema_rate": 0.9, "p_uncond": 0.0
+    })
+}
+
+#[test]
+fn adamw_step_matches_hand_computation() {
+    let mut s = ParamStore::default();
+    for (k, decay) in [("m/w", true), ("m/b", false)] {
+        s.params.insert(
+            k.into(),
+            Param {
+                shape: vec![2],
+                data: vec![1.0, -2.0],
+                dtype: FileDType::F32,
+                trainable: true,
+                decay,
+            },
+        );
+    }
+    let opt = AdamWConfig {
+        lr: 0.1,
+        weight_decay: 0.5,
+        warmup_steps: 4,
+        grad_clip: Some(1.0),
+        ema_rate: 0.9,
+        ..AdamWConfig::default()
+    };
+    let mut st = TrainState::new(s, 0, json!({}));
+    let mut g: BTreeMap<String, Vec<f32>> =
+        [("m/w".into(), vec![3.0, 0.0]), ("m/b".into(), vec![0.0, 4.0])].into();
+    let norm = st.apply(&opt, &mut g).unwrap();
+    assert!((norm - 5.0).abs() < 1e-9);
+    // clipped to norm 1: g = (0.6, 0), (0, 0.8); lr at step 0 = 0.1·1/4
+    let lr = 0.025f64;
+    let adam = |p: f64, g: f64, decay: bool| -> f64 {
+        let p = if decay { p * (1.0 - lr * 0.5) } else { p };
+        let (m, v) = (0.1 * g, 0.001 * g * g);
+        let (mh, vh) = (m / 0.1, v / 0.001);
+        p - lr * mh / (vh.sqrt() + 1e-8)
+    };
+    let w = &st.params.params["m/w"].data;
+    let b = &st.params.params["m/b"].data;
+    let want_w = [adam(1.0, 0.6 * (5.0 / (5.0 + 1e-6)), true), adam(-2.0, 0.0, true)];
+    let want_b = [adam(1.0, 0.0, false), adam(-2.0, 0.8, false)];
+    for (got, want) in w.iter().chain(b).zip(want_w.iter().chain(&want_b)) {
+        assert!((*got as f64 - want).abs() < 1e-6, "{got} vs {want}");
+    }
+    // EMA = 0.9·initial + 0.1·new
+    let e = &st.ema["m/w"];
+    assert!((e[0] as f64 - (0.9 + 0.1 * w[0] as f64)).abs() < 1e-6);
+    assert_eq!(st.step, 1);
+    assert!((opt.lr_at(1) - 0.05).abs() < 1e-12 && (opt.lr_at(10) - 0.1).abs() < 1e-12);
+    // a gradient for an unknown key is an error, not ignored
+    let mut bad: BTreeMap<String, Vec<f32>> = [("m/x".into(), vec![1.0])].into();
+    assert!(st.apply(&opt, &mut bad).is_err());
+}
+
+fn run_vae(dir: &Path, steps: u64, resume: bool) {
+    let cfgp = dir.join("cfg.json");
+    let v = vae_config(json!({}));
+    let cfg = TrainConfig::from_json(Kind::Vae, &v, &cfgp).unwrap();
+    let task = make_task(&cfg).unwrap();
+    let mut data = ShapesDataset {
+        resolution: 8,
+        image_size: 0,
+        amodal: false,
+    };
+    train(&CpuBackend, &cfg, &task, &mut data, dir, resume, steps).unwrap();
+}
+
+#[test]
+fn resumed_run_reproduces_uninterrupted_run() {
+    let a = common::scratch_dir("train_resume_a");
+    let b = common::scratch_dir("train_resume_b");
+    run_vae(&a, 4, false);
+    run_vae(&b, 2, false);
+    let mid = TrainState::load(&b.join("train_state")).unwrap();
+    assert_eq!(mid.step, 2);
+    run_vae(&b, 4, true);
+    let sa = TrainState::load(&a.join("train_state")).unwrap();
+    let sb = TrainState::load(&b.join("train_state")).unwrap();
+    assert_eq!(sa.step, 4);
+    assert_ne!(mid.params, sa.params, "training changed nothing");
+    for (k, p) in &sa.params.params {
+        let q = &sb.params.params[k];
+        common::assert_close(&format!("param {k}"), &q.data, &p.data, 1e-6);
+        common::assert_close(&format!("ema {k}"), &sb.ema[k], &sa.ema[k], 1e-6);
+        common::assert_close(&format!("adam_v {k}"), &sb.v[k], &sa.v[k], 1e-6);
+    }
+    let la = std::fs::read_to_string(a.join("log.jsonl")).unwrap();
+    let lb = std::fs::read_to_string(b.join("log.jsonl")).unwrap();
+    let losses = |t: &str| -> Vec<f64> {
+        t.lines()
+            .map(|l| serde_json::from_str::<Value>(l).unwrap()["loss"].as_f64().unwrap())
+            .collect()
+    };
+    assert_eq!(losses(&la).len(), 4);
+    assert_eq!(losses(&la), losses(&lb));
+}
+
+/// Loss on a fixed batch with fixed noise, before and after `n` optimiser steps on it.
+fn fixed_batch_losses(task: &Task, batch_res: usize, image: usize, amodal: bool, n: usize, lr: f64) -> (f64, f64) {
+    let be = CpuBackend;
+    let mut data = ShapesDataset {
+        resolution: batch_res,
+        image_size: image,
+        amodal,
+    };
+    let batch = data.sample(&mut Rng::new(3), 2).unwrap();
+    let mut st = TrainState::new(task.init_params(1).unwrap(), 1, json!({}));
+    let opt = AdamWConfig {
+        lr,
+        ema_rate: 0.0,
+        ..AdamWConfig::default()
+    };
+    let first = task.step(&be, &st.params, &batch, &mut Rng::new(9)).unwrap().loss;
+    for _ in 0..n {
+        let mut so = task.step(&be, &st.params, &batch, &mut Rng::new(9)).unwrap();
+        st.apply(&opt, &mut so.grads).unwrap();
+    }
+    let last = task.step(&be, &st.params, &batch, &mut Rng::new(9)).unwrap().loss;
+    (first, last)
+}
+
+#[test]
+fn optimiser_steps_reduce_the_vae_loss() {
+    let v = vae_config(json!({}));
+    let cfg = TrainConfig::from_json(Kind::Vae, &v, Path::new("cfg.json")).unwrap();
+    let task = make_task(&cfg).unwrap();
+    let (first, last) = fixed_batch_losses(&task, 8, 0, false, 8, 1e-2);
+    eprintln!("vae fixed-batch loss {first} → {last}");
+    assert!(last < 0.9 * first, "vae loss {first} → {last}");
+}
+
+fn tiny_vae_dir(name: &str) -> std::path::PathBuf {
+    let d = common::scratch_dir(name);
+    let v = vae_config(json!({}));
+    write_random_checkpoint(&d.join("ckpts/ss_enc"), &v["encoder"], 4).unwrap();
+    write_random_checkpoint(&d.join("ckpts/ss_dec"), &v["decoder"], 5).unwrap();
+    d
+}
+
+#[test]
+fn optimiser_steps_reduce_the_flow_loss() {
+    let d = tiny_vae_dir("train_flow_decrease");
+    let v = flow_config(false, &d);
+    let cfg = TrainConfig::from_json(Kind::Flow, &v, Path::new("cfg.json")).unwrap();
+    let task = make_task(&cfg).unwrap();
+    let (first, last) = fixed_batch_losses(&task, 8, 28, false, 8, 3e-3);
+    eprintln!("flow fixed-batch loss {first} → {last}");
+    assert!(last < 0.9 * first, "flow loss {first} → {last}");
+}
+
+#[test]
+fn amodal_flow_step_trains_the_image_encoder() {
+    let d = tiny_vae_dir("train_amodal_step");
+    let v = flow_config(true, &d);
+    let cfg = TrainConfig::from_json(Kind::Flow, &v, Path::new("cfg.json")).unwrap();
+    let task = make_task(&cfg).unwrap();
+    let mut data = ShapesDataset {
+        resolution: 8,
+        image_size: 518,
+        amodal: true,
+    };
+    let batch = data.sample(&mut Rng::new(3), 1).unwrap();
+    assert_eq!(batch.vis_ratio.len(), 1369);
+    assert!(batch.vis_ratio.iter().any(|&r| r > 0.0) && batch.occ_ratio.iter().any(|&r| r > 0.0));
+    let params = task.init_params(2).unwrap();
+    let so = task
+        .step(&CpuBackend, &params, &batch, &mut Rng::new(4))
+        .unwrap();
+    assert!(so.loss.is_finite() && so.loss > 0.0);
+    for k in [
+        "ss_flow/blocks.0.cross_attn_mask.to_kv.weight",
+        "image_encoder/blocks.0.attn.qkv.weight",
+        "image_encoder/patch_embed.proj.weight",
+    ] {
+        let g = so.grads.get(k).unwrap_or_else(|| panic!("no gradient {k}"));
+        assert!(g.iter().any(|&x| x != 0.0), "{k}: all zero");
+    }
+}
+
+#[test]
+fn train_cli_writes_loadable_checkpoints() {
+    let d = common::scratch_dir("train_cli");
+    let vc = d.join("vae.json");
+    std::fs::write(&vc, vae_config(json!({"steps": 3})).to_string()).unwrap();
+    let fc = d.join("flow.json");
+    std::fs::write(&fc, flow_config(false, Path::new("vae_out")).to_string()).unwrap();
+    let bin = env!("CARGO_BIN_EXE_contactgen");
+    let run = |args: &[&str]| {
+        let o = std::process::Command::new(bin).args(args).output().unwrap();
+        assert!(
+            o.status.success(),
+            "contactgen {args:?} failed: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+    };
+    let s = |p: &Path| p.to_str().unwrap().to_string();
+    let (vo, fo) = (d.join("vae_out"), d.join("flow_out"));
+    run(&["train", "vae", "--config", &s(&vc), "--out", &s(&vo)]);
+    for m in ["ss_enc", "ss_dec"] {
+        Checkpoint::open(&vo.join("ckpts").join(m)).unwrap();
+    }
+    run(&["train", "flow", "--config", &s(&fc), "--out", &s(&fo), "--steps", "2"]);
+    let log = std::fs::read_to_string(fo.join("log.jsonl")).unwrap();
+    assert_eq!(log.lines().count(), 2);
+    run(&["train", "flow", "--config", &s(&fc), "--out", &s(&fo), "--resume", "--steps", "3", "--backend", "cpu"]);
+    let log = std::fs::read_to_string(fo.join("log.jsonl")).unwrap();
+    assert_eq!(log.lines().count(), 3);
+    let md = ModelDir::open(&fo).unwrap();
+    assert_eq!(md.image_cond_model.as_deref(), Some("image_encoder"));
+    assert!(md.encoder.is_some());
+    let w = contactgen::models::dinov2::Dinov2Weights::open(&fo.join("image_encoder.safetensors")).unwrap();
+    assert_eq!(w.config.embed_dim, 16);
+    assert!(image::open(fo.join("loss.png")).is_ok());
+    // bad usage is an error, not a panic
+    let o = std::process::Command::new(bin)
+        .args(["train", "vae", "--out", &s(&d.join("x"))])
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+}
