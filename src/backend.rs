@@ -294,7 +294,11 @@ pub trait Backend {
     /// w.r.t. shift and scale (pass the un-modulated input as `x`), and of
     /// [`Backend::gated_residual`] w.r.t. the gate (pass `h` as `x`; use the second output).
     /// The default computes them on the host (download, sum in f64, upload).
-    fn token_sums(&self, x: &Self::Tensor, dy: &Self::Tensor) -> Result<(Self::Tensor, Self::Tensor)> {
+    fn token_sums(
+        &self,
+        x: &Self::Tensor,
+        dy: &Self::Tensor,
+    ) -> Result<(Self::Tensor, Self::Tensor)> {
         let s = x.shape().to_vec();
         if s.len() != 3 || dy.shape() != s.as_slice() {
             return Err(crate::shape_err!(

@@ -94,7 +94,6 @@ fn check_params(
     assert!(checked > 5, "{what}: only {checked} tensors checked");
 }
 
-
 /// Richardson-extrapolated directional FD of `f` along `u` at `x` vs `an` (see the module doc).
 fn fd_dir(what: &str, f: impl Fn(&[f32]) -> f64, x: &[f32], u: &[f32], an: f64) {
     let cd = |h: f32| -> f64 {
@@ -145,18 +144,34 @@ fn flow_case(amodal: bool) {
     let fg = m
         .backward_params(&be, o.tape.as_ref().unwrap(), &pc, &gv)
         .unwrap();
-    let what = if amodal { "Amodal3R flow" } else { "TRELLIS flow" };
+    let what = if amodal {
+        "Amodal3R flow"
+    } else {
+        "TRELLIS flow"
+    };
     // input and condition gradients
     let gx = be.download(&fg.x).unwrap();
     let gc = be.download(&fg.cond).unwrap();
     let u = Rng::new(50).normals(x.len());
-    fd_dir(&format!("{what} dx"), |xh| run(&store, xh, &cond), &x, &u, dot(&gx, &u));
+    fd_dir(
+        &format!("{what} dx"),
+        |xh| run(&store, xh, &cond),
+        &x,
+        &u,
+        dot(&gx, &u),
+    );
     let m_tok = if amodal { 1374 } else { n_cond };
     assert_eq!(gc.len(), m_tok * 8);
     let mut uc = Rng::new(51).normals(m_tok * 8);
     uc.resize(cond.len(), 0.0);
     let an = dot(&gc, &uc[..m_tok * 8]);
-    fd_dir(&format!("{what} dcond"), |ch| run(&store, &x, ch), &cond, &uc, an);
+    fd_dir(
+        &format!("{what} dcond"),
+        |ch| run(&store, &x, ch),
+        &cond,
+        &uc,
+        an,
+    );
     let grads = host(&be, fg.params);
     check_params(what, &store, "f", &grads, &[], |s| run(s, &x, &cond));
 }
@@ -216,7 +231,12 @@ fn vae_parameter_gradients_match_finite_differences() {
     let xt = be.upload(&[1, 1, 4, 4, 4], &x).unwrap();
     let s5 = [1usize, 8, 2, 2, 2];
     let (g, dx) = m
-        .backward_params(&be, &xt, &be.upload(&s5, &sm).unwrap(), &be.upload(&s5, &sl).unwrap())
+        .backward_params(
+            &be,
+            &xt,
+            &be.upload(&s5, &sm).unwrap(),
+            &be.upload(&s5, &sl).unwrap(),
+        )
         .unwrap();
     let u = Rng::new(13).normals(64);
     let an = dot(&be.download(&dx).unwrap(), &u);
@@ -244,7 +264,10 @@ fn dinov2_parameter_gradients_match_finite_differences() {
     let seed = Rng::new(5).normals(t * 16);
     let run = |s: &ParamStore| -> f64 {
         let d = Dinov2::load(&be, &s.dinov2("i", &cfg).unwrap()).unwrap();
-        dot(&be.download(&d.condition(&be, &img, 4).unwrap()).unwrap(), &seed)
+        dot(
+            &be.download(&d.condition(&be, &img, 4).unwrap()).unwrap(),
+            &seed,
+        )
     };
     let d = Dinov2::load(&be, &store.dinov2("i", &cfg).unwrap()).unwrap();
     let (c, tape) = d.condition_with_tape(&be, &img, 4).unwrap();

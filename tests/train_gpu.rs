@@ -38,8 +38,12 @@ fn all_grads<B: Backend>(be: &B) -> BTreeMap<String, Vec<f32>> {
     // decoder
     let dk = random_checkpoint(&vae_json(true, &[8, 4]), 6, "gpu_dec").unwrap();
     let d = Decoder::load(be, &dk).unwrap();
-    let z = be.upload(&[1, 8, 2, 2, 2], &Rng::new(4).normals(64)).unwrap();
-    let gl = be.upload(&[1, 1, 4, 4, 4], &Rng::new(5).normals(64)).unwrap();
+    let z = be
+        .upload(&[1, 8, 2, 2, 2], &Rng::new(4).normals(64))
+        .unwrap();
+    let gl = be
+        .upload(&[1, 1, 4, 4, 4], &Rng::new(5).normals(64))
+        .unwrap();
     let (g, dz) = d.backward_params(be, &z, &gl).unwrap();
     let dz = be.download(&dz).unwrap();
     put("dec", g);
@@ -59,9 +63,15 @@ fn all_grads<B: Backend>(be: &B) -> BTreeMap<String, Vec<f32>> {
         .condition_with_tape(be, &Rng::new(6).normals(48), 4)
         .unwrap();
     let gc = be
-        .upload(&[1, cfg.tokens(), 16], &Rng::new(7).normals(cfg.tokens() * 16))
+        .upload(
+            &[1, cfg.tokens(), 16],
+            &Rng::new(7).normals(cfg.tokens() * 16),
+        )
         .unwrap();
-    put("dino", dn.condition_backward_params(be, &tape, &gc).unwrap());
+    put(
+        "dino",
+        dn.condition_backward_params(be, &tape, &gc).unwrap(),
+    );
     out.insert("flow dx".into(), dx);
     out.insert("flow dcond".into(), dc);
     out.insert("dec dz".into(), dz);
@@ -73,10 +83,7 @@ fn gpu_parameter_gradients_match_cpu() {
     let gpu = gpu_support::gpu();
     let g = all_grads(&*gpu);
     let c = all_grads(&CpuBackend);
-    assert_eq!(
-        g.keys().collect::<Vec<_>>(),
-        c.keys().collect::<Vec<_>>()
-    );
+    assert_eq!(g.keys().collect::<Vec<_>>(), c.keys().collect::<Vec<_>>());
     for (k, cv) in &c {
         common::assert_close(k, &g[k], cv, 2e-3);
     }

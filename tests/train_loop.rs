@@ -69,8 +69,11 @@ fn adamw_step_matches_hand_computation() {
         ..AdamWConfig::default()
     };
     let mut st = TrainState::new(s, 0, json!({}));
-    let mut g: BTreeMap<String, Vec<f32>> =
-        [("m/w".into(), vec![3.0, 0.0]), ("m/b".into(), vec![0.0, 4.0])].into();
+    let mut g: BTreeMap<String, Vec<f32>> = [
+        ("m/w".into(), vec![3.0, 0.0]),
+        ("m/b".into(), vec![0.0, 4.0]),
+    ]
+    .into();
     let norm = st.apply(&opt, &mut g).unwrap();
     assert!((norm - 5.0).abs() < 1e-9);
     // clipped to norm 1: g = (0.6, 0), (0, 0.8); lr at step 0 = 0.1·1/4
@@ -83,7 +86,10 @@ fn adamw_step_matches_hand_computation() {
     };
     let w = &st.params.params["m/w"].data;
     let b = &st.params.params["m/b"].data;
-    let want_w = [adam(1.0, 0.6 * (5.0 / (5.0 + 1e-6)), true), adam(-2.0, 0.0, true)];
+    let want_w = [
+        adam(1.0, 0.6 * (5.0 / (5.0 + 1e-6)), true),
+        adam(-2.0, 0.0, true),
+    ];
     let want_b = [adam(1.0, 0.0, false), adam(-2.0, 0.8, false)];
     for (got, want) in w.iter().chain(b).zip(want_w.iter().chain(&want_b)) {
         assert!((*got as f64 - want).abs() < 1e-6, "{got} vs {want}");
@@ -134,7 +140,11 @@ fn resumed_run_reproduces_uninterrupted_run() {
     let lb = std::fs::read_to_string(b.join("log.jsonl")).unwrap();
     let losses = |t: &str| -> Vec<f64> {
         t.lines()
-            .map(|l| serde_json::from_str::<Value>(l).unwrap()["loss"].as_f64().unwrap())
+            .map(|l| {
+                serde_json::from_str::<Value>(l).unwrap()["loss"]
+                    .as_f64()
+                    .unwrap()
+            })
             .collect()
     };
     assert_eq!(losses(&la).len(), 4);
@@ -142,7 +152,14 @@ fn resumed_run_reproduces_uninterrupted_run() {
 }
 
 /// Loss on a fixed batch with fixed noise, before and after `n` optimiser steps on it.
-fn fixed_batch_losses(task: &Task, batch_res: usize, image: usize, amodal: bool, n: usize, lr: f64) -> (f64, f64) {
+fn fixed_batch_losses(
+    task: &Task,
+    batch_res: usize,
+    image: usize,
+    amodal: bool,
+    n: usize,
+    lr: f64,
+) -> (f64, f64) {
     let be = CpuBackend;
     let mut data = ShapesDataset {
         resolution: batch_res,
@@ -156,12 +173,20 @@ fn fixed_batch_losses(task: &Task, batch_res: usize, image: usize, amodal: bool,
         ema_rate: 0.0,
         ..AdamWConfig::default()
     };
-    let first = task.step(&be, &st.params, &batch, &mut Rng::new(9)).unwrap().loss;
+    let first = task
+        .step(&be, &st.params, &batch, &mut Rng::new(9))
+        .unwrap()
+        .loss;
     for _ in 0..n {
-        let mut so = task.step(&be, &st.params, &batch, &mut Rng::new(9)).unwrap();
+        let mut so = task
+            .step(&be, &st.params, &batch, &mut Rng::new(9))
+            .unwrap();
         st.apply(&opt, &mut so.grads).unwrap();
     }
-    let last = task.step(&be, &st.params, &batch, &mut Rng::new(9)).unwrap().loss;
+    let last = task
+        .step(&be, &st.params, &batch, &mut Rng::new(9))
+        .unwrap()
+        .loss;
     (first, last)
 }
 
@@ -245,16 +270,38 @@ fn train_cli_writes_loadable_checkpoints() {
     for m in ["ss_enc", "ss_dec"] {
         Checkpoint::open(&vo.join("ckpts").join(m)).unwrap();
     }
-    run(&["train", "flow", "--config", &s(&fc), "--out", &s(&fo), "--steps", "2"]);
+    run(&[
+        "train",
+        "flow",
+        "--config",
+        &s(&fc),
+        "--out",
+        &s(&fo),
+        "--steps",
+        "2",
+    ]);
     let log = std::fs::read_to_string(fo.join("log.jsonl")).unwrap();
     assert_eq!(log.lines().count(), 2);
-    run(&["train", "flow", "--config", &s(&fc), "--out", &s(&fo), "--resume", "--steps", "3", "--backend", "cpu"]);
+    run(&[
+        "train",
+        "flow",
+        "--config",
+        &s(&fc),
+        "--out",
+        &s(&fo),
+        "--resume",
+        "--steps",
+        "3",
+        "--backend",
+        "cpu",
+    ]);
     let log = std::fs::read_to_string(fo.join("log.jsonl")).unwrap();
     assert_eq!(log.lines().count(), 3);
     let md = ModelDir::open(&fo).unwrap();
     assert_eq!(md.image_cond_model.as_deref(), Some("image_encoder"));
     assert!(md.encoder.is_some());
-    let w = contactgen::models::dinov2::Dinov2Weights::open(&fo.join("image_encoder.safetensors")).unwrap();
+    let w = contactgen::models::dinov2::Dinov2Weights::open(&fo.join("image_encoder.safetensors"))
+        .unwrap();
     assert_eq!(w.config.embed_dim, 16);
     assert!(image::open(fo.join("loss.png")).is_ok());
     // bad usage is an error, not a panic

@@ -53,12 +53,15 @@ pub fn run(rest: &[String]) -> Result<i32> {
     let task = make_task(&cfg)?;
     let mut data = ShapesDataset {
         resolution: data_resolution(&cfg, &task)?,
-        image_size: cfg.image_encoder.as_ref().map_or(0, |c| c.img_size) * (kind == Kind::Flow) as usize,
+        image_size: cfg.image_encoder.as_ref().map_or(0, |c| c.img_size)
+            * (kind == Kind::Flow) as usize,
         amodal: matches!(&task, crate::train::Task::Flow { flow_json, .. }
             if flow_json["name"] == "SparseStructureFlowModelMaskAsCondWeighted"),
     };
     let total = steps.unwrap_or(cfg.steps);
-    let s = crate::with_backend!(backend, |be| train(be, &cfg, &task, &mut data, &out, resume, total)?);
+    let s = crate::with_backend!(backend, |be| train(
+        be, &cfg, &task, &mut data, &out, resume, total
+    )?);
     println!(
         "trained steps {}..{} in {}: {:.4} s/step; final loss {:.5}",
         s.first_step,

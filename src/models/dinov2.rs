@@ -14,6 +14,9 @@
 //! safetensors) and the Hugging Face `Dinov2WithRegistersModel` (`model.safetensors` +
 //! `config.json`; `encoder.layer.N.attention.attention.{query,key,value}` are concatenated into
 //! the hub's q | k | v rows). Both are mapped to the hub names and checked key by key.
+//!
+//! Training: [`Dinov2::condition_with_tape`] + [`Dinov2::condition_backward_params`] give dL/dθ
+//! (hub keys) of the condition for one image, recomputing each block from its saved input.
 
 use crate::backend::{Act, Backend, HostData, TensorInfo};
 use crate::models::{accumulate, ParamGrads};
@@ -575,7 +578,12 @@ impl<B: Backend> Dinov2<B> {
             let o2 = be.linear(&f, &b.fc2_w, Some(&b.fc2_b))?;
             // MLP half
             let (_, dls2) = be.token_sums(&o2, &dx)?;
-            accumulate(be, &mut g, &format!("{p}.ls2.gamma"), be.reshape(&dls2, &[c])?)?;
+            accumulate(
+                be,
+                &mut g,
+                &format!("{p}.ls2.gamma"),
+                be.reshape(&dls2, &[c])?,
+            )?;
             let do2 = be.gate_backward(&dx, &b.ls2)?;
             lin(&mut g, format!("{p}.mlp.fc2"), &do2, &f)?;
             let df = be.linear_backward(&do2, &b.fc2_w)?;
@@ -588,7 +596,12 @@ impl<B: Backend> Dinov2<B> {
             let dx1 = be.add(&dx, &be.layer_norm_backward(&x1, Some(&b.n2w), &dh2, eps)?)?;
             // attention half
             let (_, dls1) = be.token_sums(&o, &dx1)?;
-            accumulate(be, &mut g, &format!("{p}.ls1.gamma"), be.reshape(&dls1, &[c])?)?;
+            accumulate(
+                be,
+                &mut g,
+                &format!("{p}.ls1.gamma"),
+                be.reshape(&dls1, &[c])?,
+            )?;
             let do_ = be.gate_backward(&dx1, &b.ls1)?;
             lin(&mut g, format!("{p}.attn.proj"), &do_, &a)?;
             let da = be.linear_backward(&do_, &b.proj_w)?;

@@ -20,6 +20,10 @@
 //! [`FlowModel::backward_input`] is the hand-written gradient w.r.t. `x` (t and the condition held
 //! constant). It keeps only the block inputs from the forward pass and recomputes each block's
 //! intermediates during backward, so memory stays bounded by one block.
+//! [`FlowModel::backward_params`] (training) uses the same scheme and also returns dL/dθ for
+//! every parameter under its checkpoint key (adaLN: per-sample token sums of dy and dy ⊙ x for
+//! shift/scale/gate, q/k RMS gammas via `head_l2_norm_backward_gamma`, `to_kv` through the
+//! attention's dk/dv) and dL/d(image-token condition) for the image encoder.
 
 use crate::backend::{Act, Backend, TensorInfo};
 use crate::models::{accumulate, ParamGrads};
@@ -362,9 +366,10 @@ impl<B: Backend> FlowModel<B> {
             key_bias = Some(be.upload(&[b, AMODAL_IMAGE_TOKENS], &bias)?);
             for blk in &self.blocks {
                 cross_kv.push(blk.cross.kv(be, &img, c)?);
-                let m = blk.mask.as_ref().ok_or_else(|| {
-                    Error::invalid("Amodal3R flow block without cross_attn_mask")
-                })?;
+                let m = blk
+                    .mask
+                    .as_ref()
+                    .ok_or_else(|| Error::invalid("Amodal3R flow block without cross_attn_mask"))?;
                 mask_kv.push(m.kv(be, &occ, c)?);
             }
             ctx = img;

@@ -12,7 +12,9 @@
 //!           → out_layer (CLN, SiLU, conv → out)
 //! ```
 //! [`Decoder::backward_input`] is the hand-written gradient w.r.t. z; it keeps each stage's input
-//! and recomputes inside a residual block during backward.
+//! and recomputes inside a residual block during backward. [`Decoder::backward_params`] and
+//! [`Encoder::backward_params`] also return dL/dθ for every parameter under its checkpoint key
+//! (conv: `conv3d_backward_weight`, channel LayerNorm: `channel_layer_norm_backward_weight`).
 
 use crate::backend::{Act, Backend, Conv3dKind, TensorInfo};
 use crate::models::flow::load_tensor;
@@ -130,7 +132,7 @@ impl<B: Backend> ResBlock<B> {
         be: &B,
         x: &B::Tensor,
         dy: &B::Tensor,
-        mut grads: Option<&mut ParamGrads<B>>,
+        grads: Option<&mut ParamGrads<B>>,
     ) -> Result<B::Tensor> {
         let (_, kept) = self.fwd(be, x, true)?;
         let (a1, c1, a2) = (&kept[0], &kept[1], &kept[2]);
@@ -139,7 +141,7 @@ impl<B: Backend> ResBlock<B> {
         let dc1 = be.channel_layer_norm_backward(c1, &self.norm2.w, &da2, CLN_EPS)?;
         let ds1 = be.conv3d_backward(Conv3dKind::K3P1, &dc1, &self.conv1.w, a1.shape())?;
         let da1 = be.act_backward(Act::Silu, a1, &ds1)?;
-        if let Some(g) = grads.as_deref_mut() {
+        if let Some(g) = grads {
             let s2 = be.act(Act::Silu, a2)?;
             self.conv2.grad(be, Conv3dKind::K3P1, dy, &s2, g)?;
             self.norm2.grad(be, c1, &da2, g)?;
@@ -384,13 +386,9 @@ impl<B: Backend> Decoder<B> {
     ) -> Result<(ParamGrads<B>, B::Tensor)> {
         self.net.check_input(z, "decoder backward_params", None)?;
         let mut g = ParamGrads::<B>::new();
-        let dz = self.net.backward(
-            be,
-            z,
-            grad_logits,
-            "decoder backward_params",
-            Some(&mut g),
-        )?;
+        let dz = self
+            .net
+            .backward(be, z, grad_logits, "decoder backward_params", Some(&mut g))?;
         Ok((g, dz))
     }
 }
@@ -479,7 +477,10 @@ impl<B: Backend> Encoder<B> {
         let lv = s[1] * s[2] * s[3] * s[4];
         let dm = be.reshape(grad_mean, &[s[0], lv])?;
         let dl = be.reshape(grad_logvar, &[s[0], lv])?;
-        let dy = be.reshape(&be.concat_last(&[&dm, &dl])?, &[s[0], 2 * s[1], s[2], s[3], s[4]])?;
+        let dy = be.reshape(
+            &be.concat_last(&[&dm, &dl])?,
+            &[s[0], 2 * s[1], s[2], s[3], s[4]],
+        )?;
         let mut g = ParamGrads::<B>::new();
         let dx = self
             .net
@@ -490,15 +491,13 @@ impl<B: Backend> Encoder<B> {
 
 /// `[B, 2L, r, r, r]` → (mean, logvar), the first and last L channels.
 fn split_mean_logvar<B: Backend>(be: &B, y: &B::Tensor) -> Result<(B::Tensor, B::Tensor)> {
-    {
-        let s = y.shape().to_vec();
-        let (b, l2) = (s[0], s[1]);
-        let l = l2 / 2;
-        let vox: usize = s[2..].iter().product();
-        let flat = be.reshape(&y, &[b, l2 * vox])?;
-        let out_shape = [b, l, s[2], s[3], s[4]];
-        let mean = be.reshape(&be.slice_last(&flat, 0, l * vox)?, &out_shape)?;
-        let logvar = be.reshape(&be.slice_last(&flat, l * vox, l * vox)?, &out_shape)?;
-        Ok((mean, logvar))
-    }
+    let s = y.shape().to_vec();
+    let (b, l2) = (s[0], s[1]);
+    let l = l2 / 2;
+    let vox: usize = s[2..].iter().product();
+    let flat = be.reshape(y, &[b, l2 * vox])?;
+    let out_shape = [b, l, s[2], s[3], s[4]];
+    let mean = be.reshape(&be.slice_last(&flat, 0, l * vox)?, &out_shape)?;
+    let logvar = be.reshape(&be.slice_last(&flat, l * vox, l * vox)?, &out_shape)?;
+    Ok((mean, logvar))
 }

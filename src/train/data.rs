@@ -130,7 +130,9 @@ impl Dataset for ShapesDataset {
     fn sample(&mut self, rng: &mut Rng, batch: usize) -> Result<Batch> {
         let (r, s) = (self.resolution, self.image_size);
         if r == 0 || batch == 0 {
-            return Err(Error::invalid("shapes dataset: resolution and batch must be > 0"));
+            return Err(Error::invalid(
+                "shapes dataset: resolution and batch must be > 0",
+            ));
         }
         if self.amodal && s != 518 {
             return Err(Error::invalid(format!(

@@ -111,14 +111,22 @@ impl TrainState {
 
     /// One optimiser step with `grads` (keys as in the store; a trainable parameter without an
     /// entry has zero gradient). Returns the global gradient norm before clipping.
-    pub fn apply(&mut self, opt: &AdamWConfig, grads: &mut BTreeMap<String, Vec<f32>>) -> Result<f64> {
+    pub fn apply(
+        &mut self,
+        opt: &AdamWConfig,
+        grads: &mut BTreeMap<String, Vec<f32>>,
+    ) -> Result<f64> {
         for (k, g) in grads.iter() {
             match self.params.params.get(k) {
                 Some(p) if p.trainable && p.data.len() == g.len() => {}
                 Some(p) if p.trainable => {
                     return Err(Error::shape(
                         "optimiser",
-                        format!("gradient {k} has {} values for shape {:?}", g.len(), p.shape),
+                        format!(
+                            "gradient {k} has {} values for shape {:?}",
+                            g.len(),
+                            p.shape
+                        ),
                     ))
                 }
                 _ => {
@@ -138,7 +146,10 @@ impl TrainState {
         if let Some(c) = opt.grad_clip {
             if norm > c {
                 let s = (c / (norm + 1e-6)) as f32;
-                grads.values_mut().flat_map(|g| g.iter_mut()).for_each(|x| *x *= s);
+                grads
+                    .values_mut()
+                    .flat_map(|g| g.iter_mut())
+                    .for_each(|x| *x *= s);
             }
         }
         let t = self.step + 1;
@@ -212,7 +223,8 @@ impl TrainState {
                 )
             })
             .collect();
-        let j = json!({"step": self.step, "seed": self.seed, "config": self.config, "params": meta});
+        let j =
+            json!({"step": self.step, "seed": self.seed, "config": self.config, "params": meta});
         let text = serde_json::to_string_pretty(&j)
             .map_err(|e| Error::invalid(format!("train state JSON: {e}")))?;
         write_atomic(&stem.with_extension("json"), text.as_bytes())

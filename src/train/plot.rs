@@ -72,7 +72,12 @@ pub fn loss_curve(points: &[(u64, f64)], path: &Path) -> Result<()> {
         }
         let blue = Rgb([30, 80, 200]);
         for w in pts.windows(2) {
-            line(&mut img, (sx(w[0].0), sy(w[0].1)), (sx(w[1].0), sy(w[1].1)), blue);
+            line(
+                &mut img,
+                (sx(w[0].0), sy(w[0].1)),
+                (sx(w[1].0), sy(w[1].1)),
+                blue,
+            );
         }
         if pts.len() == 1 {
             let (x, y) = (sx(pts[0].0), sy(pts[0].1));

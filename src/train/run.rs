@@ -82,10 +82,28 @@ impl TrainConfig {
     /// Parse a config (`path` for messages; relative `vae_dir` is resolved against its folder).
     pub fn from_json(kind: Kind, v: &Value, path: &Path) -> Result<TrainConfig> {
         let known = [
-            "encoder", "decoder", "flow", "image_encoder", "vae_dir", "batch_size", "steps",
-            "log_every", "checkpoint_every", "seed", "lr", "weight_decay", "warmup_steps",
-            "grad_clip", "ema_rate", "loss_type", "lambda_kl", "p_uncond", "t_schedule",
-            "sigma_min", "resolution", "comment",
+            "encoder",
+            "decoder",
+            "flow",
+            "image_encoder",
+            "vae_dir",
+            "batch_size",
+            "steps",
+            "log_every",
+            "checkpoint_every",
+            "seed",
+            "lr",
+            "weight_decay",
+            "warmup_steps",
+            "grad_clip",
+            "ema_rate",
+            "loss_type",
+            "lambda_kl",
+            "p_uncond",
+            "t_schedule",
+            "sigma_min",
+            "resolution",
+            "comment",
         ];
         let obj = v
             .as_object()
@@ -106,10 +124,17 @@ impl TrainConfig {
                 }
             }
         };
-        let (encoder_json, decoder_json, flow_json) = (model("encoder")?, model("decoder")?, model("flow")?);
+        let (encoder_json, decoder_json, flow_json) =
+            (model("encoder")?, model("decoder")?, model("flow")?);
         let need = |o: &Option<Value>, k: &str| -> Result<()> {
             if o.is_none() {
-                return Err(Error::format(path, format!("train {}: missing {k:?}", if kind == Kind::Vae { "vae" } else { "flow" })));
+                return Err(Error::format(
+                    path,
+                    format!(
+                        "train {}: missing {k:?}",
+                        if kind == Kind::Vae { "vae" } else { "flow" }
+                    ),
+                ));
             }
             Ok(())
         };
@@ -137,18 +162,32 @@ impl TrainConfig {
             }
             Kind::Flow => {
                 need(&flow_json, "flow")?;
-                let ie = image_encoder.as_ref().ok_or_else(|| {
-                    Error::format(path, "train flow: missing \"image_encoder\"")
-                })?;
-                if ie.embed_dim == 0 || ie.depth == 0 || ie.patch_size == 0 || ie.img_size % ie.patch_size != 0 || ie.embed_dim % ie.num_heads.max(1) != 0 {
+                let ie = image_encoder
+                    .as_ref()
+                    .ok_or_else(|| Error::format(path, "train flow: missing \"image_encoder\""))?;
+                if ie.embed_dim == 0
+                    || ie.depth == 0
+                    || ie.patch_size == 0
+                    || ie.img_size % ie.patch_size != 0
+                    || ie.embed_dim % ie.num_heads.max(1) != 0
+                {
                     return Err(Error::format(path, "image_encoder: need embed_dim, depth > 0, img_size divisible by patch_size and embed_dim by num_heads"));
                 }
             }
         }
-        let loss = match v.get("loss_type").and_then(|x| x.as_str()).unwrap_or("dice") {
+        let loss = match v
+            .get("loss_type")
+            .and_then(|x| x.as_str())
+            .unwrap_or("dice")
+        {
             "dice" => VaeLoss::Dice,
             "bce" => VaeLoss::Bce,
-            o => return Err(Error::format(path, format!("loss_type {o:?}: expected dice or bce"))),
+            o => {
+                return Err(Error::format(
+                    path,
+                    format!("loss_type {o:?}: expected dice or bce"),
+                ))
+            }
         };
         let ts = v.get("t_schedule").cloned().unwrap_or(json!({}));
         let ts = ts.get("args").cloned().unwrap_or(ts);
@@ -160,7 +199,10 @@ impl TrainConfig {
             decoder_json,
             flow_json,
             image_encoder,
-            vae_dir: v.get("vae_dir").and_then(|x| x.as_str()).map(|s| base.join(s)),
+            vae_dir: v
+                .get("vae_dir")
+                .and_then(|x| x.as_str())
+                .map(|s| base.join(s)),
             batch_size: get_u(v, "batch_size", 4, path)?.max(1) as usize,
             steps: get_u(v, "steps", 1000, path)?,
             log_every: get_u(v, "log_every", 1, path)?.max(1),
@@ -206,7 +248,7 @@ pub enum Task {
         flow_json: Value,
         image_encoder: Dinov2Config,
         /// The frozen VAE encoder (its posterior mean is x0).
-        vae_encoder: Checkpoint,
+        vae_encoder: Box<Checkpoint>,
         p_uncond: f64,
         t_mean: f64,
         t_std: f64,
@@ -238,13 +280,24 @@ impl Task {
     pub fn init_params(&self, seed: u64) -> Result<ParamStore> {
         let mut s = ParamStore::default();
         match self {
-            Task::Vae { encoder_json, decoder_json, .. } => {
+            Task::Vae {
+                encoder_json,
+                decoder_json,
+                ..
+            } => {
                 s.add_checkpoint(ENC, &random_checkpoint(encoder_json, seed, ENC)?)?;
                 s.add_checkpoint(DEC, &random_checkpoint(decoder_json, seed + 1, DEC)?)?;
             }
-            Task::Flow { flow_json, image_encoder, .. } => {
+            Task::Flow {
+                flow_json,
+                image_encoder,
+                ..
+            } => {
                 s.add_checkpoint(FLOW, &random_checkpoint(flow_json, seed, FLOW)?)?;
-                s.add_dinov2(IMAGE_ENCODER, &Dinov2Weights::random(image_encoder.clone(), seed + 1));
+                s.add_dinov2(
+                    IMAGE_ENCODER,
+                    &Dinov2Weights::random(image_encoder.clone(), seed + 1),
+                );
             }
         }
         Ok(s)
@@ -260,7 +313,12 @@ impl Task {
         rng: &mut Rng,
     ) -> Result<StepOut> {
         match self {
-            Task::Vae { encoder_json, decoder_json, loss, lambda_kl } => {
+            Task::Vae {
+                encoder_json,
+                decoder_json,
+                loss,
+                lambda_kl,
+            } => {
                 let enc = Encoder::load(be, &params.checkpoint(ENC, encoder_json)?)?;
                 let dec = Decoder::load(be, &params.checkpoint(DEC, decoder_json)?)?;
                 let (b, r) = (batch.batch, batch.resolution);
@@ -283,23 +341,30 @@ impl Task {
                 let dlv: Vec<f32> = (0..z.len())
                     .map(|i| dz[i] * eps[i] * 0.5 * std[i] + lk * dkl[i])
                     .collect();
-                let (genc, _) = enc.backward_params(
-                    be,
-                    &x,
-                    &be.upload(&zs, &dmean)?,
-                    &be.upload(&zs, &dlv)?,
-                )?;
+                let (genc, _) =
+                    enc.backward_params(be, &x, &be.upload(&zs, &dmean)?, &be.upload(&zs, &dlv)?)?;
                 let mut grads = BTreeMap::new();
                 download_grads(be, ENC, genc, &mut grads)?;
                 download_grads(be, DEC, gdec, &mut grads)?;
-                let name = match loss { VaeLoss::Dice => "dice", VaeLoss::Bce => "bce" };
+                let name = match loss {
+                    VaeLoss::Dice => "dice",
+                    VaeLoss::Bce => "bce",
+                };
                 Ok(StepOut {
                     loss: rec + lambda_kl * kl,
                     terms: vec![(name.into(), rec), ("kl".into(), kl)],
                     grads,
                 })
             }
-            Task::Flow { flow_json, image_encoder, vae_encoder, p_uncond, t_mean, t_std, sigma_min } => {
+            Task::Flow {
+                flow_json,
+                image_encoder,
+                vae_encoder,
+                p_uncond,
+                t_mean,
+                t_std,
+                sigma_min,
+            } => {
                 let flow = FlowModel::load(be, &params.checkpoint(FLOW, flow_json)?)?;
                 let dino = Dinov2::load(be, &params.dinov2(IMAGE_ENCODER, image_encoder)?)?;
                 let venc = Encoder::load(be, vae_encoder)?;
@@ -331,7 +396,12 @@ impl Task {
                     )));
                 }
                 let m_tok = image_encoder.tokens();
-                let n_tok = if flow.cfg.amodal { crate::models::flow::AMODAL_IMAGE_TOKENS + 2 * crate::models::flow::AMODAL_MASK_TOKENS } else { m_tok };
+                let n_tok = if flow.cfg.amodal {
+                    crate::models::flow::AMODAL_IMAGE_TOKENS
+                        + 2 * crate::models::flow::AMODAL_MASK_TOKENS
+                } else {
+                    m_tok
+                };
                 if flow.cfg.amodal && m_tok != crate::models::flow::AMODAL_IMAGE_TOKENS {
                     return Err(Error::invalid(format!(
                         "train flow: an Amodal3R model needs 1374 image tokens (518² images, patch 14, 4 registers); the image encoder gives {m_tok}"
@@ -376,19 +446,28 @@ impl Task {
                 let xt_t = be.upload(&xs, &xt)?;
                 let o = flow.forward(be, &xt_t, &ts, &pc, &[], true)?;
                 let (l, dv) = mse(&be.download(&o.v)?, &target);
-                let tape = o.tape.ok_or_else(|| Error::invalid("flow forward kept no tape"))?;
+                let tape = o
+                    .tape
+                    .ok_or_else(|| Error::invalid("flow forward kept no tape"))?;
                 let fg = flow.backward_params(be, &tape, &pc, &be.upload(&xs, &dv)?)?;
                 let mut grads = BTreeMap::new();
                 download_grads(be, FLOW, fg.params, &mut grads)?;
                 let dcond = be.download(&fg.cond)?;
                 for (i, tp) in tapes.iter().enumerate() {
                     if let Some(tp) = tp {
-                        let gi = be.upload(&[1, m_tok, cc], &dcond[i * m_tok * cc..(i + 1) * m_tok * cc])?;
+                        let gi = be.upload(
+                            &[1, m_tok, cc],
+                            &dcond[i * m_tok * cc..(i + 1) * m_tok * cc],
+                        )?;
                         let g = dino.condition_backward_params(be, tp, &gi)?;
                         download_grads(be, IMAGE_ENCODER, g, &mut grads)?;
                     }
                 }
-                Ok(StepOut { loss: l, terms: vec![("mse".into(), l)], grads })
+                Ok(StepOut {
+                    loss: l,
+                    terms: vec![("mse".into(), l)],
+                    grads,
+                })
             }
         }
     }
@@ -409,8 +488,14 @@ pub struct RunSummary {
 pub fn make_task(cfg: &TrainConfig) -> Result<Task> {
     Ok(match cfg.kind {
         Kind::Vae => Task::Vae {
-            encoder_json: cfg.encoder_json.clone().ok_or_else(|| Error::invalid("no encoder config"))?,
-            decoder_json: cfg.decoder_json.clone().ok_or_else(|| Error::invalid("no decoder config"))?,
+            encoder_json: cfg
+                .encoder_json
+                .clone()
+                .ok_or_else(|| Error::invalid("no encoder config"))?,
+            decoder_json: cfg
+                .decoder_json
+                .clone()
+                .ok_or_else(|| Error::invalid("no decoder config"))?,
             loss: cfg.vae_loss,
             lambda_kl: cfg.lambda_kl,
         },
@@ -419,9 +504,15 @@ pub fn make_task(cfg: &TrainConfig) -> Result<Task> {
                 Error::usage("train flow needs the VAE run's folder (--vae DIR or \"vae_dir\")")
             })?;
             Task::Flow {
-                flow_json: cfg.flow_json.clone().ok_or_else(|| Error::invalid("no flow config"))?,
-                image_encoder: cfg.image_encoder.clone().ok_or_else(|| Error::invalid("no image_encoder config"))?,
-                vae_encoder: Checkpoint::open(&vd.join("ckpts").join(ENC))?,
+                flow_json: cfg
+                    .flow_json
+                    .clone()
+                    .ok_or_else(|| Error::invalid("no flow config"))?,
+                image_encoder: cfg
+                    .image_encoder
+                    .clone()
+                    .ok_or_else(|| Error::invalid("no image_encoder config"))?,
+                vae_encoder: Box::new(Checkpoint::open(&vd.join("ckpts").join(ENC))?),
                 p_uncond: cfg.p_uncond,
                 t_mean: cfg.t_mean,
                 t_std: cfg.t_std,
@@ -435,9 +526,16 @@ pub fn make_task(cfg: &TrainConfig) -> Result<Task> {
 pub fn data_resolution(cfg: &TrainConfig, task: &Task) -> Result<usize> {
     match task {
         Task::Vae { .. } => Ok(cfg.resolution),
-        Task::Flow { vae_encoder, flow_json, .. } => {
+        Task::Flow {
+            vae_encoder,
+            flow_json,
+            ..
+        } => {
             let ModelConfig::Encoder(v) = &vae_encoder.config else {
-                return Err(Error::format(&vae_encoder.json_path, "not a SparseStructureEncoder"));
+                return Err(Error::format(
+                    &vae_encoder.json_path,
+                    "not a SparseStructureEncoder",
+                ));
             };
             let ModelConfig::Flow(f) = ModelConfig::from_json(Path::new(FLOW), flow_json)? else {
                 return Err(Error::invalid("flow config is not a flow model"));
@@ -517,18 +615,33 @@ pub fn train<B: Backend>(
         writeln!(log, "{line}").map_err(|e| Error::io(&log_path, e))?;
         losses.push((state.step, so.loss));
         if state.step % cfg.log_every == 0 {
-            println!("step {} loss {:.5} grad_norm {:.3e} ({:.3}s)", state.step, so.loss, norm, ts.elapsed().as_secs_f64());
+            println!(
+                "step {} loss {:.5} grad_norm {:.3e} ({:.3}s)",
+                state.step,
+                so.loss,
+                norm,
+                ts.elapsed().as_secs_f64()
+            );
         }
         if state.step % cfg.checkpoint_every == 0 {
             state.save(&stem)?;
         }
     }
     let done = state.step - first;
-    let sps = if done > 0 { t0.elapsed().as_secs_f64() / done as f64 } else { 0.0 };
+    let sps = if done > 0 {
+        t0.elapsed().as_secs_f64() / done as f64
+    } else {
+        0.0
+    };
     state.save(&stem)?;
     export(cfg, task, &state, out)?;
     super::plot::loss_curve(&losses, &out.join("loss.png"))?;
-    Ok(RunSummary { first_step: first, last_step: state.step, losses, seconds_per_step: sps })
+    Ok(RunSummary {
+        first_step: first,
+        last_step: state.step,
+        losses,
+        seconds_per_step: sps,
+    })
 }
 
 /// Write the EMA weights as released checkpoints (see [`train`]).
@@ -536,14 +649,26 @@ pub fn export(cfg: &TrainConfig, task: &Task, state: &TrainState, out: &Path) ->
     let ema = state.ema_store();
     let ck = out.join("ckpts");
     match task {
-        Task::Vae { encoder_json, decoder_json, .. } => {
+        Task::Vae {
+            encoder_json,
+            decoder_json,
+            ..
+        } => {
             ema.write_checkpoint(ENC, &ck.join(ENC), encoder_json)?;
             ema.write_checkpoint(DEC, &ck.join(DEC), decoder_json)?;
         }
-        Task::Flow { flow_json, image_encoder, .. } => {
+        Task::Flow {
+            flow_json,
+            image_encoder,
+            ..
+        } => {
             ema.write_checkpoint(FLOW, &ck.join(FLOW), flow_json)?;
-            ema.dinov2(IMAGE_ENCODER, image_encoder)?.save_hub(&out.join(IMAGE_ENCODER))?;
-            let vd = cfg.vae_dir.as_ref().ok_or_else(|| Error::invalid("no vae_dir"))?;
+            ema.dinov2(IMAGE_ENCODER, image_encoder)?
+                .save_hub(&out.join(IMAGE_ENCODER))?;
+            let vd = cfg
+                .vae_dir
+                .as_ref()
+                .ok_or_else(|| Error::invalid("no vae_dir"))?;
             for m in [ENC, DEC] {
                 for ext in ["json", "safetensors"] {
                     let src = vd.join("ckpts").join(format!("{m}.{ext}"));
@@ -568,7 +693,8 @@ pub fn export(cfg: &TrainConfig, task: &Task, state: &TrainState, out: &Path) ->
                     "image_cond_model": IMAGE_ENCODER
                 }
             });
-            let text = serde_json::to_string_pretty(&p).map_err(|e| Error::invalid(e.to_string()))?;
+            let text =
+                serde_json::to_string_pretty(&p).map_err(|e| Error::invalid(e.to_string()))?;
             super::store::write_atomic(&out.join("pipeline.json"), text.as_bytes())?;
         }
     }

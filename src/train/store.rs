@@ -133,8 +133,10 @@ impl ParamStore {
     pub fn checkpoint(&self, model: &str, config_json: &Value) -> Result<Checkpoint> {
         let path = Path::new(model);
         let config = ModelConfig::from_json(path, config_json)?;
-        let st =
-            SafeTensors::from_bytes(&path.with_extension("safetensors"), self.model_bytes(model, false)?)?;
+        let st = SafeTensors::from_bytes(
+            &path.with_extension("safetensors"),
+            self.model_bytes(model, false)?,
+        )?;
         Ok(Checkpoint {
             json_path: path.with_extension("json"),
             st,
