@@ -253,7 +253,8 @@ pub trait Backend {
 
     /// Gradient w.r.t. gamma `[H, D]` of [`Backend::head_l2_norm`]:
     /// `dgamma[h, j] = Σ_rows dy[.., h·D + j] · x[.., h·D + j] / max(‖x_h‖, 1e-12) · √D`.
-    /// The default computes it on the host (download, sum in f64, upload).
+    /// The default is built from other ops (no host round trip): `head_l2_norm(x, 1) ⊙ dy`,
+    /// summed over rows by [`Backend::token_sums`].
     fn head_l2_norm_backward_gamma(
         &self,
         x: &Self::Tensor,
@@ -262,7 +263,7 @@ pub trait Backend {
     ) -> Result<Self::Tensor> {
         let gs = gamma.shape().to_vec();
         let c = x.shape().last().copied().unwrap_or(0);
-        if gs.len() != 2 || gs[0] * gs[1] != c || dy.shape() != x.shape() {
+        if gs.len() != 2 || gs[0] * gs[1] != c || c == 0 || dy.shape() != x.shape() {
             return Err(crate::shape_err!(
                 "head_l2_norm_backward_gamma",
                 "x {:?}, gamma {:?}, dy {:?}",
@@ -271,29 +272,22 @@ pub trait Backend {
                 dy.shape()
             ));
         }
-        let (heads, d) = (gs[0], gs[1]);
-        let (xv, gv) = (self.download(x)?, self.download(dy)?);
-        let sd = (d as f64).sqrt();
-        let mut acc = vec![0f64; c];
-        for (xr, gr) in xv.chunks(c.max(1)).zip(gv.chunks(c.max(1))) {
-            for h in 0..heads {
-                let xs = &xr[h * d..(h + 1) * d];
-                let n = (xs.iter().map(|&v| v as f64 * v as f64).sum::<f64>().sqrt())
-                    .max(1e-12f32 as f64);
-                for j in 0..d {
-                    acc[h * d + j] += gr[h * d + j] as f64 * xs[j] as f64 / n * sd;
-                }
-            }
-        }
-        let out: Vec<f32> = acc.iter().map(|&v| v as f32).collect();
-        self.upload(&gs, &out)
+        let rows = x.numel() / c;
+        let ones = self.upload(&gs, &vec![1.0; c])?;
+        let u = self.head_l2_norm(x, &ones)?;
+        let (_, s) = self.token_sums(
+            &self.reshape(&u, &[1, rows, c])?,
+            &self.reshape(dy, &[1, rows, c])?,
+        )?;
+        self.reshape(&s, &gs)
     }
 
     /// Per-sample sums over tokens for the weight side of adaLN: with `x`, `dy` `[B, L, C]`,
     /// returns `(Σ_L dy, Σ_L dy ⊙ x)`, each `[B, C]` — the gradients of [`Backend::modulate`]
     /// w.r.t. shift and scale (pass the un-modulated input as `x`), and of
     /// [`Backend::gated_residual`] w.r.t. the gate (pass `h` as `x`; use the second output).
-    /// The default computes them on the host (download, sum in f64, upload).
+    /// The default is built from other ops (no host round trip): the tokens are moved last by
+    /// [`Backend::transpose_last2`] and summed by a [`Backend::linear`] with a ones row.
     fn token_sums(
         &self,
         x: &Self::Tensor,
@@ -309,21 +303,12 @@ pub trait Backend {
             ));
         }
         let (b, l, c) = (s[0], s[1], s[2]);
-        let (xv, gv) = (self.download(x)?, self.download(dy)?);
-        let mut s1 = vec![0f64; b * c];
-        let mut s2 = vec![0f64; b * c];
-        for bi in 0..b {
-            for li in 0..l {
-                let o = (bi * l + li) * c;
-                for j in 0..c {
-                    let g = gv[o + j] as f64;
-                    s1[bi * c + j] += g;
-                    s2[bi * c + j] += g * xv[o + j] as f64;
-                }
-            }
-        }
-        let f = |v: Vec<f64>| v.into_iter().map(|x| x as f32).collect::<Vec<f32>>();
-        Ok((self.upload(&[b, c], &f(s1))?, self.upload(&[b, c], &f(s2))?))
+        let ones = self.upload(&[1, l], &vec![1.0; l])?;
+        let sum = |t: &Self::Tensor| -> Result<Self::Tensor> {
+            let tt = self.transpose_last2(t)?;
+            self.reshape(&self.linear(&tt, &ones, None)?, &[b, c])
+        };
+        Ok((sum(dy)?, sum(&self.mul(dy, x)?)?))
     }
 
     // ---- attention -----------------------------------------------------------------------
