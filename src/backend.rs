@@ -251,6 +251,66 @@ pub trait Backend {
         dy: &Self::Tensor,
     ) -> Result<Self::Tensor>;
 
+    /// Gradient w.r.t. gamma `[H, D]` of [`Backend::head_l2_norm`]:
+    /// `dgamma[h, j] = Σ_rows dy[.., h·D + j] · x[.., h·D + j] / max(‖x_h‖, 1e-12) · √D`.
+    /// The default is built from other ops (no host round trip): `head_l2_norm(x, 1) ⊙ dy`,
+    /// summed over rows by [`Backend::token_sums`].
+    fn head_l2_norm_backward_gamma(
+        &self,
+        x: &Self::Tensor,
+        gamma: &Self::Tensor,
+        dy: &Self::Tensor,
+    ) -> Result<Self::Tensor> {
+        let gs = gamma.shape().to_vec();
+        let c = x.shape().last().copied().unwrap_or(0);
+        if gs.len() != 2 || gs[0] * gs[1] != c || c == 0 || dy.shape() != x.shape() {
+            return Err(crate::shape_err!(
+                "head_l2_norm_backward_gamma",
+                "x {:?}, gamma {:?}, dy {:?}",
+                x.shape(),
+                gs,
+                dy.shape()
+            ));
+        }
+        let rows = x.numel() / c;
+        let ones = self.upload(&gs, &vec![1.0; c])?;
+        let u = self.head_l2_norm(x, &ones)?;
+        let (_, s) = self.token_sums(
+            &self.reshape(&u, &[1, rows, c])?,
+            &self.reshape(dy, &[1, rows, c])?,
+        )?;
+        self.reshape(&s, &gs)
+    }
+
+    /// Per-sample sums over tokens for the weight side of adaLN: with `x`, `dy` `[B, L, C]`,
+    /// returns `(Σ_L dy, Σ_L dy ⊙ x)`, each `[B, C]` — the gradients of [`Backend::modulate`]
+    /// w.r.t. shift and scale (pass the un-modulated input as `x`), and of
+    /// [`Backend::gated_residual`] w.r.t. the gate (pass `h` as `x`; use the second output).
+    /// The default is built from other ops (no host round trip): the tokens are moved last by
+    /// [`Backend::transpose_last2`] and summed by a [`Backend::linear`] with a ones row.
+    fn token_sums(
+        &self,
+        x: &Self::Tensor,
+        dy: &Self::Tensor,
+    ) -> Result<(Self::Tensor, Self::Tensor)> {
+        let s = x.shape().to_vec();
+        if s.len() != 3 || dy.shape() != s.as_slice() {
+            return Err(crate::shape_err!(
+                "token_sums",
+                "x {:?} and dy {:?} must both be [B, L, C]",
+                s,
+                dy.shape()
+            ));
+        }
+        let (b, l, c) = (s[0], s[1], s[2]);
+        let ones = self.upload(&[1, l], &vec![1.0; l])?;
+        let sum = |t: &Self::Tensor| -> Result<Self::Tensor> {
+            let tt = self.transpose_last2(t)?;
+            self.reshape(&self.linear(&tt, &ones, None)?, &[b, c])
+        };
+        Ok((sum(dy)?, sum(&self.mul(dy, x)?)?))
+    }
+
     // ---- attention -----------------------------------------------------------------------
     /// Multi-head softmax attention: `q [B, Lq, H·D]`, `k`, `v [B, Lk, H·D]`, optional additive
     /// per-key bias `[B, Lk]` (the same for every head and query) →

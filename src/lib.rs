@@ -22,6 +22,7 @@ pub mod pipeline;
 pub mod render;
 pub mod shapes;
 pub mod synthetic;
+pub mod train;
 pub mod vision;
 pub mod weights;
 
