@@ -122,11 +122,21 @@ struct Block<B: Backend> {
 /// The condition as the blocks read it: per block the image (and occlusion) cross-attention keys
 /// and values, and the visibility key bias. Built once per condition by
 /// [`FlowModel::prepare_cond`] and reused for every sampling step.
+///
+/// Keys and values are cached per block when [`FlowModel::cache_cond_kv`] says so (they cost
+/// 2·blocks·M·C floats: 540 MiB for Amodal3R L), else recomputed from the context at each use
+/// (one `to_kv` linear per block and pass, ≈ 5% of a block's FLOPs). The all-zero negative
+/// condition ([`FlowModel::zero_cond`]) holds neither: with identical keys and identical values
+/// every query's softmax average is that value, so each cross-attention's output is the
+/// constant `to_out(v(0))`, computed once (`constant`).
 pub struct PreparedCond<B: Backend> {
-    /// Per block: (k, v) of the image cross-attention, each `[B, M, C]`.
+    /// Per block: (k, v) of the image cross-attention, each `[B, M, C]` (empty: recompute).
     cross_kv: Vec<(B::Tensor, B::Tensor)>,
-    /// Per block (Amodal3R): (k, v) of the occlusion cross-attention.
+    /// Per block (Amodal3R): (k, v) of the occlusion cross-attention (empty: recompute).
     mask_kv: Vec<(B::Tensor, B::Tensor)>,
+    /// Zero condition: per block the image cross-attention output `[C]` and (Amodal3R) the
+    /// occlusion cross-attention output `[C]`, the same for every token.
+    constant: Option<Vec<(B::Tensor, Option<B::Tensor>)>>,
     /// `[B, 1374]` = ln(w + 1e-6) (Amodal3R).
     key_bias: Option<B::Tensor>,
     /// The image-token context the `cross_attn.to_kv` layers read, `[B, M, Cc]` (M = N for
@@ -227,7 +237,13 @@ pub struct FlowModel<B: Backend> {
     input_layer: Linear<B>,
     out_layer: Linear<B>,
     blocks: Vec<Block<B>>,
+    /// Whether [`prepare_cond`](Self::prepare_cond) caches the per-block cross-attention keys
+    /// and values (default: when they take at most 256 MiB).
+    pub cache_cond_kv: bool,
 }
+
+/// Bytes of cached cross-attention keys + values below which they are cached by default.
+pub const COND_KV_CACHE_BYTES: usize = 256 << 20;
 
 impl<B: Backend> FlowModel<B> {
     /// Build the model from a checked checkpoint (layout already validated by
@@ -286,9 +302,40 @@ impl<B: Backend> FlowModel<B> {
             pos_emb: load_tensor(be, ck, "pos_emb")?,
             input_layer: Linear::load(be, ck, "input_layer", true)?,
             out_layer: Linear::load(be, ck, "out_layer", true)?,
+            cache_cond_kv: {
+                let keys = if cfg.amodal {
+                    AMODAL_IMAGE_TOKENS + AMODAL_MASK_TOKENS
+                } else {
+                    1374
+                };
+                2 * blocks.len() * keys * cfg.model_channels * 4 <= COND_KV_CACHE_BYTES
+            },
             blocks,
             cfg,
         })
+    }
+
+    /// Block `i`'s image cross-attention keys and values for `cond` (cached or recomputed).
+    fn cross_kv(&self, be: &B, cond: &PreparedCond<B>, i: usize) -> Result<(B::Tensor, B::Tensor)> {
+        match cond.cross_kv.get(i) {
+            Some(kv) => Ok(kv.clone()),
+            None => self.blocks[i]
+                .cross
+                .kv(be, &cond.ctx, self.cfg.model_channels),
+        }
+    }
+
+    /// Block `i`'s occlusion cross-attention keys and values (Amodal3R).
+    fn mask_kv(&self, be: &B, cond: &PreparedCond<B>, i: usize) -> Result<(B::Tensor, B::Tensor)> {
+        if let Some(kv) = cond.mask_kv.get(i) {
+            return Ok(kv.clone());
+        }
+        let (Some(ma), Some(occ)) = (&self.blocks[i].mask, &cond.occ_ctx) else {
+            return Err(Error::invalid(
+                "Amodal3R flow block without its occlusion condition",
+            ));
+        };
+        ma.kv(be, occ, self.cfg.model_channels)
     }
 
     fn tokens(&self) -> usize {
@@ -365,25 +412,30 @@ impl<B: Backend> FlowModel<B> {
             let occ = be.upload(&[b, AMODAL_MASK_TOKENS, cc], &occ)?;
             key_bias = Some(be.upload(&[b, AMODAL_IMAGE_TOKENS], &bias)?);
             for blk in &self.blocks {
-                cross_kv.push(blk.cross.kv(be, &img, c)?);
                 let m = blk
                     .mask
                     .as_ref()
                     .ok_or_else(|| Error::invalid("Amodal3R flow block without cross_attn_mask"))?;
-                mask_kv.push(m.kv(be, &occ, c)?);
+                if self.cache_cond_kv {
+                    cross_kv.push(blk.cross.kv(be, &img, c)?);
+                    mask_kv.push(m.kv(be, &occ, c)?);
+                }
             }
             ctx = img;
             occ_ctx = Some(occ);
         } else {
             let t = be.upload(shape, cond)?;
-            for blk in &self.blocks {
-                cross_kv.push(blk.cross.kv(be, &t, c)?);
+            if self.cache_cond_kv {
+                for blk in &self.blocks {
+                    cross_kv.push(blk.cross.kv(be, &t, c)?);
+                }
             }
             ctx = t;
         }
         Ok(PreparedCond {
             cross_kv,
             mask_kv,
+            constant: None,
             key_bias,
             ctx,
             occ_ctx,
@@ -391,11 +443,33 @@ impl<B: Backend> FlowModel<B> {
         })
     }
 
-    /// The all-zero negative condition of the same batch (CFG's unconditional branch).
+    /// The all-zero negative condition of the same batch (CFG's unconditional branch), with
+    /// every cross-attention replaced by its constant output `to_out(v(0))` (see
+    /// [`PreparedCond`]). Forward only: a backward through it is refused (its gradient w.r.t.
+    /// x through the cross-attention is zero, and training uses [`prepare_cond`] on zeros).
     pub fn zero_cond(&self, be: &B, batch: usize) -> Result<PreparedCond<B>> {
-        let n = self.expected_cond_len().unwrap_or(1);
         let cc = self.cfg.cond_channels;
-        self.prepare_cond(be, &vec![0.0; batch * n * cc], &[batch, n, cc])
+        let c = self.cfg.model_channels;
+        let zero = be.zeros(&[1, 1, cc])?;
+        let mut constant = Vec::with_capacity(self.blocks.len());
+        for blk in &self.blocks {
+            // keys all equal, values all equal: attention output = v(0) for every query
+            let cross = blk.cross.to_out.fwd(be, &blk.cross.kv(be, &zero, c)?.1)?;
+            let mask = match &blk.mask {
+                Some(ma) => Some(be.reshape(&ma.to_out.fwd(be, &ma.kv(be, &zero, c)?.1)?, &[c])?),
+                None => None,
+            };
+            constant.push((be.reshape(&cross, &[c])?, mask));
+        }
+        Ok(PreparedCond {
+            cross_kv: Vec::new(),
+            mask_kv: Vec::new(),
+            constant: Some(constant),
+            key_bias: None,
+            ctx: zero.clone(),
+            occ_ctx: self.cfg.amodal.then_some(zero),
+            batch,
+        })
     }
 
     fn mods(&self, be: &B, temb_act: &B::Tensor, blk: &Block<B>) -> Result<Mods<B>> {
@@ -440,9 +514,26 @@ impl<B: Backend> FlowModel<B> {
         let o = blk.sa_out.fwd(be, &a)?;
         let x1 = be.gated_residual(x0, &m.gate_msa, &o)?;
         // image cross-attention (no modulation, no gate)
+        if let Some(cst) = &cond.constant {
+            if keep {
+                return Err(Error::invalid(
+                    "flow forward: the constant zero condition cannot record a backward tape",
+                ));
+            }
+            let (cross, mask) = &cst[i];
+            let mut x3 = be.add(&x1, cross)?;
+            if let Some(mk) = mask {
+                x3 = be.add(&x3, mk)?;
+            }
+            let h4 = be.layer_norm(&x3, None, None, 1e-6)?;
+            let m4 = be.modulate(&h4, &m.shift_mlp, &m.scale_mlp)?;
+            let g = be.act(Act::GeluTanh, &blk.mlp0.fwd(be, &m4)?)?;
+            let f2 = blk.mlp2.fwd(be, &g)?;
+            return Ok((be.gated_residual(&x3, &m.gate_mlp, &f2)?, None));
+        }
         let h2 = be.layer_norm(&x1, Some(&blk.norm2_w), Some(&blk.norm2_b), 1e-6)?;
         let cq = blk.cross.to_q.fwd(be, &h2)?;
-        let (ck, cv) = &cond.cross_kv[i];
+        let (ck, cv) = &self.cross_kv(be, cond, i)?;
         let ca = be.attention(&cq, ck, cv, heads, cond.key_bias.as_ref(), scale)?;
         let x2 = be.add(&x1, &blk.cross.to_out.fwd(be, &ca)?)?;
         // occlusion cross-attention (Amodal3R)
@@ -450,7 +541,7 @@ impl<B: Backend> FlowModel<B> {
             Some(ma) => {
                 let h3 = be.layer_norm(&x2, None, None, 1e-6)?;
                 let mq = ma.to_q.fwd(be, &h3)?;
-                let (mk, mv) = &cond.mask_kv[i];
+                let (mk, mv) = &self.mask_kv(be, cond, i)?;
                 let mo = be.attention(&mq, mk, mv, heads, None, scale)?;
                 (
                     be.add(&x2, &ma.to_out.fwd(be, &mo)?)?,
@@ -533,7 +624,7 @@ impl<B: Backend> FlowModel<B> {
         // occlusion cross-attention
         if let (Some(ma), Some(mq)) = (&blk.mask, &tp.mq) {
             let dmo = ma.to_out.bwd(be, &dx)?;
-            let (mk, mv) = &cond.mask_kv[i];
+            let (mk, mv) = &self.mask_kv(be, cond, i)?;
             let (dmq, dmk, dmv) = be.attention_backward(mq, mk, mv, heads, None, scale, &dmo)?;
             let dh3 = ma.to_q.bwd(be, &dmq)?;
             if let Some(a) = acc.as_deref_mut() {
@@ -551,7 +642,7 @@ impl<B: Backend> FlowModel<B> {
         }
         // image cross-attention
         let dca = blk.cross.to_out.bwd(be, &dx)?;
-        let (ck, cv) = &cond.cross_kv[i];
+        let (ck, cv) = &self.cross_kv(be, cond, i)?;
         let (dcq, dck, dcv) =
             be.attention_backward(&tp.cq, ck, cv, heads, cond.key_bias.as_ref(), scale, &dca)?;
         let dh2 = blk.cross.to_q.bwd(be, &dcq)?;
