@@ -131,3 +131,63 @@ pub fn draw(n: usize, seed: u64, cfg: &DataConfig, renderer: &Renderer<'_>) -> R
     let mut rng = Rng::new(seed);
     (0..n).map(|_| sample(&mut rng, cfg, renderer)).collect()
 }
+
+/// [`crate::train::Dataset`] over procedural household shapes: for VAE training (no images)
+/// every batch draws fresh shapes; for flow training the samples come from a pool drawn once
+/// ([`draw`]: rendering and preprocessing cost far more than a tiny model's step).
+pub struct ProceduralDataset {
+    pub cfg: DataConfig,
+    /// Pre-drawn samples (flow); empty for occupancy-only batches.
+    pub pool: Vec<Sample>,
+}
+
+impl ProceduralDataset {
+    /// Occupancy-only batches (VAE training).
+    pub fn occupancy_only(cfg: DataConfig) -> Self {
+        ProceduralDataset {
+            cfg,
+            pool: Vec::new(),
+        }
+    }
+
+    /// A pool of `n` rendered samples drawn with `seed` (flow training).
+    pub fn with_images(cfg: DataConfig, n: usize, seed: u64, renderer: &Renderer<'_>) -> Result<Self> {
+        let pool = draw(n, seed, &cfg, renderer)?;
+        Ok(ProceduralDataset { cfg, pool })
+    }
+}
+
+impl crate::train::Dataset for ProceduralDataset {
+    fn sample(
+        &mut self,
+        rng: &mut crate::flow::rng::Rng,
+        batch: usize,
+    ) -> Result<crate::train::Batch> {
+        let r = self.cfg.res;
+        let mut b = crate::train::Batch {
+            batch,
+            resolution: r,
+            image_size: if self.pool.is_empty() { 0 } else { 518 },
+            ..Default::default()
+        };
+        for _ in 0..batch {
+            if self.pool.is_empty() {
+                let mut g = Rng::new((rng.uniform() * (1u64 << 53) as f64) as u64);
+                let obj = random_object(&mut g, &self.cfg.shapes)?;
+                b.occupancy.extend(if self.cfg.surface {
+                    surface_occupancy(&obj.mesh, r)?
+                } else {
+                    occupancy(&obj.mesh, r)?
+                });
+            } else {
+                let i = ((rng.uniform() * self.pool.len() as f64) as usize).min(self.pool.len() - 1);
+                let s = &self.pool[i];
+                b.occupancy.extend_from_slice(&s.occupancy);
+                b.images.extend(crate::vision::imagenet_normalize(&s.input.image));
+                b.vis_ratio.extend_from_slice(&s.input.vis_ratio);
+                b.occ_ratio.extend_from_slice(&s.input.occ_ratio);
+            }
+        }
+        Ok(b)
+    }
+}

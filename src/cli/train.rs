@@ -51,16 +51,66 @@ pub fn run(rest: &[String]) -> Result<i32> {
         cfg.vae_dir = vae;
     }
     let task = make_task(&cfg)?;
-    let mut data = ShapesDataset {
-        resolution: data_resolution(&cfg, &task)?,
-        image_size: cfg.image_encoder.as_ref().map_or(0, |c| c.img_size)
-            * (kind == Kind::Flow) as usize,
-        amodal: matches!(&task, crate::train::Task::Flow { flow_json, .. }
-            if flow_json["name"] == "SparseStructureFlowModelMaskAsCondWeighted"),
+    let res = data_resolution(&cfg, &task)?;
+    let amodal = matches!(&task, crate::train::Task::Flow { flow_json, .. }
+            if flow_json["name"] == "SparseStructureFlowModelMaskAsCondWeighted");
+    let image_size =
+        cfg.image_encoder.as_ref().map_or(0, |c| c.img_size) * (kind == Kind::Flow) as usize;
+    // "data": "simple" (built-in spheres/boxes) or "procedural" (household shapes rendered at
+    // TRELLIS views with random occluders: crate::dataset), with "data_samples" rendered
+    // samples for flow training (default 512) and "data_surface" (default true: TRELLIS's
+    // surface-voxel occupancy)
+    let source = v.get("data").and_then(|d| d.as_str()).unwrap_or("simple");
+    let mut data: Box<dyn crate::train::Dataset> = match source {
+        "simple" => Box::new(ShapesDataset {
+            resolution: res,
+            image_size,
+            amodal,
+        }),
+        "procedural" => {
+            let dcfg = crate::dataset::DataConfig {
+                res,
+                surface: v
+                    .get("data_surface")
+                    .and_then(|b| b.as_bool())
+                    .unwrap_or(true),
+                ..Default::default()
+            };
+            if kind == Kind::Vae {
+                Box::new(crate::dataset::ProceduralDataset::occupancy_only(dcfg))
+            } else {
+                if image_size != 518 || !amodal {
+                    return Err(Error::format(
+                        &cfg_path,
+                        "\"data\": \"procedural\" trains Amodal3R flow models on 518² images \
+                         (image_encoder.img_size 518)",
+                    ));
+                }
+                let n = v.get("data_samples").and_then(|n| n.as_u64()).unwrap_or(512) as usize;
+                let t0 = std::time::Instant::now();
+                let d = crate::dataset::ProceduralDataset::with_images(
+                    dcfg,
+                    n,
+                    cfg.seed ^ 0xDA7A,
+                    &crate::render::Renderer::Cpu,
+                )?;
+                eprintln!(
+                    "drew {n} procedural samples in {:.1} s",
+                    t0.elapsed().as_secs_f64()
+                );
+                Box::new(d)
+            }
+        }
+        o => {
+            return Err(Error::format(
+                &cfg_path,
+                format!("\"data\": {o:?}: expected \"simple\" or \"procedural\""),
+            ))
+        }
     };
     let total = steps.unwrap_or(cfg.steps);
     let s = crate::with_backend!(backend, |be| train(
-        be, &cfg, &task, &mut data, &out, resume, total
+        be, &cfg, &task, data.as_mut(), &out, resume, total
     )?);
     println!(
         "trained steps {}..{} in {}: {:.4} s/step; final loss {:.5}",
