@@ -311,3 +311,19 @@ fn train_cli_writes_loadable_checkpoints() {
         .unwrap();
     assert!(!o.status.success());
 }
+
+#[test]
+fn bad_train_configs_are_errors_naming_the_problem() {
+    let p = Path::new("cfg.json");
+    let e = TrainConfig::from_json(Kind::Vae, &vae_config(json!({"lr_typo": 1})), p).unwrap_err();
+    assert!(e.to_string().contains("lr_typo"), "{e}");
+    let e = TrainConfig::from_json(Kind::Flow, &vae_config(json!({})), p).unwrap_err();
+    assert!(e.to_string().contains("flow"), "{e}");
+    let mut v = flow_config(false, Path::new("x"));
+    v["image_encoder"]["num_heads"] = json!(0);
+    let e = TrainConfig::from_json(Kind::Flow, &v, p).unwrap_err();
+    assert!(e.to_string().contains("num_heads"), "{e}");
+    let e =
+        TrainConfig::from_json(Kind::Vae, &vae_config(json!({"loss_type": "l2"})), p).unwrap_err();
+    assert!(e.to_string().contains("loss_type"), "{e}");
+}

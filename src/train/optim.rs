@@ -270,9 +270,16 @@ impl TrainState {
                 .ok_or_else(|| Error::format(&jp, format!("params.{k}: bad dtype")))?;
             let trainable = info["trainable"].as_bool().unwrap_or(true);
             if trainable {
-                m.insert(k.clone(), read(&format!("adam_m/{k}"))?.1);
-                v.insert(k.clone(), read(&format!("adam_v/{k}"))?.1);
-                ema.insert(k.clone(), read(&format!("ema/{k}"))?.1);
+                for (pre, map) in [("adam_m", &mut m), ("adam_v", &mut v), ("ema", &mut ema)] {
+                    let (s2, d) = read(&format!("{pre}/{k}"))?;
+                    if s2 != shape {
+                        return Err(Error::format(
+                            &sp,
+                            format!("{pre}/{k} has shape {s2:?} but param/{k} {shape:?}"),
+                        ));
+                    }
+                    map.insert(k.clone(), d);
+                }
             }
             params.params.insert(
                 k.clone(),

@@ -1,5 +1,6 @@
-//! A loss-curve PNG drawn by hand: white canvas, axes with tick marks (x: 10 even steps; y: one
-//! tick per power of ten, minor ticks at 2..9), the loss on a log₁₀ scale as a blue polyline.
+//! A loss-curve PNG drawn by hand: white canvas, axes with tick marks (x: 10 even steps, the
+//! first and last step labelled; y: one labelled tick per power of ten (`1e-2`), minor ticks at
+//! 2..9), the loss on a log₁₀ scale as a blue polyline. Labels use a built-in 3×5 pixel font.
 
 use crate::{Error, Result};
 use image::{Rgb, RgbImage};
@@ -7,7 +8,45 @@ use std::path::Path;
 
 const W: u32 = 640;
 const H: u32 = 400;
-const M: i64 = 40;
+const M: i64 = 44;
+
+/// 3×5 glyphs, one row per u8 (bits 2..0 = left..right).
+fn glyph(c: char) -> Option<[u8; 5]> {
+    Some(match c {
+        '0' => [7, 5, 5, 5, 7],
+        '1' => [2, 6, 2, 2, 7],
+        '2' => [7, 1, 7, 4, 7],
+        '3' => [7, 1, 7, 1, 7],
+        '4' => [5, 5, 7, 1, 1],
+        '5' => [7, 4, 7, 1, 7],
+        '6' => [7, 4, 7, 5, 7],
+        '7' => [7, 1, 1, 1, 1],
+        '8' => [7, 5, 7, 5, 7],
+        '9' => [7, 5, 7, 1, 7],
+        '-' => [0, 0, 7, 0, 0],
+        'e' => [0, 7, 7, 4, 7],
+        _ => return None,
+    })
+}
+
+/// Draw `text` with its top-left corner at (x, y), pixels scaled ×2.
+fn text(img: &mut RgbImage, x: i64, y: i64, t: &str, c: Rgb<u8>) {
+    for (i, ch) in t.chars().enumerate() {
+        let Some(g) = glyph(ch) else { continue };
+        for (r, bits) in g.iter().enumerate() {
+            for col in 0..3 {
+                if bits >> (2 - col) & 1 == 1 {
+                    for (dx, dy) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
+                        let (px, py) = (x + i as i64 * 8 + col * 2 + dx, y + r as i64 * 2 + dy);
+                        if px >= 0 && py >= 0 && (px as u32) < W && (py as u32) < H {
+                            img.put_pixel(px as u32, py as u32, c);
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
 
 fn line(img: &mut RgbImage, (x0, y0): (i64, i64), (x1, y1): (i64, i64), c: Rgb<u8>) {
     let (dx, dy) = ((x1 - x0).abs(), -(y1 - y0).abs());
@@ -59,6 +98,7 @@ pub fn loss_curve(points: &[(u64, f64)], path: &Path) -> Result<()> {
             let y = sy(d as f64);
             line(&mut img, (x_lo + 1, y), (x_hi, y), grey);
             line(&mut img, (x_lo - 6, y), (x_lo, y), black);
+            text(&mut img, 2, y - 5, &format!("1e{d}"), black);
             for k in 2..10 {
                 let ym = sy(d as f64 + (k as f64).log10());
                 if d < l1 as i64 {
@@ -70,6 +110,21 @@ pub fn loss_curve(points: &[(u64, f64)], path: &Path) -> Result<()> {
             let x = x_lo + (x_hi - x_lo) * i / 10;
             line(&mut img, (x, y_lo), (x, y_lo + 5), black);
         }
+        text(
+            &mut img,
+            x_lo - 4,
+            y_lo + 8,
+            &format!("{}", s0 as u64),
+            black,
+        );
+        let last = format!("{}", s1 as u64);
+        text(
+            &mut img,
+            x_hi - 8 * last.len() as i64 + 4,
+            y_lo + 8,
+            &last,
+            black,
+        );
         let blue = Rgb([30, 80, 200]);
         for w in pts.windows(2) {
             line(

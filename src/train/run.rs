@@ -169,9 +169,10 @@ impl TrainConfig {
                     || ie.depth == 0
                     || ie.patch_size == 0
                     || ie.img_size % ie.patch_size != 0
-                    || ie.embed_dim % ie.num_heads.max(1) != 0
+                    || ie.num_heads == 0
+                    || ie.embed_dim % ie.num_heads != 0
                 {
-                    return Err(Error::format(path, "image_encoder: need embed_dim, depth > 0, img_size divisible by patch_size and embed_dim by num_heads"));
+                    return Err(Error::format(path, "image_encoder: need embed_dim, depth, num_heads, patch_size > 0, img_size divisible by patch_size and embed_dim by num_heads"));
                 }
             }
         }
