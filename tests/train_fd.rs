@@ -287,3 +287,45 @@ fn dinov2_parameter_gradients_match_finite_differences() {
         run,
     );
 }
+
+/// Batching: the parameter gradients of a batch of two (different x, t, condition) equal the
+/// sum of the two single-sample gradients, and dx / dcond are the per-sample ones stacked.
+#[test]
+fn flow_parameter_gradients_of_a_batch_sum_the_samples() {
+    let be = CpuBackend;
+    let fj = flow_json(false, 4, 24, 8, 2, 2);
+    let ck = random_checkpoint(&fj, 6, "batch_flow").unwrap();
+    let m = FlowModel::load(&be, &ck).unwrap();
+    let (xa, xb) = (Rng::new(1).normals(512), Rng::new(2).normals(512));
+    let (ca, cb) = (Rng::new(3).normals(48), Rng::new(4).normals(48));
+    let (sa, sb) = (Rng::new(5).normals(512), Rng::new(6).normals(512));
+    let grads = |x: &[f32], t: &[f32], c: &[f32], seed: &[f32]| {
+        let b = t.len();
+        let pc = m.prepare_cond(&be, c, &[b, 6, 8]).unwrap();
+        let xt = be.upload(&[b, 8, 4, 4, 4], x).unwrap();
+        let o = m.forward(&be, &xt, t, &pc, &[], true).unwrap();
+        let gv = be.upload(&[b, 8, 4, 4, 4], seed).unwrap();
+        let g = m
+            .backward_params(&be, o.tape.as_ref().unwrap(), &pc, &gv)
+            .unwrap();
+        let dx = be.download(&g.x).unwrap();
+        let dc = be.download(&g.cond).unwrap();
+        (host(&be, g.params), dx, dc)
+    };
+    let (ga, dxa, dca) = grads(&xa, &[300.0], &ca, &sa);
+    let (gb, dxb, dcb) = grads(&xb, &[800.0], &cb, &sb);
+    let cat = |a: &[f32], b: &[f32]| [a, b].concat();
+    let (g2, dx2, dc2) = grads(
+        &cat(&xa, &xb),
+        &[300.0, 800.0],
+        &cat(&ca, &cb),
+        &cat(&sa, &sb),
+    );
+    common::assert_close("batched dx", &dx2, &cat(&dxa, &dxb), 1e-5);
+    common::assert_close("batched dcond", &dc2, &cat(&dca, &dcb), 1e-5);
+    assert_eq!(g2.len(), ga.len());
+    for (k, v) in &g2 {
+        let sum: Vec<f32> = ga[k].iter().zip(&gb[k]).map(|(a, b)| a + b).collect();
+        common::assert_close(&format!("batched {k}"), v, &sum, 1e-4);
+    }
+}

@@ -297,6 +297,30 @@ fn train_cli_writes_loadable_checkpoints() {
     ]);
     let log = std::fs::read_to_string(fo.join("log.jsonl")).unwrap();
     assert_eq!(log.lines().count(), 3);
+    // the resumed flow run equals an uninterrupted one
+    let fo2 = d.join("flow_out2");
+    run(&[
+        "train",
+        "flow",
+        "--config",
+        &s(&fc),
+        "--out",
+        &s(&fo2),
+        "--steps",
+        "3",
+    ]);
+    let (sa, sb) = (
+        TrainState::load(&fo.join("train_state")).unwrap(),
+        TrainState::load(&fo2.join("train_state")).unwrap(),
+    );
+    for (k, p) in &sa.params.params {
+        common::assert_close(
+            &format!("flow param {k}"),
+            &p.data,
+            &sb.params.params[k].data,
+            1e-6,
+        );
+    }
     let md = ModelDir::open(&fo).unwrap();
     assert_eq!(md.image_cond_model.as_deref(), Some("image_encoder"));
     assert!(md.encoder.is_some());
