@@ -297,6 +297,30 @@ fn train_cli_writes_loadable_checkpoints() {
     ]);
     let log = std::fs::read_to_string(fo.join("log.jsonl")).unwrap();
     assert_eq!(log.lines().count(), 3);
+    // the resumed flow run equals an uninterrupted one
+    let fo2 = d.join("flow_out2");
+    run(&[
+        "train",
+        "flow",
+        "--config",
+        &s(&fc),
+        "--out",
+        &s(&fo2),
+        "--steps",
+        "3",
+    ]);
+    let (sa, sb) = (
+        TrainState::load(&fo.join("train_state")).unwrap(),
+        TrainState::load(&fo2.join("train_state")).unwrap(),
+    );
+    for (k, p) in &sa.params.params {
+        common::assert_close(
+            &format!("flow param {k}"),
+            &p.data,
+            &sb.params.params[k].data,
+            1e-6,
+        );
+    }
     let md = ModelDir::open(&fo).unwrap();
     assert_eq!(md.image_cond_model.as_deref(), Some("image_encoder"));
     assert!(md.encoder.is_some());
@@ -310,4 +334,20 @@ fn train_cli_writes_loadable_checkpoints() {
         .output()
         .unwrap();
     assert!(!o.status.success());
+}
+
+#[test]
+fn bad_train_configs_are_errors_naming_the_problem() {
+    let p = Path::new("cfg.json");
+    let e = TrainConfig::from_json(Kind::Vae, &vae_config(json!({"lr_typo": 1})), p).unwrap_err();
+    assert!(e.to_string().contains("lr_typo"), "{e}");
+    let e = TrainConfig::from_json(Kind::Flow, &vae_config(json!({})), p).unwrap_err();
+    assert!(e.to_string().contains("flow"), "{e}");
+    let mut v = flow_config(false, Path::new("x"));
+    v["image_encoder"]["num_heads"] = json!(0);
+    let e = TrainConfig::from_json(Kind::Flow, &v, p).unwrap_err();
+    assert!(e.to_string().contains("num_heads"), "{e}");
+    let e =
+        TrainConfig::from_json(Kind::Vae, &vae_config(json!({"loss_type": "l2"})), p).unwrap_err();
+    assert!(e.to_string().contains("loss_type"), "{e}");
 }
