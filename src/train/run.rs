@@ -104,6 +104,10 @@ impl TrainConfig {
             "sigma_min",
             "resolution",
             "comment",
+            // data source (read by the CLI: crate::dataset)
+            "data",
+            "data_samples",
+            "data_surface",
         ];
         let obj = v
             .as_object()
