@@ -85,6 +85,18 @@ fn sg_tile() -> (usize, usize) {
     (16, 4)
 }
 
+/// Rows per FMA group of the vec4-x kernel (`CONTACTGEN_SG_RG` overrides, for tuning). With
+/// 2 rows × 4 columns live at a time LLVM keeps the accumulators in registers and the unpacked
+/// weights spill (they are FMA memory operands): 45–47 GFLOP/s at 4096×1024×1024 f16 on
+/// llvmpipe, 2 cores, against 38 with all 16 rows' accumulators live (same quiet run).
+fn row_group() -> usize {
+    std::env::var("CONTACTGEN_SG_RG")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .filter(|&g: &usize| g > 0)
+        .unwrap_or(2)
+}
+
 /// The generated subgroup kernel: SG lanes, RM rows, CN columns per lane; `vec` = K is a
 /// multiple of the chunk so weights load as vec4<u32> without bounds checks.
 fn subgroup_source(sg: usize, rm: usize, cn: usize, f16: bool, vec: bool) -> String {
@@ -284,6 +296,8 @@ fn subgroup_xvec_source(sg: usize, rm: usize, cn: usize, f16: bool) -> String {
     for r in 0..rm {
         let _ = writeln!(s, "    let x{r} = x[xr{r} + k0 / 4u];");
     }
+    // all weight values of the chunk first (unpacked once), then the FMAs row group by row
+    // group: only one group's accumulators are live at a time ([`row_group`])
     for q in 0..nq {
         for c in 0..cn {
             let _ = writeln!(s, "    let q{c}_{q} = w[wc{c} + k0 / {per_vec}u + {q}u];");
@@ -306,8 +320,13 @@ fn subgroup_xvec_source(sg: usize, rm: usize, cn: usize, f16: bool) -> String {
                     let _ = writeln!(s, "    let w{c}_{kk} = bitcast<f32>(q{c}_{q}.{comp});");
                 }
             }
+        }
+    }
+    let rg = row_group().clamp(1, rm);
+    for r0 in (0..rm).step_by(rg) {
+        for kk in 0..kc {
             let comp = ["x", "y", "z", "w"][kk % 4];
-            for r in 0..rm {
+            for r in r0..(r0 + rg).min(rm) {
                 let _ = writeln!(
                     s,
                     "    let b{r}_{kk} = subgroupBroadcast(x{r}.{comp}, {}u);",
@@ -503,7 +522,10 @@ fn linear_subgroup(
     } else {
         subgroup_source(sg, rm, cn, f16, vec)
     };
-    let tag = format!("// sg{sg} rm{rm} cn{cn} f16 {f16} vec {vec} xvec {xvec}\n");
+    let tag = format!(
+        "// sg{sg} rm{rm} cn{cn} f16 {f16} vec {vec} xvec {xvec} rg {}\n",
+        row_group()
+    );
     let defs = tag + &f16_const("BIAS_F16", b);
     let d = be.dummy()?;
     let kern = Kernel::new("matmul", &src, "subgroup", &[R, R, R, W])
