@@ -151,7 +151,12 @@ impl ProceduralDataset {
     }
 
     /// A pool of `n` rendered samples drawn with `seed` (flow training).
-    pub fn with_images(cfg: DataConfig, n: usize, seed: u64, renderer: &Renderer<'_>) -> Result<Self> {
+    pub fn with_images(
+        cfg: DataConfig,
+        n: usize,
+        seed: u64,
+        renderer: &Renderer<'_>,
+    ) -> Result<Self> {
         let pool = draw(n, seed, &cfg, renderer)?;
         Ok(ProceduralDataset { cfg, pool })
     }
@@ -180,10 +185,12 @@ impl crate::train::Dataset for ProceduralDataset {
                     occupancy(&obj.mesh, r)?
                 });
             } else {
-                let i = ((rng.uniform() * self.pool.len() as f64) as usize).min(self.pool.len() - 1);
+                let i =
+                    ((rng.uniform() * self.pool.len() as f64) as usize).min(self.pool.len() - 1);
                 let s = &self.pool[i];
                 b.occupancy.extend_from_slice(&s.occupancy);
-                b.images.extend(crate::vision::imagenet_normalize(&s.input.image));
+                b.images
+                    .extend(crate::vision::imagenet_normalize(&s.input.image));
                 b.vis_ratio.extend_from_slice(&s.input.vis_ratio);
                 b.occ_ratio.extend_from_slice(&s.input.occ_ratio);
             }

@@ -86,7 +86,10 @@ pub fn run(rest: &[String]) -> Result<i32> {
                          (image_encoder.img_size 518)",
                     ));
                 }
-                let n = v.get("data_samples").and_then(|n| n.as_u64()).unwrap_or(512) as usize;
+                let n = v
+                    .get("data_samples")
+                    .and_then(|n| n.as_u64())
+                    .unwrap_or(512) as usize;
                 let t0 = std::time::Instant::now();
                 let d = crate::dataset::ProceduralDataset::with_images(
                     dcfg,
@@ -110,7 +113,13 @@ pub fn run(rest: &[String]) -> Result<i32> {
     };
     let total = steps.unwrap_or(cfg.steps);
     let s = crate::with_backend!(backend, |be| train(
-        be, &cfg, &task, data.as_mut(), &out, resume, total
+        be,
+        &cfg,
+        &task,
+        data.as_mut(),
+        &out,
+        resume,
+        total
     )?);
     println!(
         "trained steps {}..{} in {}: {:.4} s/step; final loss {:.5}",

@@ -434,14 +434,20 @@ fn subgroup_cols_source(sg: usize, rm: usize, cn: usize, f16: bool) -> String {
                 }
             }
         }
-        for r in 0..rm {
-            let _ = writeln!(s, "    let b{r}_{kk} = subgroupBroadcast(x{r}, {kk}u);");
-            for c in 0..cn {
-                for e in 0..gw {
-                    let _ = writeln!(
-                        s,
-                        "    a{r}_{c}_{e} = fma(b{r}_{kk}, w{kk}_{c}_{e}, a{r}_{c}_{e});"
-                    );
+    }
+    // FMAs row group by row group (see [`row_group`]): fewer accumulators live at a time
+    let rg = row_group().clamp(1, rm);
+    for r0 in (0..rm).step_by(rg) {
+        for kk in 0..sg {
+            for r in r0..(r0 + rg).min(rm) {
+                let _ = writeln!(s, "    let b{r}_{kk} = subgroupBroadcast(x{r}, {kk}u);");
+                for c in 0..cn {
+                    for e in 0..gw {
+                        let _ = writeln!(
+                            s,
+                            "    a{r}_{c}_{e} = fma(b{r}_{kk}, w{kk}_{c}_{e}, a{r}_{c}_{e});"
+                        );
+                    }
                 }
             }
         }
@@ -489,7 +495,10 @@ fn gemm_cols(
     let (rm, cn) = (8, 1);
     let src = subgroup_cols_source(sg, rm, cn, f16);
     let kern = Kernel::new("matmul", &src, "subgroup_cols", &[R, R, W])
-        .defs(format!("// sg{sg} rm{rm} cn{cn} f16 {f16}\n"))
+        .defs(format!(
+            "// sg{sg} rm{rm} cn{cn} f16 {f16} rg {}\n",
+            row_group()
+        ))
         .section(None);
     let tm = g.m.div_ceil(rm);
     let tn = g.n.div_ceil(sg * cn * gw);
