@@ -329,3 +329,35 @@ fn host_feature_cache_keeps_peak_memory_independent_of_steps() {
         "device cache: peak {d2} (2 steps) → {d8} (8 steps) should grow by ≥ 5 steps' maps"
     );
 }
+
+#[test]
+fn model_folders_can_carry_their_own_guidance_defaults() {
+    use serde_json::json;
+    let released = json!({"args": {"models": {}}});
+    assert_eq!(
+        GuidanceParams::for_model(GuidanceKind::Feature, &released).unwrap(),
+        GuidanceParams::defaults(GuidanceKind::Feature)
+    );
+    let own = json!({"args": {"contact_guidance": {"fine_radius": 5, "coarse_radius": 1,
+        "lambda": {"feature": [4.0, 2.0, 1.0]}, "repetitions": {"voxel": [1, 2, 1]}}}});
+    let f = GuidanceParams::for_model(GuidanceKind::Feature, &own).unwrap();
+    assert_eq!(
+        (f.fine_radius, f.coarse_radius, f.lambda),
+        (5, 1, [4.0, 2.0, 1.0])
+    );
+    assert_eq!(f.repetitions, [1; 3]);
+    let v = GuidanceParams::for_model(GuidanceKind::Voxel, &own).unwrap();
+    assert_eq!(
+        v.lambda,
+        GuidanceParams::defaults(GuidanceKind::Voxel).lambda
+    );
+    assert_eq!(v.repetitions, [1, 2, 1]);
+    for bad in [
+        json!({"contact_guidance": {"fine_radius": -1}}),
+        json!({"contact_guidance": {"lambda": {"feature": [1.0, 2.0]}}}),
+        json!({"contact_guidance": {"lambda": {"feature": [1.0, "x", 2.0]}}}),
+    ] {
+        let e = GuidanceParams::for_model(GuidanceKind::Feature, &bad).unwrap_err();
+        assert!(e.to_string().contains("contact_guidance"), "{e}");
+    }
+}

@@ -40,7 +40,8 @@ contactgen reconstruct [--model DIR] (--image RGB --mask MASK | --cond COND.safe
   --seed N               noise seed (default 42)      --noise FILE   `noise` [1,8,R,R,R] instead
   --steps N  --cfg W  --cfg-interval LO,HI  --rescale-t R  --sigma-min S   sampler overrides
   --lambda A,B,C         step sizes early/middle/late  --recurrence N,N,N  repetitions per step
-  --fine-radius N  --coarse-radius N                   neighbourhood half-widths (10, 2)
+  --fine-radius N  --coarse-radius N                   neighbourhood half-widths (10, 2, or the
+                         model's pipeline.json contact_guidance)
   --mesh-format ply|obj|glb (default ply)   --backend gpu|cpu (default gpu)   --quiet
 ";
 
@@ -78,17 +79,16 @@ pub fn run(argv: &[String]) -> Result<i32> {
         .unwrap_or_else(default_model_dir);
     let out = PathBuf::from(a.require("out")?);
     let kind = GuidanceKind::parse(a.get("guidance").unwrap_or("feature"))?;
-    let mut gp = GuidanceParams::defaults(kind);
-    if let Some(s) = a.get("lambda") {
-        let v = parse_list::<f64>(s, 3, "lambda")?;
-        gp.lambda = [v[0], v[1], v[2]];
-    }
-    if let Some(s) = a.get("recurrence") {
-        let v = parse_list::<usize>(s, 3, "recurrence")?;
-        gp.repetitions = [v[0], v[1], v[2]];
-    }
-    gp.fine_radius = a.parse_or("fine-radius", gp.fine_radius)?;
-    gp.coarse_radius = a.parse_or("coarse-radius", gp.coarse_radius)?;
+    let lambda = a
+        .get("lambda")
+        .map(|s| parse_list::<f64>(s, 3, "lambda"))
+        .transpose()?;
+    let recurrence = a
+        .get("recurrence")
+        .map(|s| parse_list::<usize>(s, 3, "recurrence"))
+        .transpose()?;
+    let fine_radius: Option<i32> = a.parse_opt("fine-radius")?;
+    let coarse_radius: Option<i32> = a.parse_opt("coarse-radius")?;
     let seed: u64 = a.parse_or("seed", 42)?;
     let backend = BackendKind::parse(a.get("backend").unwrap_or("gpu"))?;
     let mesh_format = a.get("mesh-format").unwrap_or("ply").to_string();
@@ -124,6 +124,17 @@ pub fn run(argv: &[String]) -> Result<i32> {
 
     // every file is read and checked before any GPU work
     let md = ModelDir::open(&model)?;
+    // the model folder's own guidance defaults (pipeline.json contact_guidance), then the flags
+    let mut gp = GuidanceParams::for_model(kind, &md.pipeline)
+        .map_err(|e| Error::format(model.join("pipeline.json"), e.to_string()))?;
+    if let Some(v) = lambda {
+        gp.lambda = [v[0], v[1], v[2]];
+    }
+    if let Some(v) = recurrence {
+        gp.repetitions = [v[0], v[1], v[2]];
+    }
+    gp.fine_radius = fine_radius.unwrap_or(gp.fine_radius);
+    gp.coarse_radius = coarse_radius.unwrap_or(gp.coarse_radius);
     let mut sampler: SamplerParams = md.sampler.clone();
     if let Some(s) = steps {
         sampler.steps = s;

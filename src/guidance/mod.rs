@@ -73,6 +73,66 @@ impl GuidanceParams {
         }
     }
 
+    /// Per-model defaults: the paper's values ([`defaults`](Self::defaults)) overridden by the
+    /// optional `args.contact_guidance` block of a model folder's `pipeline.json` (a contactgen
+    /// extension; released folders have none). Models at other resolutions than 64³ / 16³ need
+    /// their own neighbourhood sizes and step sizes:
+    /// `{"fine_radius": 5, "coarse_radius": 1, "lambda": {"feature": [a, b, c], "voxel": …,
+    /// "latent": …}, "repetitions": {"voxel": [n, n, n], …}}` (every key optional).
+    pub fn for_model(kind: GuidanceKind, pipeline: &serde_json::Value) -> Result<Self> {
+        let mut g = Self::defaults(kind);
+        let args = pipeline.get("args").unwrap_or(pipeline);
+        let Some(cg) = args.get("contact_guidance") else {
+            return Ok(g);
+        };
+        let bad = |what: &str| {
+            Error::invalid(format!(
+                "pipeline.json contact_guidance.{what}: expected {}",
+                if what.contains("radius") {
+                    "a non-negative integer"
+                } else {
+                    "an array of 3 numbers per guidance kind"
+                }
+            ))
+        };
+        if let Some(v) = cg.get("fine_radius") {
+            g.fine_radius = v.as_u64().ok_or_else(|| bad("fine_radius"))? as i32;
+        }
+        if let Some(v) = cg.get("coarse_radius") {
+            g.coarse_radius = v.as_u64().ok_or_else(|| bad("coarse_radius"))? as i32;
+        }
+        if kind == GuidanceKind::None {
+            return Ok(g);
+        }
+        let three = |key: &str| -> Result<Option<[f64; 3]>> {
+            let Some(v) = cg.get(key).and_then(|m| m.get(kind.name())) else {
+                return Ok(None);
+            };
+            let a = v
+                .as_array()
+                .filter(|a| a.len() == 3)
+                .ok_or_else(|| bad(key))?;
+            let mut out = [0.0; 3];
+            for (o, x) in out.iter_mut().zip(a) {
+                *o = x
+                    .as_f64()
+                    .filter(|x| x.is_finite() && *x >= 0.0)
+                    .ok_or_else(|| bad(key))?;
+            }
+            Ok(Some(out))
+        };
+        if let Some(l) = three("lambda")? {
+            g.lambda = l;
+        }
+        if let Some(r) = three("repetitions")? {
+            if r.iter().any(|&n| n < 1.0 || n.fract() != 0.0) {
+                return Err(bad("repetitions"));
+            }
+            g.repetitions = r.map(|n| n as usize);
+        }
+        Ok(g)
+    }
+
     /// 0, 1 or 2 for early / middle / late.
     pub fn third(k: usize, steps: usize) -> usize {
         if 3 * k < steps {

@@ -393,6 +393,21 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
         net = Some((md, w, sampler));
     }
     std::fs::create_dir_all(&o.out).map_err(|e| Error::io(&o.out, e))?;
+    // each kind's guidance parameters: the paper's, or the model folder's own
+    // (pipeline.json contact_guidance)
+    let mut guidance = Vec::new();
+    if let Some((md, _, _)) = &net {
+        for &k in &kinds {
+            guidance.push((k, GuidanceParams::for_model(k, &md.pipeline)?));
+        }
+    }
+    let params_of = |k: GuidanceKind| {
+        guidance
+            .iter()
+            .find(|(g, _)| *g == k)
+            .map(|(_, p)| p.clone())
+            .unwrap_or_else(|| GuidanceParams::defaults(k))
+    };
     let mut loaded = match &net {
         Some((md, w, sampler)) => {
             let dino = Dinov2::load(be, w)?;
@@ -402,7 +417,7 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
                 GuidanceKind::Feature
             };
             let opts = ReconstructOptions {
-                guidance: GuidanceParams::defaults(init),
+                guidance: GuidanceParams::for_model(init, &md.pipeline)?,
                 sampler: Some(sampler.clone()),
                 seed: o.seed,
                 noise: None,
@@ -582,7 +597,7 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
                     let mut reference: Option<(Vec<f32>, f64)> = None;
                     for k in order {
                         let t = Instant::now();
-                        rec.options.guidance = GuidanceParams::defaults(k);
+                        rec.options.guidance = params_of(k);
                         let logits = if k == GuidanceKind::None {
                             match reference.take() {
                                 Some((l, _)) => Ok(l),
