@@ -1,17 +1,16 @@
-//! Writes the placeholder default model folder (`assets/default-model/`): an Amodal3R-layout
-//! model folder with small widths and random weights (see its README). Reproducible:
-//! `cargo run --release --example make_placeholder_model -- assets/default-model`.
+//! Writes a random-weight Amodal3R-layout model folder with small widths (what the embedded
+//! default was before it was trained; handy for smoke tests of the pipeline on any machine).
+//! Reproducible: `cargo run --release --example make_random_model -- OUT_DIR`.
 
 use contactgen::models::dinov2::{Dinov2Config, Dinov2Weights};
 use contactgen::models::random::write_tiny_model_dir;
 use std::path::PathBuf;
 
 fn main() -> contactgen::Result<()> {
-    let dir = PathBuf::from(
-        std::env::args()
-            .nth(1)
-            .unwrap_or_else(|| "assets/default-model".into()),
-    );
+    let Some(dir) = std::env::args().nth(1).map(PathBuf::from) else {
+        eprintln!("usage: make_random_model OUT_DIR");
+        std::process::exit(2);
+    };
     // flow: Amodal3R class, 8³ latent (512 tokens), width 32, condition width 32, 2 blocks;
     // VAE [16, 8, 8]: 8³ × 8 latent → 32³ logits
     write_tiny_model_dir(&dir, true, 8, 32, 32, &[16, 8, 8], 2026)?;
