@@ -682,6 +682,12 @@ pub fn export(cfg: &TrainConfig, task: &Task, state: &TrainState, out: &Path) ->
                 }
             }
             let amodal = matches!(ModelConfig::from_json(Path::new(FLOW), flow_json)?, ModelConfig::Flow(f) if f.amodal);
+            // the released pipelines' sampler settings (Amodal3R: 12 steps; TRELLIS: 25)
+            let sp = if amodal {
+                crate::flow::SamplerParams::amodal3r()
+            } else {
+                crate::flow::SamplerParams::trellis()
+            };
             let p = json!({
                 "name": if amodal { "Amodal3RImageTo3DPipeline" } else { "TrellisImageTo3DPipeline" },
                 "args": {
@@ -693,7 +699,8 @@ pub fn export(cfg: &TrainConfig, task: &Task, state: &TrainState, out: &Path) ->
                     "sparse_structure_sampler": {
                         "name": "FlowEulerGuidanceIntervalSampler",
                         "args": {"sigma_min": cfg.sigma_min},
-                        "params": {"steps": 25, "cfg_strength": 7.5, "cfg_interval": [0.5, 1.0], "rescale_t": 3.0}
+                        "params": {"steps": sp.steps, "cfg_strength": sp.cfg_strength,
+                                   "cfg_interval": sp.cfg_interval, "rescale_t": sp.rescale_t}
                     },
                     "image_cond_model": IMAGE_ENCODER
                 }
