@@ -119,6 +119,10 @@ struct Block<B: Backend> {
     mlp2: Linear<B>,
 }
 
+/// One block's constant cross-attention outputs under the zero condition: image `[C]` and
+/// (Amodal3R) occlusion `[C]`.
+type ConstantCross<B> = (<B as Backend>::Tensor, Option<<B as Backend>::Tensor>);
+
 /// The condition as the blocks read it: per block the image (and occlusion) cross-attention keys
 /// and values, and the visibility key bias. Built once per condition by
 /// [`FlowModel::prepare_cond`] and reused for every sampling step.
@@ -136,7 +140,7 @@ pub struct PreparedCond<B: Backend> {
     mask_kv: Vec<(B::Tensor, B::Tensor)>,
     /// Zero condition: per block the image cross-attention output `[C]` and (Amodal3R) the
     /// occlusion cross-attention output `[C]`, the same for every token.
-    constant: Option<Vec<(B::Tensor, Option<B::Tensor>)>>,
+    constant: Option<Vec<ConstantCross<B>>>,
     /// `[B, 1374]` = ln(w + 1e-6) (Amodal3R).
     key_bias: Option<B::Tensor>,
     /// The image-token context the `cross_attn.to_kv` layers read, `[B, M, Cc]` (M = N for
