@@ -263,3 +263,40 @@ fn bad_inputs_give_clear_errors() {
         "{err}"
     );
 }
+
+/// The README's main job on the embedded default model (CPU backend, as fast as lavapipe for a
+/// model this small): the shipped folder loads, and the result is a closed mesh inside the unit
+/// cube with a report whose guidance settings come from the folder's pipeline.json.
+#[test]
+fn main_job_on_the_embedded_default_model() {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    let out = scratch_dir("main_job_default");
+    let st = bin()
+        .current_dir(&root)
+        .args([
+            "reconstruct",
+            "--image",
+            "examples/mug.png",
+            "--mask",
+            "examples/mug_mask.png",
+            "--contacts",
+            "examples/mug_contacts.txt",
+            "--backend",
+            "cpu",
+            "--quiet",
+            "--out",
+        ])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(st.status.success(), "{}", String::from_utf8_lossy(&st.stderr));
+    let mesh = contactgen::geometry::read_mesh(out.join("mesh.ply")).unwrap();
+    assert!(!mesh.faces.is_empty(), "empty mesh from the default model");
+    assert!(mesh.is_closed());
+    let (lo, hi) = mesh.bounds().unwrap();
+    assert!(lo.min_element() >= -0.5 - 1e-4 && hi.max_element() <= 0.5 + 1e-4);
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    assert_eq!(r["guidance"]["fine_radius"], 5, "{}", r["guidance"]);
+    assert_eq!(r["guidance"]["lambda"][0], 1000.0, "{}", r["guidance"]);
+}
