@@ -289,7 +289,11 @@ fn main_job_on_the_embedded_default_model() {
         .arg(&out)
         .output()
         .unwrap();
-    assert!(st.status.success(), "{}", String::from_utf8_lossy(&st.stderr));
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
     let mesh = contactgen::geometry::read_mesh(out.join("mesh.ply")).unwrap();
     assert!(!mesh.faces.is_empty(), "empty mesh from the default model");
     assert!(mesh.is_closed());

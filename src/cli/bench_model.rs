@@ -148,7 +148,7 @@ fn bench_model<B: Backend>(
     Ok(rows)
 }
 
-/// `bench reconstruct [--backend gpu|cpu] [--steps N] [--contacts K] [--json]`: full-size
+/// `bench reconstruct [--backend gpu|cpu] [--steps N] [--contacts K] [--only unguided|feature] [--json]`: full-size
 /// Amodal3R (random weights): one unguided sample and one feature-guided sample.
 pub fn run_reconstruct(argv: &[String]) -> Result<i32> {
     let a = Args::parse(argv, &["json"])?;
@@ -156,23 +156,42 @@ pub fn run_reconstruct(argv: &[String]) -> Result<i32> {
     let as_json = a.flag("json");
     let steps: usize = a.parse_or("steps", 12)?;
     let k: usize = a.parse_or("contacts", 10)?;
+    let only = a.get("only").map(|s| s.to_string());
     a.finish()?;
-    let rows = crate::with_backend!(kind, |be| bench_reconstruct(be, steps, k))?;
+    let which = match only.as_deref() {
+        None => [true, true],
+        Some("unguided") => [true, false],
+        Some("feature") => [false, true],
+        Some(o) => {
+            return Err(crate::Error::usage(format!(
+                "--only {o:?}: expected unguided or feature"
+            )))
+        }
+    };
+    let rows = crate::with_backend!(kind, |be| bench_reconstruct(be, steps, k, which))?;
     report(&rows, as_json);
     Ok(0)
 }
 
-fn bench_reconstruct<B: Backend>(be: &B, steps: usize, k: usize) -> Result<Vec<serde_json::Value>> {
+fn bench_reconstruct<B: Backend>(
+    be: &B,
+    steps: usize,
+    k: usize,
+    which: [bool; 2],
+) -> Result<Vec<serde_json::Value>> {
     let dir = std::env::temp_dir().join(format!("contactgen-bench-{}", std::process::id()));
     std::fs::create_dir_all(&dir).map_err(|e| crate::Error::io(&dir, e))?;
     let flow = random_checkpoint(&full_flow_json(true), 1, "random_amodal_flow_L")?;
-    // a positive output bias keeps the random reference shape from being empty (contacts need a
-    // surface to drag from)
+    // the reference shape must have a surface (contacts need drag sources), but a random DiT's
+    // latent can drive every logit negative (a +0.5 output bias was not enough: the guided row
+    // failed on an empty reference). A zero output conv with bias +1 makes every logit +1 for any
+    // latent: the reference fills the grid and its surface is the grid border. The decoder still
+    // runs every convolution, so time and memory are those of the real one.
     let dec = random_checkpoint_with(
         &vae_json(true, &[512, 128, 32]),
         4,
         "random_ss_dec",
-        &[("out_layer.2.bias", 0.5)],
+        &[("out_layer.2.weight", 0.0), ("out_layer.2.bias", 1.0)],
     )?;
     let md = crate::pipeline::ModelDir {
         dir: dir.clone(),
@@ -199,10 +218,16 @@ fn bench_reconstruct<B: Backend>(be: &B, steps: usize, k: usize) -> Result<Vec<s
         .collect();
     let mut rows = Vec::new();
     let name = be.name();
-    for (label, kind, cts) in [
+    for ((label, kind, cts), run) in [
         ("unguided", GuidanceKind::None, vec![]),
         ("feature-guided", GuidanceKind::Feature, contacts),
-    ] {
+    ]
+    .into_iter()
+    .zip(which)
+    {
+        if !run {
+            continue;
+        }
         be.reset_peak_memory();
         let opts = ReconstructOptions {
             guidance: GuidanceParams::defaults(kind),
