@@ -198,7 +198,7 @@ impl FlowConfig {
                 "share_mod true not supported (no released stage-1 checkpoint uses a shared adaLN)",
             ));
         }
-        if cfg.model_channels % cfg.num_heads != 0 {
+        if !cfg.model_channels.is_multiple_of(cfg.num_heads) {
             return Err(a.err(&format!(
                 "model_channels {} is not divisible by num_heads {}",
                 cfg.model_channels, cfg.num_heads

@@ -191,6 +191,10 @@ impl SafeTensors {
     /// Memory-map and validate `path` (the header fully; no tensor data is copied).
     pub fn open(path: &Path) -> Result<SafeTensors> {
         let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+        let meta = file.metadata().map_err(|e| Error::io(path, e))?;
+        if !meta.is_file() {
+            return Err(Error::format(path, "is not a regular file"));
+        }
         // SAFETY: the map is read-only; the checkpoint must not be truncated while we hold it
         // (the same contract as every mmap-based safetensors reader).
         let map = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| Error::io(path, e))?;
@@ -516,7 +520,7 @@ fn header_and_order(items: &[Out<'_>]) -> Result<(Vec<u8>, Vec<usize>)> {
         off += it.nbytes;
     }
     h.push('}');
-    while h.len() % 8 != 0 {
+    while !h.len().is_multiple_of(8) {
         h.push(' ');
     }
     Ok((h.into_bytes(), order))
