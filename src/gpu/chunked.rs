@@ -98,16 +98,16 @@ impl GpuBackend {
         Ok(())
     }
 
-    /// Run a row-local op chunk by chunk: `split` tensors (f32, same row count) are cut into row
-    /// windows and passed to `f` in order; `f` returns the chunk's `[rows, out_cols]` result,
-    /// which lands in the full `[.., out_cols]` output (the first split tensor's leading dims).
-    pub(crate) fn by_rows(
+    /// Check that `split` are f32 tensors with the same row count and walk their row chunks
+    /// (at most one binding each, `extra_cols` more columns also counted): `f(r0, windows)` per
+    /// chunk. Returns the row count.
+    fn for_each_chunk(
         &self,
         op: &str,
         split: &[&GpuTensor],
-        out_cols: usize,
-        f: &dyn Fn(&[GpuTensor]) -> Result<GpuTensor>,
-    ) -> Result<GpuTensor> {
+        extra_cols: Option<usize>,
+        f: &mut dyn FnMut(usize, &[GpuTensor]) -> Result<()>,
+    ) -> Result<usize> {
         let first = split
             .first()
             .ok_or_else(|| Error::gpu(format!("{op}: nothing to split")))?;
@@ -125,14 +125,8 @@ impl GpuBackend {
                 ));
             }
         }
-        let mut out_shape = first.shape().to_vec();
-        match out_shape.last_mut() {
-            Some(l) => *l = out_cols,
-            None => out_shape.push(out_cols),
-        }
-        let out = self.alloc(op, &out_shape)?;
         let mut cols: Vec<usize> = split.iter().map(|t| t.rows_cols().1).collect();
-        cols.push(out_cols);
+        cols.extend(extra_cols);
         let chunk = self.rows_per_chunk(op, &cols)?;
         let mut r0 = 0;
         while r0 < rows {
@@ -141,16 +135,42 @@ impl GpuBackend {
                 .iter()
                 .map(|t| self.window(t, r0, n))
                 .collect::<Result<Vec<_>>>()?;
-            let y = f(&views)?;
+            f(r0, &views)?;
+            r0 += n;
+        }
+        Ok(rows)
+    }
+
+    /// Run a row-local op chunk by chunk: `split` tensors (f32, same row count) are cut into row
+    /// windows and passed to `f` in order; `f` returns the chunk's `[rows, out_cols]` result,
+    /// which lands in the full `[.., out_cols]` output (the first split tensor's leading dims).
+    pub(crate) fn by_rows(
+        &self,
+        op: &str,
+        split: &[&GpuTensor],
+        out_cols: usize,
+        f: &dyn Fn(&[GpuTensor]) -> Result<GpuTensor>,
+    ) -> Result<GpuTensor> {
+        let mut out_shape = split
+            .first()
+            .map(|t| t.shape().to_vec())
+            .unwrap_or_default();
+        match out_shape.last_mut() {
+            Some(l) => *l = out_cols,
+            None => out_shape.push(out_cols),
+        }
+        let out = self.alloc(op, &out_shape)?;
+        self.for_each_chunk(op, split, Some(out_cols), &mut |r0, views| {
+            let n = views[0].rows_cols().0;
+            let y = f(views)?;
             if y.numel() != n * out_cols || y.dtype != DType::F32 {
                 return Err(Error::gpu(format!(
                     "{op}: chunk result {:?} is not [{n}, {out_cols}] f32",
                     y.shape()
                 )));
             }
-            self.copy_into(&y, &out, r0 * out_cols)?;
-            r0 += n;
-        }
+            self.copy_into(&y, &out, r0 * out_cols)
+        })?;
         Ok(out)
     }
 
@@ -162,34 +182,10 @@ impl GpuBackend {
         split: &[&GpuTensor],
         f: &dyn Fn(&[GpuTensor]) -> Result<Vec<GpuTensor>>,
     ) -> Result<Vec<GpuTensor>> {
-        let first = split
-            .first()
-            .ok_or_else(|| Error::gpu(format!("{op}: nothing to split")))?;
-        let (rows, _) = first.rows_cols();
-        for t in split {
-            if t.dtype != DType::F32 || t.rows_cols().0 != rows {
-                return Err(Error::shape(
-                    op,
-                    format!(
-                        "cannot split {:?} by the {rows} rows of {:?}",
-                        t.shape(),
-                        first.shape()
-                    ),
-                ));
-            }
-        }
-        let cols: Vec<usize> = split.iter().map(|t| t.rows_cols().1).collect();
-        let chunk = self.rows_per_chunk(op, &cols)?;
         let mut acc: Option<Vec<GpuTensor>> = None;
-        let mut r0 = 0;
-        while r0 < rows {
-            let n = chunk.min(rows - r0);
-            let views = split
-                .iter()
-                .map(|t| self.window(t, r0, n))
-                .collect::<Result<Vec<_>>>()?;
-            let parts = f(&views)?;
-            acc = Some(match acc {
+        self.for_each_chunk(op, split, None, &mut |_, views| {
+            let parts = f(views)?;
+            acc = Some(match acc.take() {
                 None => parts,
                 Some(a) => a
                     .iter()
@@ -197,9 +193,9 @@ impl GpuBackend {
                     .map(|(x, y)| crate::ops::elementwise::gpu::add(self, x, y))
                     .collect::<Result<Vec<_>>>()?,
             });
-            r0 += n;
-        }
-        acc.ok_or_else(|| Error::shape(op, format!("{:?} has no rows", first.shape())))
+            Ok(())
+        })?;
+        acc.ok_or_else(|| Error::shape(op, "nothing to sum: no rows"))
     }
 
     /// Attention with tensors too large to bind: one batch element at a time, and within it

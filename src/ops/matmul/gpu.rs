@@ -216,6 +216,13 @@ fn subgroup_source(sg: usize, rm: usize, cn: usize, f16: bool, vec: bool) -> Str
         }
     }
     let _ = writeln!(s, "  }}");
+    linear_epilogue(&mut s, sg, rm, cn);
+    s
+}
+
+/// End of both generated linear kernels: bias and guarded stores of the RM × CN accumulators
+/// `a{r}_{c}` (lane column `j0 + c·SG + lane`), then the closing brace.
+fn linear_epilogue(s: &mut String, sg: usize, rm: usize, cn: usize) {
     for c in 0..cn {
         let _ = writeln!(s, "  let jj{c} = j0 + {}u + lane;", c * sg);
         let _ = writeln!(
@@ -234,7 +241,6 @@ fn subgroup_source(sg: usize, rm: usize, cn: usize, f16: bool, vec: bool) -> Str
         let _ = writeln!(s, "  }}");
     }
     let _ = writeln!(s, "}}");
-    s
 }
 
 /// The generated subgroup kernel with x read as `vec4<f32>`: K advances by 4·SG per iteration,
@@ -339,24 +345,7 @@ fn subgroup_xvec_source(sg: usize, rm: usize, cn: usize, f16: bool) -> String {
         }
     }
     let _ = writeln!(s, "  }}");
-    for c in 0..cn {
-        let _ = writeln!(s, "  let jj{c} = j0 + {}u + lane;", c * sg);
-        let _ = writeln!(
-            s,
-            "  var bb{c} = 0.0; if (p.has_bias != 0u && jj{c} < p.n) {{ bb{c} = ldbias(jj{c}); }}"
-        );
-    }
-    for r in 0..rm {
-        let _ = writeln!(s, "  if (i0 + {r}u < p.m) {{");
-        for c in 0..cn {
-            let _ = writeln!(
-                s,
-                "    if (jj{c} < p.n) {{ y[(i0 + {r}u) * p.n + jj{c}] = a{r}_{c} + bb{c}; }}"
-            );
-        }
-        let _ = writeln!(s, "  }}");
-    }
-    let _ = writeln!(s, "}}");
+    linear_epilogue(&mut s, sg, rm, cn);
     s
 }
 
