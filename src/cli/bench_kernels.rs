@@ -18,6 +18,19 @@ struct Row {
     gbps: f64,
 }
 
+impl Row {
+    /// A row from the median time and the op's FLOP and byte counts.
+    fn new(kernel: &str, shape: String, median_ms: f64, flops: f64, bytes: f64) -> Row {
+        Row {
+            kernel: kernel.into(),
+            shape,
+            median_ms,
+            gflops: flops / median_ms / 1e6,
+            gbps: bytes / median_ms / 1e6,
+        }
+    }
+}
+
 fn rand_vec(n: usize, seed: u64) -> Vec<f32> {
     let mut s = seed
         .wrapping_mul(6364136223846793005)
@@ -154,25 +167,19 @@ pub fn run(rest: &[String]) -> Result<i32> {
         let fl = 2.0 * (m * k * n) as f64;
         let by = (m * k * 4 + n * k * 2 + m * n * 4) as f64;
         push(
-            Row {
-                kernel: "matmul_f16".into(),
-                shape: format!("{m}x{k}x{n}"),
-                median_ms: ms,
-                gflops: fl / ms / 1e6,
-                gbps: by / ms / 1e6,
-            },
+            Row::new("matmul_f16", format!("{m}x{k}x{n}"), ms, fl, by),
             json,
         );
         // the same product on the CPU with an optimised sgemm (f32 weights), in the same run
         let cpu_ms = cpu_sgemm_ms(m, k, n, iters);
         push(
-            Row {
-                kernel: "sgemm_cpu".into(),
-                shape: format!("{m}x{k}x{n}"),
-                median_ms: cpu_ms,
-                gflops: fl / cpu_ms / 1e6,
-                gbps: (m * k * 4 + n * k * 4 + m * n * 4) as f64 / cpu_ms / 1e6,
-            },
+            Row::new(
+                "sgemm_cpu",
+                format!("{m}x{k}x{n}"),
+                cpu_ms,
+                fl,
+                (m * k * 4 + n * k * 4 + m * n * 4) as f64,
+            ),
             json,
         );
         if !json {
@@ -195,24 +202,12 @@ pub fn run(rest: &[String]) -> Result<i32> {
         let by = (m * k * 4 + n * k * 2 + m * n * 4) as f64;
         let ms = time_it(&be, iters, &|| be.linear_backward(&dy, &w))?;
         push(
-            Row {
-                kernel: "matmul_dx_f16".into(),
-                shape: format!("{m}x{k}x{n}"),
-                median_ms: ms,
-                gflops: fl / ms / 1e6,
-                gbps: by / ms / 1e6,
-            },
+            Row::new("matmul_dx_f16", format!("{m}x{k}x{n}"), ms, fl, by),
             json,
         );
         let ms = time_it(&be, iters, &|| Ok(be.linear_backward_weight(&dy, &x)?.0))?;
         push(
-            Row {
-                kernel: "matmul_dw".into(),
-                shape: format!("{m}x{k}x{n}"),
-                median_ms: ms,
-                gflops: fl / ms / 1e6,
-                gbps: by / ms / 1e6,
-            },
+            Row::new("matmul_dw", format!("{m}x{k}x{n}"), ms, fl, by),
             json,
         );
     }
@@ -250,13 +245,13 @@ pub fn run(rest: &[String]) -> Result<i32> {
         let fl = if bwd { 14.0 } else { 4.0 } * (lq * lk * h * d) as f64;
         let by = ((2 * lq + 2 * lk) * h * d * 4) as f64 * if bwd { 3.0 } else { 1.0 };
         push(
-            Row {
-                kernel: if bwd { "attention_bwd" } else { "attention" }.into(),
-                shape: format!("{lq}x{lk} h{h} d{d}"),
-                median_ms: ms,
-                gflops: fl / ms / 1e6,
-                gbps: by / ms / 1e6,
-            },
+            Row::new(
+                if bwd { "attention_bwd" } else { "attention" },
+                format!("{lq}x{lk} h{h} d{d}"),
+                ms,
+                fl,
+                by,
+            ),
             json,
         );
     }
@@ -278,13 +273,7 @@ pub fn run(rest: &[String]) -> Result<i32> {
         let fl = 2.0 * (s * c * c * 27) as f64;
         let by = (2 * s * c * 4 + c * c * 27 * 2) as f64;
         push(
-            Row {
-                kernel: "conv3d_k3p1".into(),
-                shape: format!("{r}^3x{c}"),
-                median_ms: ms,
-                gflops: fl / ms / 1e6,
-                gbps: by / ms / 1e6,
-            },
+            Row::new("conv3d_k3p1", format!("{r}^3x{c}"), ms, fl, by),
             json,
         );
     }
