@@ -7,7 +7,6 @@ mod common;
 
 use common::{fixture, scratch_dir};
 use contactgen::flow::rng::Rng;
-use contactgen::models::dinov2::{Dinov2Config, Dinov2Weights};
 use contactgen::models::random::write_tiny_model_dir;
 use contactgen::weights::safetensors::{write_f32, SafeTensors};
 use std::path::{Path, PathBuf};
@@ -21,16 +20,7 @@ fn bin() -> Command {
 fn amodal_dir(name: &str) -> PathBuf {
     let d = scratch_dir(name);
     write_tiny_model_dir(&d, true, 8, 32, 16, &[16, 8, 8], 11).unwrap();
-    let cfg = Dinov2Config {
-        embed_dim: 16,
-        depth: 1,
-        num_heads: 2,
-        mlp_hidden: 32,
-        ..Dinov2Config::vitl14_reg()
-    };
-    Dinov2Weights::random(cfg, 5)
-        .save_hub(&d.join("dinov2_vitl14_reg"))
-        .unwrap();
+    common::write_tiny_dinov2(&d, 5);
     d
 }
 

@@ -9,7 +9,6 @@ mod common;
 use common::{scratch_dir, shared_dir};
 use contactgen::backend::HostData;
 use contactgen::geometry::{point_mesh_distance, read_mesh};
-use contactgen::models::dinov2::{Dinov2Config, Dinov2Weights};
 use contactgen::models::random::write_tiny_model_dir;
 use contactgen::render::{render_cpu, Camera, SceneObject};
 use contactgen::weights::safetensors::{write, HostTensor, SafeTensors};
@@ -44,16 +43,7 @@ fn model_dir(name: &str) -> PathBuf {
         .map(|(n, s, t)| (n.as_str(), s.as_slice(), t.as_host_data()))
         .collect();
     write(&dec, &views).unwrap();
-    let cfg = Dinov2Config {
-        embed_dim: 16,
-        depth: 1,
-        num_heads: 2,
-        mlp_hidden: 32,
-        ..Dinov2Config::vitl14_reg()
-    };
-    Dinov2Weights::random(cfg, 5)
-        .save_hub(&d.join("dinov2_vitl14_reg"))
-        .unwrap();
+    common::write_tiny_dinov2(&d, 5);
     d
 }
 

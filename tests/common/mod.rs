@@ -54,3 +54,19 @@ pub fn assert_close(what: &str, a: &[f32], b: &[f32], tol: f32) {
         b[i]
     );
 }
+
+/// A random 16-wide, 1-block DINOv2-with-registers at 518² saved in the torch-hub layout as
+/// `<dir>/dinov2_vitl14_reg.{safetensors,json}` (the image encoder of tiny test model folders).
+pub fn write_tiny_dinov2(dir: &std::path::Path, seed: u64) {
+    use contactgen::models::dinov2::{Dinov2Config, Dinov2Weights};
+    let cfg = Dinov2Config {
+        embed_dim: 16,
+        depth: 1,
+        num_heads: 2,
+        mlp_hidden: 32,
+        ..Dinov2Config::vitl14_reg()
+    };
+    Dinov2Weights::random(cfg, seed)
+        .save_hub(&dir.join("dinov2_vitl14_reg"))
+        .unwrap();
+}
