@@ -12,7 +12,7 @@
 //! - Backward ops return gradients w.r.t. their inputs (`*_backward`) and, where the op has weights,
 //!   w.r.t. the weights (`*_backward_weight`).
 
-use crate::Result;
+use crate::{Error, Result};
 
 /// Storage type of a tensor's elements.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -138,6 +138,35 @@ pub trait Backend {
     fn slice_last(&self, x: &Self::Tensor, start: usize, len: usize) -> Result<Self::Tensor>;
     /// Concatenate along the last dim (all leading dims equal).
     fn concat_last(&self, xs: &[&Self::Tensor]) -> Result<Self::Tensor>;
+    /// `x[start .. start+len, ...]` along the first (batch) dim. Default: a flat
+    /// [`slice_last`](Self::slice_last) of `x` viewed as `[1, numel]`.
+    fn slice_batch(&self, x: &Self::Tensor, start: usize, len: usize) -> Result<Self::Tensor> {
+        let s = x.shape().to_vec();
+        let b = s.first().copied().unwrap_or(0);
+        if s.is_empty() || start + len > b || len == 0 {
+            return Err(Error::shape(
+                "slice_batch",
+                format!("rows {start}..{} of the first dim of {s:?}", start + len),
+            ));
+        }
+        let per = x.numel() / b;
+        let flat = self.reshape(x, &[1, x.numel()])?;
+        let y = self.slice_last(&flat, start * per, len * per)?;
+        let mut shape = s;
+        shape[0] = len;
+        self.reshape(&y, &shape)
+    }
+    /// Concatenate along the first (batch) dim (all other dims equal). Default: a flat
+    /// [`concat_last`](Self::concat_last) of the inputs viewed as `[1, numel]`.
+    fn concat_batch(&self, xs: &[&Self::Tensor]) -> Result<Self::Tensor> {
+        let shape = batch_concat_shape(xs.iter().map(|x| x.shape()))?;
+        let flat = xs
+            .iter()
+            .map(|x| self.reshape(x, &[1, x.numel()]))
+            .collect::<Result<Vec<_>>>()?;
+        let y = self.concat_last(&flat.iter().collect::<Vec<_>>())?;
+        self.reshape(&y, &shape)
+    }
 
     // ---- elementwise ---------------------------------------------------------------------
     /// `a + b`, where `b`'s shape equals `a`'s or is a suffix of it (broadcast over leading dims).
@@ -413,4 +442,24 @@ pub struct PairSet<T> {
     /// `[U, 3]`: (x row, start, end) into `pairs` per distinct x row.
     pub segs: T,
     pub count: usize,
+}
+
+/// Shape of the concatenation of tensors of `shapes` along their first dim (an error unless
+/// every other dim agrees).
+pub fn batch_concat_shape<'a>(mut shapes: impl Iterator<Item = &'a [usize]>) -> Result<Vec<usize>> {
+    let first = shapes
+        .next()
+        .filter(|s| !s.is_empty())
+        .ok_or_else(|| Error::shape("concat_batch", "nothing to concatenate"))?;
+    let mut out = first.to_vec();
+    for s in shapes {
+        if s.len() != first.len() || s[1..] != first[1..] {
+            return Err(Error::shape(
+                "concat_batch",
+                format!("{s:?} does not match {first:?} past the first dim"),
+            ));
+        }
+        out[0] += s[0];
+    }
+    Ok(out)
 }

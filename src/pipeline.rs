@@ -338,6 +338,10 @@ impl<'b, B: Backend> Reconstructor<'b, B> {
         let t1 = Instant::now();
         let ref_logits = self.decoder.forward(be, &ref_out.x0)?;
         let ref_logits_h = be.download(&ref_logits)?;
+        check_finite(
+            if guided { "reference pass" } else { "sample" },
+            &ref_logits_h,
+        )?;
         let ref_latent_h = be.download(&ref_out.x0)?;
         timings.push(("decode_reference".to_string(), t1.elapsed().as_secs_f64()));
         let logits_shape = ref_logits.shape().to_vec();
@@ -477,6 +481,7 @@ impl<'b, B: Backend> Reconstructor<'b, B> {
         let t3 = Instant::now();
         let logits = self.decoder.forward(be, &guided_out.x0)?;
         let logits_h = be.download(&logits)?;
+        check_finite("guided pass", &logits_h)?;
         let latent_h = be.download(&guided_out.x0)?;
         timings.push(("decode".to_string(), t3.elapsed().as_secs_f64()));
         let energies = self.energies(&guided_out)?;
@@ -543,4 +548,18 @@ fn concat_rows<B: Backend>(be: &B, parts: &[&B::Tensor], c: usize) -> Result<B::
     let refs: Vec<&B::Tensor> = ts.iter().collect();
     let cat = be.concat_last(&refs)?; // [1, c, K·n]
     be.transpose_last2(&cat)
+}
+
+/// Refuse a NaN / infinite occupancy field instead of meshing it (every comparison with NaN is
+/// false, so it would silently read as empty space).
+fn check_finite(pass: &str, logits: &[f32]) -> Result<()> {
+    let bad = logits.iter().filter(|v| !v.is_finite()).count();
+    if bad > 0 {
+        return Err(Error::invalid(format!(
+            "{pass}: {bad} of {} occupancy logits are not finite (NaN or infinite): the flow \
+             model or the decoder diverged on this input",
+            logits.len()
+        )));
+    }
+    Ok(())
 }

@@ -109,7 +109,11 @@ fn bench_model<B: Backend>(
         let m = FlowModel::load(be, &ck)?;
         drop(ck);
         let n = m.expected_cond_len().unwrap_or(1374);
-        let cond = Rng::new(2).normals(n * 1024);
+        let cond = if amodal {
+            amodal_random_cond(2)
+        } else {
+            Rng::new(2).normals(n * 1024)
+        };
         let pc = m.prepare_cond(be, &cond, &[1, n, 1024])?;
         let x = be.upload(&[1, 8, 16, 16, 16], &Rng::new(3).normals(8 * 4096))?;
         be.download(&x)?;
@@ -205,7 +209,7 @@ fn bench_reconstruct<B: Backend>(
         },
         image_cond_model: None,
     };
-    let cond = Rng::new(2).normals(4112 * 1024);
+    let cond = amodal_random_cond(2);
     let mut rng = Rng::new(9);
     let contacts: Vec<[f32; 3]> = (0..k)
         .map(|_| {
@@ -245,4 +249,16 @@ fn bench_reconstruct<B: Backend>(
     }
     let _ = std::fs::remove_dir_all(&dir);
     Ok(rows)
+}
+
+/// A random full-size Amodal3R condition `[1, 4112, 1024]`: normal image tokens, and mask-ratio
+/// rows filled with ratios in [0, 1] (a negative visibility ratio has no key bias ln(w + 1e-6)).
+fn amodal_random_cond(seed: u64) -> Vec<f32> {
+    let c = 1024;
+    let mut cond = Rng::new(seed).normals(4112 * c);
+    let mut rng = Rng::new(seed + 1);
+    for row in cond[crate::models::flow::AMODAL_IMAGE_TOKENS * c..].chunks_mut(c) {
+        row.fill(rng.uniform() as f32);
+    }
+    cond
 }

@@ -42,6 +42,7 @@ contactgen reconstruct [--model DIR] (--image RGB --mask MASK | --cond COND.safe
   --lambda A,B,C         step sizes early/middle/late  --recurrence N,N,N  repetitions per step
   --fine-radius N  --coarse-radius N                   neighbourhood half-widths (10, 2, or the
                          model's pipeline.json contact_guidance)
+  --no-batch-cfg         run CFG's two branches as separate forwards (less memory)
   --mesh-format ply|obj|glb (default ply)   --backend gpu|cpu (default gpu)   --quiet
 ";
 
@@ -68,7 +69,7 @@ pub fn default_model_dir() -> PathBuf {
 }
 
 pub fn run(argv: &[String]) -> Result<i32> {
-    let a = Args::parse(argv, &["quiet", "help", "save-inputs"])?;
+    let a = Args::parse(argv, &["quiet", "help", "save-inputs", "no-batch-cfg"])?;
     if a.flag("help") {
         print!("{HELP}");
         return Ok(0);
@@ -120,6 +121,7 @@ pub fn run(argv: &[String]) -> Result<i32> {
         .transpose()?;
     let rescale: Option<f64> = a.parse_opt("rescale-t")?;
     let sigma_min: Option<f64> = a.parse_opt("sigma-min")?;
+    let no_batch_cfg = a.flag("no-batch-cfg");
     a.finish()?;
 
     // every file is read and checked before any GPU work
@@ -148,6 +150,7 @@ pub fn run(argv: &[String]) -> Result<i32> {
     if let Some(r) = rescale {
         sampler.rescale_t = r;
     }
+    sampler.batch_cfg = !no_batch_cfg;
     if let Some(s) = sigma_min {
         sampler.sigma_min = s;
     }
@@ -346,7 +349,7 @@ pub fn write_outputs(
         "model": model.display().to_string(),
         "seed": rec.seed,
         "preprocessing": rec.preprocessing,
-        "sampler": {"steps": s.steps, "cfg_strength": s.cfg_strength, "cfg_interval": s.cfg_interval,
+        "sampler": {"steps": s.steps, "cfg_strength": s.cfg_strength, "cfg_interval": s.cfg_interval, "batch_cfg": s.batch_cfg,
                     "rescale_t": s.rescale_t, "sigma_min": s.sigma_min},
         "guidance": {"kind": g.kind.name(), "lambda": g.lambda, "repetitions": g.repetitions,
                      "fine_radius": g.fine_radius, "coarse_radius": g.coarse_radius,

@@ -27,6 +27,11 @@ pub struct SamplerParams {
     pub cfg_interval: [f64; 2],
     pub rescale_t: f64,
     pub sigma_min: f64,
+    /// Run CFG's two branches as one batched forward on steps without a DiT backward (the
+    /// reference pass, unguided sampling); an execution choice, not read from `pipeline.json`.
+    /// Same result either way; batching halves the dispatches of self-attention, adaLN and MLP
+    /// and holds both branches' activations at once.
+    pub batch_cfg: bool,
 }
 
 impl SamplerParams {
@@ -38,6 +43,7 @@ impl SamplerParams {
             cfg_interval: [0.5, 1.0],
             rescale_t: 3.0,
             sigma_min: 1e-5,
+            batch_cfg: true,
         }
     }
 
@@ -259,13 +265,22 @@ pub fn sample<B: Backend>(
         let mut energies = Vec::new();
         let mut pred_x0 = None;
         for rep in 0..reps {
-            let out = model.forward(be, &x, &tvec, cond, &taps, tape)?;
-            let mut v = if cfg {
-                let vu = model.forward(be, &x, &tvec, neg, &[], false)?.v;
-                be.axpby((1.0 + w) as f32, &out.v, -w as f32, &vu)?
+            let (out, vu) = if cfg && params.batch_cfg && !tape && neg.is_zero_constant() {
+                let (o, vu) = model.forward_cfg(be, &x, &tvec, cond, neg, &taps)?;
+                (o, Some(vu))
             } else {
-                out.v.clone()
+                let o = model.forward(be, &x, &tvec, cond, &taps, tape)?;
+                let vu = match cfg {
+                    true => Some(model.forward(be, &x, &tvec, neg, &[], false)?.v),
+                    false => None,
+                };
+                (o, vu)
             };
+            let mut v = match &vu {
+                Some(vu) => be.axpby((1.0 + w) as f32, &out.v, -w as f32, vu)?,
+                None => out.v.clone(),
+            };
+            drop(vu);
             let ctx = StepCtx {
                 k,
                 rep,

@@ -59,6 +59,12 @@ impl Backend for GpuBackend {
     fn concat_last(&self, xs: &[&GpuTensor]) -> Result<GpuTensor> {
         layout::gpu::concat_last(self, xs)
     }
+    fn slice_batch(&self, x: &GpuTensor, start: usize, len: usize) -> Result<GpuTensor> {
+        self.slice_batch_copy(x, start, len)
+    }
+    fn concat_batch(&self, xs: &[&GpuTensor]) -> Result<GpuTensor> {
+        self.concat_batch_copy(xs)
+    }
 
     fn add(&self, a: &GpuTensor, b: &GpuTensor) -> Result<GpuTensor> {
         if a.shape() == b.shape() && self.oversized(&[a]) {

@@ -83,6 +83,59 @@ impl GpuBackend {
         Ok(rows)
     }
 
+    /// [`Backend::slice_batch`](crate::backend::Backend::slice_batch) by one buffer copy (no
+    /// binding, so any size): f32 tensors only.
+    pub(crate) fn slice_batch_copy(
+        &self,
+        x: &GpuTensor,
+        start: usize,
+        len: usize,
+    ) -> Result<GpuTensor> {
+        let s = x.shape().to_vec();
+        let b = s.first().copied().unwrap_or(0);
+        if x.dtype != DType::F32 || s.is_empty() || len == 0 || start + len > b {
+            return Err(Error::shape(
+                "slice_batch",
+                format!(
+                    "rows {start}..{} of the first dim of {s:?} ({:?}; f32 only)",
+                    start + len,
+                    x.dtype
+                ),
+            ));
+        }
+        let per = x.numel() / b;
+        let mut shape = s;
+        shape[0] = len;
+        let view = GpuTensor {
+            buf: x.buf.clone(),
+            offset: x.offset + start * per,
+            shape: shape.clone(),
+            dtype: x.dtype,
+        };
+        let y = self.alloc("slice_batch", &shape)?;
+        self.copy_into(&view, &y, 0)?;
+        Ok(y)
+    }
+
+    /// [`Backend::concat_batch`](crate::backend::Backend::concat_batch) by buffer copies: f32
+    /// tensors only.
+    pub(crate) fn concat_batch_copy(&self, xs: &[&GpuTensor]) -> Result<GpuTensor> {
+        let shape = crate::backend::batch_concat_shape(xs.iter().map(|x| x.shape()))?;
+        if let Some(x) = xs.iter().find(|x| x.dtype != DType::F32) {
+            return Err(Error::shape(
+                "concat_batch",
+                format!("{:?} is {:?}; f32 only", x.shape(), x.dtype),
+            ));
+        }
+        let y = self.alloc("concat_batch", &shape)?;
+        let mut at = 0;
+        for x in xs {
+            self.copy_into(x, &y, at)?;
+            at += x.numel();
+        }
+        Ok(y)
+    }
+
     /// Copy all of `src` into `dst` starting at element `at` (f32 words) of `dst`'s window.
     fn copy_into(&self, src: &GpuTensor, dst: &GpuTensor, at: usize) -> Result<()> {
         let mut rec = self.rec.borrow_mut();

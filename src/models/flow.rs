@@ -150,6 +150,13 @@ pub struct PreparedCond<B: Backend> {
     pub batch: usize,
 }
 
+impl<B: Backend> PreparedCond<B> {
+    /// Whether this is [`FlowModel::zero_cond`]'s constant zero condition.
+    pub fn is_zero_constant(&self) -> bool {
+        self.constant.is_some()
+    }
+}
+
 /// What one block's forward keeps for its backward (recomputed from the block input).
 struct BlockTape<B: Backend> {
     x0: B::Tensor,
@@ -379,6 +386,15 @@ impl<B: Backend> FlowModel<B> {
             ));
         }
         let (b, n) = (shape[0], shape[1]);
+        if let Some(i) = cond.iter().position(|v| !v.is_finite()) {
+            return Err(Error::invalid(format!(
+                "flow condition: value {} at batch {}, token {}, channel {} is not finite",
+                cond[i],
+                i / (n * cc),
+                (i / cc) % n,
+                i % cc
+            )));
+        }
         let c = self.cfg.model_channels;
         let mut cross_kv = Vec::new();
         let mut mask_kv = Vec::new();
@@ -409,6 +425,16 @@ impl<B: Backend> FlowModel<B> {
                 }
                 for j in 0..AMODAL_MASK_TOKENS {
                     let w = cond[base + (AMODAL_IMAGE_TOKENS + j) * cc];
+                    // a ratio of mask pixels; ln(w + 1e-6) of a negative w would be NaN and
+                    // poison every cross-attention silently
+                    if !(0.0..=1.0).contains(&w) {
+                        return Err(Error::invalid(format!(
+                            "Amodal3R condition: visibility ratio {w} at batch {bi}, token {} \
+                             (channel 0 of rows {AMODAL_IMAGE_TOKENS}..{}) is outside [0, 1]",
+                            AMODAL_IMAGE_TOKENS + j,
+                            AMODAL_IMAGE_TOKENS + AMODAL_MASK_TOKENS
+                        )));
+                    }
                     bias.push((w + 1e-6).ln());
                 }
             }
@@ -489,7 +515,31 @@ impl<B: Backend> FlowModel<B> {
         })
     }
 
-    /// One block forward; with `keep`, returns what its backward needs.
+    /// The MLP half of block `i`, forward only: `x3 + gate_mlp ⊙ mlp(modulate(LN(x3)))`.
+    fn mlp_residual(&self, be: &B, i: usize, x3: &B::Tensor, m: &Mods<B>) -> Result<B::Tensor> {
+        let blk = &self.blocks[i];
+        let h4 = be.layer_norm(x3, None, None, 1e-6)?;
+        let m4 = be.modulate(&h4, &m.shift_mlp, &m.scale_mlp)?;
+        let g = be.act(Act::GeluTanh, &blk.mlp0.fwd(be, &m4)?)?;
+        let f2 = blk.mlp2.fwd(be, &g)?;
+        be.gated_residual(x3, &m.gate_mlp, &f2)
+    }
+
+    /// The cross-attentions of the zero condition: `x + to_out(v(0))` (+ the occlusion one).
+    fn constant_cross(&self, be: &B, x1: &B::Tensor, cst: &ConstantCross<B>) -> Result<B::Tensor> {
+        let (cross, mask) = cst;
+        let x3 = be.add(x1, cross)?;
+        match mask {
+            Some(mk) => be.add(&x3, mk),
+            None => Ok(x3),
+        }
+    }
+
+    /// One block forward; with `keep`, returns what its backward needs. With `neg` (CFG
+    /// batched, forward only), `x0` holds `cond.batch` conditional rows followed by the same
+    /// number of rows for the zero condition `neg`: self-attention and MLP run on the whole
+    /// batch, each half gets its own cross-attentions.
+    #[allow(clippy::too_many_arguments)]
     fn block_fwd(
         &self,
         be: &B,
@@ -497,6 +547,7 @@ impl<B: Backend> FlowModel<B> {
         x0: &B::Tensor,
         m: &Mods<B>,
         cond: &PreparedCond<B>,
+        neg: Option<&PreparedCond<B>>,
         keep: bool,
     ) -> Result<(B::Tensor, Option<BlockTape<B>>)> {
         let blk = &self.blocks[i];
@@ -516,24 +567,35 @@ impl<B: Backend> FlowModel<B> {
         };
         let a = be.attention(&qn, &kn, &v, heads, None, scale)?;
         let o = blk.sa_out.fwd(be, &a)?;
-        let x1 = be.gated_residual(x0, &m.gate_msa, &o)?;
+        let x1_all = be.gated_residual(x0, &m.gate_msa, &o)?;
+        if (neg.is_some() || cond.constant.is_some()) && keep {
+            return Err(Error::invalid(
+                "flow forward: the constant zero condition cannot record a backward tape",
+            ));
+        }
+        // CFG batched: the zero condition's half gets its constant cross-attention outputs
+        let (x1, x3_neg) = match neg {
+            Some(ng) => {
+                let cst = ng.constant.as_ref().ok_or_else(|| {
+                    Error::invalid("flow forward_cfg: the negative condition is not zero_cond")
+                })?;
+                let b = cond.batch;
+                let x1u = be.slice_batch(&x1_all, b, b)?;
+                (
+                    be.slice_batch(&x1_all, 0, b)?,
+                    Some(self.constant_cross(be, &x1u, &cst[i])?),
+                )
+            }
+            None => (x1_all, None),
+        };
         // image cross-attention (no modulation, no gate)
         if let Some(cst) = &cond.constant {
-            if keep {
-                return Err(Error::invalid(
-                    "flow forward: the constant zero condition cannot record a backward tape",
-                ));
-            }
-            let (cross, mask) = &cst[i];
-            let mut x3 = be.add(&x1, cross)?;
-            if let Some(mk) = mask {
-                x3 = be.add(&x3, mk)?;
-            }
-            let h4 = be.layer_norm(&x3, None, None, 1e-6)?;
-            let m4 = be.modulate(&h4, &m.shift_mlp, &m.scale_mlp)?;
-            let g = be.act(Act::GeluTanh, &blk.mlp0.fwd(be, &m4)?)?;
-            let f2 = blk.mlp2.fwd(be, &g)?;
-            return Ok((be.gated_residual(&x3, &m.gate_mlp, &f2)?, None));
+            let x3 = self.constant_cross(be, &x1, &cst[i])?;
+            let x3 = match &x3_neg {
+                Some(u) => be.concat_batch(&[&x3, u])?,
+                None => x3,
+            };
+            return Ok((self.mlp_residual(be, i, &x3, m)?, None));
         }
         let h2 = be.layer_norm(&x1, Some(&blk.norm2_w), Some(&blk.norm2_b), 1e-6)?;
         let cq = blk.cross.to_q.fwd(be, &h2)?;
@@ -556,6 +618,11 @@ impl<B: Backend> FlowModel<B> {
             }
             None => (x2.clone(), None, None, None),
         };
+        if let Some(u) = &x3_neg {
+            // forward only (no tape): the MLP runs on both halves
+            let x3 = be.concat_batch(&[&x3, u])?;
+            return Ok((self.mlp_residual(be, i, &x3, m)?, None));
+        }
         // MLP
         let h4 = be.layer_norm(&x3, None, None, 1e-6)?;
         let m4 = be.modulate(&h4, &m.shift_mlp, &m.scale_mlp)?;
@@ -728,6 +795,60 @@ impl<B: Backend> FlowModel<B> {
         taps: &[usize],
         record: bool,
     ) -> Result<FlowOutput<B>> {
+        self.forward_impl(be, x, t, cond, None, taps, record)
+    }
+
+    /// Both CFG branches in one batched forward pass (no tape): `x [B, ...]` runs once with
+    /// `cond` and once with the zero condition `neg` (from [`zero_cond`](Self::zero_cond)) as
+    /// one batch of 2B, sharing every self-attention, MLP and adaLN dispatch; each half gets its
+    /// own cross-attentions. Returns the conditional output (velocity and `taps`, batch B) and
+    /// the unconditional velocity. Same values as two [`forward`](Self::forward) calls.
+    pub fn forward_cfg(
+        &self,
+        be: &B,
+        x: &B::Tensor,
+        t: &[f32],
+        cond: &PreparedCond<B>,
+        neg: &PreparedCond<B>,
+        taps: &[usize],
+    ) -> Result<(FlowOutput<B>, B::Tensor)> {
+        let b = x.shape().first().copied().unwrap_or(0);
+        if neg.batch != cond.batch || !neg.is_zero_constant() || cond.is_zero_constant() {
+            return Err(Error::invalid(
+                "flow forward_cfg: needs a prepared condition and the zero condition of its batch",
+            ));
+        }
+        let xx = be.concat_batch(&[x, x])?;
+        let tt: Vec<f32> = t.iter().chain(t).copied().collect();
+        let out = self.forward_impl(be, &xx, &tt, cond, Some(neg), taps, false)?;
+        let vc = be.slice_batch(&out.v, 0, b)?;
+        let vu = be.slice_batch(&out.v, b, b)?;
+        let block_out = out
+            .block_out
+            .iter()
+            .map(|o| o.as_ref().map(|h| be.slice_batch(h, 0, b)).transpose())
+            .collect::<Result<Vec<_>>>()?;
+        Ok((
+            FlowOutput {
+                v: vc,
+                block_out,
+                tape: None,
+            },
+            vu,
+        ))
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn forward_impl(
+        &self,
+        be: &B,
+        x: &B::Tensor,
+        t: &[f32],
+        cond: &PreparedCond<B>,
+        neg: Option<&PreparedCond<B>>,
+        taps: &[usize],
+        record: bool,
+    ) -> Result<FlowOutput<B>> {
         let r = self.cfg.resolution;
         let n = self.tokens();
         let cin = self.cfg.in_channels;
@@ -745,10 +866,11 @@ impl<B: Backend> FlowModel<B> {
                 format!("t has {} values for batch {b}", t.len()),
             ));
         }
-        if cond.batch != b {
+        let cond_rows = cond.batch * if neg.is_some() { 2 } else { 1 };
+        if cond_rows != b {
             return Err(Error::shape(
                 "flow forward",
-                format!("condition batch {} for x batch {b}", cond.batch),
+                format!("condition batch {cond_rows} for x batch {b}"),
             ));
         }
         if let Some(&bad) = taps.iter().find(|&&i| i >= self.cfg.num_blocks) {
@@ -769,7 +891,7 @@ impl<B: Backend> FlowModel<B> {
             if record {
                 block_in.push(h.clone());
             }
-            let (h_next, _) = self.block_fwd(be, i, &h, &m, cond, false)?;
+            let (h_next, _) = self.block_fwd(be, i, &h, &m, cond, neg, false)?;
             h = h_next;
             if taps.contains(&i) {
                 *out = Some(h.clone());
@@ -846,7 +968,8 @@ impl<B: Backend> FlowModel<B> {
             dtemb_act: None,
         };
         for i in (0..self.cfg.num_blocks).rev() {
-            let (_, tp) = self.block_fwd(be, i, &tape.block_in[i], &tape.mods[i], cond, true)?;
+            let (_, tp) =
+                self.block_fwd(be, i, &tape.block_in[i], &tape.mods[i], cond, None, true)?;
             let tp = tp.ok_or_else(|| Error::invalid("flow backward: block tape missing"))?;
             dh = self.block_bwd(be, i, &tp, &tape.mods[i], cond, &dh, Some(&mut acc))?;
         }
@@ -935,7 +1058,8 @@ impl<B: Backend> FlowModel<B> {
                 }
             }
             let Some(d) = dh.take() else { continue };
-            let (_, tp) = self.block_fwd(be, i, &tape.block_in[i], &tape.mods[i], cond, true)?;
+            let (_, tp) =
+                self.block_fwd(be, i, &tape.block_in[i], &tape.mods[i], cond, None, true)?;
             let tp = tp.expect("kept");
             dh = Some(self.block_bwd(be, i, &tp, &tape.mods[i], cond, &d, None)?);
         }
