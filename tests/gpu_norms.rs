@@ -86,3 +86,44 @@ fn norm_shape_errors() {
     assert!(be.layer_norm(&x, Some(&w), None, 1e-6).is_err());
     assert!(be.head_l2_norm(&x, &w).is_err());
 }
+
+/// LayerNorm forward (affine, f16 weight), backward with and without weight, on `[r, c]`.
+fn ln_outputs<B: contactgen::Backend>(be: &B, r: usize, c: usize) -> Vec<Vec<f32>> {
+    use contactgen::HostData;
+    let go = || -> contactgen::Result<Vec<Vec<f32>>> {
+        let xs: Vec<f32> = rnd(r * c, 11).iter().map(|v| v * 2.0 - 0.3).collect();
+        let x = be.upload(&[r, c], &xs)?;
+        let w = be.upload_weight(&[c], HostData::F16(&f16s(&rnd(c, 12))))?;
+        let b = be.upload_weight(&[c], HostData::F32(&rnd(c, 13)))?;
+        let dy = be.upload(&[r, c], &rnd(r * c, 14))?;
+        Ok(vec![
+            be.download(&be.layer_norm(&x, Some(&w), Some(&b), 1e-6)?)?,
+            be.download(&be.layer_norm_backward(&x, Some(&w), &dy, 1e-6)?)?,
+            be.download(&be.layer_norm_backward(&x, None, &dy, 1e-6)?)?,
+        ])
+    };
+    go().unwrap_or_else(|e| panic!("layer norm {r}x{c} on {}: {e}", be.name()))
+}
+
+/// Both LayerNorm row kernels (the subgroup-per-row `_sg` variant the subgroup path uses, and
+/// the workgroup-reduction one of the tiled path) against the CPU reference, for rows shorter
+/// than a subgroup, odd widths and the model width.
+#[test]
+fn layer_norm_kernels_of_both_paths() {
+    use contactgen::gpu::{GpuBackend, MatmulPath};
+    let gpu = GpuBackend::new().unwrap();
+    let mut paths = vec![MatmulPath::Tiled];
+    if gpu.set_matmul_path(MatmulPath::Subgroup).is_ok() {
+        paths.push(MatmulPath::Subgroup);
+    }
+    for path in paths {
+        gpu.set_matmul_path(path).unwrap();
+        for (r, c) in [(5, 3), (33, 203), (9, 1024)] {
+            let g = ln_outputs(&gpu, r, c);
+            let want = ln_outputs(&contactgen::ops::CpuBackend, r, c);
+            for (i, (a, b)) in g.iter().zip(&want).enumerate() {
+                common::assert_close(&format!("{path:?} {r}x{c} output {i}"), a, b, 1e-5);
+            }
+        }
+    }
+}

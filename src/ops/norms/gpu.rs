@@ -2,7 +2,7 @@
 //! LayerNorm of `[B, C, D, H, W]` volumes (+ gradients), per-head L2 norm (+ gradient).
 
 use crate::backend::TensorInfo;
-use crate::gpu::{f16_const, Access, GpuBackend, GpuTensor, Kernel, Params};
+use crate::gpu::{f16_const, Access, GpuBackend, GpuTensor, Kernel, MatmulPath, Params};
 use crate::{Error, Result};
 
 pub const SRC: &str = include_str!("../../../kernels/norms.wgsl");
@@ -11,6 +11,20 @@ const W: Access = Access::ReadWrite;
 
 fn defs(w: Option<&GpuTensor>, b: Option<&GpuTensor>) -> String {
     f16_const("W_F16", w) + &f16_const("B_F16", b)
+}
+
+/// The LayerNorm row kernel `entry`: on the subgroup path (llvmpipe-like adapters, fixed
+/// subgroup size) its `_sg` variant, one subgroup per row with `subgroupAdd` reductions and no
+/// workgroup barriers; else the 64-invocation workgroup reduction. Both: one workgroup per row.
+fn ln_kernel(be: &GpuBackend, entry: &'static str, defs: String) -> Kernel<'static> {
+    const RW: &[Access] = &[R, R, R, W];
+    match (be.matmul_path(), be.ctx.fixed_subgroup_size()) {
+        (MatmulPath::Subgroup, Some(sg)) => {
+            let e = if entry == "ln_fwd" { "ln_fwd_sg" } else { "ln_bwd_sg" };
+            Kernel::new("norms", SRC, e, RW).defs(format!("const SG: u32 = {sg}u;\n{defs}"))
+        }
+        _ => Kernel::new("norms", SRC, entry, RW).defs(defs),
+    }
 }
 
 fn check_vec(op: &str, name: &str, t: Option<&GpuTensor>, c: usize, x: &[usize]) -> Result<()> {
@@ -50,7 +64,7 @@ pub fn layer_norm(
     check_vec(op, "b", b, c, x.shape())?;
     let d = be.dummy()?;
     let y = be.alloc(op, x.shape())?;
-    let k = Kernel::new("norms", SRC, "ln_fwd", &[R, R, R, W]).defs(defs(w, b));
+    let k = ln_kernel(be, "ln_fwd", defs(w, b));
     let p = Params::new()
         .u(rows)
         .u(c)
@@ -89,7 +103,7 @@ pub fn layer_norm_backward(
     check_vec(op, "w", w, c, x.shape())?;
     let d = be.dummy()?;
     let dx = be.alloc(op, x.shape())?;
-    let k = Kernel::new("norms", SRC, "ln_bwd", &[R, R, R, W]).defs(defs(w, None));
+    let k = ln_kernel(be, "ln_bwd", defs(w, None));
     let p = Params::new().u(rows).u(c).f(eps).u(w.is_some() as usize);
     be.dispatch(&k, &p, &[x, w.unwrap_or(&d), dy, &dx], be.groups(rows))?;
     Ok(dx)
