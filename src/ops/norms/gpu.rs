@@ -20,7 +20,11 @@ fn ln_kernel(be: &GpuBackend, entry: &'static str, defs: String) -> Kernel<'stat
     const RW: &[Access] = &[R, R, R, W];
     match (be.matmul_path(), be.ctx.fixed_subgroup_size()) {
         (MatmulPath::Subgroup, Some(sg)) => {
-            let e = if entry == "ln_fwd" { "ln_fwd_sg" } else { "ln_bwd_sg" };
+            let e = if entry == "ln_fwd" {
+                "ln_fwd_sg"
+            } else {
+                "ln_bwd_sg"
+            };
             Kernel::new("norms", SRC, e, RW).defs(format!("const SG: u32 = {sg}u;\n{defs}"))
         }
         _ => Kernel::new("norms", SRC, entry, RW).defs(defs),
