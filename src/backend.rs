@@ -119,6 +119,10 @@ pub trait Backend {
     }
     /// Reset the peak of [`Backend::memory_stats`] to the current allocation.
     fn reset_peak_memory(&self) {}
+    /// Release cached free device memory (the GPU backend's buffer pool, which reuses buffers
+    /// of the same size only): called between pipeline stages whose tensors differ in size, so
+    /// one stage's leftovers do not add to the next stage's peak. No-op on the CPU.
+    fn trim_memory(&self) {}
     /// Submit pending work (no-op on the CPU).
     fn flush(&self) -> Result<()> {
         Ok(())

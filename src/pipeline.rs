@@ -335,6 +335,8 @@ impl<'b, B: Backend> Reconstructor<'b, B> {
             ref_secs,
         ));
         profiler::set_stage("decoder");
+        // stages allocate tensors of different sizes: free the pool between them
+        be.trim_memory();
         let t1 = Instant::now();
         let ref_logits = self.decoder.forward(be, &ref_out.x0)?;
         let ref_logits_h = be.download(&ref_logits)?;
@@ -373,6 +375,7 @@ impl<'b, B: Backend> Reconstructor<'b, B> {
 
         // drag sources on the binary reference
         profiler::set_stage("guided pass");
+        be.trim_memory();
         let fine = logits_shape[2];
         let coarse = self.flow.cfg.resolution;
         let occ: Vec<bool> = ref_logits_h.iter().map(|&l| l > 0.0).collect();
@@ -478,6 +481,7 @@ impl<'b, B: Backend> Reconstructor<'b, B> {
         }
         timings.push(("guided_pass".to_string(), secs));
         profiler::set_stage("decoder");
+        be.trim_memory();
         let t3 = Instant::now();
         let logits = self.decoder.forward(be, &guided_out.x0)?;
         let logits_h = be.download(&logits)?;

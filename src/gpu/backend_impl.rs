@@ -373,4 +373,8 @@ impl Backend for GpuBackend {
     fn reset_peak_memory(&self) {
         self.reset_peak();
     }
+
+    fn trim_memory(&self) {
+        self.trim_pool();
+    }
 }

@@ -518,10 +518,15 @@ impl<B: Backend> FlowModel<B> {
     /// The MLP half of block `i`, forward only: `x3 + gate_mlp ⊙ mlp(modulate(LN(x3)))`.
     fn mlp_residual(&self, be: &B, i: usize, x3: &B::Tensor, m: &Mods<B>) -> Result<B::Tensor> {
         let blk = &self.blocks[i];
-        let h4 = be.layer_norm(x3, None, None, 1e-6)?;
-        let m4 = be.modulate(&h4, &m.shift_mlp, &m.scale_mlp)?;
+        let m4 = be.modulate(
+            &be.layer_norm(x3, None, None, 1e-6)?,
+            &m.shift_mlp,
+            &m.scale_mlp,
+        )?;
         let g = be.act(Act::GeluTanh, &blk.mlp0.fwd(be, &m4)?)?;
+        drop(m4);
         let f2 = blk.mlp2.fwd(be, &g)?;
+        drop(g);
         be.gated_residual(x3, &m.gate_mlp, &f2)
     }
 
@@ -554,25 +559,32 @@ impl<B: Backend> FlowModel<B> {
         let c = self.cfg.model_channels;
         let heads = self.cfg.num_heads;
         let scale = 1.0 / (self.head_dim() as f32).sqrt();
-        // self-attention
-        let h1 = be.layer_norm(x0, None, None, 1e-6)?;
-        let m1 = be.modulate(&h1, &m.shift_msa, &m.scale_msa)?;
-        let qkv = blk.to_qkv.fwd(be, &m1)?;
-        let q = be.slice_last(&qkv, 0, c)?;
-        let k = be.slice_last(&qkv, c, c)?;
-        let v = be.slice_last(&qkv, 2 * c, c)?;
-        let (qn, kn) = match (&blk.q_gamma, &blk.k_gamma) {
-            (Some(gq), Some(gk)) => (be.head_l2_norm(&q, gq)?, be.head_l2_norm(&k, gk)?),
-            _ => (q.clone(), k.clone()),
-        };
-        let a = be.attention(&qn, &kn, &v, heads, None, scale)?;
-        let o = blk.sa_out.fwd(be, &a)?;
-        let x1_all = be.gated_residual(x0, &m.gate_msa, &o)?;
         if (neg.is_some() || cond.constant.is_some()) && keep {
             return Err(Error::invalid(
                 "flow forward: the constant zero condition cannot record a backward tape",
             ));
         }
+        // Each part below runs in its own scope and hands on only its output (and, with
+        // `keep`, what the tape needs), so a forward-only pass holds one part's intermediates at
+        // a time, not the whole block's.
+        // self-attention
+        let (x1_all, sa) = {
+            let h1 = be.layer_norm(x0, None, None, 1e-6)?;
+            let m1 = be.modulate(&h1, &m.shift_msa, &m.scale_msa)?;
+            let qkv = blk.to_qkv.fwd(be, &m1)?;
+            let q = be.slice_last(&qkv, 0, c)?;
+            let k = be.slice_last(&qkv, c, c)?;
+            let v = be.slice_last(&qkv, 2 * c, c)?;
+            drop(qkv);
+            let (qn, kn) = match (&blk.q_gamma, &blk.k_gamma) {
+                (Some(gq), Some(gk)) => (be.head_l2_norm(&q, gq)?, be.head_l2_norm(&k, gk)?),
+                _ => (q.clone(), k.clone()),
+            };
+            let a = be.attention(&qn, &kn, &v, heads, None, scale)?;
+            let o = blk.sa_out.fwd(be, &a)?;
+            let x1 = be.gated_residual(x0, &m.gate_msa, &o)?;
+            (x1, keep.then_some((h1, m1, a, o, q, k, qn, kn, v)))
+        };
         // CFG batched: the zero condition's half gets its constant cross-attention outputs
         let (x1, x3_neg) = match neg {
             Some(ng) => {
@@ -597,40 +609,47 @@ impl<B: Backend> FlowModel<B> {
             };
             return Ok((self.mlp_residual(be, i, &x3, m)?, None));
         }
-        let h2 = be.layer_norm(&x1, Some(&blk.norm2_w), Some(&blk.norm2_b), 1e-6)?;
-        let cq = blk.cross.to_q.fwd(be, &h2)?;
-        let (ck, cv) = &self.cross_kv(be, cond, i)?;
-        let ca = be.attention(&cq, ck, cv, heads, cond.key_bias.as_ref(), scale)?;
-        let x2 = be.add(&x1, &blk.cross.to_out.fwd(be, &ca)?)?;
+        let (x2, ct) = {
+            let h2 = be.layer_norm(&x1, Some(&blk.norm2_w), Some(&blk.norm2_b), 1e-6)?;
+            let cq = blk.cross.to_q.fwd(be, &h2)?;
+            let (ck, cv) = self.cross_kv(be, cond, i)?;
+            let ca = be.attention(&cq, &ck, &cv, heads, cond.key_bias.as_ref(), scale)?;
+            let x2 = be.add(&x1, &blk.cross.to_out.fwd(be, &ca)?)?;
+            (x2, keep.then_some((h2, cq, ca)))
+        };
         // occlusion cross-attention (Amodal3R)
-        let (x3, mq, h3, mo) = match &blk.mask {
+        let (x3, mt) = match &blk.mask {
             Some(ma) => {
                 let h3 = be.layer_norm(&x2, None, None, 1e-6)?;
                 let mq = ma.to_q.fwd(be, &h3)?;
-                let (mk, mv) = &self.mask_kv(be, cond, i)?;
-                let mo = be.attention(&mq, mk, mv, heads, None, scale)?;
-                (
-                    be.add(&x2, &ma.to_out.fwd(be, &mo)?)?,
-                    Some(mq),
-                    Some(h3),
-                    Some(mo),
-                )
+                let (mk, mv) = self.mask_kv(be, cond, i)?;
+                let mo = be.attention(&mq, &mk, &mv, heads, None, scale)?;
+                let x3 = be.add(&x2, &ma.to_out.fwd(be, &mo)?)?;
+                (x3, keep.then_some((Some(mq), Some(h3), Some(mo))))
             }
-            None => (x2.clone(), None, None, None),
+            None => (x2.clone(), keep.then_some((None, None, None))),
         };
-        if let Some(u) = &x3_neg {
-            // forward only (no tape): the MLP runs on both halves
-            let x3 = be.concat_batch(&[&x3, u])?;
+        if !keep {
+            // forward only: the MLP, on both halves when CFG is batched
+            drop((x1, x2));
+            let x3 = match &x3_neg {
+                Some(u) => be.concat_batch(&[&x3, u])?,
+                None => x3,
+            };
             return Ok((self.mlp_residual(be, i, &x3, m)?, None));
         }
-        // MLP
+        // MLP, keeping its intermediates for the tape
         let h4 = be.layer_norm(&x3, None, None, 1e-6)?;
         let m4 = be.modulate(&h4, &m.shift_mlp, &m.scale_mlp)?;
         let f1 = blk.mlp0.fwd(be, &m4)?;
         let g = be.act(Act::GeluTanh, &f1)?;
         let f2 = blk.mlp2.fwd(be, &g)?;
         let x4 = be.gated_residual(&x3, &m.gate_mlp, &f2)?;
-        let tape = keep.then(|| BlockTape {
+        let missing = || Error::invalid("flow forward: block tape parts missing");
+        let (h1, m1, a, o, q, k, qn, kn, v) = sa.ok_or_else(missing)?;
+        let (h2, cq, ca) = ct.ok_or_else(missing)?;
+        let (mq, h3, mo) = mt.ok_or_else(missing)?;
+        let tape = BlockTape {
             x0: x0.clone(),
             h1,
             m1,
@@ -655,8 +674,8 @@ impl<B: Backend> FlowModel<B> {
             mq,
             x3,
             f1,
-        });
-        Ok((x4, tape))
+        };
+        Ok((x4, Some(tape)))
     }
 
     /// Gradient of one block w.r.t. its input, given the gradient on its output. With `acc`,
