@@ -35,6 +35,7 @@ contactgen reconstruct [--model DIR] (--image RGB --mask MASK | --cond COND.safe
   --dinov2 PATH          DINOv2 weights (.pth, .safetensors or HF folder; default: in --model)
   --save-inputs          write the 518² image and masks fed to the networks into --out
   --cond FILE            instead of an image: safetensors holding `cond` [1, N, C]
+                         (Amodal3R: N = 4112; rows 1374.. hold mask ratios in [0, 1])
   --contacts FILE        text, one `x y z` per line (unit frame), # comments; none = unguided
   --guidance KIND        none | voxel | latent | feature (default feature)
   --seed N               noise seed (default 42)      --noise FILE   `noise` [1,8,R,R,R] instead
