@@ -1,5 +1,7 @@
-// Norms family: LayerNorm over the last dim (one 64-invocation workgroup per row, or one
-// subgroup per row on llvmpipe-like adapters (`*_sg`); two-pass mean / variance in f32), its input and weight gradients; channel LayerNorm of [B, C, S] volumes
+// Norms family: LayerNorm over the last dim (one workgroup of LN_WG invocations per row, summing
+// with the host-chosen `row_sum`: `wg_sum` over 64 invocations, or `subgroupAdd` over one
+// subgroup on llvmpipe-like adapters, where every barrier switches between subgroups; two-pass
+// mean / variance in f32), its input and weight gradients; channel LayerNorm of [B, C, S] volumes
 // (one invocation per voxel, reducing over C with stride S) and gradients; the per-head L2 norm
 // × gamma · √D and its gradient.
 // Weights (w, b, gamma) are u32 words: f32 bits, or two f16 halves per word when the host
@@ -42,19 +44,19 @@ fn ldb(i: u32) -> f32 {
     if (B_F16) { let v = unpack2x16float(b[i >> 1u]); return select(v.x, v.y, (i & 1u) == 1u); }
     return bitcast<f32>(b[i]);
 }
-@compute @workgroup_size(64)
+@compute @workgroup_size(LN_WG)
 fn ln_fwd(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
           @builtin(local_invocation_index) lid: u32) {
     let r = wid.x + wid.y * nwg.x;
     if (r >= p.rows) { return; }
     let base = r * p.c;
     var s = 0.0;
-    for (var j = lid; j < p.c; j += WG) { s += x[base + j]; }
-    let mean = wg_sum(lid, s) / f32(p.c);
+    for (var j = lid; j < p.c; j += LN_WG) { s += x[base + j]; }
+    let mean = row_sum(lid, s) / f32(p.c);
     var v = 0.0;
-    for (var j = lid; j < p.c; j += WG) { let d = x[base + j] - mean; v += d * d; }
-    let rstd = inverseSqrt(wg_sum(lid, v) / f32(p.c) + p.eps);
-    for (var j = lid; j < p.c; j += WG) {
+    for (var j = lid; j < p.c; j += LN_WG) { let d = x[base + j] - mean; v += d * d; }
+    let rstd = inverseSqrt(row_sum(lid, v) / f32(p.c) + p.eps);
+    for (var j = lid; j < p.c; j += LN_WG) {
         var o = (x[base + j] - mean) * rstd;
         if (p.has_w != 0u) { o = o * ldw(j); }
         if (p.has_b != 0u) { o = o + ldb(j); }
@@ -78,7 +80,7 @@ fn gw(j: u32) -> f32 {
     if (p.has_w != 0u) { return ldw(j); }
     return 1.0;
 }
-@compute @workgroup_size(64)
+@compute @workgroup_size(LN_WG)
 fn ln_bwd(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
           @builtin(local_invocation_index) lid: u32) {
     let r = wid.x + wid.y * nwg.x;
@@ -86,104 +88,21 @@ fn ln_bwd(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: v
     let base = r * p.c;
     let cf = f32(p.c);
     var s = 0.0;
-    for (var j = lid; j < p.c; j += WG) { s += x[base + j]; }
-    let mean = wg_sum(lid, s) / cf;
+    for (var j = lid; j < p.c; j += LN_WG) { s += x[base + j]; }
+    let mean = row_sum(lid, s) / cf;
     var v = 0.0;
-    for (var j = lid; j < p.c; j += WG) { let d = x[base + j] - mean; v += d * d; }
-    let rstd = inverseSqrt(wg_sum(lid, v) / cf + p.eps);
+    for (var j = lid; j < p.c; j += LN_WG) { let d = x[base + j] - mean; v += d * d; }
+    let rstd = inverseSqrt(row_sum(lid, v) / cf + p.eps);
     var sg = 0.0;
     var sgx = 0.0;
-    for (var j = lid; j < p.c; j += WG) {
+    for (var j = lid; j < p.c; j += LN_WG) {
         let g = dy[base + j] * gw(j);
         sg += g;
         sgx += g * (x[base + j] - mean) * rstd;
     }
-    let mg = wg_sum(lid, sg) / cf;
-    let mgx = wg_sum(lid, sgx) / cf;
-    for (var j = lid; j < p.c; j += WG) {
-        let g = dy[base + j] * gw(j);
-        let xh = (x[base + j] - mean) * rstd;
-        dx[base + j] = rstd * (g - mg - xh * mgx);
-    }
-}
-
-// @section ln_fwd_sg
-// ln_fwd with one subgroup of SG lanes per row (workgroup = one subgroup) and subgroupAdd
-// reductions: no workgroup barriers (llvmpipe-like adapters, where each barrier switches
-// between the workgroup's subgroups). The host prepends `const SG: u32`.
-struct P { rows: u32, c: u32, eps: f32, has_w: u32, has_b: u32 }
-@group(0) @binding(0) var<uniform> p: P;
-@group(0) @binding(1) var<storage, read> x: array<f32>;
-@group(0) @binding(2) var<storage, read> w: array<u32>;
-@group(0) @binding(3) var<storage, read> b: array<u32>;
-@group(0) @binding(4) var<storage, read_write> y: array<f32>;
-fn ldw(i: u32) -> f32 {
-    if (W_F16) { let v = unpack2x16float(w[i >> 1u]); return select(v.x, v.y, (i & 1u) == 1u); }
-    return bitcast<f32>(w[i]);
-}
-fn ldb(i: u32) -> f32 {
-    if (B_F16) { let v = unpack2x16float(b[i >> 1u]); return select(v.x, v.y, (i & 1u) == 1u); }
-    return bitcast<f32>(b[i]);
-}
-@compute @workgroup_size(SG)
-fn ln_fwd_sg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
-             @builtin(subgroup_invocation_id) lane: u32) {
-    let r = wid.x + wid.y * nwg.x;
-    if (r >= p.rows) { return; }
-    let base = r * p.c;
-    var s = 0.0;
-    for (var j = lane; j < p.c; j += SG) { s += x[base + j]; }
-    let mean = subgroupAdd(s) / f32(p.c);
-    var v = 0.0;
-    for (var j = lane; j < p.c; j += SG) { let d = x[base + j] - mean; v += d * d; }
-    let rstd = inverseSqrt(subgroupAdd(v) / f32(p.c) + p.eps);
-    for (var j = lane; j < p.c; j += SG) {
-        var o = (x[base + j] - mean) * rstd;
-        if (p.has_w != 0u) { o = o * ldw(j); }
-        if (p.has_b != 0u) { o = o + ldb(j); }
-        y[base + j] = o;
-    }
-}
-
-// @section ln_bwd_sg
-// ln_bwd with one subgroup per row and subgroupAdd reductions (see ln_fwd_sg).
-struct P { rows: u32, c: u32, eps: f32, has_w: u32 }
-@group(0) @binding(0) var<uniform> p: P;
-@group(0) @binding(1) var<storage, read> x: array<f32>;
-@group(0) @binding(2) var<storage, read> w: array<u32>;
-@group(0) @binding(3) var<storage, read> dy: array<f32>;
-@group(0) @binding(4) var<storage, read_write> dx: array<f32>;
-fn ldw(i: u32) -> f32 {
-    if (W_F16) { let v = unpack2x16float(w[i >> 1u]); return select(v.x, v.y, (i & 1u) == 1u); }
-    return bitcast<f32>(w[i]);
-}
-fn gw(j: u32) -> f32 {
-    if (p.has_w != 0u) { return ldw(j); }
-    return 1.0;
-}
-@compute @workgroup_size(SG)
-fn ln_bwd_sg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
-             @builtin(subgroup_invocation_id) lane: u32) {
-    let r = wid.x + wid.y * nwg.x;
-    if (r >= p.rows) { return; }
-    let base = r * p.c;
-    let cf = f32(p.c);
-    var s = 0.0;
-    for (var j = lane; j < p.c; j += SG) { s += x[base + j]; }
-    let mean = subgroupAdd(s) / cf;
-    var v = 0.0;
-    for (var j = lane; j < p.c; j += SG) { let d = x[base + j] - mean; v += d * d; }
-    let rstd = inverseSqrt(subgroupAdd(v) / cf + p.eps);
-    var sg = 0.0;
-    var sgx = 0.0;
-    for (var j = lane; j < p.c; j += SG) {
-        let g = dy[base + j] * gw(j);
-        sg += g;
-        sgx += g * (x[base + j] - mean) * rstd;
-    }
-    let mg = subgroupAdd(sg) / cf;
-    let mgx = subgroupAdd(sgx) / cf;
-    for (var j = lane; j < p.c; j += SG) {
+    let mg = row_sum(lid, sg) / cf;
+    let mgx = row_sum(lid, sgx) / cf;
+    for (var j = lid; j < p.c; j += LN_WG) {
         let g = dy[base + j] * gw(j);
         let xh = (x[base + j] - mean) * rstd;
         dx[base + j] = rstd * (g - mg - xh * mgx);

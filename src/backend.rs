@@ -145,19 +145,10 @@ pub trait Backend {
     /// `x[start .. start+len, ...]` along the first (batch) dim. Default: a flat
     /// [`slice_last`](Self::slice_last) of `x` viewed as `[1, numel]`.
     fn slice_batch(&self, x: &Self::Tensor, start: usize, len: usize) -> Result<Self::Tensor> {
-        let s = x.shape().to_vec();
-        let b = s.first().copied().unwrap_or(0);
-        if s.is_empty() || start + len > b || len == 0 {
-            return Err(Error::shape(
-                "slice_batch",
-                format!("rows {start}..{} of the first dim of {s:?}", start + len),
-            ));
-        }
-        let per = x.numel() / b;
+        let shape = batch_slice_shape(x.shape(), start, len)?;
+        let per = x.numel() / x.shape()[0];
         let flat = self.reshape(x, &[1, x.numel()])?;
         let y = self.slice_last(&flat, start * per, len * per)?;
-        let mut shape = s;
-        shape[0] = len;
         self.reshape(&y, &shape)
     }
     /// Concatenate along the first (batch) dim (all other dims equal). Default: a flat
@@ -446,6 +437,25 @@ pub struct PairSet<T> {
     /// `[U, 3]`: (x row, start, end) into `pairs` per distinct x row.
     pub segs: T,
     pub count: usize,
+}
+
+/// Shape of rows `start .. start + len` of the first dim of a tensor of `shape` (an error
+/// unless they are a non-empty range inside it).
+pub fn batch_slice_shape(shape: &[usize], start: usize, len: usize) -> Result<Vec<usize>> {
+    match shape.first() {
+        Some(&b) if len > 0 && start + len <= b => {
+            let mut out = shape.to_vec();
+            out[0] = len;
+            Ok(out)
+        }
+        _ => Err(Error::shape(
+            "slice_batch",
+            format!(
+                "rows {start}..{} of the first dim of {shape:?}",
+                start + len
+            ),
+        )),
+    }
 }
 
 /// Shape of the concatenation of tensors of `shapes` along their first dim (an error unless

@@ -153,3 +153,35 @@ fn upload_into_a_reused_buffer_keeps_pending_work_correct() {
     let (now2, _) = be.memory_stats().unwrap();
     assert_eq!(now2, now1, "repeated uploads must reuse pooled buffers");
 }
+
+#[test]
+fn batch_slice_and_concat() {
+    parity!("slice_batch / concat_batch", 0.0, |be| {
+        let x = be.upload(&[3, 2, 5], &rnd(30, 21))?;
+        let y = be.upload(&[1, 2, 5], &rnd(10, 22))?;
+        let mid = be.slice_batch(&x, 1, 2)?;
+        assert_eq!(mid.shape(), &[2, 2, 5]);
+        let cat = be.concat_batch(&[&y, &mid, &y])?;
+        assert_eq!(cat.shape(), &[4, 2, 5]);
+        // out of range, empty, and mismatched trailing dims are refused
+        assert!(be.slice_batch(&x, 2, 2).is_err());
+        assert!(be.slice_batch(&x, 0, 0).is_err());
+        let z = be.upload(&[1, 5, 2], &rnd(10, 23))?;
+        assert!(be.concat_batch(&[&x, &z]).is_err());
+        Ok(vec![be.download(&mid)?, be.download(&cat)?])
+    });
+    // the values themselves: rows 1..3 of x, and y | x[1..3] | y
+    let r = rnd(30, 21);
+    let y = rnd(10, 22);
+    let be = contactgen::ops::CpuBackend;
+    use contactgen::Backend;
+    let x = be.upload(&[3, 2, 5], &r).unwrap();
+    let got = be.download(&be.slice_batch(&x, 1, 2).unwrap()).unwrap();
+    assert_eq!(got, r[10..30].to_vec());
+    let yt = be.upload(&[1, 2, 5], &y).unwrap();
+    let cat = be
+        .concat_batch(&[&yt, &be.slice_batch(&x, 1, 2).unwrap()])
+        .unwrap();
+    let want: Vec<f32> = y.iter().chain(&r[10..30]).copied().collect();
+    assert_eq!(be.download(&cat).unwrap(), want);
+}

@@ -105,8 +105,8 @@ fn ln_outputs<B: contactgen::Backend>(be: &B, r: usize, c: usize) -> Vec<Vec<f32
     go().unwrap_or_else(|e| panic!("layer norm {r}x{c} on {}: {e}", be.name()))
 }
 
-/// Both LayerNorm row kernels (the subgroup-per-row `_sg` variant the subgroup path uses, and
-/// the workgroup-reduction one of the tiled path) against the CPU reference, for rows shorter
+/// Both LayerNorm row reductions (one subgroup per row with `subgroupAdd` on the subgroup path,
+/// the 64-invocation workgroup sum on the tiled path) against the CPU reference, for rows shorter
 /// than a subgroup, odd widths and the model width.
 #[test]
 fn layer_norm_kernels_of_both_paths() {

@@ -91,21 +91,14 @@ impl GpuBackend {
         start: usize,
         len: usize,
     ) -> Result<GpuTensor> {
-        let s = x.shape().to_vec();
-        let b = s.first().copied().unwrap_or(0);
-        if x.dtype != DType::F32 || s.is_empty() || len == 0 || start + len > b {
+        let shape = crate::backend::batch_slice_shape(x.shape(), start, len)?;
+        if x.dtype != DType::F32 {
             return Err(Error::shape(
                 "slice_batch",
-                format!(
-                    "rows {start}..{} of the first dim of {s:?} ({:?}; f32 only)",
-                    start + len,
-                    x.dtype
-                ),
+                format!("{:?} is {:?}; f32 only", x.shape(), x.dtype),
             ));
         }
-        let per = x.numel() / b;
-        let mut shape = s;
-        shape[0] = len;
+        let per = x.numel() / x.shape()[0];
         let view = GpuTensor {
             buf: x.buf.clone(),
             offset: x.offset + start * per,

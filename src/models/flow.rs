@@ -600,38 +600,36 @@ impl<B: Backend> FlowModel<B> {
             }
             None => (x1_all, None),
         };
-        // image cross-attention (no modulation, no gate)
-        if let Some(cst) = &cond.constant {
-            let x3 = self.constant_cross(be, &x1, &cst[i])?;
-            let x3 = match &x3_neg {
-                Some(u) => be.concat_batch(&[&x3, u])?,
-                None => x3,
-            };
-            return Ok((self.mlp_residual(be, i, &x3, m)?, None));
-        }
-        let (x2, ct) = {
-            let h2 = be.layer_norm(&x1, Some(&blk.norm2_w), Some(&blk.norm2_b), 1e-6)?;
-            let cq = blk.cross.to_q.fwd(be, &h2)?;
-            let (ck, cv) = self.cross_kv(be, cond, i)?;
-            let ca = be.attention(&cq, &ck, &cv, heads, cond.key_bias.as_ref(), scale)?;
-            let x2 = be.add(&x1, &blk.cross.to_out.fwd(be, &ca)?)?;
-            (x2, keep.then_some((h2, cq, ca)))
-        };
-        // occlusion cross-attention (Amodal3R)
-        let (x3, mt) = match &blk.mask {
-            Some(ma) => {
-                let h3 = be.layer_norm(&x2, None, None, 1e-6)?;
-                let mq = ma.to_q.fwd(be, &h3)?;
-                let (mk, mv) = self.mask_kv(be, cond, i)?;
-                let mo = be.attention(&mq, &mk, &mv, heads, None, scale)?;
-                let x3 = be.add(&x2, &ma.to_out.fwd(be, &mo)?)?;
-                (x3, keep.then_some((Some(mq), Some(h3), Some(mo))))
+        // image cross-attention (no modulation, no gate), then the occlusion cross-attention
+        // (Amodal3R); the zero condition's are constants. `parts`: x2 and the tape's tensors.
+        let (x3, parts) = match &cond.constant {
+            Some(cst) => (self.constant_cross(be, &x1, &cst[i])?, None),
+            None => {
+                let (x2, ct) = {
+                    let h2 = be.layer_norm(&x1, Some(&blk.norm2_w), Some(&blk.norm2_b), 1e-6)?;
+                    let cq = blk.cross.to_q.fwd(be, &h2)?;
+                    let (ck, cv) = self.cross_kv(be, cond, i)?;
+                    let ca = be.attention(&cq, &ck, &cv, heads, cond.key_bias.as_ref(), scale)?;
+                    let x2 = be.add(&x1, &blk.cross.to_out.fwd(be, &ca)?)?;
+                    (x2, keep.then_some((h2, cq, ca)))
+                };
+                let (x3, mt) = match &blk.mask {
+                    Some(ma) => {
+                        let h3 = be.layer_norm(&x2, None, None, 1e-6)?;
+                        let mq = ma.to_q.fwd(be, &h3)?;
+                        let (mk, mv) = self.mask_kv(be, cond, i)?;
+                        let mo = be.attention(&mq, &mk, &mv, heads, None, scale)?;
+                        let x3 = be.add(&x2, &ma.to_out.fwd(be, &mo)?)?;
+                        (x3, keep.then_some((Some(mq), Some(h3), Some(mo))))
+                    }
+                    None => (x2.clone(), keep.then_some((None, None, None))),
+                };
+                (x3, Some((x2, ct, mt)))
             }
-            None => (x2.clone(), keep.then_some((None, None, None))),
         };
         if !keep {
             // forward only: the MLP, on both halves when CFG is batched
-            drop((x1, x2));
+            drop((x1, parts));
             let x3 = match &x3_neg {
                 Some(u) => be.concat_batch(&[&x3, u])?,
                 None => x3,
@@ -645,7 +643,9 @@ impl<B: Backend> FlowModel<B> {
         let g = be.act(Act::GeluTanh, &f1)?;
         let f2 = blk.mlp2.fwd(be, &g)?;
         let x4 = be.gated_residual(&x3, &m.gate_mlp, &f2)?;
+        // with `keep` every part recorded its tensors (a constant condition was refused above)
         let missing = || Error::invalid("flow forward: block tape parts missing");
+        let (x2, ct, mt) = parts.ok_or_else(missing)?;
         let (h1, m1, a, o, q, k, qn, kn, v) = sa.ok_or_else(missing)?;
         let (h2, cq, ca) = ct.ok_or_else(missing)?;
         let (mq, h3, mo) = mt.ok_or_else(missing)?;

@@ -13,22 +13,18 @@ fn defs(w: Option<&GpuTensor>, b: Option<&GpuTensor>) -> String {
     f16_const("W_F16", w) + &f16_const("B_F16", b)
 }
 
-/// The LayerNorm row kernel `entry`: on the subgroup path (llvmpipe-like adapters, fixed
-/// subgroup size) its `_sg` variant, one subgroup per row with `subgroupAdd` reductions and no
-/// workgroup barriers; else the 64-invocation workgroup reduction. Both: one workgroup per row.
+/// The LayerNorm row kernel `entry` (`ln_fwd` / `ln_bwd`) with its row reduction: on the
+/// subgroup path (llvmpipe-like adapters, fixed subgroup size) one subgroup per row summing
+/// with `subgroupAdd` (no workgroup barriers); else 64 invocations summing with `wg_sum`.
 fn ln_kernel(be: &GpuBackend, entry: &'static str, defs: String) -> Kernel<'static> {
-    const RW: &[Access] = &[R, R, R, W];
-    match (be.matmul_path(), be.ctx.fixed_subgroup_size()) {
-        (MatmulPath::Subgroup, Some(sg)) => {
-            let e = if entry == "ln_fwd" {
-                "ln_fwd_sg"
-            } else {
-                "ln_bwd_sg"
-            };
-            Kernel::new("norms", SRC, e, RW).defs(format!("const SG: u32 = {sg}u;\n{defs}"))
-        }
-        _ => Kernel::new("norms", SRC, entry, RW).defs(defs),
-    }
+    let red = match (be.matmul_path(), be.ctx.fixed_subgroup_size()) {
+        (MatmulPath::Subgroup, Some(sg)) => format!(
+            "const LN_WG: u32 = {sg}u;\nfn row_sum(lid: u32, v: f32) -> f32 {{ return subgroupAdd(v); }}\n"
+        ),
+        _ => "const LN_WG: u32 = 64u;\nfn row_sum(lid: u32, v: f32) -> f32 { return wg_sum(lid, v); }\n"
+            .to_string(),
+    };
+    Kernel::new("norms", SRC, entry, &[R, R, R, W]).defs(red + &defs)
 }
 
 fn check_vec(op: &str, name: &str, t: Option<&GpuTensor>, c: usize, x: &[usize]) -> Result<()> {
