@@ -41,6 +41,34 @@ fn attention_head_dim_128_and_small() {
     });
 }
 
+/// Head dims 16 and 8 take the split-key P·V layout of the subgroup path on llvmpipe (lanes
+/// split between keys and vec4 column groups); odd lengths, a bias, and fewer keys than lanes.
+#[test]
+fn attention_forward_small_head_dims() {
+    parity!(
+        "attention d16 h4 37x1374 bias / d8 h2 19x77 / d16 5x3",
+        1e-5,
+        |be| {
+            let q = be.upload(&[2, 37, 64], &rnd(2 * 37 * 64, 21))?;
+            let k = be.upload(&[2, 1374, 64], &rnd(2 * 1374 * 64, 22))?;
+            let v = be.upload(&[2, 1374, 64], &rnd(2 * 1374 * 64, 23))?;
+            let bias: Vec<f32> = rnd(2 * 1374, 24).iter().map(|x| x * 3.0).collect();
+            let bb = be.upload(&[2, 1374], &bias)?;
+            let q2 = be.upload(&[1, 19, 16], &rnd(19 * 16, 25))?;
+            let k2 = be.upload(&[1, 77, 16], &rnd(77 * 16, 26))?;
+            let v2 = be.upload(&[1, 77, 16], &rnd(77 * 16, 27))?;
+            let q3 = be.upload(&[1, 5, 16], &rnd(5 * 16, 28))?;
+            let k3 = be.upload(&[1, 3, 16], &rnd(3 * 16, 29))?;
+            let v3 = be.upload(&[1, 3, 16], &rnd(3 * 16, 30))?;
+            Ok(vec![
+                be.download(&be.attention(&q, &k, &v, 4, Some(&bb), 0.25)?)?,
+                be.download(&be.attention(&q2, &k2, &v2, 2, None, 0.35)?)?,
+                be.download(&be.attention(&q3, &k3, &v3, 1, None, 0.25)?)?,
+            ])
+        }
+    );
+}
+
 #[test]
 fn attention_backward_parity() {
     parity!("attention_backward 33x77 h2 d16 bias", 1e-5, |be| {

@@ -70,6 +70,10 @@ fn linear_all_paths() {
         // K a multiple of 32: the subgroup kernel reads x as vec4 (f32 and f16 weights)
         case(p, 45, 96, 37, false, true);
         case(p, 19, 128, 70, true, true);
+        // more row tiles than one workgroup group holds (8 at K = 1024, 2 at K = 4096) and a
+        // partial last group, with several column tiles
+        case(p, 307, 1024, 70, true, true);
+        case(p, 81, 4096, 33, true, false);
     }
 }
 

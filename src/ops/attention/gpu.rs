@@ -283,11 +283,25 @@ fn vec_cols(sg: usize, d: usize) -> bool {
     d.is_multiple_of(4 * sg)
 }
 
+/// Key groups of the forward's split P·V layout for small head dims: when `D < 4·SG`, `D % 4 ==
+/// 0` and `NG = D/4` divides SG, lane `l` owns the vec4 column group `l % NG` of the keys `t` of
+/// each block with `t % KP == l / NG` (`KP = SG/NG` key groups), so every V load is a vec4 and
+/// the KP partial outputs are summed once per query at the end. `None`: other layouts.
+fn split_keys(sg: usize, d: usize) -> Option<usize> {
+    let ng = d / 4;
+    (!vec_cols(sg, d) && d.is_multiple_of(4) && ng > 0 && sg.is_multiple_of(ng)).then(|| sg / ng)
+}
+
 /// Forward: o, lse for QB queries per subgroup.
 fn fwd_source(sg: usize, d: usize, qb: usize, cn: usize) -> String {
     let dc = d / sg; // row chunks per lane
-    let vc = vec_cols(sg, d);
-    let ne = if vc { d / (4 * sg) } else { d / sg };
+    let split = split_keys(sg, d);
+    let vc = vec_cols(sg, d) || split.is_some();
+    let ne = match split {
+        Some(_) => 1,
+        None if vc => d / (4 * sg),
+        None => d / sg,
+    };
     let mut g = Gen(String::new());
     g.l("struct P { b: u32, h: u32, lq: u32, lk: u32, has_bias: u32, scale: f32 }");
     g.l("@group(0) @binding(0) var<uniform> p: P;");
@@ -381,7 +395,10 @@ fn fwd_source(sg: usize, d: usize, qb: usize, cn: usize) -> String {
             g.l(format!("    o{r}_{e} *= cr{r};"));
         }
     }
-    for c in 0..cn {
+    if let Some(kp) = split {
+        emit_split_pv(&mut g, sg, d, qb, cn, kp);
+    }
+    for c in 0..if split.is_some() { 0 } else { cn } {
         for t in 0..sg {
             g.l(format!(
                 "    let vr{c}_{t} = (bi * p.lk + min(j0 + {}u, p.lk - 1u)) * hd + hi * {d}u;",
@@ -417,6 +434,14 @@ fn fwd_source(sg: usize, d: usize, qb: usize, cn: usize) -> String {
         g.l(format!("  let lt{r} = subgroupAdd(l{r});"));
         g.l(format!("  if (i0 + {r}u < p.lq) {{"));
         g.l(format!("    let inv = 1.0 / lt{r};"));
+        if let Some(kp) = split {
+            emit_split_store(&mut g, sg, d, r, kp);
+            g.l(format!(
+                "    if (lane == 0u) {{ lse[bh * p.lq + i0 + {r}u] = m{r} + log(lt{r}); }}"
+            ));
+            g.l("  }");
+            continue;
+        }
         for e in 0..ne {
             if vc {
                 g.l(format!("    let ov{e} = o{r}_{e} * inv;"));
@@ -440,6 +465,68 @@ fn fwd_source(sg: usize, d: usize, qb: usize, cn: usize) -> String {
     }
     g.l("}");
     g.0
+}
+
+/// P·V of one key block in the split layout ([`split_keys`]): lane `l` loads the vec4 column
+/// group `cg = l % NG` of its keys `t = u·KP + l / NG` and takes `p(t)` from lane t, choosing
+/// among the KP broadcasts of step u by its key group.
+fn emit_split_pv(g: &mut Gen, sg: usize, d: usize, qb: usize, cn: usize, kp: usize) {
+    let ng = sg / kp;
+    for c in 0..cn {
+        for u in 0..sg / kp {
+            g.l(format!(
+                "    let vr{c}_{u} = (bi * p.lk + min(j0 + {}u + lane / {ng}u, p.lk - 1u)) * hd + hi * {d}u;",
+                c * sg + u * kp
+            ));
+            g.l(format!(
+                "    let vv{c}_{u} = v[vr{c}_{u} / 4u + lane % {ng}u];"
+            ));
+            for r in 0..qb {
+                g.l(format!(
+                    "    var pb{r}_{c}_{u} = subgroupBroadcast(p{r}_{c}, {}u);",
+                    u * kp
+                ));
+                for q in 1..kp {
+                    g.l(format!(
+                        "    pb{r}_{c}_{u} = select(pb{r}_{c}_{u}, subgroupBroadcast(p{r}_{c}, {}u), lane / {ng}u == {q}u);",
+                        u * kp + q
+                    ));
+                }
+                g.l(format!(
+                    "    o{r}_0 = fma(vec4<f32>(pb{r}_{c}_{u}), vv{c}_{u}, o{r}_0);"
+                ));
+            }
+        }
+    }
+}
+
+/// Store of query r in the split layout: the KP partial vec4 sums of each column group are
+/// added (broadcasts from lanes `q·NG + cg`), lane `cg < NG` writes group cg.
+fn emit_split_store(g: &mut Gen, sg: usize, d: usize, r: usize, kp: usize) {
+    let ng = sg / kp;
+    debug_assert_eq!(ng * 4, d);
+    g.l("    var own = vec4<f32>(0.0);");
+    for cg in 0..ng {
+        let terms: Vec<String> = (0..kp)
+            .map(|q| {
+                let src = q * ng + cg;
+                format!(
+                    "vec4<f32>(subgroupBroadcast(o{r}_0.x, {src}u), subgroupBroadcast(o{r}_0.y, {src}u), subgroupBroadcast(o{r}_0.z, {src}u), subgroupBroadcast(o{r}_0.w, {src}u))"
+                )
+            })
+            .collect();
+        g.l(format!(
+            "    own = select(own, {}, lane == {cg}u);",
+            terms.join(" + ")
+        ));
+    }
+    g.l(format!("    if (lane < {ng}u) {{"));
+    for comp in 0..4 {
+        g.l(format!(
+            "      o[qr{r} + 4u * lane + {comp}u] = own[{comp}] * inv;"
+        ));
+    }
+    g.l("    }");
 }
 
 /// Emits `acc{r}_{c} += Σ_d a{r}_{ch}[lane d]·buf[col c row, d]` for `rows` rows held as D/SG

@@ -97,9 +97,36 @@ fn row_group() -> usize {
         .unwrap_or(2)
 }
 
+/// Row tiles per group of the linear kernels' workgroup order: consecutive workgroups walk the
+/// column tiles of a group of `S` row tiles (row tile fastest), so one column tile's weights
+/// serve S row tiles while they are in cache and the group's x rows stay in L2 over all column
+/// tiles. S keeps the group's x rows near 512 KiB: at K = 1024, S = 8 (f16, llvmpipe, 2 cores:
+/// 4096×1024×1024 min-of-15 175 ms against 194 row-fastest; 4096×1024×4096 707 against 826;
+/// at K = 4096, S = 2: 690 against 698, a tie).
+fn row_tiles_per_group(rm: usize, k: usize) -> usize {
+    ((512 << 10) / (rm * k.max(1) * 4)).clamp(1, 8)
+}
+
+/// `g`, `i0` (first row) and `j0` (first column) of a linear kernel's tile, for tiles of RM rows
+/// × `cols` columns in groups of S row tiles ([`row_tiles_per_group`]); the last group may hold
+/// fewer row tiles, and the grid is exactly tiles_m · tiles_n workgroups.
+fn emit_tile_origin(s: &mut String, cols: usize, rm: usize, swz: usize) {
+    let _ = writeln!(s, "  let g = wid.x + wid.y * nwg.x;");
+    let _ = writeln!(s, "  let tn = (p.n + {}u) / {cols}u;", cols - 1);
+    let _ = writeln!(s, "  let grp = g / ({swz}u * tn);");
+    let _ = writeln!(
+        s,
+        "  let rows_here = min({swz}u, p.tiles_m - grp * {swz}u);"
+    );
+    let _ = writeln!(s, "  let wi = g - grp * {swz}u * tn;");
+    let _ = writeln!(s, "  let i0 = (grp * {swz}u + wi % rows_here) * {rm}u;");
+    let _ = writeln!(s, "  let j0 = (wi / rows_here) * {cols}u;");
+    let _ = writeln!(s, "  if (i0 >= p.m || j0 >= p.n) {{ return; }}");
+}
+
 /// The generated subgroup kernel: SG lanes, RM rows, CN columns per lane; `vec` = K is a
 /// multiple of the chunk so weights load as vec4<u32> without bounds checks.
-fn subgroup_source(sg: usize, rm: usize, cn: usize, f16: bool, vec: bool) -> String {
+fn subgroup_source(sg: usize, rm: usize, cn: usize, f16: bool, vec: bool, swz: usize) -> String {
     let mut s = String::new();
     let _ = writeln!(
         s,
@@ -136,10 +163,7 @@ fn subgroup_source(sg: usize, rm: usize, cn: usize, f16: bool, vec: bool) -> Str
     let _ = writeln!(s, "fn ldbias(i: u32) -> f32 {{ if (BIAS_F16) {{ let v = unpack2x16float(bias[i >> 1u]); return select(v.x, v.y, (i & 1u) == 1u); }} return bitcast<f32>(bias[i]); }}");
     let _ = writeln!(s, "@compute @workgroup_size({sg})");
     let _ = writeln!(s, "fn subgroup(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {{");
-    let _ = writeln!(s, "  let g = wid.x + wid.y * nwg.x;");
-    let _ = writeln!(s, "  let i0 = (g % p.tiles_m) * {rm}u;");
-    let _ = writeln!(s, "  let j0 = (g / p.tiles_m) * {}u;", sg * cn);
-    let _ = writeln!(s, "  if (j0 >= p.n) {{ return; }}");
+    emit_tile_origin(&mut s, sg * cn, rm, swz);
     for r in 0..rm {
         let _ = writeln!(s, "  let xr{r} = min(i0 + {r}u, p.m - 1u) * p.k;");
     }
@@ -249,7 +273,7 @@ fn linear_epilogue(s: &mut String, sg: usize, rm: usize, cn: usize) {
 /// vec4<u32> (8 f16 or 4 f32 each). Needs K % (4·SG) == 0 (and SG even for f16). On llvmpipe every
 /// buffer load is a loop over the lanes, so loading 4 x values per load halves the load count of
 /// [`subgroup_source`] per FMA.
-fn subgroup_xvec_source(sg: usize, rm: usize, cn: usize, f16: bool) -> String {
+fn subgroup_xvec_source(sg: usize, rm: usize, cn: usize, f16: bool, swz: usize) -> String {
     let kc = 4 * sg;
     let per_vec = if f16 { 8 } else { 4 };
     let nq = kc / per_vec;
@@ -278,10 +302,7 @@ fn subgroup_xvec_source(sg: usize, rm: usize, cn: usize, f16: bool) -> String {
     let _ = writeln!(s, "fn ldbias(i: u32) -> f32 {{ if (BIAS_F16) {{ let v = unpack2x16float(bias[i >> 1u]); return select(v.x, v.y, (i & 1u) == 1u); }} return bitcast<f32>(bias[i]); }}");
     let _ = writeln!(s, "@compute @workgroup_size({sg})");
     let _ = writeln!(s, "fn subgroup(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {{");
-    let _ = writeln!(s, "  let g = wid.x + wid.y * nwg.x;");
-    let _ = writeln!(s, "  let i0 = (g % p.tiles_m) * {rm}u;");
-    let _ = writeln!(s, "  let j0 = (g / p.tiles_m) * {}u;", sg * cn);
-    let _ = writeln!(s, "  if (j0 >= p.n) {{ return; }}");
+    emit_tile_origin(&mut s, sg * cn, rm, swz);
     let _ = writeln!(s, "  let k4 = p.k / 4u;");
     for r in 0..rm {
         let _ = writeln!(s, "  let xr{r} = min(i0 + {r}u, p.m - 1u) * k4 + lane;");
@@ -515,13 +536,14 @@ fn linear_subgroup(
         && sg.is_multiple_of(2)
         && x.offset.is_multiple_of(4)
         && std::env::var("CONTACTGEN_SG_XVEC").map_or(true, |v| v != "0");
+    let swz = row_tiles_per_group(rm, k);
     let src = if xvec {
-        subgroup_xvec_source(sg, rm, cn, f16)
+        subgroup_xvec_source(sg, rm, cn, f16, swz)
     } else {
-        subgroup_source(sg, rm, cn, f16, vec)
+        subgroup_source(sg, rm, cn, f16, vec, swz)
     };
     let tag = format!(
-        "// sg{sg} rm{rm} cn{cn} f16 {f16} vec {vec} xvec {xvec} rg {}\n",
+        "// sg{sg} rm{rm} cn{cn} f16 {f16} vec {vec} xvec {xvec} rg {} swz {swz}\n",
         row_group()
     );
     let defs = tag + &f16_const("BIAS_F16", b);
