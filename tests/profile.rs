@@ -209,3 +209,17 @@ fn profile_needs_a_command() {
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("profile needs a command"));
 }
+
+#[test]
+fn bench_kernels_refuses_an_unknown_family() {
+    let o = Command::new(env!("CARGO_BIN_EXE_contactgen"))
+        .args(["bench", "kernels", "--only", "matmul,softmax"])
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("unknown kernel family 'softmax'") && err.contains("linear_bwd"),
+        "{err}"
+    );
+}

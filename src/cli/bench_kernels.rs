@@ -1,5 +1,6 @@
-//! `contactgen bench kernels [--quick] [--json] [--iters N]`: median time, GFLOP/s and GB/s of
-//! the main kernels at the model's shapes. GPU time comes from timestamp queries around the
+//! `contactgen bench kernels [--quick] [--json] [--iters N] [--only FAMILIES]`: median time,
+//! GFLOP/s and GB/s of the main kernels at the model's shapes. `--only` takes a comma list of
+//! `matmul` (forward against the CPU sgemm), `linear_bwd`, `attention`, `conv3d`. GPU time comes from timestamp queries around the
 //! kernel's compute pass when the adapter has TIMESTAMP_QUERY, else wall clock around
 //! submit + wait.
 
@@ -129,10 +130,25 @@ pub fn run(rest: &[String]) -> Result<i32> {
     let quick = a.flag("quick");
     let json = a.flag("json");
     let iters: usize = a.parse_or("iters", if quick { 3 } else { 5 })?;
+    let only: Option<Vec<String>> = a
+        .get("only")
+        .map(|s| s.split(',').map(|f| f.trim().to_string()).collect());
     a.finish()?;
     if iters == 0 {
         return Err(Error::usage("--iters must be ≥ 1"));
     }
+    const FAMILIES: [&str; 4] = ["matmul", "linear_bwd", "attention", "conv3d"];
+    if let Some(bad) = only
+        .iter()
+        .flatten()
+        .find(|f| !FAMILIES.contains(&f.as_str()))
+    {
+        return Err(Error::usage(format!(
+            "--only: unknown kernel family '{bad}' (expected a comma list of {})",
+            FAMILIES.join(", ")
+        )));
+    }
+    let runs = |family: &str| only.as_ref().is_none_or(|o| o.iter().any(|f| f == family));
     let be = GpuBackend::new()?;
     if !json {
         println!(
@@ -159,7 +175,7 @@ pub fn run(rest: &[String]) -> Result<i32> {
     } else {
         &[(4096, 1024, 1024), (4096, 1024, 4096), (4096, 4096, 1024)]
     };
-    for &(m, k, n) in mm {
+    for &(m, k, n) in mm.iter().filter(|_| runs("matmul")) {
         let x = be.upload(&[m, k], &rand_vec(m * k, 1))?;
         let w = f16_weight(&be, &[n, k], 2)?;
         let b = f16_weight(&be, &[n], 3)?;
@@ -194,7 +210,7 @@ pub fn run(rest: &[String]) -> Result<i32> {
     }
 
     // linear backward at M×K×N: dX = dY·W (f16 W) and dW = dYᵀ·X
-    for &(m, k, n) in &mm[..1] {
+    for &(m, k, n) in mm[..1].iter().filter(|_| runs("linear_bwd")) {
         let x = be.upload(&[m, k], &rand_vec(m * k, 1))?;
         let dy = be.upload(&[m, n], &rand_vec(m * n, 10))?;
         let w = f16_weight(&be, &[n, k], 2)?;
@@ -230,7 +246,7 @@ pub fn run(rest: &[String]) -> Result<i32> {
             (4096, 4096, 4, 16, true),
         ]
     };
-    for &(lq, lk, h, d, bwd) in at {
+    for &(lq, lk, h, d, bwd) in at.iter().filter(|_| runs("attention")) {
         let q = be.upload(&[1, lq, h * d], &rand_vec(lq * h * d, 4))?;
         let k = be.upload(&[1, lk, h * d], &rand_vec(lk * h * d, 5))?;
         let v = be.upload(&[1, lk, h * d], &rand_vec(lk * h * d, 6))?;
@@ -262,7 +278,7 @@ pub fn run(rest: &[String]) -> Result<i32> {
     } else {
         &[(64, 32), (32, 128), (16, 512)]
     };
-    for &(r, c) in cv {
+    for &(r, c) in cv.iter().filter(|_| runs("conv3d")) {
         let s = r * r * r;
         let x = be.upload(&[1, c, r, r, r], &rand_vec(s * c, 7))?;
         let w = f16_weight(&be, &[c, c, 3, 3, 3], 8)?;

@@ -104,7 +104,7 @@ fn forward(
         .u(bias.is_some() as usize)
         .f(scale);
     if let Some(sg) = sg_for(be, dm.d) {
-        let (qb, cn) = attn_tile();
+        let (qb, cn) = attn_tile(true, dm.d);
         let src = fwd_source(sg, dm.d, qb, cn);
         let kern = Kernel::new("attention", &src, "fwd_sg", &[R, R, R, R, W, W])
             .defs(format!("// sg{sg} d{} qb{qb} cn{cn}\n", dm.d))
@@ -191,7 +191,7 @@ pub fn attention_backward(
     if let Some(sg) =
         sg_for(be, dm.d).filter(|_| be.ctx.limits.max_storage_buffers_per_shader_stage >= 14)
     {
-        let (qb, cn) = attn_tile();
+        let (qb, cn) = attn_tile(false, dm.d);
         let tag = format!("// sg{sg} d{} qb{qb} cn{cn}\n", dm.d);
         let binds = [R, R, R, R, R, R, R, R, R, R, R, W, W, W];
         let src = dq_source(sg, dm.d, qb, cn);
@@ -243,8 +243,13 @@ pub fn attention_backward(
 // (P·V, dS·K, …) runs with lanes ↔ head-dim columns, the probabilities broadcast from the lane
 // that computed them. Every gathered value then feeds QB (or 4·QB) FMAs.
 
-/// Queries per subgroup and keys per lane (`CONTACTGEN_ATTN_TILE=QBxCN` overrides, for tuning).
-fn attn_tile() -> (usize, usize) {
+/// Rows per subgroup and keys per lane of the forward (`fwd`) or backward kernels
+/// (`CONTACTGEN_ATTN_TILE=QBxCN` overrides both, for tuning). Forward 32 × 4: the main job's
+/// attention::fwd_sg 3634/3702 ms against 4630/5135 with 16 × 1 (two alternating profile runs;
+/// llvmpipe, 2 cores), 2×512×1374 h4 d16 min 16 vs 24 ms, 512×1374 h16 d64 85 vs 107 ms. The
+/// backward kernels, and head dims above 64 (a 32 × 4 d128 kernel takes 3.8 s to compile), keep
+/// 16 × 1 (32 × 4 and 32 × 8 were no faster in the backward).
+fn attn_tile(fwd: bool, d: usize) -> (usize, usize) {
     if let Ok(s) = std::env::var("CONTACTGEN_ATTN_TILE") {
         if let Some((a, b)) = s.split_once('x') {
             if let (Ok(a), Ok(b)) = (a.parse::<usize>(), b.parse::<usize>()) {
@@ -254,7 +259,11 @@ fn attn_tile() -> (usize, usize) {
             }
         }
     }
-    (16, 1)
+    if fwd && d <= 64 {
+        (32, 4)
+    } else {
+        (16, 1)
+    }
 }
 
 /// The subgroup size when the subgroup path applies to head dim `d`.
