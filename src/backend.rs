@@ -211,6 +211,18 @@ pub trait Backend {
         w: &Self::Tensor,
         b: Option<&Self::Tensor>,
     ) -> Result<Self::Tensor>;
+    /// `y = act(x·Wᵀ + b)`, forward only (a backward needs the pre-activation). Backends that can
+    /// apply the activation in the matmul's epilogue override this to save the pass over y.
+    fn linear_act(
+        &self,
+        x: &Self::Tensor,
+        w: &Self::Tensor,
+        b: Option<&Self::Tensor>,
+        act: Act,
+    ) -> Result<Self::Tensor> {
+        let y = self.linear(x, w, b)?;
+        self.act(act, &y)
+    }
     /// `dX = dY·W`.
     fn linear_backward(&self, dy: &Self::Tensor, w: &Self::Tensor) -> Result<Self::Tensor>;
     /// `(dW = dYᵀ·X, db = Σ_rows dY)`, both f32.

@@ -121,3 +121,53 @@ fn linear_shape_errors() {
     let b = be.upload(&[4], &rnd(4, 1)).unwrap();
     assert!(be.linear(&x, &w, Some(&b)).is_err());
 }
+
+/// `linear_act` (the activation in the matmul's epilogue) against the CPU's linear then act, on
+/// every path: the subgroup kernel with vec4 x (K = 64) and without (K = 67), f16 and f32
+/// weights, every activation.
+#[test]
+fn linear_act_fuses_every_activation_on_every_path() {
+    use contactgen::backend::Act;
+    use contactgen::gpu::GpuBackend;
+    use contactgen::ops::matmul::gpu::linear_act_with;
+    use contactgen::HostData;
+    let be = gpu();
+    let cpu = contactgen::ops::CpuBackend;
+    for p in paths() {
+        for (m, k, n, f16) in [(37, 64, 45, true), (21, 67, 70, false)] {
+            for act in [Act::Silu, Act::GeluTanh, Act::GeluErf, Act::Sigmoid] {
+                let xs: Vec<f32> = rnd(m * k, 31).iter().map(|v| v * 4.0).collect();
+                let ws = rnd(n * k, 32);
+                let bs = rnd(n, 33);
+                let up = |b: &dyn Fn(&[usize], HostData) -> Vec<f32>| -> Vec<f32> {
+                    if f16 {
+                        b(&[n, k], HostData::F16(&f16s(&ws)))
+                    } else {
+                        b(&[n, k], HostData::F32(&ws))
+                    }
+                };
+                let g: &GpuBackend = &be;
+                let got = up(&|shape, data| {
+                    let x = g.upload(&[1, m, k], &xs).unwrap();
+                    let w = g.upload_weight(shape, data).unwrap();
+                    let b = g.upload(&[n], &bs).unwrap();
+                    g.download(&linear_act_with(g, p, &x, &w, Some(&b), Some(act)).unwrap())
+                        .unwrap()
+                });
+                let want = up(&|shape, data| {
+                    let x = cpu.upload(&[1, m, k], &xs).unwrap();
+                    let w = cpu.upload_weight(shape, data).unwrap();
+                    let b = cpu.upload(&[n], &bs).unwrap();
+                    let y = cpu.linear(&x, &w, Some(&b)).unwrap();
+                    cpu.download(&cpu.act(act, &y).unwrap()).unwrap()
+                });
+                common::assert_close(
+                    &format!("linear_act {p:?} {act:?} m{m} k{k} n{n} f16 {f16}"),
+                    &got,
+                    &want,
+                    1e-5,
+                );
+            }
+        }
+    }
+}

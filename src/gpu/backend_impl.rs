@@ -161,6 +161,25 @@ impl Backend for GpuBackend {
         }
         matmul::gpu::linear(self, x, w, b)
     }
+    fn linear_act(
+        &self,
+        x: &GpuTensor,
+        w: &GpuTensor,
+        b: Option<&GpuTensor>,
+        act: Act,
+    ) -> Result<GpuTensor> {
+        let ws = w.shape();
+        if ws.len() == 2 && x.shape().last() == Some(&ws[1]) && !self.oversized(&[w]) {
+            let mut os = x.shape().to_vec();
+            *os.last_mut().expect("rank ≥ 1") = ws[0];
+            if self.oversized(&[x]) || self.oversized_shape(&os) {
+                return self.by_rows("linear", &[x], ws[0], &|v| {
+                    matmul::gpu::linear_act(self, &v[0], w, b, act)
+                });
+            }
+        }
+        matmul::gpu::linear_act(self, x, w, b, act)
+    }
     fn linear_backward(&self, dy: &GpuTensor, w: &GpuTensor) -> Result<GpuTensor> {
         let ws = w.shape();
         if ws.len() == 2 && dy.shape().last() == Some(&ws[0]) && !self.oversized(&[w]) {

@@ -699,7 +699,7 @@ impl<B: Backend> Dinov2<B> {
             let o = be.linear(&a, &b.proj_w, Some(&b.proj_b))?;
             x = be.gated_residual(&x, &b.ls1, &o)?;
             let h = be.layer_norm(&x, Some(&b.n2w), Some(&b.n2b), cfg.ln_eps)?;
-            let f = be.act(Act::GeluErf, &be.linear(&h, &b.fc1_w, Some(&b.fc1_b))?)?;
+            let f = be.linear_act(&h, &b.fc1_w, Some(&b.fc1_b), Act::GeluErf)?;
             let o = be.linear(&f, &b.fc2_w, Some(&b.fc2_b))?;
             x = be.gated_residual(&x, &b.ls2, &o)?;
         }

@@ -62,6 +62,10 @@ impl<B: Backend> Linear<B> {
     fn fwd(&self, be: &B, x: &B::Tensor) -> Result<B::Tensor> {
         be.linear(x, &self.w, self.b.as_ref())
     }
+    /// `act(x·Wᵀ + b)`, forward only ([`Backend::linear_act`]).
+    fn fwd_act(&self, be: &B, x: &B::Tensor, act: Act) -> Result<B::Tensor> {
+        be.linear_act(x, &self.w, self.b.as_ref(), act)
+    }
     fn bwd(&self, be: &B, dy: &B::Tensor) -> Result<B::Tensor> {
         be.linear_backward(dy, &self.w)
     }
@@ -523,7 +527,7 @@ impl<B: Backend> FlowModel<B> {
             &m.shift_mlp,
             &m.scale_mlp,
         )?;
-        let g = be.act(Act::GeluTanh, &blk.mlp0.fwd(be, &m4)?)?;
+        let g = blk.mlp0.fwd_act(be, &m4, Act::GeluTanh)?;
         drop(m4);
         let f2 = blk.mlp2.fwd(be, &g)?;
         drop(g);
@@ -935,7 +939,7 @@ impl<B: Backend> FlowModel<B> {
 
     fn t_embed(&self, be: &B, t: &[f32]) -> Result<B::Tensor> {
         let f = be.timestep_embedding(t, T_FREQ_DIM)?;
-        let h = be.act(Act::Silu, &self.t_mlp0.fwd(be, &f)?)?;
+        let h = self.t_mlp0.fwd_act(be, &f, Act::Silu)?;
         self.t_mlp2.fwd(be, &h)
     }
 

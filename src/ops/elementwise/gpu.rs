@@ -5,11 +5,15 @@ use crate::backend::{Act, TensorInfo};
 use crate::gpu::{Access, GpuBackend, GpuTensor, Kernel, Params};
 use crate::{Error, Result};
 
-pub const SRC: &str = include_str!("../../../kernels/elementwise.wgsl");
+/// The family's source behind the shared activation functions (`kernels/activation.wgsl`).
+pub const SRC: &str = concat!(
+    include_str!("../../../kernels/activation.wgsl"),
+    include_str!("../../../kernels/elementwise.wgsl")
+);
 const R: Access = Access::Read;
 const W: Access = Access::ReadWrite;
 
-fn act_code(a: Act) -> usize {
+pub(crate) fn act_code(a: Act) -> usize {
     match a {
         Act::Silu => 0,
         Act::GeluTanh => 1,

@@ -13,12 +13,30 @@
 //! subgroup path when the output width is a multiple of 4 (f32 B) / 8 (f16 B), else the tiled
 //! (or naive) kernel with strides; `db` is a column sum.
 
-use crate::backend::{DType, TensorInfo};
+use crate::backend::{Act, DType, TensorInfo};
 use crate::gpu::{f16_const, Access, GpuBackend, GpuTensor, Kernel, MatmulPath, Params};
 use crate::{Error, Result};
 use std::fmt::Write;
 
-pub const SRC: &str = include_str!("../../../kernels/matmul.wgsl");
+/// The family's source behind the shared activation functions (`kernels/activation.wgsl`) used by
+/// the fused epilogue `epi`.
+pub const SRC: &str = concat!(
+    include_str!("../../../kernels/activation.wgsl"),
+    include_str!("../../../kernels/matmul.wgsl")
+);
+
+/// The text [`SRC`]'s sections share (activation functions, `flat`, the fused epilogue `epi`):
+/// the generated subgroup kernels start with it too.
+fn prelude() -> &'static str {
+    &SRC[..SRC.find("// @section").unwrap_or(SRC.len())]
+}
+
+/// `const ACT` of a matmul kernel: the fused activation's code (`act_f` in
+/// `kernels/activation.wgsl`), 4 = none.
+fn act_def(act: Option<Act>) -> String {
+    let code = act.map_or(4, crate::ops::elementwise::gpu::act_code);
+    format!("const ACT: u32 = {code}u;\n")
+}
 const R: Access = Access::Read;
 const W: Access = Access::ReadWrite;
 
@@ -33,6 +51,7 @@ struct Gemm {
     sbj: usize,
 }
 
+#[allow(clippy::too_many_arguments)]
 fn gemm(
     be: &GpuBackend,
     path: MatmulPath,
@@ -40,10 +59,11 @@ fn gemm(
     a: &GpuTensor,
     b: &GpuTensor,
     bias: Option<&GpuTensor>,
+    act: Option<Act>,
     y: &GpuTensor,
 ) -> Result<()> {
     let d = be.dummy()?;
-    let defs = f16_const("B_F16", Some(b)) + &f16_const("BIAS_F16", bias);
+    let defs = f16_const("B_F16", Some(b)) + &f16_const("BIAS_F16", bias) + &act_def(act);
     let base = Params::new()
         .u(g.m)
         .u(g.n)
@@ -259,7 +279,7 @@ fn linear_epilogue(s: &mut String, sg: usize, rm: usize, cn: usize) {
         for c in 0..cn {
             let _ = writeln!(
                 s,
-                "    if (jj{c} < p.n) {{ y[(i0 + {r}u) * p.n + jj{c}] = a{r}_{c} + bb{c}; }}"
+                "    if (jj{c} < p.n) {{ y[(i0 + {r}u) * p.n + jj{c}] = epi(a{r}_{c} + bb{c}); }}"
             );
         }
         let _ = writeln!(s, "  }}");
@@ -524,6 +544,7 @@ fn linear_subgroup(
     x: &GpuTensor,
     w: &GpuTensor,
     b: Option<&GpuTensor>,
+    act: Option<Act>,
     y: &GpuTensor,
     m: usize,
     n: usize,
@@ -537,16 +558,17 @@ fn linear_subgroup(
         && x.offset.is_multiple_of(4)
         && std::env::var("CONTACTGEN_SG_XVEC").map_or(true, |v| v != "0");
     let swz = row_tiles_per_group(rm, k);
-    let src = if xvec {
+    let body = if xvec {
         subgroup_xvec_source(sg, rm, cn, f16, swz)
     } else {
         subgroup_source(sg, rm, cn, f16, vec, swz)
     };
+    let src = format!("{}{body}", prelude());
     let tag = format!(
         "// sg{sg} rm{rm} cn{cn} f16 {f16} vec {vec} xvec {xvec} rg {} swz {swz}\n",
         row_group()
     );
-    let defs = tag + &f16_const("BIAS_F16", b);
+    let defs = tag + &f16_const("BIAS_F16", b) + &act_def(act);
     let d = be.dummy()?;
     let kern = Kernel::new("matmul", &src, "subgroup", &[R, R, R, W])
         .defs(defs)
@@ -567,6 +589,18 @@ pub fn linear(
     linear_with(be, be.matmul_path(), x, w, b)
 }
 
+/// `y = act(x·Wᵀ + b)` in one pass: the activation is applied in the kernel's epilogue, before
+/// the store (no pass over y).
+pub fn linear_act(
+    be: &GpuBackend,
+    x: &GpuTensor,
+    w: &GpuTensor,
+    b: Option<&GpuTensor>,
+    act: Act,
+) -> Result<GpuTensor> {
+    linear_act_with(be, be.matmul_path(), x, w, b, Some(act))
+}
+
 /// `y = x·Wᵀ + b` on an explicit path (tests, bench).
 pub fn linear_with(
     be: &GpuBackend,
@@ -574,6 +608,18 @@ pub fn linear_with(
     x: &GpuTensor,
     w: &GpuTensor,
     b: Option<&GpuTensor>,
+) -> Result<GpuTensor> {
+    linear_act_with(be, path, x, w, b, None)
+}
+
+/// `y = act(x·Wᵀ + b)` (`act` None: no activation) on an explicit path (tests, bench).
+pub fn linear_act_with(
+    be: &GpuBackend,
+    path: MatmulPath,
+    x: &GpuTensor,
+    w: &GpuTensor,
+    b: Option<&GpuTensor>,
+    act: Option<Act>,
 ) -> Result<GpuTensor> {
     let op = "linear";
     be.require_f32(op, &[("x", x)])?;
@@ -608,7 +654,9 @@ pub fn linear_with(
         _ => None,
     };
     match (path, sg) {
-        (MatmulPath::Subgroup, Some(sg)) => linear_subgroup(be, sg as usize, x, w, b, &y, m, n, k)?,
+        (MatmulPath::Subgroup, Some(sg)) => {
+            linear_subgroup(be, sg as usize, x, w, b, act, &y, m, n, k)?
+        }
         (MatmulPath::Subgroup, None) => {
             return Err(Error::gpu(format!(
                 "linear: matmul path subgroup unavailable on {} (no fixed subgroup size)",
@@ -625,7 +673,7 @@ pub fn linear_with(
                 sbk: 1,
                 sbj: k,
             };
-            gemm(be, path, &g, x, w, b, &y)?
+            gemm(be, path, &g, x, w, b, act, &y)?
         }
     }
     Ok(y)
@@ -667,7 +715,7 @@ pub fn linear_backward(be: &GpuBackend, dy: &GpuTensor, w: &GpuTensor) -> Result
         sbj: 1,
     };
     if !gemm_cols(be, &g, dy, w, &y)? {
-        gemm(be, bwd_path(be), &g, dy, w, None, &y)?;
+        gemm(be, bwd_path(be), &g, dy, w, None, None, &y)?;
     }
     Ok(y)
 }
@@ -708,11 +756,11 @@ pub fn linear_backward_weight(
             sbj: 1,
         };
         if !gemm_cols(be, &g, dy, x, &dw)? {
-            gemm(be, bwd_path(be), &g, dy, x, None, &dw)?;
+            gemm(be, bwd_path(be), &g, dy, x, None, None, &dw)?;
         }
     }
     let kern = Kernel::new("matmul", SRC, "colsum", &[R, W])
-        .defs(f16_const("B_F16", None) + &f16_const("BIAS_F16", None));
+        .defs(f16_const("B_F16", None) + &f16_const("BIAS_F16", None) + &act_def(None));
     be.dispatch(&kern, &Params::new().u(m).u(n), &[dy, &db], be.groups256(n))?;
     Ok((dw, db))
 }
