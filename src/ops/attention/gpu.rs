@@ -404,8 +404,9 @@ fn fwd_source(sg: usize, d: usize, qb: usize, cn: usize) -> String {
             g.l(format!("    o{r}_{e} *= cr{r};"));
         }
     }
-    if let Some(kp) = split {
-        emit_split_pv(&mut g, sg, d, qb, cn, kp);
+    if split.is_some() {
+        let row = |off: &str| format!("(bi * p.lk + min(j0 + {off}, p.lk - 1u)) * hd + hi * {d}u");
+        emit_accum(&mut g, sg, d, qb, cn, "p", "v", &row, "o");
     }
     for c in 0..if split.is_some() { 0 } else { cn } {
         for t in 0..sg {
@@ -443,8 +444,8 @@ fn fwd_source(sg: usize, d: usize, qb: usize, cn: usize) -> String {
         g.l(format!("  let lt{r} = subgroupAdd(l{r});"));
         g.l(format!("  if (i0 + {r}u < p.lq) {{"));
         g.l(format!("    let inv = 1.0 / lt{r};"));
-        if let Some(kp) = split {
-            emit_split_store(&mut g, sg, d, r, kp);
+        if split.is_some() {
+            emit_store(&mut g, sg, d, r, "o", "inv", "o", "qr");
             g.l(format!(
                 "    if (lane == 0u) {{ lse[bh * p.lq + i0 + {r}u] = m{r} + log(lt{r}); }}"
             ));
@@ -474,68 +475,6 @@ fn fwd_source(sg: usize, d: usize, qb: usize, cn: usize) -> String {
     }
     g.l("}");
     g.0
-}
-
-/// P·V of one key block in the split layout ([`split_keys`]): lane `l` loads the vec4 column
-/// group `cg = l % NG` of its keys `t = u·KP + l / NG` and takes `p(t)` from lane t, choosing
-/// among the KP broadcasts of step u by its key group.
-fn emit_split_pv(g: &mut Gen, sg: usize, d: usize, qb: usize, cn: usize, kp: usize) {
-    let ng = sg / kp;
-    for c in 0..cn {
-        for u in 0..sg / kp {
-            g.l(format!(
-                "    let vr{c}_{u} = (bi * p.lk + min(j0 + {}u + lane / {ng}u, p.lk - 1u)) * hd + hi * {d}u;",
-                c * sg + u * kp
-            ));
-            g.l(format!(
-                "    let vv{c}_{u} = v[vr{c}_{u} / 4u + lane % {ng}u];"
-            ));
-            for r in 0..qb {
-                g.l(format!(
-                    "    var pb{r}_{c}_{u} = subgroupBroadcast(p{r}_{c}, {}u);",
-                    u * kp
-                ));
-                for q in 1..kp {
-                    g.l(format!(
-                        "    pb{r}_{c}_{u} = select(pb{r}_{c}_{u}, subgroupBroadcast(p{r}_{c}, {}u), lane / {ng}u == {q}u);",
-                        u * kp + q
-                    ));
-                }
-                g.l(format!(
-                    "    o{r}_0 = fma(vec4<f32>(pb{r}_{c}_{u}), vv{c}_{u}, o{r}_0);"
-                ));
-            }
-        }
-    }
-}
-
-/// Store of query r in the split layout: the KP partial vec4 sums of each column group are
-/// added (broadcasts from lanes `q·NG + cg`), lane `cg < NG` writes group cg.
-fn emit_split_store(g: &mut Gen, sg: usize, d: usize, r: usize, kp: usize) {
-    let ng = sg / kp;
-    debug_assert_eq!(ng * 4, d);
-    g.l("    var own = vec4<f32>(0.0);");
-    for cg in 0..ng {
-        let terms: Vec<String> = (0..kp)
-            .map(|q| {
-                let src = q * ng + cg;
-                format!(
-                    "vec4<f32>(subgroupBroadcast(o{r}_0.x, {src}u), subgroupBroadcast(o{r}_0.y, {src}u), subgroupBroadcast(o{r}_0.z, {src}u), subgroupBroadcast(o{r}_0.w, {src}u))"
-                )
-            })
-            .collect();
-        g.l(format!(
-            "    own = select(own, {}, lane == {cg}u);",
-            terms.join(" + ")
-        ));
-    }
-    g.l(format!("    if (lane < {ng}u) {{"));
-    for comp in 0..4 {
-        g.l(format!(
-            "      o[qr{r} + 4u * lane + {comp}u] = own[{comp}] * inv;"
-        ));
-    }
-    g.l("    }");
 }
 
 /// Emits `acc{r}_{c} += Σ_d a{r}_{ch}[lane d]·buf[col c row, d]` for `rows` rows held as D/SG
@@ -579,7 +518,10 @@ fn emit_dots(
 }
 
 /// Emits `out{r}_{e} += Σ_{c,t} bcast(w{r}_{c}, t)·buf[row of column (c, t), lane columns e]`,
-/// the row index of column (c, t) being `{row}(c·SG + t)` (an expression).
+/// the row index of column (c, t) being `row("{c·SG + t}u")` (`row` maps an offset expression
+/// to an element index). In the split layout ([`split_keys`]) lane l takes the columns
+/// `t = u·KP + l / NG` and its vec4 column group `l % NG`, choosing `w(t)` among the KP
+/// broadcasts of step u.
 #[allow(clippy::too_many_arguments)]
 fn emit_accum(
     g: &mut Gen,
@@ -589,16 +531,47 @@ fn emit_accum(
     cn: usize,
     w: &str,
     buf: &str,
-    row: &dyn Fn(usize) -> String,
+    row: &dyn Fn(&str) -> String,
     out: &str,
 ) {
+    if let Some(kp) = split_keys(sg, d) {
+        let ng = sg / kp;
+        for c in 0..cn {
+            for u in 0..sg / kp {
+                let j = c * sg + u * kp;
+                g.l(format!(
+                    "    let {out}r{j} = {};",
+                    row(&format!("{j}u + lane / {ng}u"))
+                ));
+                g.l(format!(
+                    "    let {out}v{j}_0 = {buf}[{out}r{j} / 4u + lane % {ng}u];"
+                ));
+                for r in 0..rows {
+                    g.l(format!(
+                        "    var {out}b{r}_{j} = subgroupBroadcast({w}{r}_{c}, {}u);",
+                        u * kp
+                    ));
+                    for q in 1..kp {
+                        g.l(format!(
+                            "    {out}b{r}_{j} = select({out}b{r}_{j}, subgroupBroadcast({w}{r}_{c}, {}u), lane / {ng}u == {q}u);",
+                            u * kp + q
+                        ));
+                    }
+                    g.l(format!(
+                        "    {out}{r}_0 = fma(vec4<f32>({out}b{r}_{j}), {out}v{j}_0, {out}{r}_0);"
+                    ));
+                }
+            }
+        }
+        return;
+    }
     let vc = vec_cols(sg, d);
     let ne = if vc { d / (4 * sg) } else { d / sg };
     let ty = if vc { "vec4<f32>" } else { "f32" };
     for c in 0..cn {
         for t in 0..sg {
             let j = c * sg + t;
-            g.l(format!("    let {out}r{j} = {};", row(j)));
+            g.l(format!("    let {out}r{j} = {};", row(&format!("{j}u"))));
             for e in 0..ne {
                 if vc {
                     g.l(format!(
@@ -638,6 +611,32 @@ fn emit_store(
     buf: &str,
     row: &str,
 ) {
+    if let Some(kp) = split_keys(sg, d) {
+        // the KP partial sums of each vec4 column group, from lanes q·NG + cg
+        let ng = sg / kp;
+        g.l(format!("    var {acc}t{r} = vec4<f32>(0.0);"));
+        for cg in 0..ng {
+            let terms: Vec<String> = (0..kp)
+                .map(|q| {
+                    let l = q * ng + cg;
+                    let b = |c: &str| format!("subgroupBroadcast({acc}{r}_0.{c}, {l}u)");
+                    format!("vec4<f32>({}, {}, {}, {})", b("x"), b("y"), b("z"), b("w"))
+                })
+                .collect();
+            g.l(format!(
+                "    {acc}t{r} = select({acc}t{r}, {}, lane == {cg}u);",
+                terms.join(" + ")
+            ));
+        }
+        g.l(format!("    if (lane < {ng}u) {{"));
+        for comp in 0..4 {
+            g.l(format!(
+                "      {buf}[{row}{r} + 4u * lane + {comp}u] = {acc}t{r}[{comp}] * {mul};"
+            ));
+        }
+        g.l("    }");
+        return;
+    }
     let vc = vec_cols(sg, d);
     let ne = if vc { d / (4 * sg) } else { d / sg };
     for e in 0..ne {
@@ -659,8 +658,13 @@ fn emit_store(
 }
 
 fn decl_acc(g: &mut Gen, sg: usize, d: usize, r: usize, acc: &str) {
-    let vc = vec_cols(sg, d);
-    let ne = if vc { d / (4 * sg) } else { d / sg };
+    let split = split_keys(sg, d).is_some();
+    let vc = vec_cols(sg, d) || split;
+    let ne = match () {
+        _ if split => 1,
+        _ if vc => d / (4 * sg),
+        _ => d / sg,
+    };
     let ty = if vc { "vec4<f32>" } else { "f32" };
     for e in 0..ne {
         g.l(format!("  var {acc}{r}_{e} = {ty}(0.0);"));
@@ -744,7 +748,7 @@ fn dq_source(sg: usize, d: usize, qb: usize, cn: usize) -> String {
             ));
         }
     }
-    let row = |j: usize| format!("(bi * p.lk + min(j0 + {j}u, p.lk - 1u)) * hd + hi * {d}u");
+    let row = |off: &str| format!("(bi * p.lk + min(j0 + {off}, p.lk - 1u)) * hd + hi * {d}u");
     emit_accum(&mut g, sg, d, qb, cn, "w", "k", &row, "a");
     g.l("  }");
     for r in 0..qb {
@@ -814,7 +818,7 @@ fn dkdv_source(sg: usize, d: usize, kb: usize, cn: usize) -> String {
             ));
         }
     }
-    let row = |j: usize| format!("(bi * p.lq + min(i0 + {j}u, p.lq - 1u)) * hd + hi * {d}u");
+    let row = |off: &str| format!("(bi * p.lq + min(i0 + {off}, p.lq - 1u)) * hd + hi * {d}u");
     emit_accum(&mut g, sg, d, kb, cn, "pp", "dout", &row, "av");
     emit_accum(&mut g, sg, d, kb, cn, "w", "q", &row, "ak");
     g.l("  }");
