@@ -244,11 +244,13 @@ pub fn attention_backward(
 // that computed them. Every gathered value then feeds QB (or 4·QB) FMAs.
 
 /// Rows per subgroup and keys per lane of the forward (`fwd`) or backward kernels
-/// (`CONTACTGEN_ATTN_TILE=QBxCN` overrides both, for tuning). Forward 32 × 4: the main job's
-/// attention::fwd_sg 3634/3702 ms against 4630/5135 with 16 × 1 (two alternating profile runs;
-/// llvmpipe, 2 cores), 2×512×1374 h4 d16 min 16 vs 24 ms, 512×1374 h16 d64 85 vs 107 ms. The
-/// backward kernels, and head dims above 64 (a 32 × 4 d128 kernel takes 3.8 s to compile), keep
-/// 16 × 1 (32 × 4 and 32 × 8 were no faster in the backward).
+/// (`CONTACTGEN_ATTN_TILE=QBxCN` overrides both, for tuning). Forward 32 × 2 (llvmpipe, 2 cores;
+/// main job, three alternating runs): kernels 8.6–10.8 s, wall 11.7–14.4 s, against 10.0–11.4 s
+/// and 12.0–13.6 s before this tile and the split layouts (16 × 1), although llvmpipe compiles
+/// the larger kernels at every process start. 32 × 4 runs as fast but compiles in 0.75 s per
+/// head dim against 0.37, which the embedded default does not win back (wall 12.5–13.4 s).
+/// 512×1374 h16 d64: 83 ms against 107 for 16 × 1. The backward
+/// kernels, and head dims above 64, keep 16 × 1 (larger backward tiles were no faster).
 fn attn_tile(fwd: bool, d: usize) -> (usize, usize) {
     if let Ok(s) = std::env::var("CONTACTGEN_ATTN_TILE") {
         if let Some((a, b)) = s.split_once('x') {
@@ -260,7 +262,7 @@ fn attn_tile(fwd: bool, d: usize) -> (usize, usize) {
         }
     }
     if fwd && d <= 64 {
-        (32, 4)
+        (32, 2)
     } else {
         (16, 1)
     }
