@@ -244,13 +244,15 @@ pub fn attention_backward(
 // that computed them. Every gathered value then feeds QB (or 4·QB) FMAs.
 
 /// Rows per subgroup and keys per lane of the forward (`fwd`) or backward kernels
-/// (`CONTACTGEN_ATTN_TILE=QBxCN` overrides both, for tuning). Forward 32 × 2 (llvmpipe, 2 cores;
-/// main job, three alternating runs): kernels 8.6–10.8 s, wall 11.7–14.4 s, against 10.0–11.4 s
-/// and 12.0–13.6 s before this tile and the split layouts (16 × 1), although llvmpipe compiles
-/// the larger kernels at every process start. 32 × 4 runs as fast but compiles in 0.75 s per
-/// head dim against 0.37, which the embedded default does not win back (wall 12.5–13.4 s).
-/// 512×1374 h16 d64: 83 ms against 107 for 16 × 1. The backward
-/// kernels, and head dims above 64, keep 16 × 1 (larger backward tiles were no faster).
+/// (`CONTACTGEN_ATTN_TILE=QBxCN` overrides both, for tuning). Measured on llvmpipe (2 cores),
+/// which compiles every pipeline at each process start (32 × 4: 0.75 s per head dim, 32 × 2:
+/// 0.37 s, 16 × 1: 0.15 s):
+/// - d ≤ 32 (small models, short runs): 32 × 2. Main job, three alternating runs: kernels
+///   8.6–10.8 s and wall 11.7–14.4 s, against 10.0–11.4 s and 12.0–13.6 s before this tile and
+///   the split layouts (16 × 1); with 32 × 4 the kernels are as fast but the wall is 12.5–13.4 s.
+/// - d ≤ 64 (the full-size models): 32 × 4. 4096×1374 h16 d64: 32.0 GFLOP/s against 24.4–24.5
+///   for 32 × 2 (two runs) and 29.7 for 16 × 1.
+/// - The backward kernels and d > 64 keep 16 × 1 (larger backward tiles were no faster).
 fn attn_tile(fwd: bool, d: usize) -> (usize, usize) {
     if let Ok(s) = std::env::var("CONTACTGEN_ATTN_TILE") {
         if let Some((a, b)) = s.split_once('x') {
@@ -261,10 +263,10 @@ fn attn_tile(fwd: bool, d: usize) -> (usize, usize) {
             }
         }
     }
-    if fwd && d <= 64 {
-        (32, 2)
-    } else {
-        (16, 1)
+    match (fwd, d) {
+        (true, ..=32) => (32, 2),
+        (true, ..=64) => (32, 4),
+        _ => (16, 1),
     }
 }
 
