@@ -250,8 +250,9 @@ pub fn attention_backward(
 /// - d ≤ 32 (small models, short runs): 32 × 2. Main job, three alternating runs: kernels
 ///   8.6–10.8 s and wall 11.7–14.4 s, against 10.0–11.4 s and 12.0–13.6 s before this tile and
 ///   the split layouts (16 × 1); with 32 × 4 the kernels are as fast but the wall is 12.5–13.4 s.
-/// - d ≤ 64 (the full-size models): 32 × 4. 4096×1374 h16 d64: 32.0 GFLOP/s against 24.4–24.5
-///   for 32 × 2 (two runs) and 29.7 for 16 × 1.
+/// - d ≤ 64 (the full-size models, long runs): 32 × 4. 4096×1374 h16 d64: 32.0–33.6 GFLOP/s
+///   in two runs and 24.7 in a slow phase of the host, against 24.4–24.5 for 32 × 2 and 29.7
+///   for 16 × 1 (last session): weakly supported, the host's noise is of the same order.
 /// - The backward kernels and d > 64 keep 16 × 1 (larger backward tiles were no faster).
 fn attn_tile(fwd: bool, d: usize) -> (usize, usize) {
     if let Ok(s) = std::env::var("CONTACTGEN_ATTN_TILE") {
