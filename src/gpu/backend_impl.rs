@@ -149,17 +149,7 @@ impl Backend for GpuBackend {
     }
 
     fn linear(&self, x: &GpuTensor, w: &GpuTensor, b: Option<&GpuTensor>) -> Result<GpuTensor> {
-        let ws = w.shape();
-        if ws.len() == 2 && x.shape().last() == Some(&ws[1]) && !self.oversized(&[w]) {
-            let mut os = x.shape().to_vec();
-            *os.last_mut().expect("rank ≥ 1") = ws[0];
-            if self.oversized(&[x]) || self.oversized_shape(&os) {
-                return self.by_rows("linear", &[x], ws[0], &|v| {
-                    matmul::gpu::linear(self, &v[0], w, b)
-                });
-            }
-        }
-        matmul::gpu::linear(self, x, w, b)
+        self.linear_fused(x, w, b, None)
     }
     fn linear_act(
         &self,
@@ -168,17 +158,7 @@ impl Backend for GpuBackend {
         b: Option<&GpuTensor>,
         act: Act,
     ) -> Result<GpuTensor> {
-        let ws = w.shape();
-        if ws.len() == 2 && x.shape().last() == Some(&ws[1]) && !self.oversized(&[w]) {
-            let mut os = x.shape().to_vec();
-            *os.last_mut().expect("rank ≥ 1") = ws[0];
-            if self.oversized(&[x]) || self.oversized_shape(&os) {
-                return self.by_rows("linear", &[x], ws[0], &|v| {
-                    matmul::gpu::linear_act(self, &v[0], w, b, act)
-                });
-            }
-        }
-        matmul::gpu::linear_act(self, x, w, b, act)
+        self.linear_fused(x, w, b, Some(act))
     }
     fn linear_backward(&self, dy: &GpuTensor, w: &GpuTensor) -> Result<GpuTensor> {
         let ws = w.shape();
@@ -395,5 +375,30 @@ impl Backend for GpuBackend {
 
     fn trim_memory(&self) {
         self.trim_pool();
+    }
+}
+
+impl GpuBackend {
+    /// `act(x·Wᵀ + b)` (`act` None: the plain linear), by row windows when x or y exceeds one
+    /// storage binding.
+    fn linear_fused(
+        &self,
+        x: &GpuTensor,
+        w: &GpuTensor,
+        b: Option<&GpuTensor>,
+        act: Option<Act>,
+    ) -> Result<GpuTensor> {
+        let path = self.matmul_path();
+        let ws = w.shape();
+        if ws.len() == 2 && x.shape().last() == Some(&ws[1]) && !self.oversized(&[w]) {
+            let mut os = x.shape().to_vec();
+            *os.last_mut().expect("rank ≥ 1") = ws[0];
+            if self.oversized(&[x]) || self.oversized_shape(&os) {
+                return self.by_rows("linear", &[x], ws[0], &|v| {
+                    matmul::gpu::linear_act_with(self, path, &v[0], w, b, act)
+                });
+            }
+        }
+        matmul::gpu::linear_act_with(self, path, x, w, b, act)
     }
 }
