@@ -185,3 +185,21 @@ fn batch_slice_and_concat() {
     let want: Vec<f32> = y.iter().chain(&r[10..30]).copied().collect();
     assert_eq!(be.download(&cat).unwrap(), want);
 }
+
+/// Generated kernel sources are built once per key and shared after (the unrolled kernels'
+/// text is not rebuilt on every dispatch); another key builds its own.
+#[test]
+fn generated_sources_are_built_once_per_key() {
+    let be = gpu_support::gpu();
+    let built = std::cell::Cell::new(0);
+    let make = |s: &str| {
+        built.set(built.get() + 1);
+        s.to_string()
+    };
+    let a = be.generated("test source a", || make("fn a() {}"));
+    let a2 = be.generated("test source a", || make("fn other() {}"));
+    let b = be.generated("test source b", || make("fn b() {}"));
+    assert_eq!(built.get(), 2);
+    assert!(std::rc::Rc::ptr_eq(&a, &a2));
+    assert_eq!((&*a2, &*b), ("fn a() {}", "fn b() {}"));
+}

@@ -138,29 +138,31 @@ fn linear_act_fuses_every_activation_on_every_path() {
             for act in [Act::Silu, Act::GeluTanh, Act::GeluErf, Act::Sigmoid] {
                 let xs: Vec<f32> = rnd(m * k, 31).iter().map(|v| v * 4.0).collect();
                 let ws = rnd(n * k, 32);
-                let bs = rnd(n, 33);
-                let up = |b: &dyn Fn(&[usize], HostData) -> Vec<f32>| -> Vec<f32> {
+                let w16 = f16s(&ws);
+                let wdata = || {
                     if f16 {
-                        b(&[n, k], HostData::F16(&f16s(&ws)))
+                        HostData::F16(&w16)
                     } else {
-                        b(&[n, k], HostData::F32(&ws))
+                        HostData::F32(&ws)
                     }
                 };
+                let bs = rnd(n, 33);
                 let g: &GpuBackend = &be;
-                let got = up(&|shape, data| {
-                    let x = g.upload(&[1, m, k], &xs).unwrap();
-                    let w = g.upload_weight(shape, data).unwrap();
-                    let b = g.upload(&[n], &bs).unwrap();
-                    g.download(&linear_act_with(g, p, &x, &w, Some(&b), Some(act)).unwrap())
-                        .unwrap()
-                });
-                let want = up(&|shape, data| {
-                    let x = cpu.upload(&[1, m, k], &xs).unwrap();
-                    let w = cpu.upload_weight(shape, data).unwrap();
-                    let b = cpu.upload(&[n], &bs).unwrap();
-                    let y = cpu.linear(&x, &w, Some(&b)).unwrap();
-                    cpu.download(&cpu.act(act, &y).unwrap()).unwrap()
-                });
+                let (x, w, b) = (
+                    g.upload(&[1, m, k], &xs).unwrap(),
+                    g.upload_weight(&[n, k], wdata()).unwrap(),
+                    g.upload(&[n], &bs).unwrap(),
+                );
+                let got = g
+                    .download(&linear_act_with(g, p, &x, &w, Some(&b), Some(act)).unwrap())
+                    .unwrap();
+                let (x, w, b) = (
+                    cpu.upload(&[1, m, k], &xs).unwrap(),
+                    cpu.upload_weight(&[n, k], wdata()).unwrap(),
+                    cpu.upload(&[n], &bs).unwrap(),
+                );
+                let y = cpu.linear(&x, &w, Some(&b)).unwrap();
+                let want = cpu.download(&cpu.act(act, &y).unwrap()).unwrap();
                 common::assert_close(
                     &format!("linear_act {p:?} {act:?} m{m} k{k} n{n} f16 {f16}"),
                     &got,

@@ -1,8 +1,8 @@
 //! `contactgen bench kernels [--quick] [--json] [--iters N] [--only FAMILIES]`: median time,
 //! GFLOP/s and GB/s of the main kernels at the model's shapes. `--only` takes a comma list of
-//! `matmul` (forward against the CPU sgemm), `linear_bwd`, `attention`, `conv3d`. GPU time comes from timestamp queries around the
-//! kernel's compute pass when the adapter has TIMESTAMP_QUERY, else wall clock around
-//! submit + wait.
+//! `matmul` (forward against the CPU sgemm), `linear_bwd`, `attention`, `conv3d`. GPU time
+//! comes from timestamp queries around the kernel's compute pass when the adapter has
+//! TIMESTAMP_QUERY, else wall clock around submit + wait.
 
 use super::args::Args;
 use crate::backend::{Backend, Conv3dKind, HostData};

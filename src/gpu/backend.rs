@@ -184,6 +184,22 @@ impl GpuBackend {
         self.cache.borrow().compiled
     }
 
+    /// A generated kernel source (fully unrolled kernels are tens of KiB of text), built by
+    /// `make` the first time `key` is seen and reused after: the generators are pure functions
+    /// of their parameters, which `key` must name. Building them on every dispatch cost about
+    /// 3% of the main job's CPU samples (`perf record`).
+    pub fn generated(&self, key: &str, make: impl FnOnce() -> String) -> std::rc::Rc<str> {
+        if let Some(s) = self.cache.borrow().generated.get(key) {
+            return s.clone();
+        }
+        let s: std::rc::Rc<str> = make().into();
+        self.cache
+            .borrow_mut()
+            .generated
+            .insert(key.to_string(), s.clone());
+        s
+    }
+
     fn usage() -> wgpu::BufferUsages {
         wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST
     }

@@ -103,6 +103,8 @@ pub struct Compiled {
 pub struct PipelineCache {
     map: HashMap<Key, std::rc::Rc<Compiled>>,
     layouts: HashMap<Vec<Access>, wgpu::BindGroupLayout>,
+    /// Generated kernel sources by key ([`crate::gpu::GpuBackend::generated`]).
+    pub(crate) generated: HashMap<String, std::rc::Rc<str>>,
     /// How many pipelines were compiled (for tests and the bench).
     pub compiled: usize,
 }

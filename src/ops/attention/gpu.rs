@@ -105,9 +105,12 @@ fn forward(
         .f(scale);
     if let Some(sg) = sg_for(be, dm.d) {
         let (qb, cn) = attn_tile(true, dm.d);
-        let src = fwd_source(sg, dm.d, qb, cn);
+        let tag = format!("// sg{sg} d{} qb{qb} cn{cn}\n", dm.d);
+        let src = be.generated(&format!("attention fwd_sg {tag}"), || {
+            fwd_source(sg, dm.d, qb, cn)
+        });
         let kern = Kernel::new("attention", &src, "fwd_sg", &[R, R, R, R, W, W])
-            .defs(format!("// sg{sg} d{} qb{qb} cn{cn}\n", dm.d))
+            .defs(tag)
             .section(None);
         let g = [dm.lq.div_ceil(qb) as u32, (dm.b * dm.h) as u32, 1];
         be.dispatch(&kern, &p, &[q, k, v, bias.unwrap_or(&dummy), &o, &lse], g)?;
@@ -194,7 +197,9 @@ pub fn attention_backward(
         let (qb, cn) = attn_tile(false, dm.d);
         let tag = format!("// sg{sg} d{} qb{qb} cn{cn}\n", dm.d);
         let binds = [R, R, R, R, R, R, R, R, R, R, R, W, W, W];
-        let src = dq_source(sg, dm.d, qb, cn);
+        let src = be.generated(&format!("attention bwd_dq_sg {tag}"), || {
+            dq_source(sg, dm.d, qb, cn)
+        });
         let scratch = be.alloc(op, &[1])?;
         let kern = Kernel::new("attention", &src, "bwd_dq_sg", &binds)
             .defs(tag.clone())
@@ -208,7 +213,9 @@ pub fn attention_backward(
         )?;
         let dk = be.alloc(op, k.shape())?;
         let dv = be.alloc(op, v.shape())?;
-        let src = dkdv_source(sg, dm.d, qb, cn);
+        let src = be.generated(&format!("attention bwd_dkdv_sg {tag}"), || {
+            dkdv_source(sg, dm.d, qb, cn)
+        });
         let kern = Kernel::new("attention", &src, "bwd_dkdv_sg", &binds)
             .defs(tag)
             .section(None);
@@ -297,25 +304,32 @@ fn vec_cols(sg: usize, d: usize) -> bool {
     d.is_multiple_of(4 * sg)
 }
 
-/// Key groups of the forward's split P·V layout for small head dims: when `D < 4·SG`, `D % 4 ==
-/// 0` and `NG = D/4` divides SG, lane `l` owns the vec4 column group `l % NG` of the keys `t` of
-/// each block with `t % KP == l / NG` (`KP = SG/NG` key groups), so every V load is a vec4 and
-/// the KP partial outputs are summed once per query at the end. `None`: other layouts.
+/// Key groups of the split second-product layout for small head dims: when `D < 4·SG`, `D % 4
+/// == 0` and `NG = D/4` divides SG, lane `l` owns the vec4 column group `l % NG` of the columns
+/// `t` (keys, or queries in dK/dV) of each block with `t % KP == l / NG` (`KP = SG/NG` groups),
+/// so every load is a vec4 and the KP partial sums are added once per row at the end. `None`:
+/// other layouts.
 fn split_keys(sg: usize, d: usize) -> Option<usize> {
     let ng = d / 4;
     (!vec_cols(sg, d) && d.is_multiple_of(4) && ng > 0 && sg.is_multiple_of(ng)).then(|| sg / ng)
 }
 
+/// Accumulators of the second products: (`vec4` or scalar, count per row) — one vec4 in the
+/// split layout, D/(4·SG) vec4s with vec4 columns, else D/SG scalars.
+fn acc_layout(sg: usize, d: usize) -> (bool, usize) {
+    if split_keys(sg, d).is_some() {
+        (true, 1)
+    } else if vec_cols(sg, d) {
+        (true, d / (4 * sg))
+    } else {
+        (false, d / sg)
+    }
+}
+
 /// Forward: o, lse for QB queries per subgroup.
 fn fwd_source(sg: usize, d: usize, qb: usize, cn: usize) -> String {
     let dc = d / sg; // row chunks per lane
-    let split = split_keys(sg, d);
-    let vc = vec_cols(sg, d) || split.is_some();
-    let ne = match split {
-        Some(_) => 1,
-        None if vc => d / (4 * sg),
-        None => d / sg,
-    };
+    let (vc, ne) = acc_layout(sg, d);
     let mut g = Gen(String::new());
     g.l("struct P { b: u32, h: u32, lq: u32, lk: u32, has_bias: u32, scale: f32 }");
     g.l("@group(0) @binding(0) var<uniform> p: P;");
@@ -324,7 +338,7 @@ fn fwd_source(sg: usize, d: usize, qb: usize, cn: usize) -> String {
     if vc {
         g.l("@group(0) @binding(3) var<storage, read> v: array<vec4<f32>>;");
     } else {
-        g.l("@group(0) @binding(3) var<storage, read> v: array<f32>;");
+        g.l("@group(0) @binding(3) var<storage, read> vs: array<f32>;");
     }
     g.l("@group(0) @binding(4) var<storage, read> bias: array<f32>;");
     g.l("@group(0) @binding(5) var<storage, read_write> o: array<f32>;");
@@ -333,7 +347,6 @@ fn fwd_source(sg: usize, d: usize, qb: usize, cn: usize) -> String {
     g.l("fn fwd_sg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {");
     g.l("  let bh = wid.y; let bi = bh / p.h; let hi = bh % p.h;");
     g.l(format!("  let i0 = wid.x * {qb}u; let hd = p.h * {d}u;"));
-    let ty = if vc { "vec4<f32>" } else { "f32" };
     for r in 0..qb {
         g.l(format!(
             "  let qr{r} = (bi * p.lq + min(i0 + {r}u, p.lq - 1u)) * hd + hi * {d}u;"
@@ -345,9 +358,7 @@ fn fwd_source(sg: usize, d: usize, qb: usize, cn: usize) -> String {
             ));
         }
         g.l(format!("  var m{r} = -3.0e38; var l{r} = 0.0;"));
-        for e in 0..ne {
-            g.l(format!("  var o{r}_{e} = {ty}(0.0);"));
-        }
+        decl_acc(&mut g, sg, d, r, "o");
     }
     g.l(format!(
         "  for (var j0 = 0u; j0 < p.lk; j0 += {}u) {{",
@@ -409,70 +420,14 @@ fn fwd_source(sg: usize, d: usize, qb: usize, cn: usize) -> String {
             g.l(format!("    o{r}_{e} *= cr{r};"));
         }
     }
-    if split.is_some() {
-        let row = |off: &str| format!("(bi * p.lk + min(j0 + {off}, p.lk - 1u)) * hd + hi * {d}u");
-        emit_accum(&mut g, sg, d, qb, cn, "p", "v", &row, "o");
-    }
-    for c in 0..if split.is_some() { 0 } else { cn } {
-        for t in 0..sg {
-            g.l(format!(
-                "    let vr{c}_{t} = (bi * p.lk + min(j0 + {}u, p.lk - 1u)) * hd + hi * {d}u;",
-                c * sg + t
-            ));
-            for e in 0..ne {
-                if vc {
-                    g.l(format!(
-                        "    let vv{c}_{t}_{e} = v[vr{c}_{t} / 4u + lane + {}u];",
-                        e * sg
-                    ));
-                } else {
-                    g.l(format!(
-                        "    let vv{c}_{t}_{e} = v[vr{c}_{t} + lane + {}u];",
-                        e * sg
-                    ));
-                }
-            }
-            for r in 0..qb {
-                g.l(format!(
-                    "    let pb{r}_{c}_{t} = subgroupBroadcast(p{r}_{c}, {t}u);"
-                ));
-                for e in 0..ne {
-                    g.l(format!(
-                        "    o{r}_{e} = fma({ty}(pb{r}_{c}_{t}), vv{c}_{t}_{e}, o{r}_{e});"
-                    ));
-                }
-            }
-        }
-    }
+    let row = |off: &str| format!("(bi * p.lk + min(j0 + {off}, p.lk - 1u)) * hd + hi * {d}u");
+    emit_accum(&mut g, sg, d, qb, cn, "p", "v", &row, "o");
     g.l("  }");
     for r in 0..qb {
         g.l(format!("  let lt{r} = subgroupAdd(l{r});"));
         g.l(format!("  if (i0 + {r}u < p.lq) {{"));
         g.l(format!("    let inv = 1.0 / lt{r};"));
-        if split.is_some() {
-            emit_store(&mut g, sg, d, r, "o", "inv", "o", "qr");
-            g.l(format!(
-                "    if (lane == 0u) {{ lse[bh * p.lq + i0 + {r}u] = m{r} + log(lt{r}); }}"
-            ));
-            g.l("  }");
-            continue;
-        }
-        for e in 0..ne {
-            if vc {
-                g.l(format!("    let ov{e} = o{r}_{e} * inv;"));
-                for comp in 0..4 {
-                    g.l(format!(
-                        "    o[qr{r} + 4u * lane + {}u] = ov{e}[{comp}];",
-                        e * 4 * sg + comp
-                    ));
-                }
-            } else {
-                g.l(format!(
-                    "    o[qr{r} + lane + {}u] = o{r}_{e} * inv;",
-                    e * sg
-                ));
-            }
-        }
+        emit_store(&mut g, sg, d, r, "o", "inv", "o", "qr");
         g.l(format!(
             "    if (lane == 0u) {{ lse[bh * p.lq + i0 + {r}u] = m{r} + log(lt{r}); }}"
         ));
@@ -570,8 +525,7 @@ fn emit_accum(
         }
         return;
     }
-    let vc = vec_cols(sg, d);
-    let ne = if vc { d / (4 * sg) } else { d / sg };
+    let (vc, ne) = acc_layout(sg, d);
     let ty = if vc { "vec4<f32>" } else { "f32" };
     for c in 0..cn {
         for t in 0..sg {
@@ -642,8 +596,7 @@ fn emit_store(
         g.l("    }");
         return;
     }
-    let vc = vec_cols(sg, d);
-    let ne = if vc { d / (4 * sg) } else { d / sg };
+    let (vc, ne) = acc_layout(sg, d);
     for e in 0..ne {
         if vc {
             g.l(format!("    let {acc}w{r}_{e} = {acc}{r}_{e} * {mul};"));
@@ -662,14 +615,9 @@ fn emit_store(
     }
 }
 
+/// Declares the zeroed second-product accumulators `{acc}{r}_{e}` of row r ([`acc_layout`]).
 fn decl_acc(g: &mut Gen, sg: usize, d: usize, r: usize, acc: &str) {
-    let split = split_keys(sg, d).is_some();
-    let vc = vec_cols(sg, d) || split;
-    let ne = match () {
-        _ if split => 1,
-        _ if vc => d / (4 * sg),
-        _ => d / sg,
-    };
+    let (vc, ne) = acc_layout(sg, d);
     let ty = if vc { "vec4<f32>" } else { "f32" };
     for e in 0..ne {
         g.l(format!("  var {acc}{r}_{e} = {ty}(0.0);"));

@@ -373,9 +373,12 @@ fn k3_subgroup(
     let rm = if co <= 8 { 8 } else { 16 };
     let cn = if wd >= 2 * sg { 2 } else { 1 };
     let f16 = w.dtype == crate::backend::DType::F16;
-    let src = k3_source(sg, rm, cn, f16, flip);
+    let tag = format!("// sg{sg} rm{rm} cn{cn} flip {flip} w_f16 {f16}\n");
+    let src = be.generated(&format!("conv3d k3 {tag}"), || {
+        k3_source(sg, rm, cn, f16, flip)
+    });
     let kern = Kernel::new("conv3d", &src, "k3", &[R, R, R, W])
-        .defs(format!("// sg{sg} rm{rm} cn{cn} flip {flip} w_f16 {f16}\n") + &f16_const("B_F16", b))
+        .defs(tag + &f16_const("B_F16", b))
         .section(None);
     let tiles_x = wd.div_ceil(sg * cn);
     let tiles_c = co.div_ceil(rm);

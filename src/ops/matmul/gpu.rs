@@ -120,9 +120,10 @@ fn row_group() -> usize {
 /// Row tiles per group of the linear kernels' workgroup order: consecutive workgroups walk the
 /// column tiles of a group of `S` row tiles (row tile fastest), so one column tile's weights
 /// serve S row tiles while they are in cache and the group's x rows stay in L2 over all column
-/// tiles. S keeps the group's x rows near 512 KiB: at K = 1024, S = 8 (f16, llvmpipe, 2 cores:
-/// 4096×1024×1024 min-of-15 175 ms against 194 row-fastest; 4096×1024×4096 707 against 826;
-/// at K = 4096, S = 2: 690 against 698, a tie).
+/// tiles. S keeps the group's x rows near 512 KiB: at K = 1024, S = 8 (f16, llvmpipe, 2 cores,
+/// this kernel's text timed in a scratch wgpu harness, minimum of 7–15 runs: 4096×1024×1024
+/// 175 ms against 194 row-fastest; 4096×1024×4096 707 against 826; at K = 4096, S = 2: 690
+/// against 698, a tie).
 fn row_tiles_per_group(rm: usize, k: usize) -> usize {
     ((512 << 10) / (rm * k.max(1) * 4)).clamp(1, 8)
 }
@@ -523,12 +524,12 @@ fn gemm_cols(
     }
     let sg = sg as usize;
     let (rm, cn) = (8, 1);
-    let src = subgroup_cols_source(sg, rm, cn, f16);
+    let tag = format!("// sg{sg} rm{rm} cn{cn} f16 {f16} rg {}\n", row_group());
+    let src = be.generated(&format!("matmul subgroup_cols {tag}"), || {
+        subgroup_cols_source(sg, rm, cn, f16)
+    });
     let kern = Kernel::new("matmul", &src, "subgroup_cols", &[R, R, W])
-        .defs(format!(
-            "// sg{sg} rm{rm} cn{cn} f16 {f16} rg {}\n",
-            row_group()
-        ))
+        .defs(tag)
         .section(None);
     let tm = g.m.div_ceil(rm);
     let tn = g.n.div_ceil(sg * cn * gw);
@@ -558,16 +559,18 @@ fn linear_subgroup(
         && x.offset.is_multiple_of(4)
         && std::env::var("CONTACTGEN_SG_XVEC").map_or(true, |v| v != "0");
     let swz = row_tiles_per_group(rm, k);
-    let body = if xvec {
-        subgroup_xvec_source(sg, rm, cn, f16, swz)
-    } else {
-        subgroup_source(sg, rm, cn, f16, vec, swz)
-    };
-    let src = format!("{}{body}", prelude());
     let tag = format!(
         "// sg{sg} rm{rm} cn{cn} f16 {f16} vec {vec} xvec {xvec} rg {} swz {swz}\n",
         row_group()
     );
+    let src = be.generated(&format!("matmul subgroup {tag}"), || {
+        let body = if xvec {
+            subgroup_xvec_source(sg, rm, cn, f16, swz)
+        } else {
+            subgroup_source(sg, rm, cn, f16, vec, swz)
+        };
+        format!("{}{body}", prelude())
+    });
     let defs = tag + &f16_const("BIAS_F16", b) + &act_def(act);
     let d = be.dummy()?;
     let kern = Kernel::new("matmul", &src, "subgroup", &[R, R, R, W])
@@ -589,18 +592,6 @@ pub fn linear(
     linear_with(be, be.matmul_path(), x, w, b)
 }
 
-/// `y = act(x·Wᵀ + b)` in one pass: the activation is applied in the kernel's epilogue, before
-/// the store (no pass over y).
-pub fn linear_act(
-    be: &GpuBackend,
-    x: &GpuTensor,
-    w: &GpuTensor,
-    b: Option<&GpuTensor>,
-    act: Act,
-) -> Result<GpuTensor> {
-    linear_act_with(be, be.matmul_path(), x, w, b, Some(act))
-}
-
 /// `y = x·Wᵀ + b` on an explicit path (tests, bench).
 pub fn linear_with(
     be: &GpuBackend,
@@ -612,7 +603,8 @@ pub fn linear_with(
     linear_act_with(be, path, x, w, b, None)
 }
 
-/// `y = act(x·Wᵀ + b)` (`act` None: no activation) on an explicit path (tests, bench).
+/// `y = act(x·Wᵀ + b)` (`act` None: no activation) on an explicit path, in one pass: the
+/// activation is applied in the kernel's epilogue before the store.
 pub fn linear_act_with(
     be: &GpuBackend,
     path: MatmulPath,
