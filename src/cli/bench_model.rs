@@ -4,7 +4,7 @@
 
 use super::args::Args;
 use super::backend_choice::BackendKind;
-use crate::backend::Backend;
+use crate::backend::{Backend, TensorInfo};
 use crate::flow::rng::Rng;
 use crate::flow::SamplerParams;
 use crate::guidance::{GuidanceKind, GuidanceParams};
@@ -46,11 +46,14 @@ fn report(rows: &[serde_json::Value], as_json: bool) {
     }
 }
 
-/// `bench model [--backend gpu|cpu|both] [--amodal] [--skip dinov2,flow,decoder] [--json]`;
-/// `both` runs every model on the GPU adapter and then on the CPU path and adds a row with the
-/// CPU / GPU time ratio per model (issue 4's same-run comparison).
+/// `bench model [--backend gpu|cpu|both] [--amodal] [--backward] [--blocks N]
+/// [--skip dinov2,flow,decoder] [--json]`; `both` runs every model on the GPU adapter and then on
+/// the CPU path and adds a row with the CPU / GPU time ratio per model (issue 4's same-run
+/// comparison). `--backward` adds a row for the DiT forward with a tape + `backward_input` (the
+/// guided step: a gradient on v and on the two feature-guidance taps); `--blocks N` builds the DiT
+/// (and the ViT) with N blocks at full width, for partial runs (upstream_bench.py's `--blocks`).
 pub fn run_model(argv: &[String]) -> Result<i32> {
-    let a = Args::parse(argv, &["json", "amodal"])?;
+    let a = Args::parse(argv, &["json", "amodal", "backward"])?;
     let backend = a.get("backend").unwrap_or("gpu").to_string();
     let kinds = if backend == "both" {
         vec![BackendKind::Gpu, BackendKind::Cpu]
@@ -61,6 +64,14 @@ pub fn run_model(argv: &[String]) -> Result<i32> {
     };
     let as_json = a.flag("json");
     let amodal = a.flag("amodal");
+    let opts = ModelBench {
+        amodal,
+        backward: a.flag("backward"),
+        blocks: a.parse_opt("blocks")?,
+    };
+    if opts.blocks == Some(0) {
+        return Err(crate::Error::usage("--blocks must be at least 1"));
+    }
     let skip: Vec<String> = a
         .get("skip")
         .unwrap_or("")
@@ -70,7 +81,7 @@ pub fn run_model(argv: &[String]) -> Result<i32> {
     a.finish()?;
     let mut per_kind = Vec::new();
     for kind in kinds {
-        let rows = crate::with_backend!(kind, |be| bench_model(be, amodal, &skip))?;
+        let rows = crate::with_backend!(kind, |be| bench_model(be, &opts, &skip))?;
         if !as_json {
             report(&rows, false);
         }
@@ -96,15 +107,31 @@ pub fn run_model(argv: &[String]) -> Result<i32> {
     Ok(0)
 }
 
+/// What `bench model` runs.
+struct ModelBench {
+    amodal: bool,
+    backward: bool,
+    blocks: Option<usize>,
+}
+
 fn bench_model<B: Backend>(
     be: &B,
-    amodal: bool,
+    opts: &ModelBench,
     skip: &[String],
 ) -> Result<Vec<serde_json::Value>> {
+    let amodal = opts.amodal;
     let mut rows = Vec::new();
     let name = be.name();
+    let blocks_note = opts
+        .blocks
+        .map(|n| format!(", {n} blocks"))
+        .unwrap_or_default();
     if !skip.iter().any(|s| s == "flow") {
-        let ck = random_checkpoint(&full_flow_json(amodal), 1, "random_ss_flow_L")?;
+        let mut flow_cfg = full_flow_json(amodal);
+        if let Some(n) = opts.blocks {
+            flow_cfg["args"]["num_blocks"] = json!(n);
+        }
+        let ck = random_checkpoint(&flow_cfg, 1, "random_ss_flow_L")?;
         be.reset_peak_memory();
         let m = FlowModel::load(be, &ck)?;
         drop(ck);
@@ -120,12 +147,37 @@ fn bench_model<B: Backend>(
         let t0 = Instant::now();
         let v = m.forward(be, &x, &[500.0], &pc, &[], false)?.v;
         be.download(&v)?;
-        let model = format!(
-            "DiT forward ({}, L, 4096 tok, {n} cond)",
-            if amodal { "Amodal3R" } else { "TRELLIS" }
-        );
+        let family = if amodal { "Amodal3R" } else { "TRELLIS" };
+        let model = format!("DiT forward ({family}, L, 4096 tok, {n} cond{blocks_note})");
         rows.push(json!({"what": format!("{model} [{name}]"), "model": model,
                          "seconds": t0.elapsed().as_secs_f64(), "peak_mib": peak(be)}));
+        drop(v);
+        if opts.backward {
+            // the guided step: forward with a tape and the feature taps, then the gradient
+            // w.r.t. x of a seed on v and on both tapped blocks
+            let taps = m.feature_blocks();
+            be.reset_peak_memory();
+            let t0 = Instant::now();
+            let out = m.forward(be, &x, &[500.0], &pc, &taps, true)?;
+            let tape = out.tape.as_ref().expect("recorded");
+            let seed = |s: u64, shape: &[usize]| {
+                be.upload(shape, &Rng::new(s).normals(shape.iter().product()))
+            };
+            let gv = seed(11, out.v.shape())?;
+            let mut gb = Vec::new();
+            for (i, h) in out.block_out.iter().enumerate() {
+                if let Some(h) = h {
+                    gb.push((i, seed(12 + i as u64, h.shape())?));
+                }
+            }
+            let dx = m.backward_input(be, tape, &pc, Some(&gv), &gb)?;
+            be.download(&dx)?;
+            let model = format!(
+                "DiT forward + backward_input ({family}, L, 4096 tok, {n} cond{blocks_note})"
+            );
+            rows.push(json!({"what": format!("{model} [{name}]"), "model": model,
+                             "seconds": t0.elapsed().as_secs_f64(), "peak_mib": peak(be)}));
+        }
     }
     if !skip.iter().any(|s| s == "decoder") {
         let ck = random_checkpoint(&vae_json(true, &[512, 128, 32]), 4, "random_ss_dec")?;
@@ -139,7 +191,11 @@ fn bench_model<B: Backend>(
         rows.push(json!({"what": format!("decoder forward 16³×8 → 64³ [{name}]"), "model": "decoder forward 16³×8 → 64³", "seconds": t0.elapsed().as_secs_f64(), "peak_mib": peak(be)}));
     }
     if !skip.iter().any(|s| s == "dinov2") {
-        let w = Dinov2Weights::random(Dinov2Config::vitl14_reg(), 6);
+        let mut cfg = Dinov2Config::vitl14_reg();
+        if let Some(n) = opts.blocks {
+            cfg.depth = n;
+        }
+        let w = Dinov2Weights::random(cfg, 6);
         be.reset_peak_memory();
         let m = Dinov2::load(be, &w)?;
         drop(w);
@@ -147,7 +203,7 @@ fn bench_model<B: Backend>(
         let t0 = Instant::now();
         let c = m.condition(be, &img, 518)?;
         be.download(&c)?;
-        rows.push(json!({"what": format!("DINOv2 ViT-L/14-reg forward 518² [{name}]"), "model": "DINOv2 ViT-L/14-reg forward 518²", "seconds": t0.elapsed().as_secs_f64(), "peak_mib": peak(be)}));
+        rows.push(json!({"what": format!("DINOv2 ViT-L/14-reg forward 518²{blocks_note} [{name}]"), "model": format!("DINOv2 ViT-L/14-reg forward 518²{blocks_note}"), "seconds": t0.elapsed().as_secs_f64(), "peak_mib": peak(be)}));
     }
     Ok(rows)
 }

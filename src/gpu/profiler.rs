@@ -62,6 +62,8 @@ pub enum Clock {
     Timestamps,
     /// Host wall clock around a submit holding one dispatch, waited for.
     Wall,
+    /// The CPU backend: host wall clock around each op (every op runs to completion on return).
+    Host,
 }
 
 /// One timed dispatch. Times in µs since [`enable`].
@@ -169,6 +171,30 @@ pub fn finish() -> Option<Report> {
         stages: c.stages,
         wall_us,
     })
+}
+
+/// Record one CPU-backend op that ran from `start` until now, as an [`Event`] named `cpu::<name>`
+/// with its declared FLOPs and bytes. A no-op unless profiling. A run that used a GPU backend
+/// keeps the GPU's clock as the report's clock.
+pub fn record_host(name: &str, cost: Cost, start: Instant) {
+    if !enabled() {
+        return;
+    }
+    let end = Instant::now();
+    let stage = current_stage();
+    if let Some(c) = state().as_mut() {
+        let ts = start.saturating_duration_since(c.origin).as_secs_f64() * 1e6;
+        let dur = end.saturating_duration_since(start).as_secs_f64() * 1e6;
+        c.clock.get_or_insert(Clock::Host);
+        c.events.push(Event {
+            name: format!("cpu::{name}"),
+            stage,
+            flops: cost.flops,
+            bytes: cost.bytes,
+            ts_us: ts,
+            dur_us: dur,
+        });
+    }
 }
 
 /// FLOPs of the matmul, attention and conv3d kernels from the entry name and bound tensors
@@ -538,6 +564,7 @@ impl Report {
         let clock = match self.clock {
             Some(Clock::Timestamps) => "GPU timestamp queries, one compute pass per dispatch",
             Some(Clock::Wall) => "host wall clock, one submit per dispatch",
+            Some(Clock::Host) => "CPU backend, host wall clock per op",
             None => "no GPU backend was used",
         };
         let ks = self.kernels();

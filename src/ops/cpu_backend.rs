@@ -4,7 +4,44 @@ use super::{attention, conv3d, elementwise, embeddings, guidance, layout, matmul
 use super::{CpuBackend, CpuTensor};
 use crate::backend::{Act, Backend, Conv3dKind, HostData, PairSet, TensorInfo};
 use crate::{Error, Result};
+use crate::gpu::profiler;
 use std::sync::Arc;
+use std::time::Instant;
+
+/// Times one op for [`profiler`] (when it is on) from `start` until dropped, with the FLOPs set
+/// through [`OpTimer::flops`] (0 = not declared).
+struct OpTimer {
+    name: &'static str,
+    start: Option<Instant>,
+    flops: f64,
+}
+
+impl OpTimer {
+    #[inline]
+    fn start(name: &'static str) -> Self {
+        OpTimer {
+            name,
+            start: profiler::enabled().then(Instant::now),
+            flops: 0.0,
+        }
+    }
+    #[inline]
+    fn flops(&mut self, f: f64) {
+        self.flops = f;
+    }
+}
+
+impl Drop for OpTimer {
+    fn drop(&mut self) {
+        if let Some(t) = self.start {
+            let cost = profiler::Cost {
+                flops: self.flops,
+                bytes: 0.0,
+            };
+            profiler::record_host(self.name, cost, t);
+        }
+    }
+}
 
 fn tensor(shape: Vec<usize>, data: Vec<f32>) -> CpuTensor {
     CpuTensor::new(shape, data)
@@ -208,6 +245,7 @@ impl Backend for CpuBackend {
 
     // ---- layout ----
     fn transpose_last2(&self, x: &CpuTensor) -> Result<CpuTensor> {
+        let mut _op = OpTimer::start("transpose_last2");
         let r = x.shape.len();
         if r < 2 {
             return Err(Error::shape(
@@ -223,6 +261,7 @@ impl Backend for CpuBackend {
     }
 
     fn slice_last(&self, x: &CpuTensor, start: usize, len: usize) -> Result<CpuTensor> {
+        let mut _op = OpTimer::start("slice_last");
         let (rows, c) = rows_last("slice_last", "x", &x.shape)?;
         if start.checked_add(len).is_none_or(|e| e > c) {
             return Err(Error::shape(
@@ -242,6 +281,7 @@ impl Backend for CpuBackend {
     }
 
     fn concat_last(&self, xs: &[&CpuTensor]) -> Result<CpuTensor> {
+        let mut _op = OpTimer::start("concat_last");
         let first = xs
             .first()
             .ok_or_else(|| Error::shape("concat_last", "no tensors to concatenate"))?;
@@ -268,6 +308,7 @@ impl Backend for CpuBackend {
 
     // ---- elementwise ----
     fn add(&self, a: &CpuTensor, b: &CpuTensor) -> Result<CpuTensor> {
+        let mut _op = OpTimer::start("add");
         if b.shape.len() > a.shape.len() || !a.shape.ends_with(&b.shape) {
             return Err(Error::shape(
                 "add",
@@ -281,6 +322,7 @@ impl Backend for CpuBackend {
     }
 
     fn axpby(&self, alpha: f32, a: &CpuTensor, beta: f32, b: &CpuTensor) -> Result<CpuTensor> {
+        let mut _op = OpTimer::start("axpby");
         same_shape("axpby", a, b)?;
         Ok(tensor(
             a.shape.clone(),
@@ -289,19 +331,23 @@ impl Backend for CpuBackend {
     }
 
     fn mul(&self, a: &CpuTensor, b: &CpuTensor) -> Result<CpuTensor> {
+        let mut _op = OpTimer::start("mul");
         same_shape("mul", a, b)?;
         Ok(tensor(a.shape.clone(), elementwise::mul(&a.data, &b.data)))
     }
 
     fn scale(&self, x: &CpuTensor, s: f32) -> Result<CpuTensor> {
+        let mut _op = OpTimer::start("scale");
         Ok(tensor(x.shape.clone(), elementwise::scale(&x.data, s)))
     }
 
     fn act(&self, act: Act, x: &CpuTensor) -> Result<CpuTensor> {
+        let mut _op = OpTimer::start("act");
         Ok(tensor(x.shape.clone(), elementwise::act(act, &x.data)))
     }
 
     fn act_backward(&self, act: Act, x: &CpuTensor, dy: &CpuTensor) -> Result<CpuTensor> {
+        let mut _op = OpTimer::start("act_backward");
         same_shape("act_backward", x, dy)?;
         Ok(tensor(
             x.shape.clone(),
@@ -310,6 +356,7 @@ impl Backend for CpuBackend {
     }
 
     fn modulate(&self, x: &CpuTensor, shift: &CpuTensor, scale: &CpuTensor) -> Result<CpuTensor> {
+        let mut _op = OpTimer::start("modulate");
         let (b, l, c) = blc_with_bc("modulate", x, &[("shift", shift), ("scale", scale)])?;
         Ok(tensor(
             x.shape.clone(),
@@ -318,6 +365,7 @@ impl Backend for CpuBackend {
     }
 
     fn modulate_backward(&self, dy: &CpuTensor, scale: &CpuTensor) -> Result<CpuTensor> {
+        let mut _op = OpTimer::start("modulate_backward");
         let (b, l, c) = blc_with_bc("modulate_backward", dy, &[("scale", scale)])?;
         Ok(tensor(
             dy.shape.clone(),
@@ -326,6 +374,7 @@ impl Backend for CpuBackend {
     }
 
     fn gated_residual(&self, x: &CpuTensor, gate: &CpuTensor, h: &CpuTensor) -> Result<CpuTensor> {
+        let mut _op = OpTimer::start("gated_residual");
         let (b, l, c) = blc_with_bc("gated_residual", x, &[("gate", gate)])?;
         same_shape("gated_residual", x, h)?;
         Ok(tensor(
@@ -335,6 +384,7 @@ impl Backend for CpuBackend {
     }
 
     fn gate_backward(&self, dy: &CpuTensor, gate: &CpuTensor) -> Result<CpuTensor> {
+        let mut _op = OpTimer::start("gate_backward");
         let (b, l, c) = blc_with_bc("gate_backward", dy, &[("gate", gate)])?;
         Ok(tensor(
             dy.shape.clone(),
@@ -343,12 +393,14 @@ impl Backend for CpuBackend {
     }
 
     fn dot(&self, a: &CpuTensor, b: &CpuTensor) -> Result<f32> {
+        let mut _op = OpTimer::start("dot");
         same_shape("dot", a, b)?;
         Ok(elementwise::dot(&a.data, &b.data) as f32)
     }
 
     // ---- matmul ----
     fn linear(&self, x: &CpuTensor, w: &CpuTensor, b: Option<&CpuTensor>) -> Result<CpuTensor> {
+        let mut _op = OpTimer::start("linear");
         let (rows, inp) = rows_last("linear", "x", &x.shape)?;
         let bad = || {
             Error::shape(
@@ -372,11 +424,13 @@ impl Backend for CpuBackend {
         }
         let mut shape = x.shape.clone();
         *shape.last_mut().unwrap() = out;
+        _op.flops(2.0 * (rows * inp * out) as f64);
         let y = matmul::linear(&x.data, rows, inp, &w.data, out, b.map(|b| &b.data[..]));
         Ok(tensor(shape, y))
     }
 
     fn linear_backward(&self, dy: &CpuTensor, w: &CpuTensor) -> Result<CpuTensor> {
+        let mut _op = OpTimer::start("linear_backward");
         let (rows, out) = rows_last("linear_backward", "dy", &dy.shape)?;
         if w.shape.len() != 2 || w.shape[0] != out {
             return Err(Error::shape(
@@ -385,6 +439,7 @@ impl Backend for CpuBackend {
             ));
         }
         let inp = w.shape[1];
+        _op.flops(2.0 * (rows * inp * out) as f64);
         let mut shape = dy.shape.clone();
         *shape.last_mut().unwrap() = inp;
         Ok(tensor(
@@ -398,6 +453,7 @@ impl Backend for CpuBackend {
         dy: &CpuTensor,
         x: &CpuTensor,
     ) -> Result<(CpuTensor, CpuTensor)> {
+        let mut _op = OpTimer::start("linear_backward_weight");
         let (rows, out) = rows_last("linear_backward_weight", "dy", &dy.shape)?;
         let (xrows, inp) = rows_last("linear_backward_weight", "x", &x.shape)?;
         if xrows != rows || dy.shape[..dy.shape.len() - 1] != x.shape[..x.shape.len() - 1] {
@@ -409,6 +465,7 @@ impl Backend for CpuBackend {
                 ),
             ));
         }
+        _op.flops(2.0 * (rows * inp * out) as f64);
         let (dw, db) = matmul::linear_backward_weight(&dy.data, &x.data, rows, out, inp);
         Ok((tensor(vec![out, inp], dw), tensor(vec![out], db)))
     }
@@ -421,6 +478,7 @@ impl Backend for CpuBackend {
         b: Option<&CpuTensor>,
         eps: f32,
     ) -> Result<CpuTensor> {
+        let mut _op = OpTimer::start("layer_norm");
         let (rows, c) = rows_last("layer_norm", "x", &x.shape)?;
         for (name, t) in [("w", w), ("b", b)] {
             if let Some(t) = t {
@@ -447,6 +505,7 @@ impl Backend for CpuBackend {
         dy: &CpuTensor,
         eps: f32,
     ) -> Result<CpuTensor> {
+        let mut _op = OpTimer::start("layer_norm_backward");
         let (rows, c) = rows_last("layer_norm_backward", "x", &x.shape)?;
         same_shape("layer_norm_backward", x, dy)?;
         if let Some(w) = w {
@@ -464,6 +523,7 @@ impl Backend for CpuBackend {
         dy: &CpuTensor,
         eps: f32,
     ) -> Result<(CpuTensor, CpuTensor)> {
+        let mut _op = OpTimer::start("layer_norm_backward_weight");
         let (rows, c) = rows_last("layer_norm_backward_weight", "x", &x.shape)?;
         same_shape("layer_norm_backward_weight", x, dy)?;
         let (dw, db) = norms::layer_norm_backward_weight(&x.data, rows, c, &dy.data, eps);
@@ -477,6 +537,7 @@ impl Backend for CpuBackend {
         b: &CpuTensor,
         eps: f32,
     ) -> Result<CpuTensor> {
+        let mut _op = OpTimer::start("channel_layer_norm");
         let s = vol5("channel_layer_norm", "x", &x.shape)?;
         want_shape("channel_layer_norm", "w", w, &[s[1]])?;
         want_shape("channel_layer_norm", "b", b, &[s[1]])?;
@@ -494,6 +555,7 @@ impl Backend for CpuBackend {
         dy: &CpuTensor,
         eps: f32,
     ) -> Result<CpuTensor> {
+        let mut _op = OpTimer::start("channel_layer_norm_backward");
         let s = vol5("channel_layer_norm_backward", "x", &x.shape)?;
         want_shape("channel_layer_norm_backward", "w", w, &[s[1]])?;
         same_shape("channel_layer_norm_backward", x, dy)?;
@@ -510,6 +572,7 @@ impl Backend for CpuBackend {
         dy: &CpuTensor,
         eps: f32,
     ) -> Result<(CpuTensor, CpuTensor)> {
+        let mut _op = OpTimer::start("channel_layer_norm_backward_weight");
         let s = vol5("channel_layer_norm_backward_weight", "x", &x.shape)?;
         same_shape("channel_layer_norm_backward_weight", x, dy)?;
         let n = s[2] * s[3] * s[4];
@@ -519,6 +582,7 @@ impl Backend for CpuBackend {
     }
 
     fn head_l2_norm(&self, x: &CpuTensor, gamma: &CpuTensor) -> Result<CpuTensor> {
+        let mut _op = OpTimer::start("head_l2_norm");
         let (rows, _, h, d) = head_dims("head_l2_norm", x, gamma)?;
         Ok(tensor(
             x.shape.clone(),
@@ -532,6 +596,7 @@ impl Backend for CpuBackend {
         gamma: &CpuTensor,
         dy: &CpuTensor,
     ) -> Result<CpuTensor> {
+        let mut _op = OpTimer::start("head_l2_norm_backward");
         let (rows, _, h, d) = head_dims("head_l2_norm_backward", x, gamma)?;
         same_shape("head_l2_norm_backward", x, dy)?;
         Ok(tensor(
@@ -550,7 +615,9 @@ impl Backend for CpuBackend {
         key_bias: Option<&CpuTensor>,
         scale: f32,
     ) -> Result<CpuTensor> {
+        let mut _op = OpTimer::start("attention");
         let dims = attn_dims("attention", q, k, v, heads, key_bias)?;
+        _op.flops(4.0 * (dims.b * dims.lq * dims.lk * dims.heads * dims.d) as f64);
         let y = attention::attention(
             &q.data,
             &k.data,
@@ -572,7 +639,10 @@ impl Backend for CpuBackend {
         scale: f32,
         dy: &CpuTensor,
     ) -> Result<(CpuTensor, CpuTensor, CpuTensor)> {
+        let mut _op = OpTimer::start("attention_backward");
         let dims = attn_dims("attention_backward", q, k, v, heads, key_bias)?;
+        // S, dP, dQ, dK, dV
+        _op.flops(10.0 * (dims.b * dims.lq * dims.lk * dims.heads * dims.d) as f64);
         want_shape("attention_backward", "dy", dy, &q.shape)?;
         let (dq, dk, dv) = attention::attention_backward(
             &q.data,
@@ -598,6 +668,7 @@ impl Backend for CpuBackend {
         w: &CpuTensor,
         b: Option<&CpuTensor>,
     ) -> Result<CpuTensor> {
+        let mut _op = OpTimer::start("conv3d");
         let s = vol5("conv3d", "x", &x.shape)?;
         let (co, ci) = check_conv_w("conv3d", kind, w)?;
         if ci != s[1] {
@@ -614,6 +685,7 @@ impl Backend for CpuBackend {
         }
         check_k2s2_even("conv3d", kind, &s)?;
         let (od, oh, ow) = conv3d::out_dims(kind, s[2], s[3], s[4]);
+        _op.flops(2.0 * (s[0] * od * oh * ow * w.numel()) as f64);
         let y = conv3d::conv3d(
             kind,
             &x.data,
@@ -636,6 +708,7 @@ impl Backend for CpuBackend {
         w: &CpuTensor,
         in_shape: &[usize],
     ) -> Result<CpuTensor> {
+        let mut _op = OpTimer::start("conv3d_backward");
         let s = vol5("conv3d_backward", "in_shape", in_shape)?;
         let (co, ci) = check_conv_w("conv3d_backward", kind, w)?;
         check_k2s2_even("conv3d_backward", kind, &s)?;
@@ -651,6 +724,7 @@ impl Backend for CpuBackend {
                 ),
             ));
         }
+        _op.flops(2.0 * (s[0] * od * oh * ow * w.numel()) as f64);
         let dx =
             conv3d::conv3d_backward_input(kind, &dy.data, s[0], co, &w.data, ci, s[2], s[3], s[4]);
         Ok(tensor(in_shape.to_vec(), dx))
@@ -662,6 +736,7 @@ impl Backend for CpuBackend {
         dy: &CpuTensor,
         x: &CpuTensor,
     ) -> Result<(CpuTensor, CpuTensor)> {
+        let mut _op = OpTimer::start("conv3d_backward_weight");
         let s = vol5("conv3d_backward_weight", "x", &x.shape)?;
         check_k2s2_even("conv3d_backward_weight", kind, &s)?;
         let (od, oh, ow) = conv3d::out_dims(kind, s[2], s[3], s[4]);
@@ -677,6 +752,7 @@ impl Backend for CpuBackend {
         }
         let co = dys[1];
         let k = kind.kernel();
+        _op.flops(2.0 * (s[0] * od * oh * ow * co * s[1] * k * k * k) as f64);
         let (dw, db) = conv3d::conv3d_backward_weight(
             kind, &dy.data, co, &x.data, s[0], s[1], s[2], s[3], s[4],
         );
@@ -684,6 +760,7 @@ impl Backend for CpuBackend {
     }
 
     fn pixel_shuffle3d(&self, x: &CpuTensor) -> Result<CpuTensor> {
+        let mut _op = OpTimer::start("pixel_shuffle3d");
         let s = vol5("pixel_shuffle3d", "x", &x.shape)?;
         if !s[1].is_multiple_of(8) {
             return Err(Error::shape(
@@ -697,6 +774,7 @@ impl Backend for CpuBackend {
     }
 
     fn pixel_unshuffle3d(&self, x: &CpuTensor) -> Result<CpuTensor> {
+        let mut _op = OpTimer::start("pixel_unshuffle3d");
         let s = vol5("pixel_unshuffle3d", "x", &x.shape)?;
         if !s[2].is_multiple_of(2) || !s[3].is_multiple_of(2) || !s[4].is_multiple_of(2) {
             return Err(Error::shape(
@@ -711,6 +789,7 @@ impl Backend for CpuBackend {
 
     // ---- embeddings ----
     fn timestep_embedding(&self, t: &[f32], dim: usize) -> Result<CpuTensor> {
+        let mut _op = OpTimer::start("timestep_embedding");
         Ok(tensor(
             vec![t.len(), dim],
             embeddings::timestep_embedding(t, dim),
@@ -725,6 +804,7 @@ impl Backend for CpuBackend {
         y: &CpuTensor,
         pairs: &PairSet<CpuTensor>,
     ) -> Result<(CpuTensor, CpuTensor)> {
+        let mut _op = OpTimer::start("pair_energy");
         let (nx, c) = rows_last("pair_energy", "x", &x.shape)?;
         let (ny, cy) = rows_last("pair_energy", "y", &y.shape)?;
         if c != cy {

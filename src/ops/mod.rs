@@ -10,6 +10,7 @@ pub mod guidance;
 pub mod layout;
 pub mod matmul;
 pub mod norms;
+pub mod vmath;
 
 use crate::backend::{DType, TensorInfo};
 use std::sync::Arc;
@@ -52,67 +53,54 @@ pub struct CpuBackend;
 
 mod cpu_backend;
 
-/// Worker threads the CPU references use (`std::thread::available_parallelism`, at least 1).
+/// Worker threads of the CPU backend: the size of rayon's global pool (`RAYON_NUM_THREADS`, else
+/// `std::thread::available_parallelism`).
 pub fn num_threads() -> usize {
-    std::thread::available_parallelism()
-        .map(|n| n.get())
-        .unwrap_or(1)
+    rayon::current_num_threads().max(1)
 }
 
+/// Below this rough flop count a job runs inline: handing it to the pool costs more than it saves.
+const PAR_MIN_WORK: usize = 1 << 16;
+
 /// Split `out` into consecutive chunks of `chunk` elements (the last may be shorter) and call
-/// `f(chunk_index, chunk)` for each, spread over [`num_threads`] scoped threads (chunks are handed
-/// out dynamically). Runs inline when there is one chunk or one thread, or when `work` (a rough
-/// flop count of the whole job) is too small to pay for threads.
+/// `f(chunk_index, chunk)` for each on the CPU backend's thread pool (work-stealing, so chunks
+/// are balanced dynamically and a nested call from inside `f` shares the same workers). Runs
+/// inline when there is one chunk or one thread, or when `work` (a rough flop count of the whole
+/// job) is too small to pay for the pool.
 pub fn par_chunks_mut<F>(out: &mut [f32], chunk: usize, work: usize, f: F)
 where
     F: Fn(usize, &mut [f32]) + Sync,
 {
+    use rayon::prelude::*;
     let chunk = chunk.max(1);
     let n_chunks = out.len().div_ceil(chunk);
-    let threads = num_threads().min(n_chunks);
-    if threads <= 1 || work < 1 << 16 {
+    if n_chunks <= 1 || num_threads() <= 1 || work < PAR_MIN_WORK {
         for (i, c) in out.chunks_mut(chunk).enumerate() {
             f(i, c);
         }
         return;
     }
-    let queue = std::sync::Mutex::new(out.chunks_mut(chunk).enumerate());
-    std::thread::scope(|s| {
-        for _ in 0..threads {
-            s.spawn(|| loop {
-                let next = queue.lock().map(|mut q| q.next()).unwrap_or(None);
-                match next {
-                    Some((i, c)) => f(i, c),
-                    None => break,
-                }
-            });
-        }
-    });
+    out.par_chunks_mut(chunk)
+        .enumerate()
+        .with_max_len(1)
+        .for_each(|(i, c)| f(i, c));
 }
 
-/// Run `f(part_index, range)` over `n` items split into at most [`num_threads`] contiguous ranges,
-/// one scoped thread each, and return the results in order (for reductions into partial sums).
+/// Run `f(part_index, range)` over `n` items split into at most [`num_threads`] contiguous ranges
+/// on the thread pool, and return the results in order (for reductions into partial sums).
 pub fn par_ranges<T, F>(n: usize, work: usize, f: F) -> Vec<T>
 where
     T: Send,
     F: Fn(usize, std::ops::Range<usize>) -> T + Sync,
 {
+    use rayon::prelude::*;
     let threads = num_threads().min(n.max(1));
-    if threads <= 1 || work < 1 << 16 {
+    if threads <= 1 || work < PAR_MIN_WORK {
         return vec![f(0, 0..n)];
     }
     let per = n.div_ceil(threads);
-    std::thread::scope(|s| {
-        let handles: Vec<_> = (0..threads)
-            .map(|t| {
-                let f = &f;
-                let r = (t * per).min(n)..((t + 1) * per).min(n);
-                s.spawn(move || f(t, r))
-            })
-            .collect();
-        handles
-            .into_iter()
-            .map(|h| h.join().expect("CPU reference worker thread panicked"))
-            .collect()
-    })
+    (0..threads)
+        .into_par_iter()
+        .map(|t| f(t, (t * per).min(n)..((t + 1) * per).min(n)))
+        .collect()
 }

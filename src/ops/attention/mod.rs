@@ -1,12 +1,24 @@
 //! CPU reference and backward of the `attention` family (see gpu.rs for the WGSL dispatch).
 //!
-//! Multi-head softmax attention computed one query row at a time (the `Lk` scores of one row are
-//! the largest temporary: no `Lq×Lk` matrix is ever built). Work is split over (batch, head) pairs
-//! on scoped threads.
+//! Flash-style multi-head softmax attention: no `Lq×Lk` score matrix is built. Per (batch, head)
+//! the queries are taken in blocks of [`BQ`] rows and the keys in blocks of [`BK`]; each tile's
+//! scores `S = (q·scale)·Kᵀ` and its `P·V` are register-tiled GEMMs ([`gemm_serial`]), and the
+//! softmax is kept online (running row max `m` and sum `l`, `O ← O·e^(m_old − m_new) + P·V`,
+//! `O / l` at the end). The backward recomputes `P = e^(S + bias − lse)` per tile from the
+//! forward's log-sum-exp and accumulates `dV += Pᵀ·dY`, `dS = P⊙(dY·Vᵀ − D)` with
+//! `D_i = ⟨dY_i, O_i⟩`, `dQ += scale·dS·K`, `dK += scale·dSᵀ·Q` (FlashAttention-2's recurrence).
+//! Work is split over (batch, head, query block) units (forward) or (batch, head) units (backward)
+//! on the CPU backend's thread pool.
 
 pub mod gpu;
 
-use super::par_chunks_mut;
+use super::matmul::gemm_serial;
+use super::{par_chunks_mut, vmath};
+
+/// Query rows per tile.
+pub const BQ: usize = 64;
+/// Keys per tile.
+pub const BK: usize = 256;
 
 /// Dimensions of one attention call: `q [b, lq, heads·d]`, `k`, `v [b, lk, heads·d]`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -18,90 +30,166 @@ pub struct AttnDims {
     pub d: usize,
 }
 
-/// `x [b, l, heads·d]` → `[b, heads, l, d]`.
-fn split_heads(x: &[f32], b: usize, l: usize, heads: usize, d: usize) -> Vec<f32> {
-    let mut y = vec![0f32; b * heads * l * d];
-    for bi in 0..b {
+/// `x [b, l, heads·d]` → per (batch, head) `xᵀ [d, l]`: `[b·heads, d, l]`.
+fn heads_transposed(x: &[f32], b: usize, l: usize, heads: usize, d: usize) -> Vec<f32> {
+    let c = heads * d;
+    let mut y = vec![0f32; b * heads * d * l];
+    par_chunks_mut(&mut y, d * l, b * heads * d * l, |bh, yc| {
+        let (bi, h) = (bh / heads, bh % heads);
         for t in 0..l {
-            for h in 0..heads {
-                let src = ((bi * l + t) * heads + h) * d;
-                let dst = ((bi * heads + h) * l + t) * d;
-                y[dst..dst + d].copy_from_slice(&x[src..src + d]);
+            let src = &x[(bi * l + t) * c + h * d..(bi * l + t) * c + (h + 1) * d];
+            for (e, &v) in src.iter().enumerate() {
+                yc[e * l + t] = v;
             }
         }
-    }
+    });
     y
 }
 
-/// `[b, heads, l, d]` → `x [b, l, heads·d]`.
-fn merge_heads(x: &[f32], b: usize, l: usize, heads: usize, d: usize) -> Vec<f32> {
-    let mut y = vec![0f32; b * heads * l * d];
-    for bi in 0..b {
-        for h in 0..heads {
-            for t in 0..l {
-                let src = ((bi * heads + h) * l + t) * d;
-                let dst = ((bi * l + t) * heads + h) * d;
-                y[dst..dst + d].copy_from_slice(&x[src..src + d]);
+/// `a [r, c]` (row stride `lda`) → `aᵀ [c, r]` into `out`.
+fn transpose_into(a: &[f32], r: usize, c: usize, lda: usize, out: &mut [f32]) {
+    for i in 0..r {
+        for j in 0..c {
+            out[j * r + i] = a[i * lda + j];
+        }
+    }
+}
+
+/// One query block of one head: `qs [nq, d]` (already scaled), `kt [d, lk]` (this head's keys
+/// transposed), `v` this head's first value row (row stride `ldv`), `bias [lk]` → `o [nq, d]`
+/// (normalised) and the rows' log-sum-exp `lse [nq]` (−∞ for a row whose every score is −∞, whose
+/// output is then 0).
+#[allow(clippy::too_many_arguments)]
+fn flash_block(
+    qs: &[f32],
+    nq: usize,
+    d: usize,
+    kt: &[f32],
+    lk: usize,
+    v: &[f32],
+    ldv: usize,
+    bias: Option<&[f32]>,
+    o: &mut [f32],
+    lse: &mut [f32],
+) {
+    let mut s = vec![0f32; nq * BK.min(lk)];
+    let mut m = vec![f32::NEG_INFINITY; nq];
+    let mut l = vec![0f32; nq];
+    o[..nq * d].fill(0.0);
+    for k0 in (0..lk).step_by(BK) {
+        let nk = BK.min(lk - k0);
+        let s = &mut s[..nq * nk];
+        gemm_serial(nq, nk, d, qs, d, &kt[k0..], lk, s, nk, false);
+        for i in 0..nq {
+            let row = &mut s[i * nk..(i + 1) * nk];
+            if let Some(bias) = bias {
+                for (x, &b) in row.iter_mut().zip(&bias[k0..k0 + nk]) {
+                    *x += b;
+                }
+            }
+            let mnew = m[i].max(vmath::max(row));
+            if mnew == f32::NEG_INFINITY {
+                // every score so far is −∞: nothing to add
+                row.fill(0.0);
+                continue;
+            }
+            let sum = vmath::exp_sub_sum(row, mnew);
+            let alpha = if m[i] == f32::NEG_INFINITY {
+                0.0
+            } else {
+                vmath::exp(m[i] - mnew)
+            };
+            if alpha != 1.0 {
+                for x in &mut o[i * d..(i + 1) * d] {
+                    *x *= alpha;
+                }
+            }
+            l[i] = l[i] * alpha + sum;
+            m[i] = mnew;
+        }
+        gemm_serial(nq, d, nk, s, nk, &v[k0 * ldv..], ldv, o, d, true);
+    }
+    for i in 0..nq {
+        let inv = if l[i] > 0.0 { 1.0 / l[i] } else { 0.0 };
+        for x in &mut o[i * d..(i + 1) * d] {
+            *x *= inv;
+        }
+        lse[i] = if l[i] > 0.0 {
+            m[i] + l[i].ln()
+        } else {
+            f32::NEG_INFINITY
+        };
+    }
+}
+
+/// Forward with the per-row log-sum-exp: `(out [b, lq, heads·d], lse [b·heads, lq])`.
+fn forward_lse(
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    dims: AttnDims,
+    bias: Option<&[f32]>,
+    scale: f32,
+) -> (Vec<f32>, Vec<f32>) {
+    let AttnDims {
+        b,
+        lq,
+        lk,
+        heads,
+        d,
+    } = dims;
+    let c = heads * d;
+    let nqb = lq.div_ceil(BQ);
+    let kt = heads_transposed(k, b, lk, heads, d);
+    // one chunk per (batch, head, query block): [o (BQ·d) | lse (BQ)], padded to BQ rows
+    let per = BQ * (d + 1);
+    let mut parts = vec![0f32; b * heads * nqb * per];
+    par_chunks_mut(&mut parts, per, b * heads * lq * lk * d * 4, |u, pc| {
+        let (bh, qb) = (u / nqb, u % nqb);
+        let (bi, h) = (bh / heads, bh % heads);
+        let q0 = qb * BQ;
+        let nq = BQ.min(lq - q0);
+        let mut qs = vec![0f32; nq * d];
+        for i in 0..nq {
+            let src = &q[(bi * lq + q0 + i) * c + h * d..][..d];
+            for (x, &y) in qs[i * d..(i + 1) * d].iter_mut().zip(src) {
+                *x = y * scale;
             }
         }
-    }
-    y
-}
-
-/// `Σ a⊙b` in f32 with 8 independent partial sums (vectorises).
-#[inline]
-fn dot(a: &[f32], b: &[f32]) -> f32 {
-    let mut acc = [0f32; 8];
-    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
-    let (ra, rb) = (ca.remainder(), cb.remainder());
-    for (x, y) in ca.zip(cb) {
-        for l in 0..8 {
-            acc[l] += x[l] * y[l];
+        let (o, lse) = pc.split_at_mut(BQ * d);
+        flash_block(
+            &qs,
+            nq,
+            d,
+            &kt[bh * d * lk..(bh + 1) * d * lk],
+            lk,
+            &v[bi * lk * c + h * d..],
+            c,
+            bias.map(|bs| &bs[bi * lk..(bi + 1) * lk]),
+            o,
+            lse,
+        );
+    });
+    let mut out = vec![0f32; b * lq * c];
+    let mut lse = vec![0f32; b * heads * lq];
+    for bh in 0..b * heads {
+        let (bi, h) = (bh / heads, bh % heads);
+        for qb in 0..nqb {
+            let pc = &parts[(bh * nqb + qb) * per..(bh * nqb + qb + 1) * per];
+            let q0 = qb * BQ;
+            let nq = BQ.min(lq - q0);
+            for i in 0..nq {
+                out[(bi * lq + q0 + i) * c + h * d..][..d].copy_from_slice(&pc[i * d..(i + 1) * d]);
+            }
+            lse[bh * lq + q0..bh * lq + q0 + nq].copy_from_slice(&pc[BQ * d..BQ * d + nq]);
         }
     }
-    let mut s: f32 = acc.iter().sum();
-    for (x, y) in ra.iter().zip(rb) {
-        s += x * y;
-    }
-    s
-}
-
-#[inline]
-fn axpy(y: &mut [f32], a: f32, x: &[f32]) {
-    for (v, &xv) in y.iter_mut().zip(x) {
-        *v += a * xv;
-    }
-}
-
-/// Softmax probabilities of one query row against all keys of one head:
-/// `p_j = softmax_j(⟨q, k_j⟩·scale + bias_j)`, written to `p [lk]`.
-fn row_probs(q: &[f32], kh: &[f32], d: usize, bias: Option<&[f32]>, scale: f32, p: &mut [f32]) {
-    let mut m = f32::NEG_INFINITY;
-    for (j, pj) in p.iter_mut().enumerate() {
-        let mut s = dot(q, &kh[j * d..(j + 1) * d]) * scale;
-        if let Some(bias) = bias {
-            s += bias[j];
-        }
-        *pj = s;
-        m = m.max(s);
-    }
-    if m == f32::NEG_INFINITY {
-        p.fill(0.0);
-        return;
-    }
-    let mut sum = 0f32;
-    for pj in p.iter_mut() {
-        *pj = (*pj - m).exp();
-        sum += *pj;
-    }
-    let inv = 1.0 / sum;
-    for pj in p.iter_mut() {
-        *pj *= inv;
-    }
+    (out, lse)
 }
 
 /// `softmax(q·kᵀ·scale + bias)·v` per head: `q [b, lq, heads·d]`, `k`, `v [b, lk, heads·d]`,
-/// `bias [b, lk]` (added to every head's and query's scores) → `[b, lq, heads·d]`.
+/// `bias [b, lk]` (added to every head's and query's scores) → `[b, lq, heads·d]`. A query whose
+/// every score is −∞ gets 0.
 pub fn attention(
     q: &[f32],
     k: &[f32],
@@ -110,38 +198,11 @@ pub fn attention(
     bias: Option<&[f32]>,
     scale: f32,
 ) -> Vec<f32> {
-    let AttnDims {
-        b,
-        lq,
-        lk,
-        heads,
-        d,
-    } = dims;
-    let qh = split_heads(q, b, lq, heads, d);
-    let kh = split_heads(k, b, lk, heads, d);
-    let vh = split_heads(v, b, lk, heads, d);
-    let mut out = vec![0f32; b * heads * lq * d];
-    par_chunks_mut(&mut out, lq * d, b * heads * lq * lk * d * 4, |bh, oc| {
-        let bi = bh / heads;
-        let kb = &kh[bh * lk * d..(bh + 1) * lk * d];
-        let vb = &vh[bh * lk * d..(bh + 1) * lk * d];
-        let bias_b = bias.map(|bs| &bs[bi * lk..(bi + 1) * lk]);
-        let mut p = vec![0f32; lk];
-        for i in 0..lq {
-            let qi = &qh[(bh * lq + i) * d..(bh * lq + i + 1) * d];
-            row_probs(qi, kb, d, bias_b, scale, &mut p);
-            let o = &mut oc[i * d..(i + 1) * d];
-            for (j, &pj) in p.iter().enumerate() {
-                axpy(o, pj, &vb[j * d..(j + 1) * d]);
-            }
-        }
-    });
-    merge_heads(&out, b, lq, heads, d)
+    forward_lse(q, k, v, dims, bias, scale).0
 }
 
-/// `(dq, dk, dv)` of [`attention`] for the output gradient `dy [b, lq, heads·d]`. Per query row
-/// the probabilities P are recomputed; `dP_j = ⟨dy_i, v_j⟩`, `dS = P⊙(dP − Σ_j P_j dP_j)`,
-/// `dq_i = scale·Σ_j dS_j k_j`, `dk_j += scale·dS_j q_i`, `dv_j += P_j dy_i`.
+/// `(dq, dk, dv)` of [`attention`] for the output gradient `dy [b, lq, heads·d]` (see the module
+/// doc for the recurrence). Rows whose every score is −∞ contribute nothing.
 pub fn attention_backward(
     q: &[f32],
     k: &[f32],
@@ -158,52 +219,112 @@ pub fn attention_backward(
         heads,
         d,
     } = dims;
-    let qh = split_heads(q, b, lq, heads, d);
-    let kh = split_heads(k, b, lk, heads, d);
-    let vh = split_heads(v, b, lk, heads, d);
-    let dyh = split_heads(dy, b, lq, heads, d);
+    let c = heads * d;
+    let (o, lse) = forward_lse(q, k, v, dims, bias, scale);
+    let kt = heads_transposed(k, b, lk, heads, d);
+    let vt = heads_transposed(v, b, lk, heads, d);
     // One chunk per (batch, head): [dq (lq·d) | dk (lk·d) | dv (lk·d)].
     let per = (lq + 2 * lk) * d;
     let mut grads = vec![0f32; b * heads * per];
-    par_chunks_mut(&mut grads, per, b * heads * lq * lk * d * 8, |bh, gc| {
-        let bi = bh / heads;
-        let kb = &kh[bh * lk * d..(bh + 1) * lk * d];
-        let vb = &vh[bh * lk * d..(bh + 1) * lk * d];
+    par_chunks_mut(&mut grads, per, b * heads * lq * lk * d * 10, |bh, gc| {
+        let (bi, h) = (bh / heads, bh % heads);
+        let kt = &kt[bh * d * lk..(bh + 1) * d * lk];
+        let vt = &vt[bh * d * lk..(bh + 1) * d * lk];
+        let kh = &k[bi * lk * c + h * d..];
         let bias_b = bias.map(|bs| &bs[bi * lk..(bi + 1) * lk]);
+        let lse = &lse[bh * lq..(bh + 1) * lq];
         let (dq, rest) = gc.split_at_mut(lq * d);
         let (dk, dv) = rest.split_at_mut(lk * d);
-        let mut p = vec![0f32; lk];
-        let mut ds = vec![0f32; lk];
-        for i in 0..lq {
-            let qi = &qh[(bh * lq + i) * d..(bh * lq + i + 1) * d];
-            let gi = &dyh[(bh * lq + i) * d..(bh * lq + i + 1) * d];
-            row_probs(qi, kb, d, bias_b, scale, &mut p);
-            let mut delta = 0f32;
-            for j in 0..lk {
-                ds[j] = dot(gi, &vb[j * d..(j + 1) * d]);
-                delta += p[j] * ds[j];
+        let bk = BK.min(lk);
+        let mut qs = vec![0f32; BQ * d];
+        let mut gs = vec![0f32; BQ * d];
+        let mut dd = vec![0f32; BQ];
+        let mut p = vec![0f32; BQ * bk];
+        let mut dp = vec![0f32; BQ * bk];
+        let mut t = vec![0f32; BQ * bk];
+        for q0 in (0..lq).step_by(BQ) {
+            let nq = BQ.min(lq - q0);
+            for i in 0..nq {
+                let row = (bi * lq + q0 + i) * c + h * d;
+                qs[i * d..(i + 1) * d].copy_from_slice(&q[row..row + d]);
+                gs[i * d..(i + 1) * d].copy_from_slice(&dy[row..row + d]);
+                dd[i] = o[row..row + d]
+                    .iter()
+                    .zip(&dy[row..row + d])
+                    .map(|(a, b)| a * b)
+                    .sum();
             }
-            let dqi = &mut dq[i * d..(i + 1) * d];
-            for j in 0..lk {
-                let s = p[j] * (ds[j] - delta) * scale;
-                axpy(dqi, s, &kb[j * d..(j + 1) * d]);
-                axpy(&mut dk[j * d..(j + 1) * d], s, qi);
-                axpy(&mut dv[j * d..(j + 1) * d], p[j], gi);
+            let (qs, gs) = (&qs[..nq * d], &gs[..nq * d]);
+            for k0 in (0..lk).step_by(BK) {
+                let nk = BK.min(lk - k0);
+                let (p, dp, t) = (&mut p[..nq * nk], &mut dp[..nq * nk], &mut t[..nq * nk]);
+                gemm_serial(nq, nk, d, qs, d, &kt[k0..], lk, p, nk, false);
+                for i in 0..nq {
+                    let row = &mut p[i * nk..(i + 1) * nk];
+                    let li = lse[q0 + i];
+                    if li == f32::NEG_INFINITY {
+                        row.fill(0.0);
+                        continue;
+                    }
+                    match bias_b {
+                        Some(bs) => {
+                            for (x, &bj) in row.iter_mut().zip(&bs[k0..k0 + nk]) {
+                                *x = vmath::exp(*x * scale + bj - li);
+                            }
+                        }
+                        None => {
+                            for x in row.iter_mut() {
+                                *x = vmath::exp(*x * scale - li);
+                            }
+                        }
+                    }
+                }
+                // dV[k0..] += Pᵀ·dY
+                transpose_into(p, nq, nk, nk, t);
+                gemm_serial(nk, d, nq, t, nq, gs, d, &mut dv[k0 * d..], d, true);
+                // dS = P ⊙ (dY·Vᵀ − D)·scale
+                gemm_serial(nq, nk, d, gs, d, &vt[k0..], lk, dp, nk, false);
+                for i in 0..nq {
+                    let di = dd[i];
+                    for (x, &pj) in dp[i * nk..(i + 1) * nk]
+                        .iter_mut()
+                        .zip(&p[i * nk..(i + 1) * nk])
+                    {
+                        *x = pj * (*x - di) * scale;
+                    }
+                }
+                // dQ[q0..] += dS·K[k0..];  dK[k0..] += dSᵀ·Q
+                gemm_serial(
+                    nq,
+                    d,
+                    nk,
+                    dp,
+                    nk,
+                    &kh[k0 * c..],
+                    c,
+                    &mut dq[q0 * d..],
+                    d,
+                    true,
+                );
+                transpose_into(dp, nq, nk, nk, t);
+                gemm_serial(nk, d, nq, t, nq, qs, d, &mut dk[k0 * d..], d, true);
             }
         }
     });
-    let mut dqh = vec![0f32; b * heads * lq * d];
-    let mut dkh = vec![0f32; b * heads * lk * d];
-    let mut dvh = vec![0f32; b * heads * lk * d];
+    let mut dq = vec![0f32; b * lq * c];
+    let mut dk = vec![0f32; b * lk * c];
+    let mut dv = vec![0f32; b * lk * c];
     for bh in 0..b * heads {
+        let (bi, h) = (bh / heads, bh % heads);
         let g = &grads[bh * per..(bh + 1) * per];
-        dqh[bh * lq * d..(bh + 1) * lq * d].copy_from_slice(&g[..lq * d]);
-        dkh[bh * lk * d..(bh + 1) * lk * d].copy_from_slice(&g[lq * d..(lq + lk) * d]);
-        dvh[bh * lk * d..(bh + 1) * lk * d].copy_from_slice(&g[(lq + lk) * d..]);
+        for i in 0..lq {
+            dq[(bi * lq + i) * c + h * d..][..d].copy_from_slice(&g[i * d..(i + 1) * d]);
+        }
+        for j in 0..lk {
+            let dst = (bi * lk + j) * c + h * d;
+            dk[dst..dst + d].copy_from_slice(&g[(lq + j) * d..(lq + j + 1) * d]);
+            dv[dst..dst + d].copy_from_slice(&g[(lq + lk + j) * d..(lq + lk + j + 1) * d]);
+        }
     }
-    (
-        merge_heads(&dqh, b, lq, heads, d),
-        merge_heads(&dkh, b, lk, heads, d),
-        merge_heads(&dvh, b, lk, heads, d),
-    )
+    (dq, dk, dv)
 }

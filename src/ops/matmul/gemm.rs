@@ -1,0 +1,438 @@
+//! The CPU backend's GEMM engine: `C (+)= A·B` in f32, Goto-style.
+//!
+//! - B is packed per K-block of [`KC`] rows into [`NR`]-wide column panels (`[panel][p][NR]`,
+//!   zero padded), from a row-major B or from Bᵀ (a PyTorch Linear weight `[out, in]` is Bᵀ, so
+//!   no transposed copy of the weight is ever made). Callers that reuse one B many times (the
+//!   attention tiles) pack it once with [`pack_b`] / [`pack_bt`] and call [`gemm_packed`].
+//! - A is read in place in strips of [`MR`] rows (row stride `lda`), [`MC`] rows per L2 block.
+//! - The micro-kernel keeps an `MR × NR` = 6 × 16 tile of C in twelve 8-lane registers (AVX2 +
+//!   FMA, detected at run time) and adds it into C; a portable kernel of the same shape is the
+//!   fallback (and what the tests compare the SIMD one against).
+//! - [`gemm`] packs B once and splits C over the thread pool by row blocks, or by column panels
+//!   when C has too few rows to share out.
+
+use super::super::{num_threads, vmath};
+use rayon::prelude::*;
+
+/// Rows of the register tile.
+pub const MR: usize = 6;
+/// Columns of the register tile (= width of a packed B panel).
+pub const NR: usize = 16;
+/// Depth of one packed K-block.
+pub const KC: usize = 256;
+/// Rows of A per L2 block (a multiple of [`MR`]).
+pub const MC: usize = 120;
+
+/// Where B comes from.
+#[derive(Clone, Copy, Debug)]
+pub enum BSource<'a> {
+    /// `B [k, n]` row-major with row stride `ld`.
+    Rows(&'a [f32], usize),
+    /// `Bᵀ [n, k]` row-major with row stride `ld` (B's column j is row j).
+    Transposed(&'a [f32], usize),
+}
+
+/// Packed panels of B: panel `j` holds B's columns `j·NR..` as `[p][NR]` for the block's K rows,
+/// starting at `data[j · panel_stride]`.
+#[derive(Clone, Copy, Debug)]
+pub struct Packed<'a> {
+    pub data: &'a [f32],
+    pub panel_stride: usize,
+}
+
+/// Pack rows `0..k` and columns `0..n` of row-major `b` (stride `ldb`) into `out` as panels of
+/// stride `panel_stride ≥ k·NR` (the padding columns of the last panel are zeroed).
+pub fn pack_b(b: &[f32], ldb: usize, k: usize, n: usize, out: &mut [f32], panel_stride: usize) {
+    for pj in 0..n.div_ceil(NR) {
+        let j0 = pj * NR;
+        let nr = NR.min(n - j0);
+        let dst = &mut out[pj * panel_stride..pj * panel_stride + k * NR];
+        for p in 0..k {
+            let src = &b[p * ldb + j0..p * ldb + j0 + nr];
+            dst[p * NR..p * NR + nr].copy_from_slice(src);
+            dst[p * NR + nr..(p + 1) * NR].fill(0.0);
+        }
+    }
+}
+
+/// [`pack_b`] from `bt = Bᵀ [n, k]` (stride `ldbt`): column j of B is row j of `bt`.
+pub fn pack_bt(bt: &[f32], ldbt: usize, k: usize, n: usize, out: &mut [f32], panel_stride: usize) {
+    for pj in 0..n.div_ceil(NR) {
+        let j0 = pj * NR;
+        let nr = NR.min(n - j0);
+        let dst = &mut out[pj * panel_stride..pj * panel_stride + k * NR];
+        if nr < NR {
+            dst.fill(0.0);
+        }
+        for jj in 0..nr {
+            let src = &bt[(j0 + jj) * ldbt..(j0 + jj) * ldbt + k];
+            for (p, &v) in src.iter().enumerate() {
+                dst[p * NR + jj] = v;
+            }
+        }
+    }
+}
+
+fn pack_block(src: BSource<'_>, k0: usize, kc: usize, n: usize, out: &mut [f32], stride: usize) {
+    match src {
+        BSource::Rows(b, ld) => pack_b(&b[k0 * ld..], ld, kc, n, out, stride),
+        BSource::Transposed(bt, ld) => pack_bt(&bt[k0..], ld, kc, n, out, stride),
+    }
+}
+
+thread_local! {
+    /// Each thread's packed-B buffer for [`gemm_serial`] (no allocation per call: the
+    /// convolution and attention tiles call it thousands of times per op).
+    static PACK: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// Single-threaded `C (+)= A·B`: `A [m, k]` (stride `lda`), B from `b`, `C [m, n]` (stride
+/// `ldc`); `accumulate = false` overwrites C.
+#[allow(clippy::too_many_arguments)]
+pub fn gemm_serial_src(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[f32],
+    lda: usize,
+    b: BSource<'_>,
+    c: &mut [f32],
+    ldc: usize,
+    accumulate: bool,
+) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    if !accumulate {
+        zero_rows(c, m, n, ldc);
+    }
+    if k == 0 {
+        return;
+    }
+    let stride = KC.min(k) * NR;
+    let need = n.div_ceil(NR) * stride;
+    PACK.with(|buf| {
+        let mut buf = buf.borrow_mut();
+        if buf.len() < need {
+            buf.resize(need, 0.0);
+        }
+        for k0 in (0..k).step_by(KC) {
+            let kc = KC.min(k - k0);
+            pack_block(b, k0, kc, n, &mut buf[..need], stride);
+            let p = Packed {
+                data: &buf[..need],
+                panel_stride: stride,
+            };
+            kernel(m, 0..n.div_ceil(NR), n, kc, &a[k0..], lda, p, c, ldc);
+        }
+    });
+}
+
+/// `C (+)= A·B` with B already packed (`k` rows, `n` columns; any `k`).
+#[allow(clippy::too_many_arguments)]
+pub fn gemm_packed(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[f32],
+    lda: usize,
+    b: Packed<'_>,
+    c: &mut [f32],
+    ldc: usize,
+    accumulate: bool,
+) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    if !accumulate {
+        zero_rows(c, m, n, ldc);
+    }
+    if k > 0 {
+        kernel(m, 0..n.div_ceil(NR), n, k, a, lda, b, c, ldc);
+    }
+}
+
+fn zero_rows(c: &mut [f32], m: usize, n: usize, ldc: usize) {
+    for i in 0..m {
+        c[i * ldc..i * ldc + n].fill(0.0);
+    }
+}
+
+/// C pointer shared by the workers of [`gemm`]: each writes a disjoint block of rows × panels.
+#[derive(Clone, Copy)]
+struct CPtr(*mut f32);
+// SAFETY: the jobs of `gemm` write disjoint elements of C, and the pointer outlives them (the
+// parallel iterator is joined before `gemm` returns).
+unsafe impl Send for CPtr {}
+unsafe impl Sync for CPtr {}
+
+/// Multithreaded `C (+)= A·B` (see the module doc). Slices must hold `(rows−1)·ld + cols`
+/// elements.
+#[allow(clippy::too_many_arguments)]
+pub fn gemm(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[f32],
+    lda: usize,
+    b: BSource<'_>,
+    c: &mut [f32],
+    ldc: usize,
+    accumulate: bool,
+) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    let threads = num_threads();
+    let work = m * n * k.max(1);
+    if threads <= 1 || work < 1 << 18 {
+        gemm_serial_src(m, n, k, a, lda, b, c, ldc, accumulate);
+        return;
+    }
+    let c = &mut c[..(m - 1) * ldc + n];
+    if !accumulate {
+        zero_rows(c, m, n, ldc);
+    }
+    if k == 0 {
+        return;
+    }
+    let panels = n.div_ceil(NR);
+    let kblocks = k.div_ceil(KC);
+    // every K-block packed once, side by side: block q's panels start at q·panels·KC·NR
+    let stride = KC.min(k) * NR;
+    let mut packed = vec![0f32; kblocks * panels * stride];
+    packed
+        .par_chunks_mut(panels * stride)
+        .enumerate()
+        .for_each(|(q, out)| {
+            let k0 = q * KC;
+            pack_block(b, k0, KC.min(k - k0), n, out, stride);
+        });
+    // jobs: row blocks when there are enough rows, else column-panel ranges
+    let row_jobs = m.div_ceil(MR);
+    let jobs: Vec<(std::ops::Range<usize>, std::ops::Range<usize>)> =
+        if row_jobs >= 4 * threads || panels < 2 * threads {
+            let per = row_jobs.div_ceil(4 * threads).max(1) * MR;
+            (0..m)
+                .step_by(per)
+                .map(|r0| (r0..(r0 + per).min(m), 0..panels))
+                .collect()
+        } else {
+            let per = panels.div_ceil(4 * threads).max(1);
+            (0..panels)
+                .step_by(per)
+                .map(|p0| (0..m, p0..(p0 + per).min(panels)))
+                .collect()
+        };
+    let cp = CPtr(c.as_mut_ptr());
+    let clen = c.len();
+    jobs.into_par_iter().for_each(|(rows, pans)| {
+        let cp = cp;
+        // SAFETY: this job's elements (rows × columns of its panels) are disjoint from every
+        // other job's, within the `clen` elements of C.
+        let c = unsafe { std::slice::from_raw_parts_mut(cp.0, clen) };
+        for q in 0..kblocks {
+            let k0 = q * KC;
+            let kc = KC.min(k - k0);
+            let p = Packed {
+                data: &packed[q * panels * stride..(q + 1) * panels * stride],
+                panel_stride: stride,
+            };
+            kernel(
+                rows.len(),
+                pans.clone(),
+                n,
+                kc,
+                &a[rows.start * lda + k0..],
+                lda,
+                p,
+                &mut c[rows.start * ldc..],
+                ldc,
+            );
+        }
+    });
+}
+
+/// `C += A·B` for rows `0..m` and the panels in `pans` (`n` = B's full width, for the last
+/// panel's width), B packed with `kc` rows per panel.
+#[allow(clippy::too_many_arguments)]
+fn kernel(
+    m: usize,
+    pans: std::ops::Range<usize>,
+    n: usize,
+    kc: usize,
+    a: &[f32],
+    lda: usize,
+    b: Packed<'_>,
+    c: &mut [f32],
+    ldc: usize,
+) {
+    assert!(m == 0 || a.len() >= (m - 1) * lda + kc);
+    assert!(pans.end == 0 || b.data.len() >= (pans.end - 1) * b.panel_stride + kc * NR);
+    assert!(m == 0 || c.len() >= (m - 1) * ldc + n.min(pans.end * NR));
+    #[cfg(target_arch = "x86_64")]
+    {
+        if vmath::has_avx2_fma() {
+            // SAFETY: the CPU has AVX2 and FMA; the bounds are asserted above.
+            unsafe { kernel_avx2(m, pans, n, kc, a, lda, b, c, ldc) };
+            return;
+        }
+    }
+    kernel_body::<false>(m, pans, n, kc, a, lda, b, c, ldc);
+}
+
+/// [`kernel`] on the portable micro-kernel whatever the CPU (for tests).
+#[allow(clippy::too_many_arguments)]
+pub fn gemm_portable(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[f32],
+    lda: usize,
+    b: &[f32],
+    ldb: usize,
+    c: &mut [f32],
+    ldc: usize,
+) {
+    if m == 0 || n == 0 || k == 0 {
+        return;
+    }
+    let stride = k * NR;
+    let mut buf = vec![0f32; n.div_ceil(NR) * stride];
+    pack_b(b, ldb, k, n, &mut buf, stride);
+    let p = Packed {
+        data: &buf,
+        panel_stride: stride,
+    };
+    kernel_body::<false>(m, 0..n.div_ceil(NR), n, k, a, lda, p, c, ldc);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn kernel_avx2(
+    m: usize,
+    pans: std::ops::Range<usize>,
+    n: usize,
+    kc: usize,
+    a: &[f32],
+    lda: usize,
+    b: Packed<'_>,
+    c: &mut [f32],
+    ldc: usize,
+) {
+    kernel_body::<true>(m, pans, n, kc, a, lda, b, c, ldc);
+}
+
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn kernel_body<const SIMD: bool>(
+    m: usize,
+    pans: std::ops::Range<usize>,
+    n: usize,
+    kc: usize,
+    a: &[f32],
+    lda: usize,
+    b: Packed<'_>,
+    c: &mut [f32],
+    ldc: usize,
+) {
+    let mut tmp = [[0f32; NR]; MR];
+    for i0b in (0..m).step_by(MC) {
+        let mc = MC.min(m - i0b);
+        for pj in pans.clone() {
+            let j0 = pj * NR;
+            let nr = NR.min(n - j0);
+            let panel = &b.data[pj * b.panel_stride..pj * b.panel_stride + kc * NR];
+            for i0 in (i0b..i0b + mc).step_by(MR) {
+                let mr = MR.min(m - i0);
+                // rows past the end repeat the last row (computed, not stored)
+                let rows: [*const f32; MR] =
+                    std::array::from_fn(|r| a[(i0 + r.min(mr - 1)) * lda..].as_ptr());
+                let cblk = &mut c[i0 * ldc + j0..];
+                let full = mr == MR && nr == NR;
+                if SIMD {
+                    #[cfg(target_arch = "x86_64")]
+                    // SAFETY: SIMD is only true on the AVX2+FMA path; each row pointer has kc
+                    // elements behind it and the panel kc·NR (asserted in `kernel`); C's tile
+                    // is written directly only when it is whole (rows × NR inside C).
+                    unsafe {
+                        if full {
+                            micro_avx2(kc, &rows, panel.as_ptr(), cblk.as_mut_ptr(), ldc);
+                        } else {
+                            tmp = [[0f32; NR]; MR];
+                            micro_avx2(kc, &rows, panel.as_ptr(), tmp.as_mut_ptr().cast(), NR);
+                        }
+                    }
+                } else {
+                    tmp = [[0f32; NR]; MR];
+                    micro_generic(kc, &rows, panel, &mut tmp);
+                }
+                if !(SIMD && full) {
+                    for r in 0..mr {
+                        let crow = &mut cblk[r * ldc..r * ldc + nr];
+                        for (x, &t) in crow.iter_mut().zip(&tmp[r][..nr]) {
+                            *x += t;
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// `acc[r][j] += Σ_p rows[r][p]·panel[p·NR + j]` (portable).
+#[inline(always)]
+fn micro_generic(kc: usize, rows: &[*const f32; MR], panel: &[f32], acc: &mut [[f32; NR]; MR]) {
+    // SAFETY: every row pointer has kc readable elements (checked by `kernel`).
+    let rows: [&[f32]; MR] = std::array::from_fn(|r| unsafe { std::slice::from_raw_parts(rows[r], kc) });
+    for p in 0..kc {
+        let bp: &[f32; NR] = panel[p * NR..(p + 1) * NR].try_into().unwrap();
+        for r in 0..MR {
+            let av = rows[r][p];
+            for j in 0..NR {
+                acc[r][j] += av * bp[j];
+            }
+        }
+    }
+}
+
+/// `C[r][j] += Σ_p rows[r][p]·panel[p·NR + j]` for a 6 × 16 tile of C at `c` (row stride `ldc`),
+/// twelve accumulators.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn micro_avx2(kc: usize, rows: &[*const f32; MR], panel: *const f32, c: *mut f32, ldc: usize) {
+    use std::arch::x86_64::*;
+    let [r0, r1, r2, r3, r4, r5] = *rows;
+    let mut acc = [_mm256_setzero_ps(); 12];
+    let mut bp = panel;
+    for p in 0..kc {
+        let b0 = _mm256_loadu_ps(bp);
+        let b1 = _mm256_loadu_ps(bp.add(8));
+        bp = bp.add(NR);
+        let a = _mm256_broadcast_ss(&*r0.add(p));
+        acc[0] = _mm256_fmadd_ps(a, b0, acc[0]);
+        acc[1] = _mm256_fmadd_ps(a, b1, acc[1]);
+        let a = _mm256_broadcast_ss(&*r1.add(p));
+        acc[2] = _mm256_fmadd_ps(a, b0, acc[2]);
+        acc[3] = _mm256_fmadd_ps(a, b1, acc[3]);
+        let a = _mm256_broadcast_ss(&*r2.add(p));
+        acc[4] = _mm256_fmadd_ps(a, b0, acc[4]);
+        acc[5] = _mm256_fmadd_ps(a, b1, acc[5]);
+        let a = _mm256_broadcast_ss(&*r3.add(p));
+        acc[6] = _mm256_fmadd_ps(a, b0, acc[6]);
+        acc[7] = _mm256_fmadd_ps(a, b1, acc[7]);
+        let a = _mm256_broadcast_ss(&*r4.add(p));
+        acc[8] = _mm256_fmadd_ps(a, b0, acc[8]);
+        acc[9] = _mm256_fmadd_ps(a, b1, acc[9]);
+        let a = _mm256_broadcast_ss(&*r5.add(p));
+        acc[10] = _mm256_fmadd_ps(a, b0, acc[10]);
+        acc[11] = _mm256_fmadd_ps(a, b1, acc[11]);
+    }
+    for r in 0..MR {
+        let cr = c.add(r * ldc);
+        _mm256_storeu_ps(cr, _mm256_add_ps(_mm256_loadu_ps(cr), acc[2 * r]));
+        _mm256_storeu_ps(cr.add(8), _mm256_add_ps(_mm256_loadu_ps(cr.add(8)), acc[2 * r + 1]));
+    }
+}

@@ -1,0 +1,254 @@
+//! Vectorisable f32 math for the CPU backend's hot loops: `exp`, `tanh`, `erf` and the
+//! activations built on them, written with arithmetic, selects and bit casts only so that LLVM
+//! turns a loop over a slice into SIMD code, plus the runtime AVX2+FMA dispatch of those loops.
+//!
+//! Accuracy (checked against f64 in `tests/ops_cpu_vmath.rs`):
+//! - [`exp`]: ≤ 2 ulp on [−87.3, 88.7]; 0 below (−∞ included), +∞ above.
+//! - [`tanh`]: ≤ 3e-7 absolute.
+//! - [`erf`]: ≤ 3e-7 absolute.
+//!
+//! `exp` is the classic Cody–Waite reduction `x = n·ln 2 + r` (ln 2 split in two constants) with
+//! a degree-6 polynomial of `e^r` on |r| ≤ ln2/2 (Cephes' `expf` coefficients) and `2^n` from the
+//! exponent bits. `erf` uses two polynomials fitted for this module (least squares on Chebyshev
+//! nodes in f64): `x·P(x²)` for |x| < 1 and `1 − exp(−x²)·Q(|x|)`-style `1 − exp(R(|x|))` for
+//! 1 ≤ |x| < 4; erf is ±1 in f32 beyond.
+
+/// ln 2 split so that `n·LN2_HI` is exact for |n| < 2^9.
+const LN2_HI: f32 = 0.693_359_4;
+const LN2_LO: f32 = -2.121_944_4e-4;
+const LOG2E: f32 = std::f32::consts::LOG2_E;
+/// 1.5·2^23: adding and subtracting it rounds an f32 of magnitude < 2^22 to the nearest integer.
+const ROUND: f32 = 12_582_912.0;
+/// Below this `e^x` is under f32's smallest normal: the result is 0.
+const EXP_LO: f32 = -87.336_54;
+/// Above this `e^x` overflows.
+const EXP_HI: f32 = 88.722_83;
+
+/// `e^x` (see the module doc for the accuracy).
+#[inline(always)]
+pub fn exp(x: f32) -> f32 {
+    // selects rather than clamp / saturating casts, so that loops over it vectorise
+    let lo = if x < EXP_LO { EXP_LO } else { x };
+    let xc = if lo > EXP_HI { EXP_HI } else { lo };
+    // t's low mantissa bits hold n = round(xc·log2 e) as an integer offset from ROUND's bits
+    let t = xc * LOG2E + ROUND;
+    let n = t - ROUND;
+    let ni = t.to_bits() as i32 - ROUND.to_bits() as i32;
+    let r = xc - n * LN2_HI - n * LN2_LO;
+    let r2 = r * r;
+    let mut p = 1.987_569_1e-4_f32;
+    p = p * r + 1.398_199_9e-3;
+    p = p * r + 8.333_452e-3;
+    p = p * r + 4.166_579_6e-2;
+    p = p * r + 1.666_666_5e-1;
+    p = p * r + 5.000_000_1e-1;
+    let y = p * r2 + r + 1.0;
+    // 2^n for n in [−126, 128] as 2^h·2^(n−h), h = ⌊n/2⌋: both factors are normal f32
+    let h = ni >> 1;
+    let s1 = f32::from_bits(((h + 127) as u32) << 23);
+    let s2 = f32::from_bits(((ni - h + 127) as u32) << 23);
+    let v = y * s1 * s2;
+    if x < EXP_LO {
+        0.0
+    } else if x > EXP_HI {
+        f32::INFINITY
+    } else {
+        v
+    }
+}
+
+/// `tanh(x)` as `1 − 2/(e^(2x) + 1)` (exact sign and ±1 limits), with `x − x³/3` near 0 where the
+/// subtraction would lose digits.
+#[inline(always)]
+pub fn tanh(x: f32) -> f32 {
+    let a = x.abs();
+    let e = exp(2.0 * a);
+    let big = 1.0 - 2.0 / (e + 1.0);
+    let x2 = a * a;
+    // Taylor to x^7 for |x| < 0.0625 (error < 1e-11)
+    let small = a * (1.0 + x2 * (-1.0 / 3.0 + x2 * (2.0 / 15.0 + x2 * (-17.0 / 315.0))));
+    let t = if a < 0.0625 { small } else { big };
+    if x < 0.0 {
+        -t
+    } else {
+        t
+    }
+}
+
+/// `erf(x)` (see the module doc).
+#[inline(always)]
+pub fn erf(x: f32) -> f32 {
+    let a = x.abs();
+    // |x| < 1: erf(x) = x·P(x²)
+    let z = a * a;
+    let mut p = ERF_SMALL[ERF_SMALL.len() - 1];
+    for &c in ERF_SMALL.iter().rev().skip(1) {
+        p = p * z + c;
+    }
+    let small = a * p;
+    // 1 ≤ |x| < 4: erf(x) = 1 − e^(R(|x|)), R a polynomial in t = |x| − 2.5 ∈ [−1.5, 1.5]
+    let t = a - 2.5;
+    let mut r = ERF_LARGE[ERF_LARGE.len() - 1];
+    for &c in ERF_LARGE.iter().rev().skip(1) {
+        r = r * t + c;
+    }
+    let large = 1.0 - exp(r);
+    let v = if a < 1.0 {
+        small
+    } else if a < 4.0 {
+        large
+    } else {
+        1.0
+    };
+    if x < 0.0 {
+        -v
+    } else {
+        v
+    }
+}
+
+/// `erf(x)/x` on |x| < 1 as a polynomial in x² (ascending powers).
+const ERF_SMALL: [f32; 7] = [
+    1.128_379_2,
+    -0.376_126_3,
+    0.112_836_256,
+    -0.026_855_4,
+    0.005_191_218_6,
+    -8.034_846_4e-4,
+    7.933_494e-5,
+];
+
+/// `ln(1 − erf(x))` on 1 ≤ x < 4 as a polynomial in `x − 2.5` (ascending powers).
+const ERF_LARGE: [f32; 10] = [
+    -7.806_815,
+    -5.352_680_7,
+    -0.943_893_6,
+    -0.010_858_165,
+    0.002_165_160_4,
+    -4.207_069_3e-4,
+    7.739_443e-5,
+    -1.297_613_3e-5,
+    1.614_061_6e-6,
+    -6.582_859e-8,
+];
+
+/// `σ(x) = 1/(1 + e^(−x))`.
+#[inline(always)]
+pub fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + exp(-x))
+}
+
+/// Apply `f` to every element of `x` in place, on the AVX2+FMA code path where the CPU has it.
+#[inline(always)]
+pub fn map_inplace(x: &mut [f32], f: impl Fn(f32) -> f32 + Copy) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if has_avx2_fma() {
+            // SAFETY: the CPU supports the features the function is compiled for.
+            unsafe { map_avx2(x, f) };
+            return;
+        }
+    }
+    for v in x.iter_mut() {
+        *v = f(*v);
+    }
+}
+
+/// `out[i] = f(a[i], b[i])`, vectorised like [`map_inplace`].
+#[inline(always)]
+pub fn zip_into(out: &mut [f32], a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f32 + Copy) {
+    assert!(out.len() == a.len() && a.len() == b.len());
+    #[cfg(target_arch = "x86_64")]
+    {
+        if has_avx2_fma() {
+            // SAFETY: as in map_inplace; the lengths are checked above.
+            unsafe { zip_avx2(out, a, b, f) };
+            return;
+        }
+    }
+    for ((o, &x), &y) in out.iter_mut().zip(a).zip(b) {
+        *o = f(x, y);
+    }
+}
+
+/// `x[i] = e^(x[i] − m)` for every element, returning their sum (a softmax row).
+#[inline]
+pub fn exp_sub_sum(x: &mut [f32], m: f32) -> f32 {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if has_avx2_fma() {
+            // SAFETY: as in map_inplace.
+            return unsafe { exp_sub_sum_avx2(x, m) };
+        }
+    }
+    exp_sub_sum_body(x, m)
+}
+
+#[inline(always)]
+fn exp_sub_sum_body(x: &mut [f32], m: f32) -> f32 {
+    for v in x.iter_mut() {
+        *v = exp(*v - m);
+    }
+    sum(x)
+}
+
+/// `Σ x` with 8 partial sums (vectorises).
+#[inline(always)]
+pub fn sum(x: &[f32]) -> f32 {
+    let mut acc = [0f32; 8];
+    let chunks = x.chunks_exact(8);
+    let rest = chunks.remainder();
+    for c in chunks {
+        for l in 0..8 {
+            acc[l] += c[l];
+        }
+    }
+    rest.iter().sum::<f32>() + acc.iter().sum::<f32>()
+}
+
+/// The largest element (−∞ for an empty slice; NaN-free input assumed).
+#[inline]
+pub fn max(x: &[f32]) -> f32 {
+    let mut acc = [f32::NEG_INFINITY; 8];
+    let chunks = x.chunks_exact(8);
+    let rest = chunks.remainder();
+    for c in chunks {
+        for l in 0..8 {
+            acc[l] = if c[l] > acc[l] { c[l] } else { acc[l] };
+        }
+    }
+    let mut m = f32::NEG_INFINITY;
+    for &v in rest.iter().chain(acc.iter()) {
+        m = if v > m { v } else { m };
+    }
+    m
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn map_avx2(x: &mut [f32], f: impl Fn(f32) -> f32 + Copy) {
+    for v in x.iter_mut() {
+        *v = f(*v);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn zip_avx2(out: &mut [f32], a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f32 + Copy) {
+    for ((o, &x), &y) in out.iter_mut().zip(a).zip(b) {
+        *o = f(x, y);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn exp_sub_sum_avx2(x: &mut [f32], m: f32) -> f32 {
+    exp_sub_sum_body(x, m)
+}
+
+/// Whether the CPU has AVX2 and FMA (cached by std's feature detection).
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+pub fn has_avx2_fma() -> bool {
+    std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+}
