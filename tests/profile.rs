@@ -85,7 +85,8 @@ fn profile_reconstruct(d: &Path, tag: &str, wall: bool) -> (Table, serde_json::V
         .arg(d.join("contacts.txt"))
         .arg("--out")
         .arg(&out)
-        .args(["--steps", "2", "--quiet", "--trace"])
+        // the profiler times GPU dispatches: the GPU path, whatever `auto` would pick
+        .args(["--backend", "gpu", "--steps", "2", "--quiet", "--trace"])
         .arg(&trace)
         .output()
         .unwrap();

@@ -3,7 +3,7 @@
 //! CPU reference with `--backend cpu`), with peak device memory where the backend tracks it.
 
 use super::args::Args;
-use super::backend_choice::BackendKind;
+use super::backend_choice::{BackendChoice, BackendKind, BackendRequest};
 use crate::backend::Backend;
 use crate::flow::rng::Rng;
 use crate::flow::SamplerParams;
@@ -46,18 +46,20 @@ fn report(rows: &[serde_json::Value], as_json: bool) {
     }
 }
 
-/// `bench model [--backend gpu|cpu|both] [--amodal] [--skip dinov2,flow,decoder] [--json]`;
-/// `both` runs every model on the GPU adapter and then on the CPU path and adds a row with the
+/// `bench model [--backend auto|gpu|cpu|both] [--amodal] [--skip dinov2,flow,decoder] [--json]`
+/// (default auto, [`super::backend_choice`]); `both` runs every model on the GPU adapter and then on the CPU path and adds a row with the
 /// CPU / GPU time ratio per model (issue 4's same-run comparison).
 pub fn run_model(argv: &[String]) -> Result<i32> {
     let a = Args::parse(argv, &["json", "amodal"])?;
-    let backend = a.get("backend").unwrap_or("gpu").to_string();
-    let kinds = if backend == "both" {
-        vec![BackendKind::Gpu, BackendKind::Cpu]
+    let backend = a.get("backend").unwrap_or("auto").to_string();
+    let request = if backend == "both" {
+        None
     } else {
-        vec![BackendKind::parse(&backend).map_err(|_| {
-            crate::Error::usage(format!("--backend {backend:?}: expected gpu, cpu or both"))
-        })?]
+        Some(BackendRequest::parse(&backend).map_err(|_| {
+            crate::Error::usage(format!(
+                "--backend {backend:?}: expected auto, gpu, cpu or both"
+            ))
+        })?)
     };
     let as_json = a.flag("json");
     let amodal = a.flag("amodal");
@@ -68,6 +70,17 @@ pub fn run_model(argv: &[String]) -> Result<i32> {
         .map(|s| s.trim().to_string())
         .collect();
     a.finish()?;
+    let kinds = match request {
+        None => {
+            eprintln!("backend: gpu, then cpu (--backend both)");
+            vec![BackendKind::Gpu, BackendKind::Cpu]
+        }
+        Some(r) => {
+            let c = BackendChoice::resolve(r)?;
+            c.announce(false);
+            vec![c.kind]
+        }
+    };
     let mut per_kind = Vec::new();
     for kind in kinds {
         let rows = crate::with_backend!(kind, |be| bench_model(be, amodal, &skip))?;
@@ -152,11 +165,11 @@ fn bench_model<B: Backend>(
     Ok(rows)
 }
 
-/// `bench reconstruct [--backend gpu|cpu] [--steps N] [--contacts K] [--only unguided|feature] [--json]`: full-size
+/// `bench reconstruct [--backend auto|gpu|cpu] [--steps N] [--contacts K] [--only unguided|feature] [--json]`: full-size
 /// Amodal3R (random weights): one unguided sample and one feature-guided sample.
 pub fn run_reconstruct(argv: &[String]) -> Result<i32> {
     let a = Args::parse(argv, &["json"])?;
-    let kind = BackendKind::parse(a.get("backend").unwrap_or("gpu"))?;
+    let request = BackendRequest::parse(a.get("backend").unwrap_or("auto"))?;
     let as_json = a.flag("json");
     let steps: usize = a.parse_or("steps", 12)?;
     let k: usize = a.parse_or("contacts", 10)?;
@@ -172,7 +185,9 @@ pub fn run_reconstruct(argv: &[String]) -> Result<i32> {
             )))
         }
     };
-    let rows = crate::with_backend!(kind, |be| bench_reconstruct(be, steps, k, which))?;
+    let choice = BackendChoice::resolve(request)?;
+    choice.announce(false);
+    let rows = crate::with_backend!(choice.kind, |be| bench_reconstruct(be, steps, k, which))?;
     report(&rows, as_json);
     Ok(0)
 }

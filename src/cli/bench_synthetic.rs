@@ -1,7 +1,7 @@
 //! `contactgen bench synthetic`: the paper's synthetic experiment ([`crate::synthetic`]).
 
 use super::args::Args;
-use super::backend_choice::BackendKind;
+use super::backend_choice::{BackendChoice, BackendKind, BackendRequest};
 use crate::render::{GpuRenderer, Renderer};
 use crate::synthetic::scene::ContactRegion;
 use crate::synthetic::{Condition, Method, SyntheticOptions};
@@ -25,7 +25,8 @@ contactgen bench synthetic --model DIR --meshes DIR [--objects N] [--seed S] --o
   --crop-fraction F  --crop-left-offset F   the visible-part crop (0.68, 0)
   --erode-kernel N       dilation of the occluded mask (default 3)
   --dinov2 PATH          DINOv2 weights (default: in --model)
-  --backend gpu|cpu      networks and renderer (default gpu)   --quiet
+  --backend auto|gpu|cpu networks and renderer; auto (default): the GPU on a hardware adapter,
+                         the CPU backend on a software one (lavapipe ...) or with none   --quiet
 ";
 
 fn list<T>(s: &str, parse: impl Fn(&str) -> Result<T>) -> Result<Vec<T>> {
@@ -67,7 +68,7 @@ pub fn run(argv: &[String]) -> Result<i32> {
     o.kernel_size = a.parse_or("erode-kernel", o.kernel_size)?;
     o.dinov2 = a.get("dinov2").map(PathBuf::from);
     o.quiet = a.flag("quiet");
-    let backend = BackendKind::parse(a.get("backend").unwrap_or("gpu"))?;
+    let request = BackendRequest::parse(a.get("backend").unwrap_or("auto"))?;
     a.finish()?;
     if !a.positional.is_empty() {
         return Err(Error::usage(format!(
@@ -75,7 +76,9 @@ pub fn run(argv: &[String]) -> Result<i32> {
             a.positional[0]
         )));
     }
-    match backend {
+    let backend = BackendChoice::resolve(request)?;
+    backend.announce(o.quiet);
+    match backend.kind {
         BackendKind::Cpu => {
             crate::synthetic::run(&crate::ops::CpuBackend, &Renderer::Cpu, &o)?;
         }

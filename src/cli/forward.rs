@@ -1,8 +1,9 @@
-//! `contactgen forward <CKPT> --inputs IN.safetensors --out OUT.safetensors [--backend gpu|cpu]
-//! [--taps all|I,J,..]`: run one checkpoint on named inputs (see [`crate::models::run_forward`]).
+//! `contactgen forward <CKPT> --inputs IN.safetensors --out OUT.safetensors
+//! [--backend auto|gpu|cpu] [--taps all|I,J,..]`: run one checkpoint on named inputs (see
+//! [`crate::models::run_forward`]). `--backend` defaults to auto ([`super::backend_choice`]).
 
 use super::args::Args;
-use super::backend_choice::BackendKind;
+use super::backend_choice::{BackendChoice, BackendRequest};
 use crate::models::{run_forward, Named, Taps};
 use crate::weights::safetensors::{write_f32, SafeTensors};
 use crate::weights::Checkpoint;
@@ -13,13 +14,13 @@ pub fn run(argv: &[String]) -> Result<i32> {
     let a = Args::parse(argv, &[])?;
     let [ckpt] = a.positional.as_slice() else {
         return Err(Error::usage(
-            "forward <CKPT> --inputs IN.safetensors --out OUT.safetensors [--backend gpu|cpu] \
+            "forward <CKPT> --inputs IN.safetensors --out OUT.safetensors [--backend auto|gpu|cpu] \
              [--taps all|I,J,..]",
         ));
     };
     let inputs = a.require("inputs")?.to_string();
     let out = a.require("out")?.to_string();
-    let kind = BackendKind::parse(a.get("backend").unwrap_or("gpu"))?;
+    let request = BackendRequest::parse(a.get("backend").unwrap_or("auto"))?;
     let taps = match a.get("taps") {
         Some(s) => Taps::parse(s)?,
         None => Taps::None,
@@ -28,7 +29,9 @@ pub fn run(argv: &[String]) -> Result<i32> {
     // every file check happens before any GPU work
     let ck = Checkpoint::open(Path::new(ckpt))?;
     let named = read_named(Path::new(&inputs))?;
-    let outputs = crate::with_backend!(kind, |be| run_forward(be, &ck, &named, &taps))?;
+    let choice = BackendChoice::resolve(request)?;
+    choice.announce(false);
+    let outputs = crate::with_backend!(choice.kind, |be| run_forward(be, &ck, &named, &taps))?;
     let views: Vec<(&str, &[usize], &[f32])> = outputs
         .iter()
         .map(|n| (n.name.as_str(), n.shape.as_slice(), n.data.as_slice()))

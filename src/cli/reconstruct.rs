@@ -1,7 +1,7 @@
 //! `contactgen reconstruct`: condition + contacts → mesh, `occupancy.safetensors`, `report.json`.
 
 use super::args::Args;
-use super::backend_choice::BackendKind;
+use super::backend_choice::{BackendChoice, BackendRequest};
 use crate::conditioning::{
     find_dinov2, image_condition, prepare_image_inputs, ImageInputs, ImageOptions, MaskSource,
 };
@@ -44,7 +44,10 @@ contactgen reconstruct [--model DIR] (--image RGB --mask MASK | --cond COND.safe
   --fine-radius N  --coarse-radius N                   neighbourhood half-widths (10, 2, or the
                          model's pipeline.json contact_guidance)
   --no-batch-cfg         run CFG's two branches as separate forwards (less memory)
-  --mesh-format ply|obj|glb (default ply)   --backend gpu|cpu (default gpu)   --quiet
+  --mesh-format ply|obj|glb (default ply)   --quiet
+  --backend auto|gpu|cpu auto (default): the GPU when the adapter wgpu would use is a hardware
+                         GPU, the CPU backend on a software adapter (lavapipe, SwiftShader, WARP)
+                         or with no adapter; gpu / cpu force either (choice in report.json)
 ";
 
 fn parse_list<T: std::str::FromStr + Clone>(s: &str, n: usize, what: &str) -> Result<Vec<T>> {
@@ -92,7 +95,7 @@ pub fn run(argv: &[String]) -> Result<i32> {
     let fine_radius: Option<i32> = a.parse_opt("fine-radius")?;
     let coarse_radius: Option<i32> = a.parse_opt("coarse-radius")?;
     let seed: u64 = a.parse_or("seed", 42)?;
-    let backend = BackendKind::parse(a.get("backend").unwrap_or("gpu"))?;
+    let backend_req = BackendRequest::parse(a.get("backend").unwrap_or("auto"))?;
     let mesh_format = a.get("mesh-format").unwrap_or("ply").to_string();
     if !["ply", "obj", "glb"].contains(&mesh_format.as_str()) {
         return Err(Error::usage(format!(
@@ -259,8 +262,10 @@ pub fn run(argv: &[String]) -> Result<i32> {
             crate::conditioning::save_inputs(inputs, &out)?;
         }
     }
+    let backend = BackendChoice::resolve(backend_req)?;
+    backend.announce(quiet);
     crate::gpu::profiler::set_stage("condition");
-    let mut rec = crate::with_backend!(backend, |be| {
+    let mut rec = crate::with_backend!(backend.kind, |be| {
         let t_enc = std::time::Instant::now();
         let (cond, cond_shape) = match &source {
             Source::Tokens(c, s) => (c.clone(), s.clone()),
@@ -278,6 +283,8 @@ pub fn run(argv: &[String]) -> Result<i32> {
     })?;
     rec.preprocessing = preprocessing;
     crate::gpu::profiler::set_stage("mesh");
+    let mut extra = serde_json::Map::new();
+    extra.insert("backend".into(), backend.json());
     write_outputs(
         &out,
         &rec,
@@ -285,6 +292,7 @@ pub fn run(argv: &[String]) -> Result<i32> {
         &mesh_format,
         &model,
         t0.elapsed().as_secs_f64(),
+        extra,
     )?;
     crate::gpu::profiler::end_stage();
     if !quiet {
@@ -299,7 +307,8 @@ fn read_tensor(path: &Path, name: &str) -> Result<(Vec<f32>, Vec<usize>)> {
     Ok((v.to_f32(), v.shape.to_vec()))
 }
 
-/// Write mesh, occupancy.safetensors and report.json.
+/// Write mesh, occupancy.safetensors and report.json (with the `extra` keys added at its top
+/// level).
 pub fn write_outputs(
     out: &Path,
     rec: &Reconstruction,
@@ -307,6 +316,7 @@ pub fn write_outputs(
     mesh_format: &str,
     model: &Path,
     total_seconds: f64,
+    extra: serde_json::Map<String, serde_json::Value>,
 ) -> Result<()> {
     let res = rec.logits_shape[2];
     let t_mesh = std::time::Instant::now();
@@ -346,7 +356,7 @@ pub fn write_outputs(
     write_f32(&out.join("occupancy.safetensors"), &tensors)?;
     let s = &rec.sampler;
     let g = &rec.guidance;
-    let report = json!({
+    let mut report = json!({
         "model": model.display().to_string(),
         "seed": rec.seed,
         "preprocessing": rec.preprocessing,
@@ -367,6 +377,9 @@ pub fn write_outputs(
         "mesh": {"path": mesh_path.display().to_string(), "vertices": mesh.vertices.len(), "faces": mesh.faces.len()},
         "timings_s": rec.timings.iter().map(|(k, v)| (k.clone(), json!(v))).chain([("mesh".to_string(), json!(mesh_secs)), ("total".to_string(), json!(total_seconds))]).collect::<serde_json::Map<_, _>>(),
     });
+    if let Some(m) = report.as_object_mut() {
+        m.extend(extra);
+    }
     let rp = out.join("report.json");
     std::fs::write(&rp, serde_json::to_string_pretty(&report).expect("json"))
         .map_err(|e| Error::io(&rp, e))?;

@@ -1,5 +1,5 @@
 //! `contactgen train vae|flow --config FILE.json --out DIR [--resume] [--steps N]
-//! [--backend gpu|cpu] [--vae DIR]`: train the SS VAE or the flow DiT + image encoder on the
+//! [--backend auto|gpu|cpu] [--vae DIR]`: train the SS VAE or the flow DiT + image encoder on the
 //! built-in procedural shapes dataset (see [`crate::train`]).
 //!
 //! Config keys (all optional unless noted): `encoder`, `decoder` (vae, required) / `flow`,
@@ -11,7 +11,7 @@
 //! `resolution` 64 (vae grid side).
 
 use super::args::Args;
-use super::backend_choice::BackendKind;
+use super::backend_choice::{BackendChoice, BackendRequest};
 use crate::train::run::{data_resolution, make_task, train};
 use crate::train::{Kind, ShapesDataset, TrainConfig};
 use crate::{Error, Result};
@@ -19,10 +19,11 @@ use std::path::PathBuf;
 
 pub const HELP: &str = "\
 usage: contactgen train vae|flow --config FILE.json --out DIR [--resume] [--steps N]
-                        [--backend gpu|cpu] [--vae DIR]
+                        [--backend auto|gpu|cpu] [--vae DIR]
   trains on procedural shapes; logs DIR/log.jsonl, checkpoints DIR/train_state.*, writes the EMA
   weights as released checkpoints under DIR/ckpts/ (flow: also DIR/pipeline.json and the image
-  encoder, a model folder) and DIR/loss.png. --backend defaults to cpu (fastest for tiny models).
+  encoder, a model folder) and DIR/loss.png. --backend defaults to cpu (fastest for tiny models);
+  auto picks the GPU on a hardware adapter, the CPU backend on a software one or with none.
 ";
 
 pub fn run(rest: &[String]) -> Result<i32> {
@@ -40,7 +41,8 @@ pub fn run(rest: &[String]) -> Result<i32> {
     let out = PathBuf::from(a.require("out")?);
     let resume = a.flag("resume");
     let steps: Option<u64> = a.parse_opt("steps")?;
-    let backend = BackendKind::parse(a.get("backend").unwrap_or("cpu"))?;
+    let backend_given = a.get("backend").is_some();
+    let request = BackendRequest::parse(a.get("backend").unwrap_or("cpu"))?;
     let vae = a.get("vae").map(PathBuf::from);
     a.finish()?;
     let text = std::fs::read_to_string(&cfg_path).map_err(|e| Error::io(&cfg_path, e))?;
@@ -112,7 +114,12 @@ pub fn run(rest: &[String]) -> Result<i32> {
         }
     };
     let total = steps.unwrap_or(cfg.steps);
-    let s = crate::with_backend!(backend, |be| train(
+    let mut backend = BackendChoice::resolve(request)?;
+    if !backend_given {
+        backend.reason = "train's default without --backend (fastest for tiny models)".into();
+    }
+    backend.announce(false);
+    let s = crate::with_backend!(backend.kind, |be| train(
         be,
         &cfg,
         &task,

@@ -83,9 +83,25 @@ pub fn list_adapters() -> Vec<AdapterSummary> {
 
 /// Pick an adapter: `filter` (or `$CONTACTGEN_ADAPTER`) by name substring, else the best type.
 fn pick(inst: &wgpu::Instance, filter: Option<&str>) -> Result<wgpu::Adapter> {
+    pick_any(inst, filter)?.ok_or_else(|| Error::gpu(NO_ADAPTER))
+}
+
+/// The name and type of the adapter [`GpuContext::new`] would open (same `$CONTACTGEN_ADAPTER`
+/// and type preference), without requesting a device; `None` when wgpu sees no adapter at all.
+/// A `$CONTACTGEN_ADAPTER` that matches no adapter is an error, as in [`GpuContext::new`].
+pub fn default_adapter() -> Result<Option<(String, wgpu::DeviceType)>> {
+    let env = std::env::var("CONTACTGEN_ADAPTER").ok();
+    Ok(pick_any(&instance(), env.as_deref())?.map(|a| {
+        let i = a.get_info();
+        (i.name, i.device_type)
+    }))
+}
+
+/// [`pick`], with `Ok(None)` when there is no adapter at all.
+fn pick_any(inst: &wgpu::Instance, filter: Option<&str>) -> Result<Option<wgpu::Adapter>> {
     let mut all = pollster::block_on(inst.enumerate_adapters(wgpu::Backends::all()));
     if all.is_empty() {
-        return Err(Error::gpu(NO_ADAPTER));
+        return Ok(None);
     }
     // Vulkan before GL for the same device; stable by type then backend.
     all.sort_by_key(|a| {
@@ -102,6 +118,7 @@ fn pick(inst: &wgpu::Instance, filter: Option<&str>) -> Result<wgpu::Adapter> {
         return all
             .into_iter()
             .find(|a| a.get_info().name.to_lowercase().contains(&fl))
+            .map(Some)
             .ok_or_else(|| {
                 Error::gpu(format!(
                     "CONTACTGEN_ADAPTER={f:?} matches no adapter; available: {}",
@@ -109,7 +126,7 @@ fn pick(inst: &wgpu::Instance, filter: Option<&str>) -> Result<wgpu::Adapter> {
                 ))
             });
     }
-    Ok(all.remove(0))
+    Ok(Some(all.remove(0)))
 }
 
 /// The device, queue and what the runtime needs to know about them.

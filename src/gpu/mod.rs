@@ -22,6 +22,6 @@ pub mod profiler;
 pub mod tensor;
 
 pub use backend::{f16_const, grid, GpuBackend, MatmulPath, Params};
-pub use context::{list_adapters, AdapterSummary, GpuContext, NO_ADAPTER};
+pub use context::{default_adapter, list_adapters, AdapterSummary, GpuContext, NO_ADAPTER};
 pub use pipeline::{Access, Kernel};
 pub use tensor::GpuTensor;
