@@ -15,6 +15,7 @@
 use crate::backend::{Act, Backend, TensorInfo};
 use crate::flow::rng::Rng;
 use crate::flow::{sample, NoHook, SampleOutput, SamplerParams, StepHook};
+use crate::geometry::contacts::{fit_to_frame, OutsideContact, OutsideFrame};
 use crate::gpu::profiler;
 use crate::guidance::energy::{FeatureCache, FeatureGuide, LatentGuide, VoxelGuide};
 use crate::guidance::sources::{
@@ -105,6 +106,9 @@ pub struct ReconstructOptions {
     /// Keep the reference pass's cached DiT features in host memory (`None`: when the backend
     /// accounts device memory, i.e. on GPUs), so peak device memory does not grow with steps.
     pub features_on_host: Option<bool>,
+    /// Contacts outside the generator's frame [-0.5, 0.5]³: an error (the default), or clamped
+    /// onto the frame / dropped (listed in [`Reconstruction::contacts_outside`]).
+    pub contacts_outside: OutsideFrame,
 }
 
 impl Default for ReconstructOptions {
@@ -116,6 +120,7 @@ impl Default for ReconstructOptions {
             noise: None,
             quiet: true,
             features_on_host: None,
+            contacts_outside: OutsideFrame::Error,
         }
     }
 }
@@ -141,7 +146,11 @@ pub struct Reconstruction {
     /// The unguided reference pass (same noise), when guidance ran.
     pub reference: Option<PassResult>,
     pub guided: PassResult,
-    /// Drag sources (unit-frame voxel centres), one per contact.
+    /// The contacts guidance used (after [`ReconstructOptions::contacts_outside`]).
+    pub contacts: Vec<[f32; 3]>,
+    /// The given contacts that were outside the frame (clamped or dropped).
+    pub contacts_outside: Vec<OutsideContact>,
+    /// Drag sources (unit-frame voxel centres), one per used contact.
     pub sources: Vec<[f32; 3]>,
     /// The energy J evaluated on the final reference and on the final guided result (feature:
     /// the last step's features; voxel/latent: the final latent).
@@ -282,8 +291,10 @@ impl<'b, B: Backend> Reconstructor<'b, B> {
             .collect()
     }
 
-    /// Reconstruct from a host condition `[1, N, C]` and unit-frame contact points. Zero
-    /// contacts (or guidance `none`) = plain unguided generation.
+    /// Reconstruct from a host condition `[1, N, C]` and contact points in the generator's frame
+    /// [-0.5, 0.5]³. Zero contacts (or guidance `none`) = plain unguided generation. A contact
+    /// with a non-finite coordinate is an error; one outside the frame is an error too unless
+    /// [`ReconstructOptions::contacts_outside`] says to clamp or drop it.
     pub fn reconstruct(
         &self,
         cond: &[f32],
@@ -293,6 +304,19 @@ impl<'b, B: Backend> Reconstructor<'b, B> {
         let be = self.be;
         let mut timings = Vec::new();
         let t0 = Instant::now();
+        let given: Vec<glam::Vec3> = contacts.iter().map(|p| glam::Vec3::from(*p)).collect();
+        let policy = self.options.contacts_outside;
+        let framed = fit_to_frame(&given, policy, |i| format!("contacts[{i}]")).map_err(|m| {
+            let hint = if policy == OutsideFrame::Error {
+                " (ReconstructOptions::contacts_outside: Clamp or Drop to accept such contacts)"
+            } else {
+                ""
+            };
+            Error::invalid(format!("reconstruct: {m}{hint}"))
+        })?;
+        let contacts_outside = framed.outside;
+        let used: Vec<[f32; 3]> = framed.points.iter().map(|p| p.to_array()).collect();
+        let contacts = used.as_slice();
         if cond_shape.first() != Some(&1) {
             return Err(Error::shape(
                 "reconstruct",
@@ -362,6 +386,8 @@ impl<'b, B: Backend> Reconstructor<'b, B> {
                 logits: ref_logits_h,
                 reference: None,
                 guided: ref_pass,
+                contacts: used,
+                contacts_outside,
                 sources: vec![],
                 final_energy_reference: None,
                 final_energy_guided: None,
@@ -501,6 +527,8 @@ impl<'b, B: Backend> Reconstructor<'b, B> {
                 energies,
                 seconds: secs,
             },
+            contacts: used,
+            contacts_outside,
             sources,
             final_energy_reference: e_ref,
             final_energy_guided: e_fin,
@@ -566,4 +594,62 @@ fn check_finite(pass: &str, logits: &[f32]) -> Result<()> {
         )));
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ops::CpuBackend;
+
+    /// The library refuses out-of-frame and non-finite contacts with a clear error, and clamps /
+    /// drops them only when the options say so (listing them in the result).
+    #[test]
+    fn reconstruct_checks_contacts_against_the_frame() {
+        let dir = std::env::temp_dir().join(format!("contactgen-frame-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        crate::models::random::write_tiny_model_dir(&dir, false, 8, 32, 16, &[16, 8, 8], 3)
+            .unwrap();
+        let md = ModelDir::open(&dir).unwrap();
+        let be = CpuBackend;
+        let cond = Rng::new(1).normals(9 * 16);
+        let shape = [1usize, 9, 16];
+        let mut sampler = md.sampler.clone();
+        sampler.steps = 1;
+        let opts = |policy| ReconstructOptions {
+            guidance: GuidanceParams::defaults(GuidanceKind::Voxel),
+            sampler: Some(sampler.clone()),
+            contacts_outside: policy,
+            ..Default::default()
+        };
+        let pts = [[0.1f32, 0.2, 0.3], [0.0, 0.7, 0.0]];
+        let r = Reconstructor::from_dir(&be, &md, opts(OutsideFrame::Error)).unwrap();
+        let e = r.reconstruct(&cond, &shape, &pts).unwrap_err().to_string();
+        for want in [
+            "contacts[1]",
+            "(0, 0.7, 0)",
+            "[-0.5, 0.5]³",
+            "contacts_outside",
+        ] {
+            assert!(e.contains(want), "{want:?} missing in {e}");
+        }
+        for policy in [OutsideFrame::Error, OutsideFrame::Clamp, OutsideFrame::Drop] {
+            let r = Reconstructor::from_dir(&be, &md, opts(policy)).unwrap();
+            let e = r
+                .reconstruct(&cond, &shape, &[[0.0, f32::NAN, 0.0]])
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains("contacts[0]") && e.contains("non-finite"), "{e}");
+        }
+        let r = Reconstructor::from_dir(&be, &md, opts(OutsideFrame::Clamp)).unwrap();
+        let out = r.reconstruct(&cond, &shape, &pts).unwrap();
+        assert_eq!(out.contacts, vec![[0.1, 0.2, 0.3], [0.0, 0.5, 0.0]]);
+        assert_eq!(out.contacts_outside.len(), 1);
+        assert_eq!(out.contacts_outside[0].at, "contacts[1]");
+        assert_eq!(out.sources.len(), 2);
+        let r = Reconstructor::from_dir(&be, &md, opts(OutsideFrame::Drop)).unwrap();
+        let out = r.reconstruct(&cond, &shape, &pts).unwrap();
+        assert_eq!(out.contacts, vec![[0.1, 0.2, 0.3]]);
+        assert_eq!(out.contacts_outside.len(), 1);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }

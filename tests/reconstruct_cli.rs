@@ -294,3 +294,105 @@ fn main_job_on_the_embedded_default_model() {
     assert_eq!(r["guidance"]["fine_radius"], 5, "{}", r["guidance"]);
     assert_eq!(r["guidance"]["lambda"][0], 1000.0, "{}", r["guidance"]);
 }
+
+/// Contacts outside the generator's frame [-0.5, 0.5]³: refused by default (file, line, point and
+/// bounds in the message, non-zero exit), clamped or dropped on request (counted on stderr and in
+/// report.json); a non-finite coordinate is refused under every policy. report.json also records
+/// the backend choice.
+#[test]
+fn contacts_outside_the_frame_are_refused_unless_clamped_or_dropped() {
+    let d = scratch_dir("rec_outside");
+    write_tiny_model_dir(&d, false, 8, 32, 16, &[16, 8, 8], 3).unwrap();
+    let cond = d.join("cond.safetensors");
+    write_f32(
+        &cond,
+        &[("cond", &[1, 9, 16], &Rng::new(1).normals(9 * 16))],
+    )
+    .unwrap();
+    let far = d.join("far_contacts.txt");
+    std::fs::write(&far, "0.1 0.2 0.3\n# comment\n5 5 5\n0.2 -0.3 0.1\n").unwrap();
+    let base = |out: &str, extra: &[&str]| -> (bool, String, PathBuf) {
+        let out = d.join(out);
+        let mut a = vec![
+            "reconstruct",
+            "--model",
+            d.to_str().unwrap(),
+            "--cond",
+            cond.to_str().unwrap(),
+            "--contacts",
+            far.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--guidance",
+            "voxel",
+            "--steps",
+            "2",
+            "--quiet",
+        ];
+        a.extend_from_slice(extra);
+        let (ok, err) = run(&a);
+        (ok, err, out)
+    };
+    // the default: a non-zero exit with a message naming file, line, point and bounds
+    let (ok, err, out) = base("out_error", &["--backend", "cpu"]);
+    assert!(!ok, "an out-of-frame contact was accepted: {err}");
+    for want in ["far_contacts.txt", "line 3", "(5, 5, 5)", "[-0.5, 0.5]³"] {
+        assert!(err.contains(want), "{want:?} missing in: {err}");
+    }
+    assert!(!out.join("report.json").exists());
+    let report = |out: &Path| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap()
+    };
+    // clamp: the point moves onto the box's corner, counted on stderr and in report.json
+    let (ok, err, out) = base(
+        "out_clamp",
+        &["--backend", "cpu", "--contacts-outside", "clamp"],
+    );
+    assert!(ok, "{err}");
+    assert!(
+        err.contains("1 contact(s)") && err.contains("clamped"),
+        "{err}"
+    );
+    let r = report(&out);
+    assert_eq!(r["contacts_outside"]["policy"], "clamp");
+    assert_eq!(r["contacts_outside"]["affected"], 1);
+    assert_eq!(r["contacts_outside"]["points"][0]["at"], "line 3");
+    assert_eq!(r["contacts"].as_array().unwrap().len(), 3);
+    assert_eq!(r["contacts"][1], serde_json::json!([0.5, 0.5, 0.5]));
+    assert_eq!(
+        r["backend"],
+        serde_json::json!({"requested": "cpu", "chosen": "cpu", "reason": "forced by --backend cpu"})
+    );
+    // drop, with the default backend (auto: whichever this machine's adapter calls for)
+    let (ok, err, out) = base("out_drop", &["--contacts-outside", "drop"]);
+    assert!(ok, "{err}");
+    assert!(
+        err.contains("1 contact(s)") && err.contains("dropped"),
+        "{err}"
+    );
+    let r = report(&out);
+    assert_eq!(r["contacts_outside"]["affected"], 1);
+    assert_eq!(r["contacts"].as_array().unwrap().len(), 2);
+    assert_eq!(r["backend"]["requested"], "auto");
+    assert!(
+        ["cpu", "gpu"].contains(&r["backend"]["chosen"].as_str().unwrap())
+            && r["backend"]["reason"].as_str().unwrap().starts_with("auto"),
+        "{}",
+        r["backend"]
+    );
+    // non-finite coordinates: refused whatever the policy
+    std::fs::write(&far, "0 0 0\n0.1 nan 0.2\n").unwrap();
+    for policy in ["error", "clamp", "drop"] {
+        let (ok, err, _) = base(
+            "out_nan",
+            &["--backend", "cpu", "--contacts-outside", policy],
+        );
+        assert!(
+            !ok && err.contains("far_contacts.txt") && err.contains("line 2"),
+            "{policy}: {err}"
+        );
+    }
+    // a bad policy names the choices
+    let (ok, err, _) = base("out_bad", &["--contacts-outside", "wrap"]);
+    assert!(!ok && err.contains("error, clamp or drop"), "{err}");
+}

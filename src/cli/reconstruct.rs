@@ -6,6 +6,7 @@ use crate::conditioning::{
     find_dinov2, image_condition, prepare_image_inputs, ImageInputs, ImageOptions, MaskSource,
 };
 use crate::flow::SamplerParams;
+use crate::geometry::OutsideFrame;
 use crate::guidance::{GuidanceKind, GuidanceParams};
 use crate::models::dinov2::{Dinov2, Dinov2Weights};
 use crate::pipeline::{ModelDir, ReconstructOptions, Reconstruction, Reconstructor};
@@ -37,6 +38,10 @@ contactgen reconstruct [--model DIR] (--image RGB --mask MASK | --cond COND.safe
   --cond FILE            instead of an image: safetensors holding `cond` [1, N, C]
                          (Amodal3R: N = 4112; rows 1374.. hold mask ratios in [0, 1])
   --contacts FILE        text, one `x y z` per line (unit frame), # comments; none = unguided
+  --contacts-outside error|clamp|drop   contacts outside the generator's frame [-0.5, 0.5]³:
+                         refused (default, naming the line), moved onto the box, or left out
+                         (clamp / drop print and report.json record how many); non-finite
+                         coordinates are always refused
   --guidance KIND        none | voxel | latent | feature (default feature)
   --seed N               noise seed (default 42)      --noise FILE   `noise` [1,8,R,R,R] instead
   --steps N  --cfg W  --cfg-interval LO,HI  --rescale-t R  --sigma-min S   sampler overrides
@@ -116,6 +121,7 @@ pub fn run(argv: &[String]) -> Result<i32> {
     let dinov2 = a.get("dinov2").map(PathBuf::from);
     let save_inputs = a.flag("save-inputs");
     let contacts_path = a.get("contacts").map(PathBuf::from);
+    let outside = OutsideFrame::parse(a.get("contacts-outside").unwrap_or("error"))?;
     let noise_path = a.get("noise").map(PathBuf::from);
     let steps: Option<usize> = a.parse_opt("steps")?;
     let cfg: Option<f64> = a.parse_opt("cfg")?;
@@ -234,13 +240,21 @@ pub fn run(argv: &[String]) -> Result<i32> {
             Source::Image(Box::new(inputs), Box::new(w))
         }
     };
-    let contacts: Vec<[f32; 3]> = match &contacts_path {
-        Some(p) => crate::geometry::read_contacts(p)?
-            .iter()
-            .map(|v| [v.x, v.y, v.z])
-            .collect(),
-        None => vec![],
+    let framed = match &contacts_path {
+        Some(p) => {
+            let f = crate::geometry::read_contacts_in_frame(p, outside)?;
+            if let Some(s) = f.summary(&p.display().to_string()) {
+                // said even with --quiet: the contacts used are not the file's
+                eprintln!("{s}");
+            }
+            Some(f)
+        }
+        None => None,
     };
+    let contacts: Vec<[f32; 3]> = framed
+        .iter()
+        .flat_map(|f| f.points.iter().map(|v| v.to_array()))
+        .collect();
     let noise = match &noise_path {
         Some(p) => Some(read_tensor(p, "noise")?.0),
         None => None,
@@ -252,6 +266,8 @@ pub fn run(argv: &[String]) -> Result<i32> {
         noise,
         quiet,
         features_on_host: None,
+        // already applied to the file's contacts above (with file and line in messages)
+        contacts_outside: outside,
     };
     std::fs::create_dir_all(&out).map_err(|e| Error::io(&out, e))?;
     let t0 = std::time::Instant::now();
@@ -285,6 +301,13 @@ pub fn run(argv: &[String]) -> Result<i32> {
     crate::gpu::profiler::set_stage("mesh");
     let mut extra = serde_json::Map::new();
     extra.insert("backend".into(), backend.json());
+    extra.insert(
+        "contacts_outside".into(),
+        match &framed {
+            Some(f) => f.report_json(),
+            None => json!({"policy": outside.name(), "affected": 0}),
+        },
+    );
     write_outputs(
         &out,
         &rec,

@@ -18,7 +18,7 @@ pub mod rng;
 pub mod sample;
 pub mod voxelize;
 
-pub use contacts::{read_contacts, write_contacts};
+pub use contacts::{read_contacts, read_contacts_in_frame, write_contacts, OutsideFrame};
 pub use fps::fps;
 pub use frames::{normalize_to_unit, obb, obb_scale_match, read_pose, Obb, Similarity};
 pub use mc::{marching_cubes, marching_cubes_padded, mesh_from_binary, PAD_LOGIT};

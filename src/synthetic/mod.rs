@@ -423,6 +423,9 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
                 noise: None,
                 quiet: true,
                 features_on_host: None,
+                // hidden-side contacts mapped by a visible-part crop can leave the frame: they
+                // are clamped onto it (recorded per row) instead of failing the row
+                contacts_outside: crate::geometry::OutsideFrame::Clamp,
             };
             Some((dino, Reconstructor::from_dir(be, md, opts)?))
         }
@@ -584,6 +587,11 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
                                "preprocessing": report});
                     let gen_contacts: Vec<[f32; 3]> =
                         contacts.iter().map(|p| sim.apply(*p).to_array()).collect();
+                    // how many the reconstructor clamps onto the generator's frame
+                    cinfo["contacts_clamped"] = json!(gen_contacts
+                        .iter()
+                        .filter(|p| !crate::geometry::contacts::in_frame(Vec3::from(**p)))
+                        .count());
                     rec.options.seed = si;
                     // guided kinds first: their reference pass is the unguided result
                     let mut order: Vec<GuidanceKind> = kinds
