@@ -9,7 +9,8 @@ use std::path::PathBuf;
 pub const HELP: &str = "\
 contactgen profile [--trace FILE.json] <command> [its options]
   runs <command> (e.g. reconstruct ...) with a GPU timestamp around every dispatch (host wall
-  clock per dispatch where the adapter has no timestamp queries, or CONTACTGEN_PROFILE_CLOCK=wall)
+  clock per dispatch where the adapter has no timestamp queries, or CONTACTGEN_PROFILE_CLOCK=wall;
+  on the CPU backend, the host wall clock around every op, rows named cpu::<op>)
   and prints per kernel: calls, total ms, share, GFLOP/s, GB/s; and per stage: wall ms, kernel ms.
   --trace FILE.json      also write a Chrome/Perfetto trace (one \"X\" event per dispatch)
 ";
