@@ -373,6 +373,60 @@ pub trait Backend {
         dy: &Self::Tensor,
     ) -> Result<(Self::Tensor, Self::Tensor, Self::Tensor)>;
 
+    /// [`Backend::attention`] that also returns what a backward can reuse: the per-row
+    /// log-sum-exp of the scores, `lse [B·H, Lq]`, where the backend computes it (`None`: its
+    /// backward recomputes the forward).
+    fn attention_lse(
+        &self,
+        q: &Self::Tensor,
+        k: &Self::Tensor,
+        v: &Self::Tensor,
+        heads: usize,
+        key_bias: Option<&Self::Tensor>,
+        scale: f32,
+    ) -> Result<(Self::Tensor, Option<Self::Tensor>)> {
+        Ok((self.attention(q, k, v, heads, key_bias, scale)?, None))
+    }
+
+    /// [`Backend::attention_backward`] given the forward's output `o` and `lse` from
+    /// [`Backend::attention_lse`] (`saved`), so that the forward is not recomputed. The default
+    /// ignores `saved`.
+    #[allow(clippy::too_many_arguments)]
+    fn attention_backward_saved(
+        &self,
+        q: &Self::Tensor,
+        k: &Self::Tensor,
+        v: &Self::Tensor,
+        heads: usize,
+        key_bias: Option<&Self::Tensor>,
+        scale: f32,
+        dy: &Self::Tensor,
+        saved: Option<(&Self::Tensor, &Self::Tensor)>,
+    ) -> Result<(Self::Tensor, Self::Tensor, Self::Tensor)> {
+        let _ = saved;
+        self.attention_backward(q, k, v, heads, key_bias, scale, dy)
+    }
+
+    /// `dq` alone of [`Backend::attention_backward_saved`], for keys and values that are
+    /// constants (the condition's, in the guidance backward w.r.t. x). The default runs the full
+    /// backward.
+    #[allow(clippy::too_many_arguments)]
+    fn attention_backward_q(
+        &self,
+        q: &Self::Tensor,
+        k: &Self::Tensor,
+        v: &Self::Tensor,
+        heads: usize,
+        key_bias: Option<&Self::Tensor>,
+        scale: f32,
+        dy: &Self::Tensor,
+        saved: Option<(&Self::Tensor, &Self::Tensor)>,
+    ) -> Result<Self::Tensor> {
+        Ok(self
+            .attention_backward_saved(q, k, v, heads, key_bias, scale, dy, saved)?
+            .0)
+    }
+
     // ---- conv3d --------------------------------------------------------------------------
     /// 3D convolution (see [`Conv3dKind`]), `w [Co, Ci, k, k, k]`, `b [Co]`.
     fn conv3d(

@@ -162,3 +162,134 @@ fn attention_shape_errors() {
     let e = cpu.attention(&q, &k, &k, 2, Some(&bias), 1.0).unwrap_err();
     assert!(e.to_string().contains("attention"), "{e}");
 }
+
+/// Dense f64 backward of attention: `(dq, dk, dv)`.
+fn naive_backward(
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    dm: AttnDims,
+    bias: Option<&[f32]>,
+    scale: f32,
+    dy: &[f32],
+) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
+    let AttnDims {
+        b,
+        lq,
+        lk,
+        heads,
+        d,
+    } = dm;
+    let c = heads * d;
+    let (mut dq, mut dk, mut dv) = (
+        vec![0f64; b * lq * c],
+        vec![0f64; b * lk * c],
+        vec![0f64; b * lk * c],
+    );
+    let sc = scale as f64;
+    for bi in 0..b {
+        for h in 0..heads {
+            let at =
+                |x: &[f32], l: usize, t: usize, e: usize| x[(bi * l + t) * c + h * d + e] as f64;
+            for i in 0..lq {
+                let s: Vec<f64> = (0..lk)
+                    .map(|j| {
+                        (0..d)
+                            .map(|e| at(q, lq, i, e) * at(k, lk, j, e))
+                            .sum::<f64>()
+                            * sc
+                            + bias.map_or(0.0, |bs| bs[bi * lk + j] as f64)
+                    })
+                    .collect();
+                let m = s.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                let z: f64 = s.iter().map(|x| (x - m).exp()).sum();
+                let p: Vec<f64> = s.iter().map(|x| (x - m).exp() / z).collect();
+                let dp: Vec<f64> = (0..lk)
+                    .map(|j| (0..d).map(|e| at(dy, lq, i, e) * at(v, lk, j, e)).sum())
+                    .collect();
+                let delta: f64 = (0..lk).map(|j| p[j] * dp[j]).sum();
+                for j in 0..lk {
+                    let ds = p[j] * (dp[j] - delta) * sc;
+                    for e in 0..d {
+                        dq[(bi * lq + i) * c + h * d + e] += ds * at(k, lk, j, e);
+                        dk[(bi * lk + j) * c + h * d + e] += ds * at(q, lq, i, e);
+                        dv[(bi * lk + j) * c + h * d + e] += p[j] * at(dy, lq, i, e);
+                    }
+                }
+            }
+        }
+    }
+    (dq, dk, dv)
+}
+
+#[test]
+fn flash_tiles_across_block_edges_match_dense() {
+    // Lq and Lk straddle the 64-query and 256-key tiles; d = 20 leaves partial 16-wide panels;
+    // a bias with −∞ entries (masked keys) and one batch whose keys are all masked but one
+    let dm = AttnDims {
+        b: 2,
+        lq: 70,
+        lk: 300,
+        heads: 2,
+        d: 20,
+    };
+    let c = 40;
+    let q: Vec<f32> = rand_vec(30, 2 * 70 * c).iter().map(|x| x * 2.0).collect();
+    let k: Vec<f32> = rand_vec(31, 2 * 300 * c).iter().map(|x| x * 2.0).collect();
+    let v = rand_vec(32, 2 * 300 * c);
+    let dy = rand_vec(33, 2 * 70 * c);
+    let mut bias: Vec<f32> = rand_vec(34, 600).iter().map(|x| x * 4.0).collect();
+    for j in (0..300).step_by(7) {
+        bias[j] = f32::NEG_INFINITY;
+    }
+    for j in 300..600 {
+        if j != 555 {
+            bias[j] = f32::NEG_INFINITY;
+        }
+    }
+    for bopt in [None, Some(&bias[..])] {
+        let y = attention::attention(&q, &k, &v, dm, bopt, 0.3);
+        let want = naive(&q, &k, &v, dm, bopt, 0.3);
+        let e = y
+            .iter()
+            .zip(&want)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        assert!(e < 2e-5, "forward: {e:e}");
+        let (dq, dk, dv) = attention::attention_backward(&q, &k, &v, dm, bopt, 0.3, &dy);
+        let (wq, wk, wv) = naive_backward(&q, &k, &v, dm, bopt, 0.3, &dy);
+        // the dq-only backward (constant keys and values) gives the same dq
+        let dq_only = attention::attention_backward_q(&q, &k, &v, dm, bopt, 0.3, &dy, None);
+        let e = dq_only
+            .iter()
+            .zip(&dq)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        assert!(e < 1e-6, "dq-only vs full backward: {e:e}");
+        // handing the forward's output and log-sum-exp in gives the same gradients
+        let (o, lse) = attention::attention_lse(&q, &k, &v, dm, bopt, 0.3);
+        assert_eq!(o, y);
+        let saved = Some((&o[..], &lse[..]));
+        let (sq, sk, sv) =
+            attention::attention_backward_saved(&q, &k, &v, dm, bopt, 0.3, &dy, saved);
+        assert_eq!((&sq, &sk, &sv), (&dq, &dk, &dv));
+        assert_eq!(
+            attention::attention_backward_q(&q, &k, &v, dm, bopt, 0.3, &dy, saved),
+            dq_only
+        );
+        for (name, got, want) in [("dq", &dq, &wq), ("dk", &dk, &wk), ("dv", &dv, &wv)] {
+            let scale = want.iter().fold(1e-9f64, |m, x| m.max(x.abs()));
+            let e = got
+                .iter()
+                .zip(want.iter())
+                .map(|(a, b)| (*a as f64 - b).abs())
+                .fold(0f64, f64::max);
+            assert!(
+                e / scale < 2e-5,
+                "{name} (bias {}): {:e}",
+                bopt.is_some(),
+                e / scale
+            );
+        }
+    }
+}

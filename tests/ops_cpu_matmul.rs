@@ -188,3 +188,47 @@ fn portable_gemm_kernel_matches_naive() {
         }
     }
 }
+
+#[test]
+fn packed_gemm_paths_match_naive() {
+    // row-split and column-split threaded paths, B given as rows or transposed, partial 6x16
+    // tiles, several K blocks, accumulate and overwrite
+    use contactgen::ops::matmul::gemm::{self, BSource};
+    for &(m, n, k) in &[
+        (700, 50, 300),
+        (5, 1000, 520),
+        (13, 17, 1),
+        (6, 16, 256),
+        (61, 33, 700),
+    ] {
+        let a = rand_vec(60, m * k);
+        let b = rand_vec(61, k * n);
+        let bt = matmul::transpose(&b, k, n);
+        for (label, src) in [
+            ("rows", BSource::Rows(&b, n)),
+            ("transposed", BSource::Transposed(&bt, k)),
+        ] {
+            for accumulate in [false, true] {
+                let mut c = vec![0.5f32; m * n];
+                gemm::gemm(m, n, k, &a, k, src, &mut c, n, accumulate);
+                let mut cs = vec![0.5f32; m * n];
+                gemm::gemm_serial_src(m, n, k, &a, k, src, &mut cs, n, accumulate);
+                for i in 0..m {
+                    for j in 0..n {
+                        let want = if accumulate { 0.5 } else { 0.0 }
+                            + (0..k)
+                                .map(|p| a[i * k + p] as f64 * b[p * n + j] as f64)
+                                .sum::<f64>();
+                        let tol = 1e-5 * (k as f64).sqrt().max(1.0);
+                        assert!(
+                            (c[i * n + j] as f64 - want).abs() < tol,
+                            "{m}x{n}x{k} {label} acc {accumulate} ({i},{j}): {} vs {want}",
+                            c[i * n + j]
+                        );
+                        assert_eq!(c[i * n + j], cs[i * n + j], "threaded vs serial ({i},{j})");
+                    }
+                }
+            }
+        }
+    }
+}

@@ -167,11 +167,16 @@ struct BlockTape<B: Backend> {
     h1: B::Tensor,
     m1: B::Tensor,
     a: B::Tensor,
+    /// log-sum-exp of the self-attention's scores where the backend keeps it
+    /// ([`Backend::attention_lse`]); likewise `ca_lse` (image) and `mo_lse` (occlusion)
+    a_lse: Option<B::Tensor>,
     o: B::Tensor,
     h2: B::Tensor,
     ca: B::Tensor,
+    ca_lse: Option<B::Tensor>,
     h3: Option<B::Tensor>,
     mo: Option<B::Tensor>,
+    mo_lse: Option<B::Tensor>,
     h4: B::Tensor,
     m4: B::Tensor,
     g: B::Tensor,
@@ -571,6 +576,14 @@ impl<B: Backend> FlowModel<B> {
         // Each part below runs in its own scope and hands on only its output (and, with
         // `keep`, what the tape needs), so a forward-only pass holds one part's intermediates at
         // a time, not the whole block's.
+        // attention, keeping the log-sum-exp for the backward when recording
+        let attend = |q: &B::Tensor, k: &B::Tensor, v: &B::Tensor, bias: Option<&B::Tensor>| {
+            if keep {
+                be.attention_lse(q, k, v, heads, bias, scale)
+            } else {
+                Ok((be.attention(q, k, v, heads, bias, scale)?, None))
+            }
+        };
         // self-attention
         let (x1_all, sa) = {
             let h1 = be.layer_norm(x0, None, None, 1e-6)?;
@@ -584,10 +597,10 @@ impl<B: Backend> FlowModel<B> {
                 (Some(gq), Some(gk)) => (be.head_l2_norm(&q, gq)?, be.head_l2_norm(&k, gk)?),
                 _ => (q.clone(), k.clone()),
             };
-            let a = be.attention(&qn, &kn, &v, heads, None, scale)?;
+            let (a, a_lse) = attend(&qn, &kn, &v, None)?;
             let o = blk.sa_out.fwd(be, &a)?;
             let x1 = be.gated_residual(x0, &m.gate_msa, &o)?;
-            (x1, keep.then_some((h1, m1, a, o, q, k, qn, kn, v)))
+            (x1, keep.then_some((h1, m1, a, a_lse, o, q, k, qn, kn, v)))
         };
         // CFG batched: the zero condition's half gets its constant cross-attention outputs
         let (x1, x3_neg) = match neg {
@@ -613,20 +626,20 @@ impl<B: Backend> FlowModel<B> {
                     let h2 = be.layer_norm(&x1, Some(&blk.norm2_w), Some(&blk.norm2_b), 1e-6)?;
                     let cq = blk.cross.to_q.fwd(be, &h2)?;
                     let (ck, cv) = self.cross_kv(be, cond, i)?;
-                    let ca = be.attention(&cq, &ck, &cv, heads, cond.key_bias.as_ref(), scale)?;
+                    let (ca, ca_lse) = attend(&cq, &ck, &cv, cond.key_bias.as_ref())?;
                     let x2 = be.add(&x1, &blk.cross.to_out.fwd(be, &ca)?)?;
-                    (x2, keep.then_some((h2, cq, ca)))
+                    (x2, keep.then_some((h2, cq, ca, ca_lse)))
                 };
                 let (x3, mt) = match &blk.mask {
                     Some(ma) => {
                         let h3 = be.layer_norm(&x2, None, None, 1e-6)?;
                         let mq = ma.to_q.fwd(be, &h3)?;
                         let (mk, mv) = self.mask_kv(be, cond, i)?;
-                        let mo = be.attention(&mq, &mk, &mv, heads, None, scale)?;
+                        let (mo, mo_lse) = attend(&mq, &mk, &mv, None)?;
                         let x3 = be.add(&x2, &ma.to_out.fwd(be, &mo)?)?;
-                        (x3, keep.then_some((Some(mq), Some(h3), Some(mo))))
+                        (x3, keep.then_some((Some(mq), Some(h3), Some(mo), mo_lse)))
                     }
-                    None => (x2.clone(), keep.then_some((None, None, None))),
+                    None => (x2.clone(), keep.then_some((None, None, None, None))),
                 };
                 (x3, Some((x2, ct, mt)))
             }
@@ -650,19 +663,22 @@ impl<B: Backend> FlowModel<B> {
         // with `keep` every part recorded its tensors (a constant condition was refused above)
         let missing = || Error::invalid("flow forward: block tape parts missing");
         let (x2, ct, mt) = parts.ok_or_else(missing)?;
-        let (h1, m1, a, o, q, k, qn, kn, v) = sa.ok_or_else(missing)?;
-        let (h2, cq, ca) = ct.ok_or_else(missing)?;
-        let (mq, h3, mo) = mt.ok_or_else(missing)?;
+        let (h1, m1, a, a_lse, o, q, k, qn, kn, v) = sa.ok_or_else(missing)?;
+        let (h2, cq, ca, ca_lse) = ct.ok_or_else(missing)?;
+        let (mq, h3, mo, mo_lse) = mt.ok_or_else(missing)?;
         let tape = BlockTape {
             x0: x0.clone(),
             h1,
             m1,
             a,
+            a_lse,
             o,
             h2,
             ca,
+            ca_lse,
             h3,
             mo,
+            mo_lse,
             h4,
             m4,
             g,
@@ -719,9 +735,18 @@ impl<B: Backend> FlowModel<B> {
         if let (Some(ma), Some(mq)) = (&blk.mask, &tp.mq) {
             let dmo = ma.to_out.bwd(be, &dx)?;
             let (mk, mv) = &self.mask_kv(be, cond, i)?;
-            let (dmq, dmk, dmv) = be.attention_backward(mq, mk, mv, heads, None, scale, &dmo)?;
+            // the condition's keys and values need no gradient unless the parameters do
+            let saved = tp.mo.as_ref().zip(tp.mo_lse.as_ref());
+            let (dmq, dmkv) = if acc.is_some() {
+                let (dq, dk, dv) =
+                    be.attention_backward_saved(mq, mk, mv, heads, None, scale, &dmo, saved)?;
+                (dq, Some((dk, dv)))
+            } else {
+                let dq = be.attention_backward_q(mq, mk, mv, heads, None, scale, &dmo, saved)?;
+                (dq, None)
+            };
             let dh3 = ma.to_q.bwd(be, &dmq)?;
-            if let Some(a) = acc.as_deref_mut() {
+            if let (Some(a), Some((dmk, dmv))) = (acc.as_deref_mut(), &dmkv) {
                 let (Some(mo), Some(h3), Some(occ)) = (&tp.mo, &tp.h3, &cond.occ_ctx) else {
                     return Err(Error::invalid(
                         "flow backward: Amodal3R block without its occlusion tape",
@@ -729,7 +754,7 @@ impl<B: Backend> FlowModel<B> {
                 };
                 ma.to_out.grad(be, &dx, mo, a.grads)?;
                 ma.to_q.grad(be, &dmq, h3, a.grads)?;
-                let dkv = be.concat_last(&[&dmk, &dmv])?;
+                let dkv = be.concat_last(&[dmk, dmv])?;
                 ma.to_kv.grad(be, &dkv, occ, a.grads)?;
             }
             dx = be.add(&dx, &be.layer_norm_backward(&tp.x2, None, &dh3, 1e-6)?)?;
@@ -737,13 +762,21 @@ impl<B: Backend> FlowModel<B> {
         // image cross-attention
         let dca = blk.cross.to_out.bwd(be, &dx)?;
         let (ck, cv) = &self.cross_kv(be, cond, i)?;
-        let (dcq, dck, dcv) =
-            be.attention_backward(&tp.cq, ck, cv, heads, cond.key_bias.as_ref(), scale, &dca)?;
+        let bias = cond.key_bias.as_ref();
+        let saved = tp.ca_lse.as_ref().map(|l| (&tp.ca, l));
+        let (dcq, dckv) = if acc.is_some() {
+            let (dq, dk, dv) =
+                be.attention_backward_saved(&tp.cq, ck, cv, heads, bias, scale, &dca, saved)?;
+            (dq, Some((dk, dv)))
+        } else {
+            let dq = be.attention_backward_q(&tp.cq, ck, cv, heads, bias, scale, &dca, saved)?;
+            (dq, None)
+        };
         let dh2 = blk.cross.to_q.bwd(be, &dcq)?;
-        if let Some(a) = acc.as_deref_mut() {
+        if let (Some(a), Some((dck, dcv))) = (acc.as_deref_mut(), &dckv) {
             blk.cross.to_out.grad(be, &dx, &tp.ca, a.grads)?;
             blk.cross.to_q.grad(be, &dcq, &tp.h2, a.grads)?;
-            let dkv = be.concat_last(&[&dck, &dcv])?;
+            let dkv = be.concat_last(&[dck, dcv])?;
             blk.cross.to_kv.grad(be, &dkv, &cond.ctx, a.grads)?;
             let dctx = blk.cross.to_kv.bwd(be, &dkv)?;
             a.dctx = Some(match a.dctx.take() {
@@ -761,8 +794,9 @@ impl<B: Backend> FlowModel<B> {
         // self-attention
         let do_ = be.gate_backward(&dx, &m.gate_msa)?;
         let da = blk.sa_out.bwd(be, &do_)?;
+        let saved = tp.a_lse.as_ref().map(|l| (&tp.a, l));
         let (dqn, dkn, dv) =
-            be.attention_backward(&tp.qn, &tp.kn, &tp.v, heads, None, scale, &da)?;
+            be.attention_backward_saved(&tp.qn, &tp.kn, &tp.v, heads, None, scale, &da, saved)?;
         let (dq, dk) = match (&blk.q_gamma, &blk.k_gamma) {
             (Some(gq), Some(gk)) => {
                 if let Some(a) = acc.as_deref_mut() {

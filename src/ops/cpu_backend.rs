@@ -3,8 +3,8 @@
 use super::{attention, conv3d, elementwise, embeddings, guidance, layout, matmul, norms};
 use super::{CpuBackend, CpuTensor};
 use crate::backend::{Act, Backend, Conv3dKind, HostData, PairSet, TensorInfo};
-use crate::{Error, Result};
 use crate::gpu::profiler;
+use crate::{Error, Result};
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -639,12 +639,54 @@ impl Backend for CpuBackend {
         scale: f32,
         dy: &CpuTensor,
     ) -> Result<(CpuTensor, CpuTensor, CpuTensor)> {
+        self.attention_backward_saved(q, k, v, heads, key_bias, scale, dy, None)
+    }
+
+    fn attention_lse(
+        &self,
+        q: &CpuTensor,
+        k: &CpuTensor,
+        v: &CpuTensor,
+        heads: usize,
+        key_bias: Option<&CpuTensor>,
+        scale: f32,
+    ) -> Result<(CpuTensor, Option<CpuTensor>)> {
+        let mut _op = OpTimer::start("attention");
+        let dims = attn_dims("attention_lse", q, k, v, heads, key_bias)?;
+        _op.flops(4.0 * (dims.b * dims.lq * dims.lk * dims.heads * dims.d) as f64);
+        let (o, lse) = attention::attention_lse(
+            &q.data,
+            &k.data,
+            &v.data,
+            dims,
+            key_bias.map(|t| &t.data[..]),
+            scale,
+        );
+        Ok((
+            tensor(q.shape.clone(), o),
+            Some(tensor(vec![dims.b * dims.heads, dims.lq], lse)),
+        ))
+    }
+
+    fn attention_backward_saved(
+        &self,
+        q: &CpuTensor,
+        k: &CpuTensor,
+        v: &CpuTensor,
+        heads: usize,
+        key_bias: Option<&CpuTensor>,
+        scale: f32,
+        dy: &CpuTensor,
+        saved: Option<(&CpuTensor, &CpuTensor)>,
+    ) -> Result<(CpuTensor, CpuTensor, CpuTensor)> {
         let mut _op = OpTimer::start("attention_backward");
         let dims = attn_dims("attention_backward", q, k, v, heads, key_bias)?;
-        // S, dP, dQ, dK, dV
-        _op.flops(10.0 * (dims.b * dims.lq * dims.lk * dims.heads * dims.d) as f64);
         want_shape("attention_backward", "dy", dy, &q.shape)?;
-        let (dq, dk, dv) = attention::attention_backward(
+        let saved = saved_stats("attention_backward", dims, q, saved)?;
+        // S, dP, dQ, dK, dV (and S, PV of a forward recompute without `saved`)
+        let units = if saved.is_some() { 10.0 } else { 14.0 };
+        _op.flops(units * (dims.b * dims.lq * dims.lk * dims.heads * dims.d) as f64);
+        let (dq, dk, dv) = attention::attention_backward_saved(
             &q.data,
             &k.data,
             &v.data,
@@ -652,12 +694,44 @@ impl Backend for CpuBackend {
             key_bias.map(|t| &t.data[..]),
             scale,
             &dy.data,
+            saved,
         );
         Ok((
             tensor(q.shape.clone(), dq),
             tensor(k.shape.clone(), dk),
             tensor(v.shape.clone(), dv),
         ))
+    }
+
+    fn attention_backward_q(
+        &self,
+        q: &CpuTensor,
+        k: &CpuTensor,
+        v: &CpuTensor,
+        heads: usize,
+        key_bias: Option<&CpuTensor>,
+        scale: f32,
+        dy: &CpuTensor,
+        saved: Option<(&CpuTensor, &CpuTensor)>,
+    ) -> Result<CpuTensor> {
+        let mut _op = OpTimer::start("attention_backward_q");
+        let dims = attn_dims("attention_backward_q", q, k, v, heads, key_bias)?;
+        want_shape("attention_backward_q", "dy", dy, &q.shape)?;
+        let saved = saved_stats("attention_backward_q", dims, q, saved)?;
+        // S, dP, dQ (and S, PV of a forward recompute without `saved`)
+        let units = if saved.is_some() { 6.0 } else { 10.0 };
+        _op.flops(units * (dims.b * dims.lq * dims.lk * dims.heads * dims.d) as f64);
+        let dq = attention::attention_backward_q(
+            &q.data,
+            &k.data,
+            &v.data,
+            dims,
+            key_bias.map(|t| &t.data[..]),
+            scale,
+            &dy.data,
+            saved,
+        );
+        Ok(tensor(q.shape.clone(), dq))
     }
 
     // ---- conv3d ----
@@ -831,6 +905,26 @@ impl Backend for CpuBackend {
         let (j, g) = guidance::pair_energy(kind, &x.data, &y.data, c, &list);
         Ok((tensor(vec![1], vec![j]), tensor(x.shape.clone(), g)))
     }
+}
+
+/// The forward's `(o [B, Lq, H·D], lse [B·H, Lq])` handed to a backward, shape-checked.
+fn saved_stats<'a>(
+    op: &str,
+    dims: attention::AttnDims,
+    q: &CpuTensor,
+    saved: Option<(&'a CpuTensor, &'a CpuTensor)>,
+) -> Result<Option<(&'a [f32], &'a [f32])>> {
+    let Some((o, lse)) = saved else {
+        return Ok(None);
+    };
+    want_shape(op, "saved forward output", o, &q.shape)?;
+    want_shape(
+        op,
+        "saved log-sum-exp",
+        lse,
+        &[dims.b * dims.heads, dims.lq],
+    )?;
+    Ok(Some((&o.data[..], &lse.data[..])))
 }
 
 /// `(rows, H·D, H, D)` of a head norm: `x [.., H·D]`, `gamma [H, D]`.

@@ -75,28 +75,36 @@ pub fn tanh(x: f32) -> f32 {
     }
 }
 
-/// `erf(x)` (see the module doc).
+/// `erf(x)/x` on |x| < 1 (`x·P(x²)` form).
 #[inline(always)]
-pub fn erf(x: f32) -> f32 {
-    let a = x.abs();
-    // |x| < 1: erf(x) = x·P(x²)
+fn erf_small(a: f32) -> f32 {
     let z = a * a;
     let mut p = ERF_SMALL[ERF_SMALL.len() - 1];
     for &c in ERF_SMALL.iter().rev().skip(1) {
         p = p * z + c;
     }
-    let small = a * p;
-    // 1 ≤ |x| < 4: erf(x) = 1 − e^(R(|x|)), R a polynomial in t = |x| − 2.5 ∈ [−1.5, 1.5]
+    a * p
+}
+
+/// `erfc(a) = e^(R(a))` for 1 ≤ a < 4 (relative error ~1e-6).
+#[inline(always)]
+fn erfc_mid(a: f32) -> f32 {
     let t = a - 2.5;
     let mut r = ERF_LARGE[ERF_LARGE.len() - 1];
     for &c in ERF_LARGE.iter().rev().skip(1) {
         r = r * t + c;
     }
-    let large = 1.0 - exp(r);
+    exp(r)
+}
+
+/// `erf(x)` (see the module doc).
+#[inline(always)]
+pub fn erf(x: f32) -> f32 {
+    let a = x.abs();
     let v = if a < 1.0 {
-        small
+        erf_small(a)
     } else if a < 4.0 {
-        large
+        1.0 - erfc_mid(a)
     } else {
         1.0
     };
@@ -105,6 +113,34 @@ pub fn erf(x: f32) -> f32 {
     } else {
         v
     }
+}
+
+/// Below this, [`gelu_erf`] returns NaN as a marker: `Φ(x) < 2e-8` needs more range than its
+/// polynomials have (callers finish those elements with an exact f64 `erfc`).
+pub const GELU_ERF_TAIL: f32 = -5.656_854; // −4·√2
+
+/// `0.5·x·(1 + erf(x/√2)) = x·Φ(x)`, with `Φ` from `erfc` on the negative side so that the result
+/// keeps its relative accuracy as Φ(x) → 0; NaN (a marker, see [`GELU_ERF_TAIL`]) below the tail.
+#[inline(always)]
+pub fn gelu_erf(x: f32) -> f32 {
+    let z = x * std::f32::consts::FRAC_1_SQRT_2;
+    let a = z.abs();
+    // 1 + erf(z)
+    let one_plus = if a < 1.0 {
+        1.0 + if z < 0.0 { -erf_small(a) } else { erf_small(a) }
+    } else if a < 4.0 {
+        let ec = erfc_mid(a);
+        if z < 0.0 {
+            ec
+        } else {
+            2.0 - ec
+        }
+    } else if z > 0.0 {
+        2.0
+    } else {
+        f32::NAN
+    };
+    0.5 * x * one_plus
 }
 
 /// `erf(x)/x` on |x| < 1 as a polynomial in x² (ascending powers).
@@ -168,6 +204,31 @@ pub fn zip_into(out: &mut [f32], a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f
     }
     for ((o, &x), &y) in out.iter_mut().zip(a).zip(b) {
         *o = f(x, y);
+    }
+}
+
+/// `x[i] = f(x[i], b[i])`, vectorised like [`map_inplace`].
+#[inline(always)]
+pub fn zip_inplace(x: &mut [f32], b: &[f32], f: impl Fn(f32, f32) -> f32 + Copy) {
+    assert!(x.len() == b.len());
+    #[cfg(target_arch = "x86_64")]
+    {
+        if has_avx2_fma() {
+            // SAFETY: as in map_inplace; the lengths are checked above.
+            unsafe { zip_inplace_avx2(x, b, f) };
+            return;
+        }
+    }
+    for (o, &y) in x.iter_mut().zip(b) {
+        *o = f(*o, y);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn zip_inplace_avx2(x: &mut [f32], b: &[f32], f: impl Fn(f32, f32) -> f32 + Copy) {
+    for (o, &y) in x.iter_mut().zip(b) {
+        *o = f(*o, y);
     }
 }
 

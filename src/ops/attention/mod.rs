@@ -12,13 +12,15 @@
 
 pub mod gpu;
 
+use super::matmul::gemm::{self, gemm_packed, Packed, NR};
 use super::matmul::gemm_serial;
 use super::{par_chunks_mut, vmath};
 
 /// Query rows per tile.
-pub const BQ: usize = 64;
-/// Keys per tile.
+pub const BQ: usize = 72;
+/// Keys per tile (a multiple of the GEMM panel width).
 pub const BK: usize = 256;
+const _: () = assert!(BK % NR == 0);
 
 /// Dimensions of one attention call: `q [b, lq, heads·d]`, `k`, `v [b, lk, heads·d]`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -30,20 +32,57 @@ pub struct AttnDims {
     pub d: usize,
 }
 
-/// `x [b, l, heads·d]` → per (batch, head) `xᵀ [d, l]`: `[b·heads, d, l]`.
-fn heads_transposed(x: &[f32], b: usize, l: usize, heads: usize, d: usize) -> Vec<f32> {
-    let c = heads * d;
-    let mut y = vec![0f32; b * heads * d * l];
-    par_chunks_mut(&mut y, d * l, b * heads * d * l, |bh, yc| {
-        let (bi, h) = (bh / heads, bh % heads);
-        for t in 0..l {
-            let src = &x[(bi * l + t) * c + h * d..(bi * l + t) * c + (h + 1) * d];
-            for (e, &v) in src.iter().enumerate() {
-                yc[e * l + t] = v;
-            }
+/// GEMM panels of one head's `x [l, d]` rows (`x` at the head's first element, row stride `ld`)
+/// as the B operand of a product over keys: `transposed = true` packs `xᵀ [d, l]` (B's columns
+/// are the l rows: the scores `Q·Kᵀ`), `false` packs `x [l, d]` (B's columns are the d channels:
+/// `P·V`). Key blocks of a multiple of [`NR`] keys are then sub-views ([`key_block`]).
+fn pack_head(x: &[f32], ld: usize, l: usize, d: usize, transposed: bool) -> Vec<f32> {
+    if transposed {
+        let stride = d * NR;
+        let mut out = vec![0f32; l.div_ceil(NR) * stride];
+        gemm::pack_bt(x, ld, d, l, &mut out, stride);
+        out
+    } else {
+        let stride = l * NR;
+        let mut out = vec![0f32; d.div_ceil(NR) * stride];
+        gemm::pack_b(x, ld, l, d, &mut out, stride);
+        out
+    }
+}
+
+/// The keys `k0..` of a head packed by [`pack_head`] (`k0` a multiple of [`NR`]).
+fn key_block(p: &[f32], l: usize, d: usize, k0: usize, transposed: bool) -> Packed<'_> {
+    if transposed {
+        Packed {
+            data: &p[(k0 / NR) * d * NR..],
+            panel_stride: d * NR,
         }
-    });
-    y
+    } else {
+        Packed {
+            data: &p[k0 * NR..],
+            panel_stride: l * NR,
+        }
+    }
+}
+
+/// [`pack_head`] for every (batch, head) of `x [b, l, heads·d]`: `[b·heads][packed]`.
+fn pack_heads(
+    x: &[f32],
+    b: usize,
+    l: usize,
+    heads: usize,
+    d: usize,
+    transposed: bool,
+) -> Vec<Vec<f32>> {
+    use rayon::prelude::*;
+    let c = heads * d;
+    (0..b * heads)
+        .into_par_iter()
+        .map(|bh| {
+            let (bi, h) = (bh / heads, bh % heads);
+            pack_head(&x[bi * l * c + h * d..], c, l, d, transposed)
+        })
+        .collect()
 }
 
 /// `a [r, c]` (row stride `lda`) → `aᵀ [c, r]` into `out`.
@@ -55,19 +94,18 @@ fn transpose_into(a: &[f32], r: usize, c: usize, lda: usize, out: &mut [f32]) {
     }
 }
 
-/// One query block of one head: `qs [nq, d]` (already scaled), `kt [d, lk]` (this head's keys
-/// transposed), `v` this head's first value row (row stride `ldv`), `bias [lk]` → `o [nq, d]`
-/// (normalised) and the rows' log-sum-exp `lse [nq]` (−∞ for a row whose every score is −∞, whose
-/// output is then 0).
+/// One query block of one head: `qs [nq, d]` (already scaled), `kp` / `vp` this head's keys
+/// and values packed by [`pack_head`] (transposed / not), `bias [lk]` → `o [nq, d]` (normalised)
+/// and the rows' log-sum-exp `lse [nq]` (−∞ for a row whose every score is −∞, whose output is
+/// then 0).
 #[allow(clippy::too_many_arguments)]
 fn flash_block(
     qs: &[f32],
     nq: usize,
     d: usize,
-    kt: &[f32],
+    kp: &[f32],
+    vp: &[f32],
     lk: usize,
-    v: &[f32],
-    ldv: usize,
     bias: Option<&[f32]>,
     o: &mut [f32],
     lse: &mut [f32],
@@ -79,7 +117,17 @@ fn flash_block(
     for k0 in (0..lk).step_by(BK) {
         let nk = BK.min(lk - k0);
         let s = &mut s[..nq * nk];
-        gemm_serial(nq, nk, d, qs, d, &kt[k0..], lk, s, nk, false);
+        gemm_packed(
+            nq,
+            nk,
+            d,
+            qs,
+            d,
+            key_block(kp, lk, d, k0, true),
+            s,
+            nk,
+            false,
+        );
         for i in 0..nq {
             let row = &mut s[i * nk..(i + 1) * nk];
             if let Some(bias) = bias {
@@ -107,7 +155,17 @@ fn flash_block(
             l[i] = l[i] * alpha + sum;
             m[i] = mnew;
         }
-        gemm_serial(nq, d, nk, s, nk, &v[k0 * ldv..], ldv, o, d, true);
+        gemm_packed(
+            nq,
+            d,
+            nk,
+            s,
+            nk,
+            key_block(vp, lk, d, k0, false),
+            o,
+            d,
+            true,
+        );
     }
     for i in 0..nq {
         let inv = if l[i] > 0.0 { 1.0 / l[i] } else { 0.0 };
@@ -122,8 +180,9 @@ fn flash_block(
     }
 }
 
-/// Forward with the per-row log-sum-exp: `(out [b, lq, heads·d], lse [b·heads, lq])`.
-fn forward_lse(
+/// Forward with the per-row log-sum-exp: `(out [b, lq, heads·d], lse [b·heads, lq])` (`lse` is
+/// −∞ for a query whose every score is −∞).
+pub fn attention_lse(
     q: &[f32],
     k: &[f32],
     v: &[f32],
@@ -140,7 +199,8 @@ fn forward_lse(
     } = dims;
     let c = heads * d;
     let nqb = lq.div_ceil(BQ);
-    let kt = heads_transposed(k, b, lk, heads, d);
+    let kp = pack_heads(k, b, lk, heads, d, true);
+    let vp = pack_heads(v, b, lk, heads, d, false);
     // one chunk per (batch, head, query block): [o (BQ·d) | lse (BQ)], padded to BQ rows
     let per = BQ * (d + 1);
     let mut parts = vec![0f32; b * heads * nqb * per];
@@ -161,10 +221,9 @@ fn forward_lse(
             &qs,
             nq,
             d,
-            &kt[bh * d * lk..(bh + 1) * d * lk],
+            &kp[bh],
+            &vp[bh],
             lk,
-            &v[bi * lk * c + h * d..],
-            c,
             bias.map(|bs| &bs[bi * lk..(bi + 1) * lk]),
             o,
             lse,
@@ -198,7 +257,7 @@ pub fn attention(
     bias: Option<&[f32]>,
     scale: f32,
 ) -> Vec<f32> {
-    forward_lse(q, k, v, dims, bias, scale).0
+    attention_lse(q, k, v, dims, bias, scale).0
 }
 
 /// `(dq, dk, dv)` of [`attention`] for the output gradient `dy [b, lq, heads·d]` (see the module
@@ -212,6 +271,42 @@ pub fn attention_backward(
     scale: f32,
     dy: &[f32],
 ) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    attention_backward_saved(q, k, v, dims, bias, scale, dy, None)
+}
+
+/// The forward's output and log-sum-exp ([`attention_lse`]): the ones handed in, or recomputed.
+fn forward_stats<'a>(
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    dims: AttnDims,
+    bias: Option<&[f32]>,
+    scale: f32,
+    saved: Option<(&'a [f32], &'a [f32])>,
+) -> (std::borrow::Cow<'a, [f32]>, std::borrow::Cow<'a, [f32]>) {
+    use std::borrow::Cow;
+    match saved {
+        Some((o, lse)) => (Cow::Borrowed(o), Cow::Borrowed(lse)),
+        None => {
+            let (o, lse) = attention_lse(q, k, v, dims, bias, scale);
+            (Cow::Owned(o), Cow::Owned(lse))
+        }
+    }
+}
+
+/// [`attention_backward`] with the forward's `(o, lse)` from [`attention_lse`] when the caller
+/// kept them (`None`: recomputed).
+#[allow(clippy::too_many_arguments)]
+pub fn attention_backward_saved(
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    dims: AttnDims,
+    bias: Option<&[f32]>,
+    scale: f32,
+    dy: &[f32],
+    saved: Option<(&[f32], &[f32])>,
+) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
     let AttnDims {
         b,
         lq,
@@ -220,17 +315,17 @@ pub fn attention_backward(
         d,
     } = dims;
     let c = heads * d;
-    let (o, lse) = forward_lse(q, k, v, dims, bias, scale);
-    let kt = heads_transposed(k, b, lk, heads, d);
-    let vt = heads_transposed(v, b, lk, heads, d);
+    let (o, lse) = forward_stats(q, k, v, dims, bias, scale, saved);
     // One chunk per (batch, head): [dq (lq·d) | dk (lk·d) | dv (lk·d)].
     let per = (lq + 2 * lk) * d;
     let mut grads = vec![0f32; b * heads * per];
     par_chunks_mut(&mut grads, per, b * heads * lq * lk * d * 10, |bh, gc| {
         let (bi, h) = (bh / heads, bh % heads);
-        let kt = &kt[bh * d * lk..(bh + 1) * d * lk];
-        let vt = &vt[bh * d * lk..(bh + 1) * d * lk];
+        // this head's K and V as GEMM panels: Kᵀ for S, K for dQ, Vᵀ for dP
         let kh = &k[bi * lk * c + h * d..];
+        let ktp = pack_head(kh, c, lk, d, true);
+        let kp = pack_head(kh, c, lk, d, false);
+        let vtp = pack_head(&v[bi * lk * c + h * d..], c, lk, d, true);
         let bias_b = bias.map(|bs| &bs[bi * lk..(bi + 1) * lk]);
         let lse = &lse[bh * lq..(bh + 1) * lq];
         let (dq, rest) = gc.split_at_mut(lq * d);
@@ -258,32 +353,40 @@ pub fn attention_backward(
             for k0 in (0..lk).step_by(BK) {
                 let nk = BK.min(lk - k0);
                 let (p, dp, t) = (&mut p[..nq * nk], &mut dp[..nq * nk], &mut t[..nq * nk]);
-                gemm_serial(nq, nk, d, qs, d, &kt[k0..], lk, p, nk, false);
-                for i in 0..nq {
-                    let row = &mut p[i * nk..(i + 1) * nk];
-                    let li = lse[q0 + i];
-                    if li == f32::NEG_INFINITY {
-                        row.fill(0.0);
-                        continue;
-                    }
-                    match bias_b {
-                        Some(bs) => {
-                            for (x, &bj) in row.iter_mut().zip(&bs[k0..k0 + nk]) {
-                                *x = vmath::exp(*x * scale + bj - li);
-                            }
-                        }
-                        None => {
-                            for x in row.iter_mut() {
-                                *x = vmath::exp(*x * scale - li);
-                            }
-                        }
-                    }
-                }
+                gemm_packed(
+                    nq,
+                    nk,
+                    d,
+                    qs,
+                    d,
+                    key_block(&ktp, lk, d, k0, true),
+                    p,
+                    nk,
+                    false,
+                );
+                probs_from_lse(
+                    p,
+                    nq,
+                    nk,
+                    scale,
+                    bias_b.map(|bs| &bs[k0..k0 + nk]),
+                    &lse[q0..],
+                );
                 // dV[k0..] += Pᵀ·dY
                 transpose_into(p, nq, nk, nk, t);
                 gemm_serial(nk, d, nq, t, nq, gs, d, &mut dv[k0 * d..], d, true);
                 // dS = P ⊙ (dY·Vᵀ − D)·scale
-                gemm_serial(nq, nk, d, gs, d, &vt[k0..], lk, dp, nk, false);
+                gemm_packed(
+                    nq,
+                    nk,
+                    d,
+                    gs,
+                    d,
+                    key_block(&vtp, lk, d, k0, true),
+                    dp,
+                    nk,
+                    false,
+                );
                 for i in 0..nq {
                     let di = dd[i];
                     for (x, &pj) in dp[i * nk..(i + 1) * nk]
@@ -294,14 +397,13 @@ pub fn attention_backward(
                     }
                 }
                 // dQ[q0..] += dS·K[k0..];  dK[k0..] += dSᵀ·Q
-                gemm_serial(
+                gemm_packed(
                     nq,
                     d,
                     nk,
                     dp,
                     nk,
-                    &kh[k0 * c..],
-                    c,
+                    key_block(&kp, lk, d, k0, false),
                     &mut dq[q0 * d..],
                     d,
                     true,
@@ -327,4 +429,140 @@ pub fn attention_backward(
         }
     }
     (dq, dk, dv)
+}
+
+/// `dq` alone of [`attention_backward_saved`] (keys and values constant): the same recurrence
+/// without `dK`, `dV`, split over (batch, head, query block) units.
+#[allow(clippy::too_many_arguments)]
+pub fn attention_backward_q(
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    dims: AttnDims,
+    bias: Option<&[f32]>,
+    scale: f32,
+    dy: &[f32],
+    saved: Option<(&[f32], &[f32])>,
+) -> Vec<f32> {
+    let AttnDims {
+        b,
+        lq,
+        lk,
+        heads,
+        d,
+    } = dims;
+    let c = heads * d;
+    let (o, lse) = forward_stats(q, k, v, dims, bias, scale, saved);
+    let ktp = pack_heads(k, b, lk, heads, d, true);
+    let kp = pack_heads(k, b, lk, heads, d, false);
+    let vtp = pack_heads(v, b, lk, heads, d, true);
+    let nqb = lq.div_ceil(BQ);
+    let mut parts = vec![0f32; b * heads * nqb * BQ * d];
+    par_chunks_mut(&mut parts, BQ * d, b * heads * lq * lk * d * 6, |u, dq| {
+        let (bh, qb) = (u / nqb, u % nqb);
+        let (bi, h) = (bh / heads, bh % heads);
+        let bias_b = bias.map(|bs| &bs[bi * lk..(bi + 1) * lk]);
+        let q0 = qb * BQ;
+        let nq = BQ.min(lq - q0);
+        let lse = &lse[bh * lq + q0..bh * lq + q0 + nq];
+        let bk = BK.min(lk);
+        let mut qs = vec![0f32; nq * d];
+        let mut gs = vec![0f32; nq * d];
+        let mut dd = vec![0f32; nq];
+        for i in 0..nq {
+            let row = (bi * lq + q0 + i) * c + h * d;
+            qs[i * d..(i + 1) * d].copy_from_slice(&q[row..row + d]);
+            gs[i * d..(i + 1) * d].copy_from_slice(&dy[row..row + d]);
+            dd[i] = o[row..row + d]
+                .iter()
+                .zip(&dy[row..row + d])
+                .map(|(a, b)| a * b)
+                .sum();
+        }
+        let mut p = vec![0f32; nq * bk];
+        let mut dp = vec![0f32; nq * bk];
+        for k0 in (0..lk).step_by(BK) {
+            let nk = BK.min(lk - k0);
+            let (p, dp) = (&mut p[..nq * nk], &mut dp[..nq * nk]);
+            gemm_packed(
+                nq,
+                nk,
+                d,
+                &qs,
+                d,
+                key_block(&ktp[bh], lk, d, k0, true),
+                p,
+                nk,
+                false,
+            );
+            probs_from_lse(p, nq, nk, scale, bias_b.map(|bs| &bs[k0..k0 + nk]), lse);
+            gemm_packed(
+                nq,
+                nk,
+                d,
+                &gs,
+                d,
+                key_block(&vtp[bh], lk, d, k0, true),
+                dp,
+                nk,
+                false,
+            );
+            for i in 0..nq {
+                let di = dd[i];
+                for (x, &pj) in dp[i * nk..(i + 1) * nk]
+                    .iter_mut()
+                    .zip(&p[i * nk..(i + 1) * nk])
+                {
+                    *x = pj * (*x - di) * scale;
+                }
+            }
+            gemm_packed(
+                nq,
+                d,
+                nk,
+                dp,
+                nk,
+                key_block(&kp[bh], lk, d, k0, false),
+                dq,
+                d,
+                true,
+            );
+        }
+    });
+    let mut dq = vec![0f32; b * lq * c];
+    for bh in 0..b * heads {
+        let (bi, h) = (bh / heads, bh % heads);
+        for qb in 0..nqb {
+            let pc = &parts[(bh * nqb + qb) * BQ * d..];
+            let q0 = qb * BQ;
+            for i in 0..BQ.min(lq - q0) {
+                dq[(bi * lq + q0 + i) * c + h * d..][..d].copy_from_slice(&pc[i * d..(i + 1) * d]);
+            }
+        }
+    }
+    dq
+}
+
+/// Scores `s [nq, nk]` (unscaled `q·kᵀ`) → probabilities `e^(s·scale + bias − lse)` in place;
+/// rows with `lse = −∞` (every score −∞) become 0.
+fn probs_from_lse(
+    s: &mut [f32],
+    nq: usize,
+    nk: usize,
+    scale: f32,
+    bias: Option<&[f32]>,
+    lse: &[f32],
+) {
+    for i in 0..nq {
+        let row = &mut s[i * nk..(i + 1) * nk];
+        let li = lse[i];
+        if li == f32::NEG_INFINITY {
+            row.fill(0.0);
+            continue;
+        }
+        match bias {
+            Some(bs) => vmath::zip_inplace(row, bs, |x, bj| vmath::exp(x * scale + bj - li)),
+            None => vmath::map_inplace(row, |x| vmath::exp(x * scale - li)),
+        }
+    }
 }

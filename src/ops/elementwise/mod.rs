@@ -4,6 +4,7 @@
 
 pub mod gpu;
 
+use super::{par_chunks_mut, vmath};
 use crate::backend::Act;
 
 /// `a + b` where `b.len()` divides `a.len()` (b's shape is a suffix of a's: broadcast over the
@@ -92,17 +93,74 @@ pub fn act_derivative(act: Act, x: f32) -> f32 {
     }
 }
 
-/// `act(x)` elementwise.
+/// `act(x)` elementwise: the vectorised f32 forms of [`vmath`] (within a few 1e-7 of
+/// [`act_value`], the exact reference), split over the thread pool.
 pub fn act(act: Act, x: &[f32]) -> Vec<f32> {
-    x.iter().map(|&v| act_value(act, v)).collect()
+    let mut y = x.to_vec();
+    par_chunks_mut(&mut y, PAR_CHUNK, x.len() * 16, |_, c| match act {
+        Act::Silu => vmath::map_inplace(c, |v| v * vmath::sigmoid(v)),
+        Act::Sigmoid => vmath::map_inplace(c, vmath::sigmoid),
+        Act::GeluTanh => vmath::map_inplace(c, |v| {
+            let u = SQRT_2_OVER_PI * (v + GELU_C * v * v * v);
+            0.5 * v * (1.0 + vmath::tanh(u))
+        }),
+        Act::GeluErf => {
+            let orig = c.to_vec();
+            vmath::map_inplace(c, vmath::gelu_erf);
+            // the far negative tail, Φ(x) < 2e-8, from the exact f64 form
+            for (y, &v) in c.iter_mut().zip(&orig) {
+                if v < vmath::GELU_ERF_TAIL {
+                    *y = act_value(Act::GeluErf, v);
+                }
+            }
+        }
+    });
+    y
 }
 
-/// `dy ⊙ act'(x)`.
+/// Elements per parallel chunk of the elementwise ops.
+const PAR_CHUNK: usize = 1 << 15;
+
+/// `dy ⊙ act'(x)` (vectorised like [`act`]; [`act_derivative`] is the exact reference).
 pub fn act_backward(act: Act, x: &[f32], dy: &[f32]) -> Vec<f32> {
-    x.iter()
-        .zip(dy)
-        .map(|(&v, &g)| g * act_derivative(act, v))
-        .collect()
+    let mut out = vec![0f32; x.len()];
+    par_chunks_mut(&mut out, PAR_CHUNK, x.len() * 24, |i, o| {
+        let r = i * PAR_CHUNK..i * PAR_CHUNK + o.len();
+        let (x, dy) = (&x[r.clone()], &dy[r]);
+        match act {
+            Act::Silu => vmath::zip_into(o, x, dy, |v, g| {
+                let s = vmath::sigmoid(v);
+                g * s * (1.0 + v * (1.0 - s))
+            }),
+            Act::Sigmoid => vmath::zip_into(o, x, dy, |v, g| {
+                let s = vmath::sigmoid(v);
+                g * s * (1.0 - s)
+            }),
+            Act::GeluTanh => vmath::zip_into(o, x, dy, |v, g| {
+                let u = SQRT_2_OVER_PI * (v + GELU_C * v * v * v);
+                let t = vmath::tanh(u);
+                g * (0.5 * (1.0 + t)
+                    + 0.5 * v * (1.0 - t * t) * SQRT_2_OVER_PI * (1.0 + 3.0 * GELU_C * v * v))
+            }),
+            Act::GeluErf => vmath::zip_into(o, x, dy, |v, g| {
+                // Φ(x) + x·φ(x); for x below the tail Φ and φ underflow together: Φ from
+                // gelu_erf's marker is replaced by 0 (|x·φ(x)| < 1e-6 there as well)
+                let cdf = vmath::gelu_erf(v) / v;
+                let cdf = if v < vmath::GELU_ERF_TAIL || v == 0.0 {
+                    if v == 0.0 {
+                        0.5
+                    } else {
+                        0.0
+                    }
+                } else {
+                    cdf
+                };
+                let pdf = vmath::exp(-0.5 * v * v) * 0.398_942_3;
+                g * (cdf + v * pdf)
+            }),
+        }
+    });
+    out
 }
 
 /// The error function, f64, absolute error below ~1e-14 (series for |z| < 2.5, `1 − erfc`

@@ -385,7 +385,8 @@ fn kernel_body<const SIMD: bool>(
 #[inline(always)]
 fn micro_generic(kc: usize, rows: &[*const f32; MR], panel: &[f32], acc: &mut [[f32; NR]; MR]) {
     // SAFETY: every row pointer has kc readable elements (checked by `kernel`).
-    let rows: [&[f32]; MR] = std::array::from_fn(|r| unsafe { std::slice::from_raw_parts(rows[r], kc) });
+    let rows: [&[f32]; MR] =
+        std::array::from_fn(|r| unsafe { std::slice::from_raw_parts(rows[r], kc) });
     for p in 0..kc {
         let bp: &[f32; NR] = panel[p * NR..(p + 1) * NR].try_into().unwrap();
         for r in 0..MR {
@@ -402,7 +403,13 @@ fn micro_generic(kc: usize, rows: &[*const f32; MR], panel: &[f32], acc: &mut [[
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[inline]
-unsafe fn micro_avx2(kc: usize, rows: &[*const f32; MR], panel: *const f32, c: *mut f32, ldc: usize) {
+unsafe fn micro_avx2(
+    kc: usize,
+    rows: &[*const f32; MR],
+    panel: *const f32,
+    c: *mut f32,
+    ldc: usize,
+) {
     use std::arch::x86_64::*;
     let [r0, r1, r2, r3, r4, r5] = *rows;
     let mut acc = [_mm256_setzero_ps(); 12];
@@ -433,6 +440,9 @@ unsafe fn micro_avx2(kc: usize, rows: &[*const f32; MR], panel: *const f32, c: *
     for r in 0..MR {
         let cr = c.add(r * ldc);
         _mm256_storeu_ps(cr, _mm256_add_ps(_mm256_loadu_ps(cr), acc[2 * r]));
-        _mm256_storeu_ps(cr.add(8), _mm256_add_ps(_mm256_loadu_ps(cr.add(8)), acc[2 * r + 1]));
+        _mm256_storeu_ps(
+            cr.add(8),
+            _mm256_add_ps(_mm256_loadu_ps(cr.add(8)), acc[2 * r + 1]),
+        );
     }
 }
