@@ -220,3 +220,35 @@ fn conv3d_shape_errors() {
     let x7 = rand_t(14, &[1, 7, 2, 2, 2]);
     assert!(matches!(cpu.pixel_shuffle3d(&x7), Err(Error::Shape { .. })));
 }
+
+#[test]
+fn conv3d_implicit_gemm_blocks_match_direct_loop() {
+    // the implicit GEMM's edges: 3·Ci = 300 > one 256-deep K chunk, 136 output channels = two
+    // 128-wide column groups (the second a partial panel), 9·8·10 = 720 voxels > one 480-row
+    // block, batch 2, and the backward (a K3P1 of the flipped kernel with Ci and Co swapped)
+    let cpu = CpuBackend;
+    let s = [2, 100, 9, 8, 10];
+    let co = 136;
+    let x = rand_t(7, &s);
+    let w = rand_t(8, &[co, 100, 3, 3, 3]);
+    let b = rand_t(9, &[co]);
+    let y = cpu.conv3d(Conv3dKind::K3P1, &x, &w, Some(&b)).unwrap();
+    let want = naive(Conv3dKind::K3P1, &x.data, s, &w.data, co, Some(&b.data));
+    let e = y
+        .data
+        .iter()
+        .zip(&want)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
+    assert!(e < 1e-4, "forward: {e:e}");
+    // backward input against the adjoint identity ⟨dy, conv(x)⟩ = ⟨conv_backward(dy), x⟩
+    let dy = rand_t(10, &y.shape);
+    let dx = cpu.conv3d_backward(Conv3dKind::K3P1, &dy, &w, &s).unwrap();
+    let y0 = cpu.conv3d(Conv3dKind::K3P1, &x, &w, None).unwrap();
+    let lhs = weighted(&dy.data, &y0.data);
+    let rhs = weighted(&dx.data, &x.data);
+    assert!(
+        (lhs - rhs).abs() < 1e-4 * lhs.abs().max(1.0),
+        "adjoint: {lhs} vs {rhs}"
+    );
+}

@@ -27,22 +27,28 @@ const EXP_HI: f32 = 88.722_83;
 /// `e^x` (see the module doc for the accuracy).
 #[inline(always)]
 pub fn exp(x: f32) -> f32 {
+    exp_impl::<false>(x)
+}
+
+/// [`exp`], with fused multiply-adds when `FMA` (see [`fma`]).
+#[inline(always)]
+fn exp_impl<const FMA: bool>(x: f32) -> f32 {
     // selects rather than clamp / saturating casts, so that loops over it vectorise
     let lo = if x < EXP_LO { EXP_LO } else { x };
     let xc = if lo > EXP_HI { EXP_HI } else { lo };
     // t's low mantissa bits hold n = round(xc·log2 e) as an integer offset from ROUND's bits
-    let t = xc * LOG2E + ROUND;
+    let t = fma::<FMA>(xc, LOG2E, ROUND);
     let n = t - ROUND;
     let ni = t.to_bits() as i32 - ROUND.to_bits() as i32;
-    let r = xc - n * LN2_HI - n * LN2_LO;
+    let r = fma::<FMA>(-n, LN2_LO, fma::<FMA>(-n, LN2_HI, xc));
     let r2 = r * r;
     let mut p = 1.987_569_1e-4_f32;
-    p = p * r + 1.398_199_9e-3;
-    p = p * r + 8.333_452e-3;
-    p = p * r + 4.166_579_6e-2;
-    p = p * r + 1.666_666_5e-1;
-    p = p * r + 5.000_000_1e-1;
-    let y = p * r2 + r + 1.0;
+    p = fma::<FMA>(p, r, 1.398_199_9e-3);
+    p = fma::<FMA>(p, r, 8.333_452e-3);
+    p = fma::<FMA>(p, r, 4.166_579_6e-2);
+    p = fma::<FMA>(p, r, 1.666_666_5e-1);
+    p = fma::<FMA>(p, r, 5.000_000_1e-1);
+    let y = fma::<FMA>(p, r2, r) + 1.0;
     // 2^n for n in [−126, 128] as 2^h·2^(n−h), h = ⌊n/2⌋: both factors are normal f32
     let h = ni >> 1;
     let s1 = f32::from_bits(((h + 127) as u32) << 23);
@@ -54,6 +60,17 @@ pub fn exp(x: f32) -> f32 {
         f32::INFINITY
     } else {
         v
+    }
+}
+
+/// `a·b + c`: fused (`mul_add`) when `FMA` — only in code compiled for FMA (the AVX2+FMA loops
+/// of this module), where it is one instruction — else a multiply and an add.
+#[inline(always)]
+fn fma<const FMA: bool>(a: f32, b: f32, c: f32) -> f32 {
+    if FMA {
+        a.mul_add(b, c)
+    } else {
+        a * b + c
     }
 }
 
@@ -242,15 +259,52 @@ pub fn exp_sub_sum(x: &mut [f32], m: f32) -> f32 {
             return unsafe { exp_sub_sum_avx2(x, m) };
         }
     }
-    exp_sub_sum_body(x, m)
+    exp_sub_sum_body::<false>(x, m)
 }
 
 #[inline(always)]
-fn exp_sub_sum_body(x: &mut [f32], m: f32) -> f32 {
+fn exp_sub_sum_body<const FMA: bool>(x: &mut [f32], m: f32) -> f32 {
     for v in x.iter_mut() {
-        *v = exp(*v - m);
+        *v = exp_impl::<FMA>(*v - m);
     }
     sum(x)
+}
+
+/// `x[j] = e^(x[j]·scale + bias[j] − sub)` (no bias: 0), vectorised like [`exp_sub_sum`]: the
+/// probabilities of a softmax row from its log-sum-exp.
+#[inline]
+pub fn exp_affine(x: &mut [f32], scale: f32, bias: Option<&[f32]>, sub: f32) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if has_avx2_fma() {
+            // SAFETY: as in map_inplace.
+            unsafe { exp_affine_avx2(x, scale, bias, sub) };
+            return;
+        }
+    }
+    exp_affine_body::<false>(x, scale, bias, sub)
+}
+
+#[inline(always)]
+fn exp_affine_body<const FMA: bool>(x: &mut [f32], scale: f32, bias: Option<&[f32]>, sub: f32) {
+    match bias {
+        Some(b) => {
+            for (v, &bj) in x.iter_mut().zip(b) {
+                *v = exp_impl::<FMA>(fma::<FMA>(*v, scale, bj - sub));
+            }
+        }
+        None => {
+            for v in x.iter_mut() {
+                *v = exp_impl::<FMA>(fma::<FMA>(*v, scale, -sub));
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn exp_affine_avx2(x: &mut [f32], scale: f32, bias: Option<&[f32]>, sub: f32) {
+    exp_affine_body::<true>(x, scale, bias, sub)
 }
 
 /// `Σ x` with 8 partial sums (vectorises).
@@ -304,7 +358,7 @@ unsafe fn zip_avx2(out: &mut [f32], a: &[f32], b: &[f32], f: impl Fn(f32, f32) -
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn exp_sub_sum_avx2(x: &mut [f32], m: f32) -> f32 {
-    exp_sub_sum_body(x, m)
+    exp_sub_sum_body::<true>(x, m)
 }
 
 /// Whether the CPU has AVX2 and FMA (cached by std's feature detection).

@@ -560,9 +560,6 @@ fn probs_from_lse(
             row.fill(0.0);
             continue;
         }
-        match bias {
-            Some(bs) => vmath::zip_inplace(row, bs, |x, bj| vmath::exp(x * scale + bj - li)),
-            None => vmath::map_inplace(row, |x| vmath::exp(x * scale - li)),
-        }
+        vmath::exp_affine(row, scale, bias, li);
     }
 }

@@ -1,10 +1,12 @@
 //! CPU reference and backward of the `conv3d` family (see gpu.rs for the WGSL dispatch).
 //!
-//! PyTorch Conv3d semantics (cross-correlation, zero padding, weight `[Co, Ci, k, k, k]`) as an
-//! implicit GEMM: for each output depth slice the input patch matrix `col [Ci·k³, Ho·Wo]` is built
-//! and multiplied by the weight matrix `[Co, Ci·k³]`. Slices run on scoped threads.
+//! PyTorch Conv3d semantics (cross-correlation, zero padding, weight `[Co, Ci, k, k, k]`).
+//! K3P1 (the decoder's, and the backward of every K3P1) runs as a channels-last implicit GEMM
+//! ([`implicit`]); K2S2 builds the patch matrix `col [Ci·8, Ho·Wo]` of each output depth slice
+//! and multiplies it by the weight matrix `[Co, Ci·8]`. Work is split over the thread pool.
 
 pub mod gpu;
+pub mod implicit;
 
 use super::matmul::{gemm_serial, transpose};
 use super::{par_chunks_mut, par_ranges};
@@ -118,6 +120,9 @@ pub fn conv3d(
     co: usize,
     b: Option<&[f32]>,
 ) -> Vec<f32> {
+    if kind == Conv3dKind::K3P1 {
+        return implicit::conv3d_k3p1(x, bsz, ci, d, h, w_, w, co, b);
+    }
     let g = Geo::new(kind, ci, d, h, w_);
     let (kk, ohw) = (g.kk(), g.ohw());
     let in_vol = ci * d * h * w_;

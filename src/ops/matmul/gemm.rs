@@ -32,6 +32,25 @@ pub enum BSource<'a> {
     Transposed(&'a [f32], usize),
 }
 
+/// How the rows of A are found in the slice handed to the kernel.
+#[derive(Clone, Copy, Debug)]
+enum ARows<'a> {
+    /// row `i` at `i · lda`
+    Strided(usize),
+    /// row `i` at `offsets[i]` (an indirection table: the implicit convolution's voxels)
+    Offsets(&'a [usize]),
+}
+
+impl ARows<'_> {
+    #[inline(always)]
+    fn at(&self, i: usize) -> usize {
+        match self {
+            ARows::Strided(lda) => i * lda,
+            ARows::Offsets(o) => o[i],
+        }
+    }
+}
+
 /// Packed panels of B: panel `j` holds B's columns `j·NR..` as `[p][NR]` for the block's K rows,
 /// starting at `data[j · panel_stride]`.
 #[derive(Clone, Copy, Debug)]
@@ -123,7 +142,17 @@ pub fn gemm_serial_src(
                 data: &buf[..need],
                 panel_stride: stride,
             };
-            kernel(m, 0..n.div_ceil(NR), n, kc, &a[k0..], lda, p, c, ldc);
+            kernel(
+                m,
+                0..n.div_ceil(NR),
+                n,
+                kc,
+                &a[k0..],
+                ARows::Strided(lda),
+                p,
+                c,
+                ldc,
+            );
         }
     });
 }
@@ -148,7 +177,52 @@ pub fn gemm_packed(
         zero_rows(c, m, n, ldc);
     }
     if k > 0 {
-        kernel(m, 0..n.div_ceil(NR), n, k, a, lda, b, c, ldc);
+        kernel(
+            m,
+            0..n.div_ceil(NR),
+            n,
+            k,
+            a,
+            ARows::Strided(lda),
+            b,
+            c,
+            ldc,
+        );
+    }
+}
+
+/// [`gemm_packed`] with A's row `i` at `a[offsets[i]..offsets[i] + k]` (an indirection table,
+/// `m = offsets.len()`).
+#[allow(clippy::too_many_arguments)]
+pub fn gemm_packed_rows(
+    n: usize,
+    k: usize,
+    a: &[f32],
+    offsets: &[usize],
+    b: Packed<'_>,
+    c: &mut [f32],
+    ldc: usize,
+    accumulate: bool,
+) {
+    let m = offsets.len();
+    if m == 0 || n == 0 {
+        return;
+    }
+    if !accumulate {
+        zero_rows(c, m, n, ldc);
+    }
+    if k > 0 {
+        kernel(
+            m,
+            0..n.div_ceil(NR),
+            n,
+            k,
+            a,
+            ARows::Offsets(offsets),
+            b,
+            c,
+            ldc,
+        );
     }
 }
 
@@ -244,7 +318,7 @@ pub fn gemm(
                 n,
                 kc,
                 &a[rows.start * lda + k0..],
-                lda,
+                ARows::Strided(lda),
                 p,
                 &mut c[rows.start * ldc..],
                 ldc,
@@ -262,23 +336,26 @@ fn kernel(
     n: usize,
     kc: usize,
     a: &[f32],
-    lda: usize,
+    rows: ARows<'_>,
     b: Packed<'_>,
     c: &mut [f32],
     ldc: usize,
 ) {
-    assert!(m == 0 || a.len() >= (m - 1) * lda + kc);
+    match rows {
+        ARows::Strided(lda) => assert!(m == 0 || a.len() >= (m - 1) * lda + kc),
+        ARows::Offsets(o) => assert!(o.len() >= m && o[..m].iter().all(|&r| r + kc <= a.len())),
+    }
     assert!(pans.end == 0 || b.data.len() >= (pans.end - 1) * b.panel_stride + kc * NR);
     assert!(m == 0 || c.len() >= (m - 1) * ldc + n.min(pans.end * NR));
     #[cfg(target_arch = "x86_64")]
     {
         if vmath::has_avx2_fma() {
             // SAFETY: the CPU has AVX2 and FMA; the bounds are asserted above.
-            unsafe { kernel_avx2(m, pans, n, kc, a, lda, b, c, ldc) };
+            unsafe { kernel_avx2(m, pans, n, kc, a, rows, b, c, ldc) };
             return;
         }
     }
-    kernel_body::<false>(m, pans, n, kc, a, lda, b, c, ldc);
+    kernel_body::<false>(m, pans, n, kc, a, rows, b, c, ldc);
 }
 
 /// [`kernel`] on the portable micro-kernel whatever the CPU (for tests).
@@ -304,7 +381,17 @@ pub fn gemm_portable(
         data: &buf,
         panel_stride: stride,
     };
-    kernel_body::<false>(m, 0..n.div_ceil(NR), n, k, a, lda, p, c, ldc);
+    kernel_body::<false>(
+        m,
+        0..n.div_ceil(NR),
+        n,
+        k,
+        a,
+        ARows::Strided(lda),
+        p,
+        c,
+        ldc,
+    );
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -316,12 +403,12 @@ unsafe fn kernel_avx2(
     n: usize,
     kc: usize,
     a: &[f32],
-    lda: usize,
+    rows: ARows<'_>,
     b: Packed<'_>,
     c: &mut [f32],
     ldc: usize,
 ) {
-    kernel_body::<true>(m, pans, n, kc, a, lda, b, c, ldc);
+    kernel_body::<true>(m, pans, n, kc, a, rows, b, c, ldc);
 }
 
 #[inline(always)]
@@ -332,7 +419,7 @@ fn kernel_body<const SIMD: bool>(
     n: usize,
     kc: usize,
     a: &[f32],
-    lda: usize,
+    arows: ARows<'_>,
     b: Packed<'_>,
     c: &mut [f32],
     ldc: usize,
@@ -348,7 +435,7 @@ fn kernel_body<const SIMD: bool>(
                 let mr = MR.min(m - i0);
                 // rows past the end repeat the last row (computed, not stored)
                 let rows: [*const f32; MR] =
-                    std::array::from_fn(|r| a[(i0 + r.min(mr - 1)) * lda..].as_ptr());
+                    std::array::from_fn(|r| a[arows.at(i0 + r.min(mr - 1))..].as_ptr());
                 let cblk = &mut c[i0 * ldc + j0..];
                 let full = mr == MR && nr == NR;
                 if SIMD {

@@ -1,0 +1,187 @@
+//! The kernel-3, stride-1, padding-1 convolution as an implicit GEMM over a channels-last,
+//! zero-padded copy of the input (no patch matrix is built).
+//!
+//! With `xp [(D+2)·(H+2)·(W+2), Ci]` the padded input (voxel rows, channels last) and output
+//! voxel `(d, h, w)` at padded row `r = d·P + h·(W+2) + w` (`P = (H+2)·(W+2)`), the input of tap
+//! `(kd, kh, kw)` is row `r + kd·P + kh·(W+2) + kw`. The three `kw` taps of one `(kd, kh)` are
+//! three consecutive rows, i.e. `3·Ci` consecutive floats: so for each of the 9 `(kd, kh)` groups
+//!
+//! `C[r, co] += Σ_{j < 3·Ci} xp[(r + kd·P + kh·(W+2))·Ci + j] · Wg[j, co]`,
+//! `Wg[kw·Ci + ci, co] = w[co, ci, kd, kh, kw]`,
+//!
+//! a GEMM whose A rows are read in place (consecutive rows overlap) through an indirection table
+//! holding `r·Ci` for each output voxel, so that only real outputs are computed. C `[D·H·W, Co]`
+//! is split into row blocks over the thread pool; each block accumulates all 9 groups while it
+//! is in cache, against the weights packed once per call.
+
+use super::super::matmul::gemm::{gemm_packed_rows, pack_b, Packed, KC, NR};
+use super::super::par_chunks_mut;
+
+/// Output rows per parallel block (a multiple of the GEMM's 6-row tile).
+const ROWS: usize = 480;
+/// Output channels per column group (a multiple of the GEMM panel width): a block's C rows ×
+/// NC stay in L2 while the group's weights stream by.
+const NC: usize = 128;
+const _: () = assert!(NC % NR == 0 && ROWS % 6 == 0);
+
+/// The weights of one call as packed GEMM operands: group `g = kd·3 + kh`, K-chunk `q` (rows
+/// `q·KC..` of `Wg`) at `data[(g·chunks + q)·panels·KC·NR]`.
+struct PackedWeights {
+    data: Vec<f32>,
+    k: usize,
+    n: usize,
+    chunks: usize,
+}
+
+impl PackedWeights {
+    /// `w [Co, Ci, 3, 3, 3]`.
+    fn new(w: &[f32], co: usize, ci: usize) -> Self {
+        let k = 3 * ci;
+        let chunks = k.div_ceil(KC);
+        let panels = co.div_ceil(NR);
+        let stride = KC * NR;
+        let mut data = vec![0f32; 9 * chunks * panels * stride];
+        // one group per task: gather Wg, then pack its K-chunks
+        par_chunks_mut(
+            &mut data,
+            chunks * panels * stride,
+            9 * k * co * 8,
+            |g, out| {
+                let (kd, kh) = (g / 3, g % 3);
+                let mut wg = vec![0f32; k * co];
+                for o in 0..co {
+                    let wo = &w[o * ci * 27..(o + 1) * ci * 27];
+                    for c in 0..ci {
+                        for kw in 0..3 {
+                            wg[(kw * ci + c) * co + o] = wo[c * 27 + (kd * 3 + kh) * 3 + kw];
+                        }
+                    }
+                }
+                for q in 0..chunks {
+                    let k0 = q * KC;
+                    let kc = KC.min(k - k0);
+                    pack_b(
+                        &wg[k0 * co..],
+                        co,
+                        kc,
+                        co,
+                        &mut out[q * panels * stride..],
+                        stride,
+                    );
+                }
+            },
+        );
+        PackedWeights {
+            data,
+            k,
+            n: co,
+            chunks,
+        }
+    }
+
+    fn block(&self, g: usize, q: usize) -> Packed<'_> {
+        let panels = self.n.div_ceil(NR);
+        let stride = KC * NR;
+        Packed {
+            data: &self.data[(g * self.chunks + q) * panels * stride..],
+            panel_stride: stride,
+        }
+    }
+}
+
+/// `x [Ci, D, H, W]` (one batch item) → `xp [(D+2)(H+2)(W+2), Ci]`, zero border.
+fn pad_channels_last(x: &[f32], ci: usize, d: usize, h: usize, w: usize) -> Vec<f32> {
+    let (hp, wp) = (h + 2, w + 2);
+    let mut xp = vec![0f32; (d + 2) * hp * wp * ci];
+    let plane = hp * wp * ci;
+    par_chunks_mut(&mut xp, plane, (d + 2) * plane, |pd, out| {
+        if pd == 0 || pd > d {
+            return;
+        }
+        let z = pd - 1;
+        for c in 0..ci {
+            for y in 0..h {
+                let src = &x[((c * d + z) * h + y) * w..][..w];
+                let row = ((y + 1) * wp + 1) * ci + c;
+                for (xx, &v) in src.iter().enumerate() {
+                    out[row + xx * ci] = v;
+                }
+            }
+        }
+    });
+    xp
+}
+
+/// K3P1 convolution (see the module doc): `x [B, Ci, D, H, W]`, `w [Co, Ci, 3, 3, 3]`, `b [Co]`
+/// → `y [B, Co, D, H, W]`.
+#[allow(clippy::too_many_arguments)]
+pub fn conv3d_k3p1(
+    x: &[f32],
+    bsz: usize,
+    ci: usize,
+    d: usize,
+    h: usize,
+    w: usize,
+    wt: &[f32],
+    co: usize,
+    b: Option<&[f32]>,
+) -> Vec<f32> {
+    let pw = PackedWeights::new(wt, co, ci);
+    let (hp, wp) = (h + 2, w + 2);
+    let plane = hp * wp;
+    let vol = d * h * w;
+    // the padded row of each output voxel, times Ci
+    let offsets: Vec<usize> = (0..vol)
+        .map(|v| {
+            let (z, yy, xx) = (v / (h * w), (v / w) % h, v % w);
+            (z * plane + yy * wp + xx) * ci
+        })
+        .collect();
+    let mut y = vec![0f32; bsz * co * vol];
+    for bi in 0..bsz {
+        let xp = pad_channels_last(&x[bi * ci * vol..(bi + 1) * ci * vol], ci, d, h, w);
+        let mut c = vec![0f32; vol * co];
+        par_chunks_mut(&mut c, ROWS * co, vol * co * 54 * ci, |blk, cb| {
+            let r0 = blk * ROWS;
+            let rows = cb.len() / co;
+            let offs = &offsets[r0..r0 + rows];
+            // column groups of NC channels: the weights of one group stream once per block
+            for j0 in (0..co).step_by(NC) {
+                let nc = NC.min(co - j0);
+                for g in 0..9 {
+                    let (kd, kh) = (g / 3, g % 3);
+                    let a0 = (kd * plane + kh * wp) * ci;
+                    for q in 0..pw.chunks {
+                        let k0 = q * KC;
+                        let kc = KC.min(pw.k - k0);
+                        let bw = pw.block(g, q);
+                        let b = Packed {
+                            data: &bw.data[(j0 / NR) * bw.panel_stride..],
+                            panel_stride: bw.panel_stride,
+                        };
+                        let a = &xp[a0 + k0..];
+                        gemm_packed_rows(nc, kc, a, offs, b, &mut cb[j0..], co, true);
+                    }
+                }
+            }
+        });
+        // C [D·H·W, Co] → y [Co, D, H, W] + bias
+        let yb = &mut y[bi * co * vol..(bi + 1) * co * vol];
+        // blocks of 16 channels × 64 voxels, so that reads and writes both stay in cache lines
+        par_chunks_mut(yb, 16 * vol, co * vol, |ob, yo| {
+            let o0 = ob * 16;
+            let no = yo.len() / vol;
+            for v0 in (0..vol).step_by(64) {
+                let nv = 64.min(vol - v0);
+                for j in 0..no {
+                    let bias = b.map_or(0.0, |b| b[o0 + j]);
+                    let dst = &mut yo[j * vol + v0..j * vol + v0 + nv];
+                    for (t, dv) in dst.iter_mut().enumerate() {
+                        *dv = c[(v0 + t) * co + o0 + j] + bias;
+                    }
+                }
+            }
+        });
+    }
+    y
+}
