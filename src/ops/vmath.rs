@@ -47,7 +47,7 @@ fn exp_impl<const FMA: bool>(x: f32) -> f32 {
     p = fma::<FMA>(p, r, 8.333_452e-3);
     p = fma::<FMA>(p, r, 4.166_579_6e-2);
     p = fma::<FMA>(p, r, 1.666_666_5e-1);
-    p = fma::<FMA>(p, r, 5.000_000_1e-1);
+    p = fma::<FMA>(p, r, 0.5);
     let y = fma::<FMA>(p, r2, r) + 1.0;
     // 2^n for n in [−126, 128] as 2^h·2^(n−h), h = ⌊n/2⌋: both factors are normal f32
     let h = ni >> 1;
@@ -162,9 +162,9 @@ pub fn gelu_erf(x: f32) -> f32 {
 
 /// `erf(x)/x` on |x| < 1 as a polynomial in x² (ascending powers).
 const ERF_SMALL: [f32; 7] = [
-    1.128_379_2,
+    std::f32::consts::FRAC_2_SQRT_PI,
     -0.376_126_3,
-    0.112_836_256,
+    0.112_836_26,
     -0.026_855_4,
     0.005_191_218_6,
     -8.034_846_4e-4,

@@ -20,7 +20,7 @@ use super::{par_chunks_mut, vmath};
 pub const BQ: usize = 72;
 /// Keys per tile (a multiple of the GEMM panel width).
 pub const BK: usize = 256;
-const _: () = assert!(BK % NR == 0);
+const _: () = assert!(BK.is_multiple_of(NR));
 
 /// Dimensions of one attention call: `q [b, lq, heads·d]`, `k`, `v [b, lk, heads·d]`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

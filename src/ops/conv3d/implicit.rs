@@ -22,7 +22,7 @@ const ROWS: usize = 480;
 /// Output channels per column group (a multiple of the GEMM panel width): a block's C rows ×
 /// NC stay in L2 while the group's weights stream by.
 const NC: usize = 128;
-const _: () = assert!(NC % NR == 0 && ROWS % 6 == 0);
+const _: () = assert!(NC.is_multiple_of(NR) && ROWS.is_multiple_of(6));
 
 /// The weights of one call as packed GEMM operands: group `g = kd·3 + kh`, K-chunk `q` (rows
 /// `q·KC..` of `Wg`) at `data[(g·chunks + q)·panels·KC·NR]`.

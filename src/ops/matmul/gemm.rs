@@ -240,6 +240,13 @@ struct CPtr(*mut f32);
 unsafe impl Send for CPtr {}
 unsafe impl Sync for CPtr {}
 
+impl CPtr {
+    /// The pointer (a method, so that closures capture the whole `Send` wrapper).
+    fn get(self) -> *mut f32 {
+        self.0
+    }
+}
+
 /// Multithreaded `C (+)= A·B` (see the module doc). Slices must hold `(rows−1)·ld + cols`
 /// elements.
 #[allow(clippy::too_many_arguments)]
@@ -301,10 +308,9 @@ pub fn gemm(
     let cp = CPtr(c.as_mut_ptr());
     let clen = c.len();
     jobs.into_par_iter().for_each(|(rows, pans)| {
-        let cp = cp;
         // SAFETY: this job's elements (rows × columns of its panels) are disjoint from every
         // other job's, within the `clen` elements of C.
-        let c = unsafe { std::slice::from_raw_parts_mut(cp.0, clen) };
+        let c = unsafe { std::slice::from_raw_parts_mut(cp.get(), clen) };
         for q in 0..kblocks {
             let k0 = q * KC;
             let kc = KC.min(k - k0);
