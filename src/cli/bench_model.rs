@@ -27,21 +27,39 @@ fn peak<B: Backend>(be: &B) -> serde_json::Value {
     }
 }
 
+/// The process's peak resident set so far (`VmHWM` of /proc/self/status), MiB; None where the
+/// system has no such file. It only grows: run one model per process (`--skip`) for per-model
+/// peaks, as upstream_bench.py does.
+pub fn peak_rss_mib() -> Option<f64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb / 1024.0)
+}
+
+/// A result row: what ran, seconds, the backend's peak device memory and the process's peak RSS.
+fn row<B: Backend>(be: &B, what: String, model: String, seconds: f64) -> serde_json::Value {
+    json!({"what": what, "model": model, "seconds": seconds, "peak_mib": peak(be),
+           "peak_rss_mib": peak_rss_mib()})
+}
+
 fn report(rows: &[serde_json::Value], as_json: bool) {
     if as_json {
         println!("{}", serde_json::to_string_pretty(rows).expect("json"));
         return;
     }
     for r in rows {
-        let peak = r["peak_mib"]
-            .as_f64()
-            .map(|p| format!("{p:.0} MiB"))
-            .unwrap_or_else(|| "n/a".into());
+        let mem = |k: &str| {
+            r[k].as_f64()
+                .map(|p| format!("{p:.0} MiB"))
+                .unwrap_or_else(|| "n/a".into())
+        };
         println!(
-            "{:<42} {:>10.3} s   peak {}",
+            "{:<42} {:>10.3} s   peak device {}   peak RSS {}",
             r["what"].as_str().unwrap_or(""),
             r["seconds"].as_f64().unwrap_or(0.0),
-            peak
+            mem("peak_mib"),
+            mem("peak_rss_mib")
         );
     }
 }
@@ -163,8 +181,8 @@ fn bench_model<B: Backend>(
         be.download(&v)?;
         let family = if amodal { "Amodal3R" } else { "TRELLIS" };
         let model = format!("DiT forward ({family}, L, 4096 tok, {n} cond{blocks_note})");
-        rows.push(json!({"what": format!("{model} [{name}]"), "model": model,
-                         "seconds": t0.elapsed().as_secs_f64(), "peak_mib": peak(be)}));
+        let secs = t0.elapsed().as_secs_f64();
+        rows.push(row(be, format!("{model} [{name}]"), model, secs));
         drop(v);
         if opts.backward {
             // the guided step: forward with a tape and the feature taps, then the gradient
@@ -189,8 +207,8 @@ fn bench_model<B: Backend>(
             let model = format!(
                 "DiT forward + backward_input ({family}, L, 4096 tok, {n} cond{blocks_note})"
             );
-            rows.push(json!({"what": format!("{model} [{name}]"), "model": model,
-                             "seconds": t0.elapsed().as_secs_f64(), "peak_mib": peak(be)}));
+            let secs = t0.elapsed().as_secs_f64();
+            rows.push(row(be, format!("{model} [{name}]"), model, secs));
         }
     }
     if !skip.iter().any(|s| s == "decoder") {
@@ -202,7 +220,9 @@ fn bench_model<B: Backend>(
         let t0 = Instant::now();
         let y = d.forward(be, &z)?;
         be.download(&y)?;
-        rows.push(json!({"what": format!("decoder forward 16³×8 → 64³ [{name}]"), "model": "decoder forward 16³×8 → 64³", "seconds": t0.elapsed().as_secs_f64(), "peak_mib": peak(be)}));
+        let model = "decoder forward 16³×8 → 64³".to_string();
+        let secs = t0.elapsed().as_secs_f64();
+        rows.push(row(be, format!("{model} [{name}]"), model, secs));
     }
     if !skip.iter().any(|s| s == "dinov2") {
         let mut cfg = Dinov2Config::vitl14_reg();
@@ -217,7 +237,9 @@ fn bench_model<B: Backend>(
         let t0 = Instant::now();
         let c = m.condition(be, &img, 518)?;
         be.download(&c)?;
-        rows.push(json!({"what": format!("DINOv2 ViT-L/14-reg forward 518²{blocks_note} [{name}]"), "model": format!("DINOv2 ViT-L/14-reg forward 518²{blocks_note}"), "seconds": t0.elapsed().as_secs_f64(), "peak_mib": peak(be)}));
+        let model = format!("DINOv2 ViT-L/14-reg forward 518²{blocks_note}");
+        let secs = t0.elapsed().as_secs_f64();
+        rows.push(row(be, format!("{model} [{name}]"), model, secs));
     }
     Ok(rows)
 }
@@ -314,6 +336,7 @@ fn bench_reconstruct<B: Backend>(
         let out = r.reconstruct(&cond, &[1, 4112, 1024], &cts)?;
         let row = json!({"what": format!("{label} sample, Amodal3R L, {steps} steps, {} contacts [{name}]", cts.len()),
                          "seconds": t0.elapsed().as_secs_f64(), "peak_mib": peak(be),
+                         "peak_rss_mib": peak_rss_mib(),
                          "timings": out.timings.iter().map(|(a, b)| json!([a, b])).collect::<Vec<_>>()});
         // print each row as it completes (full-size samples take long on CPU adapters)
         eprintln!("{row}");
