@@ -331,83 +331,32 @@ pub fn attention_backward_saved(
         let (dq, rest) = gc.split_at_mut(lq * d);
         let (dk, dv) = rest.split_at_mut(lk * d);
         let bk = BK.min(lk);
-        let mut qs = vec![0f32; BQ * d];
-        let mut gs = vec![0f32; BQ * d];
-        let mut dd = vec![0f32; BQ];
         let mut p = vec![0f32; BQ * bk];
         let mut dp = vec![0f32; BQ * bk];
         let mut t = vec![0f32; BQ * bk];
         for q0 in (0..lq).step_by(BQ) {
             let nq = BQ.min(lq - q0);
-            for i in 0..nq {
-                let row = (bi * lq + q0 + i) * c + h * d;
-                qs[i * d..(i + 1) * d].copy_from_slice(&q[row..row + d]);
-                gs[i * d..(i + 1) * d].copy_from_slice(&dy[row..row + d]);
-                dd[i] = o[row..row + d]
-                    .iter()
-                    .zip(&dy[row..row + d])
-                    .map(|(a, b)| a * b)
-                    .sum();
-            }
-            let (qs, gs) = (&qs[..nq * d], &gs[..nq * d]);
+            let rows = QueryRows::gather(q, dy, &o, (bi * lq + q0) * c + h * d, c, nq, d);
             for k0 in (0..lk).step_by(BK) {
                 let nk = BK.min(lk - k0);
                 let (p, dp, t) = (&mut p[..nq * nk], &mut dp[..nq * nk], &mut t[..nq * nk]);
-                gemm_packed(
-                    nq,
-                    nk,
-                    d,
-                    qs,
-                    d,
-                    key_block(&ktp, lk, d, k0, true),
-                    p,
-                    nk,
-                    false,
-                );
-                probs_from_lse(
-                    p,
-                    nq,
-                    nk,
-                    scale,
-                    bias_b.map(|bs| &bs[k0..k0 + nk]),
+                let heads_k = (&ktp[..], &kp[..], &vtp[..]);
+                let bias_k = bias_b.map(|bs| &bs[k0..k0 + nk]);
+                let tile = (k0, nk, lk, scale);
+                dq_tile(
+                    &rows,
                     &lse[q0..],
+                    heads_k,
+                    bias_k,
+                    tile,
+                    p,
+                    dp,
+                    &mut dq[q0 * d..],
                 );
-                // dV[k0..] += Pᵀ·dY
+                let (qs, gs) = (&rows.q[..], &rows.dy[..]);
+                // dV[k0..] += Pᵀ·dY;  dK[k0..] += dSᵀ·Q
                 transpose_into(p, nq, nk, nk, t);
                 gemm_serial(nk, d, nq, t, nq, gs, d, &mut dv[k0 * d..], d, true);
-                // dS = P ⊙ (dY·Vᵀ − D)·scale
-                gemm_packed(
-                    nq,
-                    nk,
-                    d,
-                    gs,
-                    d,
-                    key_block(&vtp, lk, d, k0, true),
-                    dp,
-                    nk,
-                    false,
-                );
-                for i in 0..nq {
-                    let di = dd[i];
-                    for (x, &pj) in dp[i * nk..(i + 1) * nk]
-                        .iter_mut()
-                        .zip(&p[i * nk..(i + 1) * nk])
-                    {
-                        *x = pj * (*x - di) * scale;
-                    }
-                }
-                // dQ[q0..] += dS·K[k0..];  dK[k0..] += dSᵀ·Q
-                gemm_packed(
-                    nq,
-                    d,
-                    nk,
-                    dp,
-                    nk,
-                    key_block(&kp, lk, d, k0, false),
-                    &mut dq[q0 * d..],
-                    d,
-                    true,
-                );
                 transpose_into(dp, nq, nk, nk, t);
                 gemm_serial(nk, d, nq, t, nq, qs, d, &mut dk[k0 * d..], d, true);
             }
@@ -466,67 +415,15 @@ pub fn attention_backward_q(
         let nq = BQ.min(lq - q0);
         let lse = &lse[bh * lq + q0..bh * lq + q0 + nq];
         let bk = BK.min(lk);
-        let mut qs = vec![0f32; nq * d];
-        let mut gs = vec![0f32; nq * d];
-        let mut dd = vec![0f32; nq];
-        for i in 0..nq {
-            let row = (bi * lq + q0 + i) * c + h * d;
-            qs[i * d..(i + 1) * d].copy_from_slice(&q[row..row + d]);
-            gs[i * d..(i + 1) * d].copy_from_slice(&dy[row..row + d]);
-            dd[i] = o[row..row + d]
-                .iter()
-                .zip(&dy[row..row + d])
-                .map(|(a, b)| a * b)
-                .sum();
-        }
+        let rows = QueryRows::gather(q, dy, &o, (bi * lq + q0) * c + h * d, c, nq, d);
         let mut p = vec![0f32; nq * bk];
         let mut dp = vec![0f32; nq * bk];
         for k0 in (0..lk).step_by(BK) {
             let nk = BK.min(lk - k0);
             let (p, dp) = (&mut p[..nq * nk], &mut dp[..nq * nk]);
-            gemm_packed(
-                nq,
-                nk,
-                d,
-                &qs,
-                d,
-                key_block(&ktp[bh], lk, d, k0, true),
-                p,
-                nk,
-                false,
-            );
-            probs_from_lse(p, nq, nk, scale, bias_b.map(|bs| &bs[k0..k0 + nk]), lse);
-            gemm_packed(
-                nq,
-                nk,
-                d,
-                &gs,
-                d,
-                key_block(&vtp[bh], lk, d, k0, true),
-                dp,
-                nk,
-                false,
-            );
-            for i in 0..nq {
-                let di = dd[i];
-                for (x, &pj) in dp[i * nk..(i + 1) * nk]
-                    .iter_mut()
-                    .zip(&p[i * nk..(i + 1) * nk])
-                {
-                    *x = pj * (*x - di) * scale;
-                }
-            }
-            gemm_packed(
-                nq,
-                d,
-                nk,
-                dp,
-                nk,
-                key_block(&kp[bh], lk, d, k0, false),
-                dq,
-                d,
-                true,
-            );
+            let heads_k = (&ktp[bh][..], &kp[bh][..], &vtp[bh][..]);
+            let bias_k = bias_b.map(|bs| &bs[k0..k0 + nk]);
+            dq_tile(&rows, lse, heads_k, bias_k, (k0, nk, lk, scale), p, dp, dq);
         }
     });
     let mut dq = vec![0f32; b * lq * c];
@@ -541,6 +438,111 @@ pub fn attention_backward_q(
         }
     }
     dq
+}
+
+/// One query tile's rows for the backward: `q`, `dy` (`[nq, d]`, contiguous) and
+/// `D_i = ⟨dy_i, o_i⟩`.
+struct QueryRows {
+    q: Vec<f32>,
+    dy: Vec<f32>,
+    dd: Vec<f32>,
+    nq: usize,
+    d: usize,
+}
+
+impl QueryRows {
+    /// Rows `0..nq` of one head, the first at `row0` of `q`, `dy`, `o` (row stride `c`).
+    fn gather(
+        q: &[f32],
+        dy: &[f32],
+        o: &[f32],
+        row0: usize,
+        c: usize,
+        nq: usize,
+        d: usize,
+    ) -> Self {
+        let mut r = QueryRows {
+            q: vec![0f32; nq * d],
+            dy: vec![0f32; nq * d],
+            dd: vec![0f32; nq],
+            nq,
+            d,
+        };
+        for i in 0..nq {
+            let at = row0 + i * c;
+            r.q[i * d..(i + 1) * d].copy_from_slice(&q[at..at + d]);
+            r.dy[i * d..(i + 1) * d].copy_from_slice(&dy[at..at + d]);
+            r.dd[i] = o[at..at + d]
+                .iter()
+                .zip(&dy[at..at + d])
+                .map(|(a, b)| a * b)
+                .sum();
+        }
+        r
+    }
+}
+
+/// One (query tile, key tile) step of the backward: `p = P` (from the rows' `lse`), `dp = dS =
+/// P ⊙ (dY·Vᵀ − D)·scale`, and `dq += dS·K`. `heads = (Kᵀ, K, Vᵀ)` packed by [`pack_head`];
+/// `tile = (k0, nk, lk, scale)`; `bias` the tile's keys'. `p` and `dp` are left for the caller's
+/// `dV` / `dK` products.
+#[allow(clippy::too_many_arguments)]
+fn dq_tile(
+    rows: &QueryRows,
+    lse: &[f32],
+    heads: (&[f32], &[f32], &[f32]),
+    bias: Option<&[f32]>,
+    tile: (usize, usize, usize, f32),
+    p: &mut [f32],
+    dp: &mut [f32],
+    dq: &mut [f32],
+) {
+    let (ktp, kp, vtp) = heads;
+    let (k0, nk, lk, scale) = tile;
+    let (nq, d) = (rows.nq, rows.d);
+    gemm_packed(
+        nq,
+        nk,
+        d,
+        &rows.q,
+        d,
+        key_block(ktp, lk, d, k0, true),
+        p,
+        nk,
+        false,
+    );
+    probs_from_lse(p, nq, nk, scale, bias, lse);
+    gemm_packed(
+        nq,
+        nk,
+        d,
+        &rows.dy,
+        d,
+        key_block(vtp, lk, d, k0, true),
+        dp,
+        nk,
+        false,
+    );
+    for i in 0..nq {
+        let di = rows.dd[i];
+        for (x, &pj) in dp[i * nk..(i + 1) * nk]
+            .iter_mut()
+            .zip(&p[i * nk..(i + 1) * nk])
+        {
+            *x = pj * (*x - di) * scale;
+        }
+    }
+    gemm_packed(
+        nq,
+        d,
+        nk,
+        dp,
+        nk,
+        key_block(kp, lk, d, k0, false),
+        dq,
+        d,
+        true,
+    );
 }
 
 /// Scores `s [nq, nk]` (unscaled `q·kᵀ`) → probabilities `e^(s·scale + bias − lse)` in place;
