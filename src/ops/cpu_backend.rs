@@ -245,7 +245,7 @@ impl Backend for CpuBackend {
 
     // ---- layout ----
     fn transpose_last2(&self, x: &CpuTensor) -> Result<CpuTensor> {
-        let mut _op = OpTimer::start("transpose_last2");
+        let _op = OpTimer::start("transpose_last2");
         let r = x.shape.len();
         if r < 2 {
             return Err(Error::shape(
@@ -261,7 +261,7 @@ impl Backend for CpuBackend {
     }
 
     fn slice_last(&self, x: &CpuTensor, start: usize, len: usize) -> Result<CpuTensor> {
-        let mut _op = OpTimer::start("slice_last");
+        let _op = OpTimer::start("slice_last");
         let (rows, c) = rows_last("slice_last", "x", &x.shape)?;
         if start.checked_add(len).is_none_or(|e| e > c) {
             return Err(Error::shape(
@@ -281,7 +281,7 @@ impl Backend for CpuBackend {
     }
 
     fn concat_last(&self, xs: &[&CpuTensor]) -> Result<CpuTensor> {
-        let mut _op = OpTimer::start("concat_last");
+        let _op = OpTimer::start("concat_last");
         let first = xs
             .first()
             .ok_or_else(|| Error::shape("concat_last", "no tensors to concatenate"))?;
@@ -308,7 +308,7 @@ impl Backend for CpuBackend {
 
     // ---- elementwise ----
     fn add(&self, a: &CpuTensor, b: &CpuTensor) -> Result<CpuTensor> {
-        let mut _op = OpTimer::start("add");
+        let _op = OpTimer::start("add");
         if b.shape.len() > a.shape.len() || !a.shape.ends_with(&b.shape) {
             return Err(Error::shape(
                 "add",
@@ -322,7 +322,7 @@ impl Backend for CpuBackend {
     }
 
     fn axpby(&self, alpha: f32, a: &CpuTensor, beta: f32, b: &CpuTensor) -> Result<CpuTensor> {
-        let mut _op = OpTimer::start("axpby");
+        let _op = OpTimer::start("axpby");
         same_shape("axpby", a, b)?;
         Ok(tensor(
             a.shape.clone(),
@@ -331,23 +331,23 @@ impl Backend for CpuBackend {
     }
 
     fn mul(&self, a: &CpuTensor, b: &CpuTensor) -> Result<CpuTensor> {
-        let mut _op = OpTimer::start("mul");
+        let _op = OpTimer::start("mul");
         same_shape("mul", a, b)?;
         Ok(tensor(a.shape.clone(), elementwise::mul(&a.data, &b.data)))
     }
 
     fn scale(&self, x: &CpuTensor, s: f32) -> Result<CpuTensor> {
-        let mut _op = OpTimer::start("scale");
+        let _op = OpTimer::start("scale");
         Ok(tensor(x.shape.clone(), elementwise::scale(&x.data, s)))
     }
 
     fn act(&self, act: Act, x: &CpuTensor) -> Result<CpuTensor> {
-        let mut _op = OpTimer::start("act");
+        let _op = OpTimer::start("act");
         Ok(tensor(x.shape.clone(), elementwise::act(act, &x.data)))
     }
 
     fn act_backward(&self, act: Act, x: &CpuTensor, dy: &CpuTensor) -> Result<CpuTensor> {
-        let mut _op = OpTimer::start("act_backward");
+        let _op = OpTimer::start("act_backward");
         same_shape("act_backward", x, dy)?;
         Ok(tensor(
             x.shape.clone(),
@@ -356,7 +356,7 @@ impl Backend for CpuBackend {
     }
 
     fn modulate(&self, x: &CpuTensor, shift: &CpuTensor, scale: &CpuTensor) -> Result<CpuTensor> {
-        let mut _op = OpTimer::start("modulate");
+        let _op = OpTimer::start("modulate");
         let (b, l, c) = blc_with_bc("modulate", x, &[("shift", shift), ("scale", scale)])?;
         Ok(tensor(
             x.shape.clone(),
@@ -365,7 +365,7 @@ impl Backend for CpuBackend {
     }
 
     fn modulate_backward(&self, dy: &CpuTensor, scale: &CpuTensor) -> Result<CpuTensor> {
-        let mut _op = OpTimer::start("modulate_backward");
+        let _op = OpTimer::start("modulate_backward");
         let (b, l, c) = blc_with_bc("modulate_backward", dy, &[("scale", scale)])?;
         Ok(tensor(
             dy.shape.clone(),
@@ -374,7 +374,7 @@ impl Backend for CpuBackend {
     }
 
     fn gated_residual(&self, x: &CpuTensor, gate: &CpuTensor, h: &CpuTensor) -> Result<CpuTensor> {
-        let mut _op = OpTimer::start("gated_residual");
+        let _op = OpTimer::start("gated_residual");
         let (b, l, c) = blc_with_bc("gated_residual", x, &[("gate", gate)])?;
         same_shape("gated_residual", x, h)?;
         Ok(tensor(
@@ -384,7 +384,7 @@ impl Backend for CpuBackend {
     }
 
     fn gate_backward(&self, dy: &CpuTensor, gate: &CpuTensor) -> Result<CpuTensor> {
-        let mut _op = OpTimer::start("gate_backward");
+        let _op = OpTimer::start("gate_backward");
         let (b, l, c) = blc_with_bc("gate_backward", dy, &[("gate", gate)])?;
         Ok(tensor(
             dy.shape.clone(),
@@ -393,7 +393,7 @@ impl Backend for CpuBackend {
     }
 
     fn dot(&self, a: &CpuTensor, b: &CpuTensor) -> Result<f32> {
-        let mut _op = OpTimer::start("dot");
+        let _op = OpTimer::start("dot");
         same_shape("dot", a, b)?;
         Ok(elementwise::dot(&a.data, &b.data) as f32)
     }
@@ -478,7 +478,7 @@ impl Backend for CpuBackend {
         b: Option<&CpuTensor>,
         eps: f32,
     ) -> Result<CpuTensor> {
-        let mut _op = OpTimer::start("layer_norm");
+        let _op = OpTimer::start("layer_norm");
         let (rows, c) = rows_last("layer_norm", "x", &x.shape)?;
         for (name, t) in [("w", w), ("b", b)] {
             if let Some(t) = t {
@@ -505,7 +505,7 @@ impl Backend for CpuBackend {
         dy: &CpuTensor,
         eps: f32,
     ) -> Result<CpuTensor> {
-        let mut _op = OpTimer::start("layer_norm_backward");
+        let _op = OpTimer::start("layer_norm_backward");
         let (rows, c) = rows_last("layer_norm_backward", "x", &x.shape)?;
         same_shape("layer_norm_backward", x, dy)?;
         if let Some(w) = w {
@@ -523,7 +523,7 @@ impl Backend for CpuBackend {
         dy: &CpuTensor,
         eps: f32,
     ) -> Result<(CpuTensor, CpuTensor)> {
-        let mut _op = OpTimer::start("layer_norm_backward_weight");
+        let _op = OpTimer::start("layer_norm_backward_weight");
         let (rows, c) = rows_last("layer_norm_backward_weight", "x", &x.shape)?;
         same_shape("layer_norm_backward_weight", x, dy)?;
         let (dw, db) = norms::layer_norm_backward_weight(&x.data, rows, c, &dy.data, eps);
@@ -537,7 +537,7 @@ impl Backend for CpuBackend {
         b: &CpuTensor,
         eps: f32,
     ) -> Result<CpuTensor> {
-        let mut _op = OpTimer::start("channel_layer_norm");
+        let _op = OpTimer::start("channel_layer_norm");
         let s = vol5("channel_layer_norm", "x", &x.shape)?;
         want_shape("channel_layer_norm", "w", w, &[s[1]])?;
         want_shape("channel_layer_norm", "b", b, &[s[1]])?;
@@ -555,7 +555,7 @@ impl Backend for CpuBackend {
         dy: &CpuTensor,
         eps: f32,
     ) -> Result<CpuTensor> {
-        let mut _op = OpTimer::start("channel_layer_norm_backward");
+        let _op = OpTimer::start("channel_layer_norm_backward");
         let s = vol5("channel_layer_norm_backward", "x", &x.shape)?;
         want_shape("channel_layer_norm_backward", "w", w, &[s[1]])?;
         same_shape("channel_layer_norm_backward", x, dy)?;
@@ -572,7 +572,7 @@ impl Backend for CpuBackend {
         dy: &CpuTensor,
         eps: f32,
     ) -> Result<(CpuTensor, CpuTensor)> {
-        let mut _op = OpTimer::start("channel_layer_norm_backward_weight");
+        let _op = OpTimer::start("channel_layer_norm_backward_weight");
         let s = vol5("channel_layer_norm_backward_weight", "x", &x.shape)?;
         same_shape("channel_layer_norm_backward_weight", x, dy)?;
         let n = s[2] * s[3] * s[4];
@@ -582,7 +582,7 @@ impl Backend for CpuBackend {
     }
 
     fn head_l2_norm(&self, x: &CpuTensor, gamma: &CpuTensor) -> Result<CpuTensor> {
-        let mut _op = OpTimer::start("head_l2_norm");
+        let _op = OpTimer::start("head_l2_norm");
         let (rows, _, h, d) = head_dims("head_l2_norm", x, gamma)?;
         Ok(tensor(
             x.shape.clone(),
@@ -596,7 +596,7 @@ impl Backend for CpuBackend {
         gamma: &CpuTensor,
         dy: &CpuTensor,
     ) -> Result<CpuTensor> {
-        let mut _op = OpTimer::start("head_l2_norm_backward");
+        let _op = OpTimer::start("head_l2_norm_backward");
         let (rows, _, h, d) = head_dims("head_l2_norm_backward", x, gamma)?;
         same_shape("head_l2_norm_backward", x, dy)?;
         Ok(tensor(
@@ -834,7 +834,7 @@ impl Backend for CpuBackend {
     }
 
     fn pixel_shuffle3d(&self, x: &CpuTensor) -> Result<CpuTensor> {
-        let mut _op = OpTimer::start("pixel_shuffle3d");
+        let _op = OpTimer::start("pixel_shuffle3d");
         let s = vol5("pixel_shuffle3d", "x", &x.shape)?;
         if !s[1].is_multiple_of(8) {
             return Err(Error::shape(
@@ -848,7 +848,7 @@ impl Backend for CpuBackend {
     }
 
     fn pixel_unshuffle3d(&self, x: &CpuTensor) -> Result<CpuTensor> {
-        let mut _op = OpTimer::start("pixel_unshuffle3d");
+        let _op = OpTimer::start("pixel_unshuffle3d");
         let s = vol5("pixel_unshuffle3d", "x", &x.shape)?;
         if !s[2].is_multiple_of(2) || !s[3].is_multiple_of(2) || !s[4].is_multiple_of(2) {
             return Err(Error::shape(
@@ -863,7 +863,7 @@ impl Backend for CpuBackend {
 
     // ---- embeddings ----
     fn timestep_embedding(&self, t: &[f32], dim: usize) -> Result<CpuTensor> {
-        let mut _op = OpTimer::start("timestep_embedding");
+        let _op = OpTimer::start("timestep_embedding");
         Ok(tensor(
             vec![t.len(), dim],
             embeddings::timestep_embedding(t, dim),
@@ -878,7 +878,7 @@ impl Backend for CpuBackend {
         y: &CpuTensor,
         pairs: &PairSet<CpuTensor>,
     ) -> Result<(CpuTensor, CpuTensor)> {
-        let mut _op = OpTimer::start("pair_energy");
+        let _op = OpTimer::start("pair_energy");
         let (nx, c) = rows_last("pair_energy", "x", &x.shape)?;
         let (ny, cy) = rows_last("pair_energy", "y", &y.shape)?;
         if c != cy {

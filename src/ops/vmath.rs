@@ -224,31 +224,6 @@ pub fn zip_into(out: &mut [f32], a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f
     }
 }
 
-/// `x[i] = f(x[i], b[i])`, vectorised like [`map_inplace`].
-#[inline(always)]
-pub fn zip_inplace(x: &mut [f32], b: &[f32], f: impl Fn(f32, f32) -> f32 + Copy) {
-    assert!(x.len() == b.len());
-    #[cfg(target_arch = "x86_64")]
-    {
-        if has_avx2_fma() {
-            // SAFETY: as in map_inplace; the lengths are checked above.
-            unsafe { zip_inplace_avx2(x, b, f) };
-            return;
-        }
-    }
-    for (o, &y) in x.iter_mut().zip(b) {
-        *o = f(*o, y);
-    }
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn zip_inplace_avx2(x: &mut [f32], b: &[f32], f: impl Fn(f32, f32) -> f32 + Copy) {
-    for (o, &y) in x.iter_mut().zip(b) {
-        *o = f(*o, y);
-    }
-}
-
 /// `x[i] = e^(x[i] − m)` for every element, returning their sum (a softmax row).
 #[inline]
 pub fn exp_sub_sum(x: &mut [f32], m: f32) -> f32 {

@@ -229,21 +229,40 @@ pub fn attention_lse(
             lse,
         );
     });
-    let mut out = vec![0f32; b * lq * c];
     let mut lse = vec![0f32; b * heads * lq];
+    let out = merge_tiles(&parts, per, dims, |bh, q0, pc| {
+        let nq = BQ.min(lq - q0);
+        lse[bh * lq + q0..bh * lq + q0 + nq].copy_from_slice(&pc[BQ * d..BQ * d + nq]);
+    });
+    (out, lse)
+}
+
+/// Gather per-(batch, head, query tile) parts (`part_len` floats each, the tile's `[BQ, d]` rows
+/// first) into `[b, lq, heads·d]`; `extra(bh, q0, part)` sees each part too.
+fn merge_tiles(
+    parts: &[f32],
+    part_len: usize,
+    dims: AttnDims,
+    mut extra: impl FnMut(usize, usize, &[f32]),
+) -> Vec<f32> {
+    let AttnDims {
+        b, lq, heads, d, ..
+    } = dims;
+    let c = heads * d;
+    let nqb = lq.div_ceil(BQ);
+    let mut out = vec![0f32; b * lq * c];
     for bh in 0..b * heads {
         let (bi, h) = (bh / heads, bh % heads);
         for qb in 0..nqb {
-            let pc = &parts[(bh * nqb + qb) * per..(bh * nqb + qb + 1) * per];
+            let pc = &parts[(bh * nqb + qb) * part_len..(bh * nqb + qb + 1) * part_len];
             let q0 = qb * BQ;
-            let nq = BQ.min(lq - q0);
-            for i in 0..nq {
+            for i in 0..BQ.min(lq - q0) {
                 out[(bi * lq + q0 + i) * c + h * d..][..d].copy_from_slice(&pc[i * d..(i + 1) * d]);
             }
-            lse[bh * lq + q0..bh * lq + q0 + nq].copy_from_slice(&pc[BQ * d..BQ * d + nq]);
+            extra(bh, q0, pc);
         }
     }
-    (out, lse)
+    out
 }
 
 /// `softmax(q·kᵀ·scale + bias)·v` per head: `q [b, lq, heads·d]`, `k`, `v [b, lk, heads·d]`,
@@ -426,18 +445,7 @@ pub fn attention_backward_q(
             dq_tile(&rows, lse, heads_k, bias_k, (k0, nk, lk, scale), p, dp, dq);
         }
     });
-    let mut dq = vec![0f32; b * lq * c];
-    for bh in 0..b * heads {
-        let (bi, h) = (bh / heads, bh % heads);
-        for qb in 0..nqb {
-            let pc = &parts[(bh * nqb + qb) * BQ * d..];
-            let q0 = qb * BQ;
-            for i in 0..BQ.min(lq - q0) {
-                dq[(bi * lq + q0 + i) * c + h * d..][..d].copy_from_slice(&pc[i * d..(i + 1) * d]);
-            }
-        }
-    }
-    dq
+    merge_tiles(&parts, BQ * d, dims, |_, _, _| {})
 }
 
 /// One query tile's rows for the backward: `q`, `dy` (`[nq, d]`, contiguous) and

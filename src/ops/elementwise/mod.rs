@@ -97,7 +97,7 @@ pub fn act_derivative(act: Act, x: f32) -> f32 {
 /// [`act_value`], the exact reference), split over the thread pool.
 pub fn act(act: Act, x: &[f32]) -> Vec<f32> {
     let mut y = x.to_vec();
-    par_chunks_mut(&mut y, PAR_CHUNK, x.len() * 16, |_, c| match act {
+    par_chunks_mut(&mut y, PAR_CHUNK, x.len() * 16, |i, c| match act {
         Act::Silu => vmath::map_inplace(c, |v| v * vmath::sigmoid(v)),
         Act::Sigmoid => vmath::map_inplace(c, vmath::sigmoid),
         Act::GeluTanh => vmath::map_inplace(c, |v| {
@@ -105,10 +105,9 @@ pub fn act(act: Act, x: &[f32]) -> Vec<f32> {
             0.5 * v * (1.0 + vmath::tanh(u))
         }),
         Act::GeluErf => {
-            let orig = c.to_vec();
             vmath::map_inplace(c, vmath::gelu_erf);
             // the far negative tail, Φ(x) < 2e-8, from the exact f64 form
-            for (y, &v) in c.iter_mut().zip(&orig) {
+            for (y, &v) in c.iter_mut().zip(&x[i * PAR_CHUNK..]) {
                 if v < vmath::GELU_ERF_TAIL {
                     *y = act_value(Act::GeluErf, v);
                 }
@@ -145,15 +144,12 @@ pub fn act_backward(act: Act, x: &[f32], dy: &[f32]) -> Vec<f32> {
             Act::GeluErf => vmath::zip_into(o, x, dy, |v, g| {
                 // Φ(x) + x·φ(x); for x below the tail Φ and φ underflow together: Φ from
                 // gelu_erf's marker is replaced by 0 (|x·φ(x)| < 1e-6 there as well)
-                let cdf = vmath::gelu_erf(v) / v;
-                let cdf = if v < vmath::GELU_ERF_TAIL || v == 0.0 {
-                    if v == 0.0 {
-                        0.5
-                    } else {
-                        0.0
-                    }
+                let cdf = if v < vmath::GELU_ERF_TAIL {
+                    0.0
+                } else if v == 0.0 {
+                    0.5
                 } else {
-                    cdf
+                    vmath::gelu_erf(v) / v
                 };
                 let pdf = vmath::exp(-0.5 * v * v) * 0.398_942_3;
                 g * (cdf + v * pdf)

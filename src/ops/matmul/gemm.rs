@@ -170,25 +170,7 @@ pub fn gemm_packed(
     ldc: usize,
     accumulate: bool,
 ) {
-    if m == 0 || n == 0 {
-        return;
-    }
-    if !accumulate {
-        zero_rows(c, m, n, ldc);
-    }
-    if k > 0 {
-        kernel(
-            m,
-            0..n.div_ceil(NR),
-            n,
-            k,
-            a,
-            ARows::Strided(lda),
-            b,
-            c,
-            ldc,
-        );
-    }
+    packed_product(m, n, k, a, ARows::Strided(lda), b, c, ldc, accumulate);
 }
 
 /// [`gemm_packed`] with A's row `i` at `a[offsets[i]..offsets[i] + k]` (an indirection table,
@@ -205,6 +187,22 @@ pub fn gemm_packed_rows(
     accumulate: bool,
 ) {
     let m = offsets.len();
+    packed_product(m, n, k, a, ARows::Offsets(offsets), b, c, ldc, accumulate);
+}
+
+/// The body of [`gemm_packed`] and [`gemm_packed_rows`].
+#[allow(clippy::too_many_arguments)]
+fn packed_product(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[f32],
+    rows: ARows<'_>,
+    b: Packed<'_>,
+    c: &mut [f32],
+    ldc: usize,
+    accumulate: bool,
+) {
     if m == 0 || n == 0 {
         return;
     }
@@ -212,17 +210,7 @@ pub fn gemm_packed_rows(
         zero_rows(c, m, n, ldc);
     }
     if k > 0 {
-        kernel(
-            m,
-            0..n.div_ceil(NR),
-            n,
-            k,
-            a,
-            ARows::Offsets(offsets),
-            b,
-            c,
-            ldc,
-        );
+        kernel(m, 0..n.div_ceil(NR), n, k, a, rows, b, c, ldc);
     }
 }
 
