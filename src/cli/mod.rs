@@ -12,6 +12,7 @@ pub mod inspect;
 pub mod profile;
 pub mod reconstruct;
 pub mod train;
+pub mod train_tools;
 
 use crate::{Error, Result};
 

@@ -12,7 +12,8 @@
 
 use super::args::Args;
 use super::backend_choice::{BackendChoice, BackendRequest};
-use crate::train::run::{data_resolution, make_task, train};
+use crate::dataset::household::{HouseholdConfig, HouseholdDataset, ScanLibrary};
+use crate::train::run::{data_resolution, make_task, train_validated, Validation};
 use crate::train::{Kind, ShapesDataset, TrainConfig};
 use crate::{Error, Result};
 use std::path::PathBuf;
@@ -20,6 +21,7 @@ use std::path::PathBuf;
 pub const HELP: &str = "\
 usage: contactgen train vae|flow --config FILE.json --out DIR [--resume] [--steps N]
                         [--backend auto|gpu|cpu] [--vae DIR]
+       contactgen train recon-summary|plot|ship ... (helpers of training/train.sh)
   trains on procedural shapes; logs DIR/log.jsonl, checkpoints DIR/train_state.*, writes the EMA
   weights as released checkpoints under DIR/ckpts/ (flow: also DIR/pipeline.json and the image
   encoder, a model folder) and DIR/loss.png. --backend defaults to cpu (fastest for tiny models);
@@ -27,6 +29,12 @@ usage: contactgen train vae|flow --config FILE.json --out DIR [--resume] [--step
 ";
 
 pub fn run(rest: &[String]) -> Result<i32> {
+    if let Some(t) = rest
+        .first()
+        .filter(|t| matches!(t.as_str(), "recon-summary" | "plot" | "ship"))
+    {
+        return super::train_tools::run(t, &rest[1..]);
+    }
     let a = Args::parse(rest, &["resume", "help"])?;
     if a.flag("help") {
         print!("{HELP}");
@@ -63,6 +71,7 @@ pub fn run(rest: &[String]) -> Result<i32> {
     // samples for flow training (default 512) and "data_surface" (default true: TRELLIS's
     // surface-voxel occupancy)
     let source = v.get("data").and_then(|d| d.as_str()).unwrap_or("simple");
+    let mut household: Option<(HouseholdDataset, crate::train::Batch)> = None;
     let mut data: Box<dyn crate::train::Dataset> = match source {
         "simple" => Box::new(ShapesDataset {
             resolution: res,
@@ -106,10 +115,14 @@ pub fn run(rest: &[String]) -> Result<i32> {
                 Box::new(d)
             }
         }
+        "household" => {
+            household = Some(household_data(&v, &cfg_path, res, kind, &out)?);
+            Box::new(household.as_ref().expect("set").0.clone())
+        }
         o => {
             return Err(Error::format(
                 &cfg_path,
-                format!("\"data\": {o:?}: expected \"simple\" or \"procedural\""),
+                format!("\"data\": {o:?}: expected \"simple\", \"procedural\" or \"household\""),
             ))
         }
     };
@@ -119,14 +132,24 @@ pub fn run(rest: &[String]) -> Result<i32> {
         backend.reason = "train's default without --backend (fastest for tiny models)".into();
     }
     backend.announce(false);
-    let s = crate::with_backend!(backend.kind, |be| train(
+    let every = v.get("val_every").and_then(|x| x.as_u64()).unwrap_or(0);
+    let val = household
+        .as_ref()
+        .filter(|_| every > 0)
+        .map(|(_, b)| Validation {
+            batch: b,
+            every,
+            seed: cfg.seed ^ 0x5A11,
+        });
+    let s = crate::with_backend!(backend.kind, |be| train_validated(
         be,
         &cfg,
         &task,
         data.as_mut(),
         &out,
         resume,
-        total
+        total,
+        val
     )?);
     println!(
         "trained steps {}..{} in {}: {:.4} s/step; final loss {:.5}",
@@ -137,4 +160,77 @@ pub fn run(rest: &[String]) -> Result<i32> {
         s.losses.last().map_or(f64::NAN, |l| l.1)
     );
     Ok(0)
+}
+
+/// `"data": "household"` (issue 15, [`crate::dataset::household`]): procedural shapes and the
+/// scans of `"data_scans"` (a `manifest.json` folder, relative to the config file; optional),
+/// `"data_scan_prob"` (default 0.6) and `"data_crop_prob"` (default 0.85). Returns the training
+/// dataset and the fixed validation batch (`"val_samples"`, default 16: half held-out scans, half
+/// procedural shapes from a fixed seed); writes `out/val-meshes/manifest.json` listing the
+/// held-out scans for `bench synthetic`.
+fn household_data(
+    v: &serde_json::Value,
+    cfg_path: &std::path::Path,
+    res: usize,
+    kind: Kind,
+    out: &std::path::Path,
+) -> Result<(HouseholdDataset, crate::train::Batch)> {
+    let num = |k: &str, d: f64| -> Result<f64> {
+        match v.get(k) {
+            None => Ok(d),
+            Some(x) => x
+                .as_f64()
+                .filter(|p| (0.0..=1.0).contains(p))
+                .ok_or_else(|| {
+                    Error::format(cfg_path, format!("{k:?} must be a number in [0, 1]"))
+                }),
+        }
+    };
+    let cfg = HouseholdConfig {
+        res,
+        scan_prob: num("data_scan_prob", 0.6)?,
+        crop_prob: num("data_crop_prob", 0.85)?,
+        ..Default::default()
+    };
+    let lib = match v.get("data_scans").and_then(|d| d.as_str()) {
+        Some(d) => {
+            let dir = cfg_path
+                .parent()
+                .unwrap_or(std::path::Path::new("."))
+                .join(d);
+            let lib = ScanLibrary::open(&dir)?;
+            lib.write_val_manifest(&out.join("val-meshes"))?;
+            eprintln!(
+                "scans: {} for training, {} held out ({})",
+                lib.train.len(),
+                lib.val.len(),
+                lib.val
+                    .iter()
+                    .map(|s| s.id.as_str())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            );
+            lib
+        }
+        None => ScanLibrary::default(),
+    };
+    let occupancy_only = kind == Kind::Vae;
+    let n = v.get("val_samples").and_then(|x| x.as_u64()).unwrap_or(16) as usize;
+    let val_set = HouseholdDataset {
+        cfg: HouseholdConfig {
+            scan_prob: if lib.val.is_empty() { 0.0 } else { 0.5 },
+            ..cfg.clone()
+        },
+        scans: lib.val,
+        occupancy_only,
+    };
+    let val = val_set.draw_batch(&mut crate::flow::rng::Rng::new(0x7A1D_5EED), n.max(1))?;
+    Ok((
+        HouseholdDataset {
+            cfg,
+            scans: lib.train,
+            occupancy_only,
+        },
+        val,
+    ))
 }

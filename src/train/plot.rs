@@ -1,6 +1,7 @@
-//! A loss-curve PNG drawn by hand: white canvas, axes with tick marks (x: 10 even steps, the
-//! first and last step labelled; y: one labelled tick per power of ten (`1e-2`), minor ticks at
-//! 2..9), the loss on a log₁₀ scale as a blue polyline. Labels use a built-in 3×5 pixel font.
+//! Training curves as PNGs drawn by hand: white canvas, axes with tick marks (x: 10 even steps,
+//! the first and last step labelled; y on a log₁₀ scale: one labelled tick per power of ten
+//! (`1e-2`), minor ticks at 2..9; on a linear scale: five labelled ticks), one coloured polyline
+//! per series ([`chart`]; [`loss_curve`]: one blue series). Labels use a built-in 3×5 pixel font.
 
 use crate::{Error, Result};
 use image::{Rgb, RgbImage};
@@ -25,6 +26,7 @@ fn glyph(c: char) -> Option<[u8; 5]> {
         '9' => [7, 5, 7, 1, 7],
         '-' => [0, 0, 7, 0, 0],
         'e' => [0, 7, 7, 4, 7],
+        '.' => [0, 0, 0, 0, 2],
         _ => return None,
     })
 }
@@ -73,37 +75,87 @@ fn line(img: &mut RgbImage, (x0, y0): (i64, i64), (x1, y1): (i64, i64), c: Rgb<u
 
 /// Draw `(step, loss)` points (non-positive or non-finite losses are skipped) to `path`.
 pub fn loss_curve(points: &[(u64, f64)], path: &Path) -> Result<()> {
+    chart(&[(points.to_vec(), [30, 80, 200])], true, path)
+}
+
+/// The mean of each point's trailing window of `w` points (a readable trend of per-step losses).
+pub fn moving_average(points: &[(u64, f64)], w: usize) -> Vec<(u64, f64)> {
+    let w = w.max(1);
+    let mut acc = 0.0;
+    let mut out = Vec::with_capacity(points.len());
+    for (i, &(s, l)) in points.iter().enumerate() {
+        acc += l;
+        if i >= w {
+            acc -= points[i - w].1;
+        }
+        out.push((s, acc / (i + 1).min(w) as f64));
+    }
+    out
+}
+
+/// One series of a [`chart`]: `(step, value)` points and an RGB colour.
+pub type Series = (Vec<(u64, f64)>, [u8; 3]);
+
+/// Several `(step, value)` series on shared axes, each a polyline in its colour: `log_y` puts
+/// the values on a log₁₀ scale (labelled `1eK`, non-positive values skipped), otherwise a linear
+/// axis with the minimum and maximum labelled. The x axis spans the steps of all series.
+pub fn chart(series: &[Series], log_y: bool, path: &Path) -> Result<()> {
     let mut img = RgbImage::from_pixel(W, H, Rgb([255, 255, 255]));
     let black = Rgb([0, 0, 0]);
     let grey = Rgb([200, 200, 200]);
-    let (x_lo, x_hi, y_lo, y_hi) = (M, W as i64 - M / 2, H as i64 - M, M / 2);
+    let (x_lo, x_hi, y_lo, y_hi) = (M + 16, W as i64 - M / 2, H as i64 - M, M / 2);
     line(&mut img, (x_lo, y_lo), (x_hi, y_lo), black);
     line(&mut img, (x_lo, y_lo), (x_lo, y_hi), black);
-    let pts: Vec<(f64, f64)> = points
+    let tr = |l: f64| if log_y { l.log10() } else { l };
+    type Points = Vec<(f64, f64)>;
+    let sets: Vec<(Points, [u8; 3])> = series
         .iter()
-        .filter(|(_, l)| l.is_finite() && *l > 0.0)
-        .map(|&(s, l)| (s as f64, l.log10()))
+        .map(|(p, c)| {
+            (
+                p.iter()
+                    .filter(|(_, l)| l.is_finite() && (!log_y || *l > 0.0))
+                    .map(|&(s, l)| (s as f64, tr(l)))
+                    .collect(),
+                *c,
+            )
+        })
         .collect();
-    if !pts.is_empty() {
-        let (s0, s1) = pts
+    let all: Vec<(f64, f64)> = sets.iter().flat_map(|(p, _)| p.iter().copied()).collect();
+    if !all.is_empty() {
+        let (s0, s1) = all
             .iter()
             .fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p.0), b.max(p.0)));
-        let (l0, l1) = pts
+        let (l0, l1) = all
             .iter()
             .fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p.1), b.max(p.1)));
-        let (l0, l1) = (l0.floor(), l1.ceil().max(l0.floor() + 1.0));
+        let (l0, l1) = if log_y {
+            (l0.floor(), l1.ceil().max(l0.floor() + 1.0))
+        } else {
+            let pad = ((l1 - l0) * 0.05).max(1e-6);
+            (l0 - pad, l1 + pad)
+        };
         let sx = |s: f64| x_lo + ((s - s0) / (s1 - s0).max(1.0) * (x_hi - x_lo) as f64) as i64;
         let sy = |l: f64| y_lo - ((l - l0) / (l1 - l0) * (y_lo - y_hi) as f64) as i64;
-        for d in (l0 as i64)..=(l1 as i64) {
-            let y = sy(d as f64);
-            line(&mut img, (x_lo + 1, y), (x_hi, y), grey);
-            line(&mut img, (x_lo - 6, y), (x_lo, y), black);
-            text(&mut img, 2, y - 5, &format!("1e{d}"), black);
-            for k in 2..10 {
-                let ym = sy(d as f64 + (k as f64).log10());
-                if d < l1 as i64 {
-                    line(&mut img, (x_lo - 3, ym), (x_lo, ym), black);
+        if log_y {
+            for d in (l0 as i64)..=(l1 as i64) {
+                let y = sy(d as f64);
+                line(&mut img, (x_lo + 1, y), (x_hi, y), grey);
+                line(&mut img, (x_lo - 6, y), (x_lo, y), black);
+                text(&mut img, 2, y - 5, &format!("1e{d}"), black);
+                for k in 2..10 {
+                    let ym = sy(d as f64 + (k as f64).log10());
+                    if d < l1 as i64 {
+                        line(&mut img, (x_lo - 3, ym), (x_lo, ym), black);
+                    }
                 }
+            }
+        } else {
+            for i in 0..=4 {
+                let l = l0 + (l1 - l0) * i as f64 / 4.0;
+                let y = sy(l);
+                line(&mut img, (x_lo + 1, y), (x_hi, y), grey);
+                line(&mut img, (x_lo - 6, y), (x_lo, y), black);
+                text(&mut img, 2, y - 5, &format!("{l:.3}"), black);
             }
         }
         for i in 0..=10 {
@@ -125,18 +177,21 @@ pub fn loss_curve(points: &[(u64, f64)], path: &Path) -> Result<()> {
             &last,
             black,
         );
-        let blue = Rgb([30, 80, 200]);
-        for w in pts.windows(2) {
-            line(
-                &mut img,
-                (sx(w[0].0), sy(w[0].1)),
-                (sx(w[1].0), sy(w[1].1)),
-                blue,
-            );
-        }
-        if pts.len() == 1 {
-            let (x, y) = (sx(pts[0].0), sy(pts[0].1));
-            line(&mut img, (x - 2, y), (x + 2, y), blue);
+        for (pts, c) in &sets {
+            let c = Rgb(*c);
+            for w in pts.windows(2) {
+                line(
+                    &mut img,
+                    (sx(w[0].0), sy(w[0].1)),
+                    (sx(w[1].0), sy(w[1].1)),
+                    c,
+                );
+            }
+            for &(x, y) in pts.iter().filter(|_| pts.len() <= 64) {
+                let (x, y) = (sx(x), sy(y));
+                line(&mut img, (x - 2, y), (x + 2, y), c);
+                line(&mut img, (x, y - 2), (x, y + 2), c);
+            }
         }
     }
     img.save(path)

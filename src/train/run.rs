@@ -108,6 +108,11 @@ impl TrainConfig {
             "data",
             "data_samples",
             "data_surface",
+            "data_scans",
+            "data_scan_prob",
+            "data_crop_prob",
+            "val_every",
+            "val_samples",
         ];
         let obj = v
             .as_object()
@@ -478,6 +483,133 @@ impl Task {
     }
 }
 
+/// The flow-matching times of the validation loss (a fixed grid, so the curve does not move
+/// with the t draw).
+pub const VAL_T_GRID: [f64; 5] = [0.1, 0.3, 0.5, 0.7, 0.9];
+
+/// Validation items per forward (bounds the memory of a large validation batch).
+const VAL_CHUNK: usize = 4;
+
+impl Task {
+    /// Validation metrics of `params` (the EMA weights) on a fixed batch, no gradients:
+    /// - VAE: `val_iou` (decoded logits > 0 against the occupancy, over the whole batch) and
+    ///   `val_dice` (`1 −` the soft dice loss) of the posterior mean (no sampling);
+    /// - flow: `val_mse` (mean) and `val_mse_t<t>` per time of [`VAL_T_GRID`], with noise from
+    ///   `seed` and every condition kept.
+    pub fn validate<B: Backend>(
+        &self,
+        be: &B,
+        params: &ParamStore,
+        batch: &Batch,
+        seed: u64,
+    ) -> Result<Vec<(String, f64)>> {
+        let (b, r) = (batch.batch, batch.resolution);
+        let vox = r * r * r;
+        match self {
+            Task::Vae {
+                encoder_json,
+                decoder_json,
+                ..
+            } => {
+                let enc = Encoder::load(be, &params.checkpoint(ENC, encoder_json)?)?;
+                let dec = Decoder::load(be, &params.checkpoint(DEC, decoder_json)?)?;
+                let (mut inter, mut uni, mut ps, mut py, mut psy) = (0f64, 0f64, 0f64, 0f64, 0f64);
+                for c0 in (0..b).step_by(VAL_CHUNK) {
+                    let n = VAL_CHUNK.min(b - c0);
+                    let occ = &batch.occupancy[c0 * vox..(c0 + n) * vox];
+                    let x = be.upload(&[n, 1, r, r, r], occ)?;
+                    let (mean, _) = enc.forward(be, &x)?;
+                    let logits = be.download(&dec.forward(be, &mean)?)?;
+                    for (&l, &y) in logits.iter().zip(occ) {
+                        let (p, y) = (l > 0.0, y > 0.5);
+                        inter += (p && y) as u8 as f64;
+                        uni += (p || y) as u8 as f64;
+                        let s = 1.0 / (1.0 + (-l as f64).exp());
+                        ps += s;
+                        py += y as u8 as f64;
+                        psy += s * y as u8 as f64;
+                    }
+                }
+                Ok(vec![
+                    ("val_iou".into(), inter / uni.max(1.0)),
+                    ("val_dice".into(), (2.0 * psy + 1.0) / (ps + py + 1.0)),
+                ])
+            }
+            Task::Flow {
+                flow_json,
+                image_encoder,
+                vae_encoder,
+                sigma_min,
+                ..
+            } => {
+                let flow = FlowModel::load(be, &params.checkpoint(FLOW, flow_json)?)?;
+                let dino = Dinov2::load(be, &params.dinov2(IMAGE_ENCODER, image_encoder)?)?;
+                let venc = Encoder::load(be, vae_encoder)?;
+                let s = image_encoder.img_size;
+                let cc = flow.cfg.cond_channels;
+                let np = crate::models::flow::AMODAL_MASK_TOKENS;
+                let mut rng = Rng::new(seed);
+                let mut sums = vec![0f64; VAL_T_GRID.len()];
+                for c0 in (0..b).step_by(VAL_CHUNK) {
+                    let n = VAL_CHUNK.min(b - c0);
+                    let x =
+                        be.upload(&[n, 1, r, r, r], &batch.occupancy[c0 * vox..(c0 + n) * vox])?;
+                    let (mean_t, _) = venc.forward(be, &x)?;
+                    let xs = mean_t.shape().to_vec();
+                    let x0 = be.download(&mean_t)?;
+                    let per = x0.len() / n;
+                    let mut cond = Vec::new();
+                    for i in c0..c0 + n {
+                        let img = &batch.images[i * 3 * s * s..(i + 1) * 3 * s * s];
+                        let tokens = be.download(&dino.condition(be, img, s)?)?;
+                        if flow.cfg.amodal {
+                            cond.extend(crate::vision::amodal::assemble_condition(
+                                &tokens,
+                                &batch.vis_ratio[i * np..(i + 1) * np],
+                                &batch.occ_ratio[i * np..(i + 1) * np],
+                                cc,
+                            )?);
+                        } else {
+                            cond.extend(tokens);
+                        }
+                    }
+                    let n_tok = cond.len() / (n * cc);
+                    let pc = flow.prepare_cond(be, &cond, &[n, n_tok, cc])?;
+                    for (k, &t) in VAL_T_GRID.iter().enumerate() {
+                        let (mut xt, mut target) = (Vec::new(), Vec::new());
+                        for i in 0..n {
+                            let eps = rng.normals(per);
+                            let (a, v) =
+                                flow_pair(&x0[i * per..(i + 1) * per], &eps, t, *sigma_min);
+                            xt.extend(a);
+                            target.extend(v);
+                        }
+                        let ts = vec![(t * 1000.0) as f32; n];
+                        let o = flow.forward(be, &be.upload(&xs, &xt)?, &ts, &pc, &[], false)?;
+                        sums[k] += mse(&be.download(&o.v)?, &target).0 * n as f64;
+                    }
+                }
+                let mut out: Vec<(String, f64)> = VAL_T_GRID
+                    .iter()
+                    .zip(&sums)
+                    .map(|(t, s)| (format!("val_mse_t{t}"), s / b as f64))
+                    .collect();
+                let m = sums.iter().sum::<f64>() / (b * VAL_T_GRID.len()) as f64;
+                out.insert(0, ("val_mse".into(), m));
+                Ok(out)
+            }
+        }
+    }
+}
+
+/// A fixed validation batch and how often to evaluate it (steps; the EMA weights are
+/// evaluated after every `every`-th step and after the last one).
+pub struct Validation<'a> {
+    pub batch: &'a Batch,
+    pub every: u64,
+    pub seed: u64,
+}
+
 /// Summary of a finished [`train`] call.
 #[derive(Clone, Debug)]
 pub struct RunSummary {
@@ -569,6 +701,23 @@ pub fn train<B: Backend>(
     resume: bool,
     steps: u64,
 ) -> Result<RunSummary> {
+    train_validated(be, cfg, task, data, out, resume, steps, None)
+}
+
+/// [`train`] with a validation batch: its metrics ([`Task::validate`], EMA weights) go to
+/// `out/val.jsonl` (`step` plus the metrics), one line per evaluation; lines of steps beyond a
+/// resumed state are dropped as the log's are.
+#[allow(clippy::too_many_arguments)]
+pub fn train_validated<B: Backend>(
+    be: &B,
+    cfg: &TrainConfig,
+    task: &Task,
+    data: &mut dyn Dataset,
+    out: &Path,
+    resume: bool,
+    steps: u64,
+    val: Option<Validation<'_>>,
+) -> Result<RunSummary> {
     std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
     let stem = state_stem(out);
     let log_path = out.join("log.jsonl");
@@ -599,6 +748,42 @@ pub fn train<B: Backend>(
         }
     }
     std::fs::write(&log_path, &kept).map_err(|e| Error::io(&log_path, e))?;
+    let val_path = out.join("val.jsonl");
+    let mut val_kept = String::new();
+    if state.step > 0 {
+        if let Ok(text) = std::fs::read_to_string(&val_path) {
+            for line in text.lines() {
+                let v: Value = serde_json::from_str(line).unwrap_or(Value::Null);
+                if v["step"].as_u64().is_some_and(|s| s <= state.step) {
+                    val_kept.push_str(line);
+                    val_kept.push('\n');
+                }
+            }
+        }
+    }
+    if val.is_some() || !val_kept.is_empty() {
+        std::fs::write(&val_path, &val_kept).map_err(|e| Error::io(&val_path, e))?;
+    }
+    let run_val = |state: &TrainState| -> Result<()> {
+        let Some(v) = &val else { return Ok(()) };
+        let t = std::time::Instant::now();
+        let m = task.validate(be, &state.ema_store(), v.batch, v.seed)?;
+        let mut line = json!({"step": state.step, "seconds": t.elapsed().as_secs_f64()});
+        let mut msg = format!("val step {}", state.step);
+        for (k, x) in &m {
+            line[k] = json!(x);
+            if !k.contains("_t") {
+                msg.push_str(&format!(" {k} {x:.5}"));
+            }
+        }
+        println!("{msg}");
+        let mut f = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&val_path)
+            .map_err(|e| Error::io(&val_path, e))?;
+        writeln!(f, "{line}").map_err(|e| Error::io(&val_path, e))
+    };
     let mut log = std::fs::OpenOptions::new()
         .append(true)
         .open(&log_path)
@@ -630,6 +815,17 @@ pub fn train<B: Backend>(
         }
         if state.step % cfg.checkpoint_every == 0 {
             state.save(&stem)?;
+        }
+        if val
+            .as_ref()
+            .is_some_and(|v| state.step % v.every.max(1) == 0)
+        {
+            run_val(&state)?;
+        }
+    }
+    if let Some(v) = &val {
+        if state.step % v.every.max(1) != 0 && state.step > first {
+            run_val(&state)?;
         }
     }
     let done = state.step - first;

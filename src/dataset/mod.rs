@@ -8,6 +8,8 @@
 //! through (`surface = true`; TRELLIS voxelises the mesh surface into its 64³ grid), indexed
 //! `x·R² + y·R + z` with voxel centres `(i + 0.5)/R − 0.5`. `surface = false` gives solid grids.
 
+pub mod household;
+
 use crate::geometry::rng::Rng;
 use crate::render::camera::{trellis_view, TRELLIS_FOV_DEG, TRELLIS_RADIUS};
 use crate::render::{Camera, Renderer, SceneObject};

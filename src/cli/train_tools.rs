@@ -1,0 +1,191 @@
+//! The helpers of `training/train.sh` around a training run:
+//! - `train recon-summary --results FILE --step N`: one JSON line with the means of a
+//!   `bench synthetic` run's unguided visible-condition rows (`cd_l1`, `f_005`, `contact_mean`,
+//!   the number of scored rows and of failed ones), tagged with the training step;
+//! - `train plot --vae DIR --flow DIR --out DIR`: the curves as PNGs (`vae.png`, `flow.png`,
+//!   `recon_cd.png`, `recon_f.png`; see [`plot`]);
+//! - `train ship --vae DIR --flow DIR --out DIR`: copy the flow run's model folder (which holds
+//!   the VAE it was trained on) to a model folder, keeping the `contact_guidance` block of the
+//!   folder's existing `pipeline.json`.
+
+use super::args::Args;
+use crate::train::plot::{chart, moving_average};
+use crate::{Error, Result};
+use serde_json::{json, Value};
+use std::path::{Path, PathBuf};
+
+pub const HELP: &str = "\
+usage: contactgen train recon-summary --results FILE --step N
+       contactgen train plot --vae DIR --flow DIR --out DIR
+       contactgen train ship --vae DIR --flow DIR --out DIR
+";
+
+/// Run one helper; `name` is the positional after `train`.
+pub fn run(name: &str, rest: &[String]) -> Result<i32> {
+    let a = Args::parse(rest, &[])?;
+    match name {
+        "recon-summary" => {
+            let path = PathBuf::from(a.require("results")?);
+            let step: u64 = a
+                .parse_opt("step")?
+                .ok_or_else(|| Error::usage("recon-summary needs --step N"))?;
+            a.finish()?;
+            println!("{}", recon_summary(&path, step)?);
+        }
+        "plot" => {
+            let (vae, flow, out) = dirs(&a)?;
+            a.finish()?;
+            plot(&vae, &flow, &out)?;
+        }
+        "ship" => {
+            let (vae, flow, out) = dirs(&a)?;
+            a.finish()?;
+            ship(&vae, &flow, &out)?;
+        }
+        _ => return Err(Error::usage(HELP)),
+    }
+    Ok(0)
+}
+
+fn dirs(a: &Args) -> Result<(PathBuf, PathBuf, PathBuf)> {
+    Ok((
+        PathBuf::from(a.require("vae")?),
+        PathBuf::from(a.require("flow")?),
+        PathBuf::from(a.require("out")?),
+    ))
+}
+
+fn read_json(path: &Path) -> Result<Value> {
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    serde_json::from_str(&text).map_err(|e| Error::format(path, format!("not valid JSON: {e}")))
+}
+
+/// See the module docs.
+pub fn recon_summary(path: &Path, step: u64) -> Result<Value> {
+    let v = read_json(path)?;
+    let rows = v["rows"]
+        .as_array()
+        .ok_or_else(|| Error::format(path, "no \"rows\" array"))?;
+    let (mut cd, mut f, mut c, mut failed) = (Vec::new(), Vec::new(), Vec::new(), 0usize);
+    for r in rows
+        .iter()
+        .filter(|r| r["method"] == "none" && r["condition"] == "visible")
+    {
+        match (
+            r["cd_l1"].as_f64(),
+            r["f_005"].as_f64(),
+            r["contact_mean"].as_f64(),
+        ) {
+            (Some(a), Some(b), Some(d)) => {
+                cd.push(a);
+                f.push(b);
+                c.push(d);
+            }
+            _ => failed += 1,
+        }
+    }
+    let mean = |x: &[f64]| {
+        if x.is_empty() {
+            Value::Null
+        } else {
+            json!(x.iter().sum::<f64>() / x.len() as f64)
+        }
+    };
+    Ok(
+        json!({"step": step, "cd_l1": mean(&cd), "f_005": mean(&f), "contact_mean": mean(&c),
+              "scored": cd.len(), "failed": failed}),
+    )
+}
+
+/// `(step, key)` of every JSON line of `path` that has both (missing file: no points).
+fn series(path: &Path, key: &str) -> Vec<(u64, f64)> {
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return Vec::new();
+    };
+    text.lines()
+        .filter_map(|l| serde_json::from_str::<Value>(l).ok())
+        .filter_map(|v| Some((v["step"].as_u64()?, v[key].as_f64()?)))
+        .collect()
+}
+
+const BLUE: [u8; 3] = [30, 80, 200];
+const ORANGE: [u8; 3] = [230, 120, 20];
+
+/// See the module docs. Training losses are drawn as 50-step moving averages.
+pub fn plot(vae: &Path, flow: &Path, out: &Path) -> Result<()> {
+    std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
+    let one_minus = |p: Vec<(u64, f64)>| p.into_iter().map(|(s, x)| (s, 1.0 - x)).collect();
+    chart(
+        &[
+            (
+                moving_average(&series(&vae.join("log.jsonl"), "dice"), 50),
+                BLUE,
+            ),
+            (
+                one_minus(series(&vae.join("val.jsonl"), "val_dice")),
+                ORANGE,
+            ),
+        ],
+        true,
+        &out.join("vae.png"),
+    )?;
+    chart(
+        &[
+            (
+                moving_average(&series(&flow.join("log.jsonl"), "mse"), 50),
+                BLUE,
+            ),
+            (series(&flow.join("val.jsonl"), "val_mse"), ORANGE),
+        ],
+        true,
+        &out.join("flow.png"),
+    )?;
+    let recon = flow.join("recon.jsonl");
+    chart(
+        &[(series(&recon, "cd_l1"), BLUE)],
+        false,
+        &out.join("recon_cd.png"),
+    )?;
+    chart(
+        &[(series(&recon, "f_005"), BLUE)],
+        false,
+        &out.join("recon_f.png"),
+    )
+}
+
+/// See the module docs.
+pub fn ship(vae: &Path, flow: &Path, out: &Path) -> Result<()> {
+    let mut p = read_json(&flow.join("pipeline.json"))?;
+    let enc = vae.join("ckpts").join("ss_enc.safetensors");
+    let shipped = flow.join("ckpts").join("ss_enc.safetensors");
+    let same = std::fs::read(&enc).map_err(|e| Error::io(&enc, e))?
+        == std::fs::read(&shipped).map_err(|e| Error::io(&shipped, e))?;
+    if !same {
+        return Err(Error::invalid(format!(
+            "{} is not the VAE encoder the flow run {} was trained on ({}); ship the VAE the flow \
+             model learned",
+            enc.display(),
+            flow.display(),
+            shipped.display()
+        )));
+    }
+    let old = out.join("pipeline.json");
+    if old.is_file() {
+        if let Some(g) = read_json(&old)?["args"].get("contact_guidance") {
+            p["args"]["contact_guidance"] = g.clone();
+        }
+    }
+    std::fs::create_dir_all(out.join("ckpts")).map_err(|e| Error::io(out, e))?;
+    let mut files: Vec<String> = ["ss_flow", "ss_enc", "ss_dec"]
+        .iter()
+        .flat_map(|m| ["json", "safetensors"].map(|e| format!("ckpts/{m}.{e}")))
+        .collect();
+    files.push("image_encoder.json".into());
+    files.push("image_encoder.safetensors".into());
+    for f in &files {
+        let (src, dst) = (flow.join(f), out.join(f));
+        std::fs::copy(&src, &dst).map_err(|e| Error::io(&src, e))?;
+    }
+    let text = serde_json::to_string_pretty(&p).expect("json");
+    crate::train::store::write_atomic(&old, text.as_bytes())
+}

@@ -1,0 +1,182 @@
+//! Household training data (issue 15): the crop frame agrees with `bench synthetic`'s back-mapping
+//! (the GT's own voxelisation in the generator frame maps back onto the GT within voxel error),
+//! draws are deterministic by seed, the split holds scans out, mirroring keeps meshes outward.
+
+use contactgen::dataset::household::{
+    household_sample, mirror_x, HouseholdConfig, HouseholdDataset, Scan, ScanLibrary, VAL_EVERY,
+};
+use contactgen::geometry::mc::marching_cubes;
+use contactgen::geometry::metrics::evaluate;
+use contactgen::geometry::rng::Rng;
+use contactgen::geometry::Similarity;
+use contactgen::render::camera::{trellis_view, TRELLIS_FOV_DEG, TRELLIS_RADIUS};
+use contactgen::render::{Camera, Renderer, SceneObject};
+use contactgen::shapes::{random_object, surface_occupancy, ShapeKind, ShapeParams};
+use contactgen::synthetic::scene::{input_image, visible_crop_similarity, Occluder};
+use contactgen::vision::amodal::{preprocess, AmodalParams};
+use contactgen::vision::crop::CropParams;
+use std::path::Path;
+
+const RES: usize = 32;
+
+/// The synthetic protocol's visible condition on `gt` (TRELLIS view of `seed`, right-half
+/// occluder, visible-part crop) and the crop's similarity, through the same functions as
+/// `bench synthetic`.
+fn protocol_similarity(gt: &contactgen::geometry::Mesh, seed: u64) -> Similarity {
+    let (yaw, pitch) = trellis_view(seed);
+    let cam = Camera::trellis(yaw, pitch, TRELLIS_RADIUS, TRELLIS_FOV_DEG, 518, 518).unwrap();
+    let frame = Renderer::Cpu
+        .render(
+            &cam,
+            &[SceneObject {
+                mesh: gt,
+                colour: [0.7, 0.2, 0.2],
+                id: 1,
+            }],
+        )
+        .unwrap();
+    let occ = Occluder::RightHalf.mask(518, 518);
+    let (rgb, gray, visible) = input_image(&frame, &occ, 1);
+    assert!(visible > 0);
+    let input = preprocess(
+        &rgb,
+        &gray,
+        &AmodalParams { kernel_size: 3 },
+        Some(&CropParams::default()),
+    )
+    .unwrap();
+    visible_crop_similarity(&cam, input.crop.as_ref().expect("a crop was applied"))
+}
+
+#[test]
+fn gt_voxelised_in_the_crop_frame_maps_back_onto_the_gt() {
+    // a perfect prediction in the generator frame is S(GT)'s voxelisation; bench synthetic maps
+    // the marching-cubes mesh back with S⁻¹ and must land on the GT within voxel error
+    let params = ShapeParams {
+        kinds: vec![ShapeKind::Cylinder, ShapeKind::Bottle, ShapeKind::Box],
+        ..Default::default()
+    };
+    let mut rng = Rng::new(3);
+    for seed in 0..3u64 {
+        let gt = random_object(&mut rng, &params).unwrap().mesh;
+        let s = protocol_similarity(&gt, seed);
+        assert!(s.scale > 0.5 && s.scale < 4.0, "crop scale {}", s.scale);
+        let occ = surface_occupancy(&gt.map_vertices(|p| s.apply(p)), RES).unwrap();
+        let logits: Vec<f32> = occ.iter().map(|&o| 2.0 * o - 1.0).collect();
+        let inv = s.inverse();
+        let pred = marching_cubes(&logits, RES, 0.0)
+            .unwrap()
+            .map_vertices(|p| inv.apply(p));
+        let m = evaluate(&pred, &gt, 20_000, 0).unwrap();
+        // one voxel of the generator's grid, in the GT frame
+        let voxel = 1.0 / (RES as f64 * s.scale as f64);
+        eprintln!(
+            "seed {seed}: crop scale {:.3}, CD-L1 {:.4} (voxel {voxel:.4}), F@0.05 {:.3}",
+            s.scale, m.cd_l1, m.f_005
+        );
+        // where S(GT) leaves the cube the clipped part is missing: only check fitting crops
+        let (lo, hi) = gt.map_vertices(|p| s.apply(p)).bounds().unwrap();
+        if lo.min_element() >= -0.5 && hi.max_element() <= 0.5 {
+            assert!(m.cd_l1 < voxel, "CD-L1 {} ≥ one voxel {voxel}", m.cd_l1);
+        } else {
+            assert!(m.cd_l1 < 0.1, "CD-L1 {} of a clipped crop", m.cd_l1);
+        }
+    }
+}
+
+#[test]
+fn household_samples_are_deterministic_and_in_the_crop_frame() {
+    let cfg = HouseholdConfig {
+        crop_prob: 0.5,
+        ..Default::default()
+    };
+    let draw = |seed| household_sample(&mut Rng::new(seed), &cfg, &[], &Renderer::Cpu).unwrap();
+    let mut cropped = 0;
+    for seed in 0..4u64 {
+        let a = draw(seed);
+        let b = draw(seed);
+        assert_eq!(a.occupancy, b.occupancy);
+        assert_eq!(a.input.image.data, b.input.image.data);
+        assert_eq!(a.occupancy.len(), RES * RES * RES);
+        assert_eq!(a.input.vis_ratio.len(), 1369);
+        // the target is the occupancy of S(mesh), not of the mesh
+        let want = surface_occupancy(&a.mesh.map_vertices(|p| a.similarity.apply(p)), RES).unwrap();
+        assert_eq!(a.occupancy, want);
+        match &a.input.crop {
+            Some(_) => {
+                cropped += 1;
+                assert!(
+                    (a.similarity.scale - 1.0).abs() > 1e-4
+                        || a.similarity.translation.length() > 1e-4
+                );
+            }
+            None => assert_eq!(a.similarity, Similarity::IDENTITY),
+        }
+        let (lo, hi) = a.mesh.bounds().unwrap();
+        let side = (hi - lo).max_element();
+        assert!((0.79..=1.001).contains(&side), "longest side {side}");
+    }
+    assert!(
+        cropped > 0 && cropped < 4,
+        "{cropped} of 4 cropped at crop_prob 0.5"
+    );
+}
+
+#[test]
+fn mirroring_keeps_the_mesh_closed_and_outward() {
+    let mut rng = Rng::new(5);
+    let m = random_object(&mut rng, &ShapeParams::default())
+        .unwrap()
+        .mesh;
+    let r = mirror_x(&m);
+    assert!(r.is_closed());
+    assert!(
+        (r.signed_volume() - m.signed_volume()).abs() < 1e-6 * m.signed_volume().abs().max(1.0)
+    );
+    assert!(r.signed_volume() > 0.0);
+}
+
+#[test]
+fn the_scan_library_holds_scans_out_and_batches_use_them() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/train-meshes");
+    if !dir.join("manifest.json").is_file() {
+        eprintln!("skipped: {} not found", dir.display());
+        return;
+    }
+    let lib = ScanLibrary::open(&dir).unwrap();
+    let n = lib.train.len() + lib.val.len();
+    assert_eq!(
+        lib.val.len(),
+        (n + VAL_EVERY - 1 - contactgen::dataset::household::VAL_OFFSET) / VAL_EVERY
+    );
+    for v in &lib.val {
+        assert!(lib.train.iter().all(|t| t.id != v.id));
+    }
+    let scans: Vec<Scan> = lib.train.into_iter().take(4).collect();
+    let ds = HouseholdDataset {
+        cfg: HouseholdConfig {
+            scan_prob: 1.0,
+            ..Default::default()
+        },
+        scans: scans.clone(),
+        occupancy_only: false,
+    };
+    let b = ds
+        .draw_batch(&mut contactgen::flow::rng::Rng::new(1), 2)
+        .unwrap();
+    assert_eq!(b.occupancy.len(), 2 * RES * RES * RES);
+    assert_eq!(b.images.len(), 2 * 3 * 518 * 518);
+    assert_eq!(b.vis_ratio.len(), 2 * 1369);
+    let again = ds
+        .draw_batch(&mut contactgen::flow::rng::Rng::new(1), 2)
+        .unwrap();
+    assert_eq!(b, again);
+}
+
+#[test]
+fn a_missing_scan_folder_is_an_error_naming_it() {
+    let e = ScanLibrary::open(Path::new("/nonexistent/scans"))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("/nonexistent/scans/manifest.json"), "{e}");
+}

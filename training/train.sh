@@ -1,0 +1,50 @@
+#!/usr/bin/env bash
+# Train (or resume) the embedded default model's stage-1 networks from the committed state.
+#
+#   training/train.sh vae STEPS            VAE up to STEPS total steps (training/state/vae)
+#   training/train.sh flow STEPS [CHUNK]   flow + image encoder up to STEPS total steps
+#                                          (training/state/flow), in chunks of CHUNK steps
+#                                          (default 500); after each chunk the exported EMA
+#                                          model reconstructs the held-out validation scans
+#                                          (bench synthetic, visible condition, unguided, seed 0)
+#                                          and the mean CD-L1 / F@0.05 go to
+#                                          training/state/flow/recon.jsonl
+#   training/train.sh ship                 copy the trained model into assets/default-model
+#
+# Everything resumes from the files in training/state alone (weights, Adam moments, EMA, step,
+# seed, config), so a session on a fresh machine goes on where the last one stopped.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+# CONTACTGEN_BIN: a copy of the binary to train with (so rebuilding the tree mid-run is safe)
+bin=${CONTACTGEN_BIN:-target/release/contactgen}
+[ -x "$bin" ] || cargo build --release
+kind=${1:?vae, flow or ship}
+case "$kind" in
+vae)
+  "$bin" train vae --config training/vae.json --out training/state/vae --resume --steps "${2:?STEPS}"
+  ;;
+flow)
+  total=${2:?STEPS}
+  chunk=${3:-500}
+  st=training/state/flow
+  while :; do
+    done_steps=0
+    [ -f "$st/train_state.json" ] && done_steps=$(grep -o '"step": *[0-9]*' "$st/train_state.json" | head -1 | grep -o '[0-9]*$')
+    [ "$done_steps" -ge "$total" ] && break
+    next=$(( (done_steps / chunk + 1) * chunk ))
+    [ "$next" -gt "$total" ] && next=$total
+    "$bin" train flow --config training/flow.json --out "$st" --resume --steps "$next"
+    "$bin" bench synthetic --model "$st" --meshes "$st/val-meshes" --conditions visible \
+      --methods none --seed 0 --quiet --out "runs/val-recon" > /dev/null
+    "$bin" train recon-summary --results runs/val-recon/results.json --step "$next" >> "$st/recon.jsonl"
+    tail -1 "$st/recon.jsonl"
+  done
+  ;;
+ship)
+  "$bin" train ship --vae training/state/vae --flow training/state/flow --out assets/default-model
+  ;;
+*)
+  echo "unknown: $kind (vae, flow or ship)" >&2
+  exit 2
+  ;;
+esac
