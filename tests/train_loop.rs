@@ -351,3 +351,73 @@ fn bad_train_configs_are_errors_naming_the_problem() {
         TrainConfig::from_json(Kind::Vae, &vae_config(json!({"loss_type": "l2"})), p).unwrap_err();
     assert!(e.to_string().contains("loss_type"), "{e}");
 }
+
+/// A fresh machine resumes from the committed state files alone: a tiny household-data VAE run
+/// stopped after 2 steps, its `train_state.*`, `log.jsonl` and `val.jsonl` copied into an
+/// empty folder and resumed there to 4 steps through the CLI, ends with the weights, moments,
+/// losses and validation lines of an uninterrupted 4-step run.
+#[test]
+fn household_run_resumes_from_its_state_files_alone() {
+    let bin = env!("CARGO_BIN_EXE_contactgen");
+    let root = common::scratch_dir("train_resume_files");
+    let mut v = vae_config(json!({"data": "household", "val_every": 2, "val_samples": 2}));
+    v["steps"] = json!(4);
+    let cfg = root.join("cfg.json");
+    std::fs::write(&cfg, v.to_string()).unwrap();
+    let run = |out: &Path, steps: u64, resume: bool| {
+        let mut c = std::process::Command::new(bin);
+        c.args(["train", "vae", "--config", cfg.to_str().unwrap(), "--out"])
+            .arg(out)
+            .args(["--steps", &steps.to_string()]);
+        if resume {
+            c.arg("--resume");
+        }
+        let o = c.output().unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    };
+    let (a, b, c) = (root.join("a"), root.join("b"), root.join("c"));
+    run(&a, 4, false);
+    run(&b, 2, false);
+    std::fs::create_dir_all(&c).unwrap();
+    for f in [
+        "train_state.json",
+        "train_state.safetensors",
+        "log.jsonl",
+        "val.jsonl",
+    ] {
+        std::fs::copy(b.join(f), c.join(f)).unwrap();
+    }
+    run(&c, 4, true);
+    let sa = TrainState::load(&a.join("train_state")).unwrap();
+    let sc = TrainState::load(&c.join("train_state")).unwrap();
+    assert_eq!((sa.step, sc.step), (4, 4));
+    for (k, p) in &sa.params.params {
+        common::assert_close(
+            &format!("param {k}"),
+            &sc.params.params[k].data,
+            &p.data,
+            1e-6,
+        );
+        common::assert_close(&format!("adam_m {k}"), &sc.m[k], &sa.m[k], 1e-6);
+    }
+    let read = |d: &Path, f: &str| std::fs::read_to_string(d.join(f)).unwrap();
+    let keep = |t: String, key: &str| -> Vec<f64> {
+        t.lines()
+            .map(|l| {
+                serde_json::from_str::<Value>(l).unwrap()[key]
+                    .as_f64()
+                    .unwrap()
+            })
+            .collect()
+    };
+    assert_eq!(
+        keep(read(&a, "log.jsonl"), "loss"),
+        keep(read(&c, "log.jsonl"), "loss")
+    );
+    let (va, vc) = (
+        keep(read(&a, "val.jsonl"), "val_iou"),
+        keep(read(&c, "val.jsonl"), "val_iou"),
+    );
+    assert_eq!(va.len(), 2, "validation after steps 2 and 4");
+    assert_eq!(va, vc);
+}
