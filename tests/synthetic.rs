@@ -133,7 +133,7 @@ fn synthetic_protocol_on_two_shared_meshes() {
         for c in ["oracle", "visible"] {
             let p = contactgen::vision::image_io::load_image(&dir.join(format!("panel_{c}.png")))
                 .unwrap();
-            assert_eq!((p.width, p.height), (4 * 64, 64), "{id} panel {c}");
+            assert_eq!((p.width, p.height), (5 * 64, 64), "{id} panel {c}");
         }
         let s = obj["conditions"]["visible"]["similarity"]["scale"]
             .as_f64()
@@ -387,7 +387,7 @@ fn synthetic_protocol_on_the_gpu() {
         &out.join("objects").join(id).join("panel_visible.png"),
     )
     .unwrap();
-    assert_eq!((p.width, p.height), (4 * 48, 48));
+    assert_eq!((p.width, p.height), (5 * 48, 48));
 }
 
 /// A flat folder of meshes (any frame) works: meshes are listed in name order and normalised to

@@ -346,6 +346,8 @@ pub fn write_outputs(
     let mesh = crate::geometry::marching_cubes(&rec.logits, res, 0.0)?;
     let mesh_path = out.join(format!("mesh.{mesh_format}"));
     crate::geometry::write_mesh(&mesh_path, &mesh)?;
+    let preview_path = out.join("preview.png");
+    crate::vision::image_io::save_png(&preview(&mesh, contacts)?, &preview_path)?;
     let mesh_secs = t_mesh.elapsed().as_secs_f64();
     let pts: Vec<glam::Vec3> = contacts
         .iter()
@@ -397,7 +399,8 @@ pub fn write_outputs(
             "result": result_distance,
         },
         "occupied_voxels": rec.logits.iter().filter(|&&l| l > 0.0).count(),
-        "mesh": {"path": mesh_path.display().to_string(), "vertices": mesh.vertices.len(), "faces": mesh.faces.len()},
+        "mesh": {"path": mesh_path.display().to_string(), "vertices": mesh.vertices.len(), "faces": mesh.faces.len(),
+                 "components": mesh.components(), "closed": mesh.is_closed(), "preview": preview_path.display().to_string()},
         "timings_s": rec.timings.iter().map(|(k, v)| (k.clone(), json!(v))).chain([("mesh".to_string(), json!(mesh_secs)), ("total".to_string(), json!(total_seconds))]).collect::<serde_json::Map<_, _>>(),
     });
     if let Some(m) = report.as_object_mut() {
@@ -407,4 +410,47 @@ pub fn write_outputs(
     std::fs::write(&rp, serde_json::to_string_pretty(&report).expect("json"))
         .map_err(|e| Error::io(&rp, e))?;
     Ok(())
+}
+
+/// Side of one view of `preview.png`.
+const PREVIEW_SIDE: usize = 320;
+
+/// `preview.png`: the mesh (generator frame) from three TRELLIS-framed views (yaw 30°, 150°,
+/// 270°, pitch 20°) with the CPU renderer, the contacts as yellow crosses; dark gray tiles for an
+/// empty mesh.
+fn preview(mesh: &crate::geometry::Mesh, contacts: &[[f32; 3]]) -> Result<crate::vision::Image8> {
+    use crate::render::camera::{TRELLIS_FOV_DEG, TRELLIS_RADIUS};
+    use crate::render::{Camera, Renderer, SceneObject};
+    let pts: Vec<glam::Vec3> = contacts
+        .iter()
+        .map(|p| glam::Vec3::from_array(*p))
+        .collect();
+    let mut tiles = Vec::new();
+    for yaw in [30f32, 150.0, 270.0] {
+        let cam = Camera::trellis(
+            yaw.to_radians(),
+            20f32.to_radians(),
+            TRELLIS_RADIUS,
+            TRELLIS_FOV_DEG,
+            PREVIEW_SIDE,
+            PREVIEW_SIDE,
+        )?;
+        if mesh.faces.is_empty() {
+            tiles.push(crate::synthetic::panel::blank(PREVIEW_SIDE));
+            continue;
+        }
+        let mut img = Renderer::Cpu
+            .render(
+                &cam,
+                &[SceneObject {
+                    mesh,
+                    colour: [0.75, 0.75, 0.78],
+                    id: 1,
+                }],
+            )?
+            .image();
+        crate::synthetic::panel::draw_contacts(&mut img, &cam, &pts);
+        tiles.push(img);
+    }
+    Ok(crate::synthetic::panel::compose(&tiles))
 }

@@ -110,6 +110,45 @@ impl Mesh {
             .collect()
     }
 
+    /// The number of connected components (faces joined through shared vertices, after merging
+    /// vertices at equal positions); 0 for a mesh without faces.
+    pub fn components(&self) -> usize {
+        let faces = self.welded_faces();
+        let n = faces
+            .iter()
+            .flatten()
+            .map(|&i| i as usize + 1)
+            .max()
+            .unwrap_or(0);
+        let mut parent: Vec<usize> = (0..n).collect();
+        fn root(p: &mut [usize], mut i: usize) -> usize {
+            while p[i] != i {
+                p[i] = p[p[i]];
+                i = p[i];
+            }
+            i
+        }
+        for t in &faces {
+            for k in 1..3 {
+                let (a, b) = (
+                    root(&mut parent, t[0] as usize),
+                    root(&mut parent, t[k] as usize),
+                );
+                if a != b {
+                    parent[a] = b;
+                }
+            }
+        }
+        let mut used = vec![false; n];
+        faces
+            .iter()
+            .flatten()
+            .for_each(|&i| used[i as usize] = true);
+        (0..n)
+            .filter(|&i| used[i] && root(&mut parent, i) == i)
+            .count()
+    }
+
     /// True when the mesh is closed and consistently oriented: after merging vertices at equal
     /// positions, every directed edge (a → b) occurs exactly once and its reverse (b → a) exactly
     /// once, and no face is degenerate in its indices.

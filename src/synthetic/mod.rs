@@ -682,6 +682,14 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
                 None => panel::blank(o.side),
             };
             tiles.push(zoom);
+            tiles.push(panel::mesh_view(
+                renderer,
+                &cam,
+                gt,
+                pick(GuidanceKind::None),
+                pick(GuidanceKind::Feature),
+                &contacts,
+            )?);
             let pp = dir.join(format!("panel_{}.png", c.name()));
             save_png(&panel::compose(&tiles), &pp)?;
             cinfo["panel"] = json!(pp.display().to_string());

@@ -1,10 +1,12 @@
-//! The per-object PNG panel: four `side × side` tiles in a row —
+//! The per-object PNG panel: five `side × side` tiles in a row —
 //! 1. the input image (occluder black);
 //! 2. the unguided prediction's error heatmap;
 //! 3. the feature-guided prediction's error heatmap;
 //! 4. a ×4 zoom (less when needed to fit the segment) around one contact (the first) on the feature-guided heatmap (the unguided one
 //!    when feature guidance was not run), with the segment from the contact to its nearest
-//!    predicted surface point (white; nearest point magenta).
+//!    predicted surface point (white; nearest point magenta);
+//! 5. the mesh view ([`mesh_view`]): the GT in gray with the unguided prediction in blue and the
+//!    feature-guided one in green, shaded, from the input camera, contacts as yellow crosses.
 //!
 //! A heatmap renders the prediction (GT frame) from the same camera and colours each pixel by the
 //! one-sided point-wise Chamfer distance of its surface point to the GT surface,
@@ -159,7 +161,41 @@ pub fn zoom_tile(heat: &Image8, cam: &Camera, pred: &Mesh, contact: Vec3) -> Res
     Ok(out)
 }
 
-/// Four tiles side by side → one `4·side × side` RGB image.
+/// The mesh view tile: `gt` (gray), `unguided` (blue) and `guided` (green), all in the GT frame,
+/// rendered opaque together from `cam` (where surfaces overlap the nearest shows: gray where the
+/// GT lies outside both predictions), with `contacts` as yellow crosses. Missing or empty
+/// predictions are left out.
+pub fn mesh_view(
+    renderer: &Renderer<'_>,
+    cam: &Camera,
+    gt: &Mesh,
+    unguided: Option<&Mesh>,
+    guided: Option<&Mesh>,
+    contacts: &[Vec3],
+) -> Result<Image8> {
+    let mut objects = vec![SceneObject {
+        mesh: gt,
+        colour: [0.62, 0.62, 0.62],
+        id: 1,
+    }];
+    for (m, colour, id) in [
+        (unguided, [0.15, 0.35, 0.95], 2),
+        (guided, [0.15, 0.8, 0.25], 3),
+    ] {
+        if let Some(m) = m.filter(|m| !m.faces.is_empty()) {
+            objects.push(SceneObject {
+                mesh: m,
+                colour,
+                id,
+            });
+        }
+    }
+    let mut img = renderer.render(cam, &objects)?.image();
+    draw_contacts(&mut img, cam, contacts);
+    Ok(img)
+}
+
+/// Tiles side by side → one `(number of tiles)·side × side` RGB image.
 pub fn compose(tiles: &[Image8]) -> Image8 {
     let side = tiles[0].height;
     let w = side * tiles.len();
