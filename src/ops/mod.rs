@@ -10,6 +10,7 @@ pub mod guidance;
 pub mod layout;
 pub mod matmul;
 pub mod norms;
+pub mod sparse;
 pub mod vmath;
 
 use crate::backend::{DType, TensorInfo};

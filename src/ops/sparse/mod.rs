@@ -1,0 +1,473 @@
+//! CPU reference of the sparse-tensor family of stage 2 (issue 17): coordinate sets, the
+//! neighbour index, the submanifold 3³ convolution (spconv `SubMConv3d` = TRELLIS `SparseConv3d`
+//! with stride 1) with its backward, spconv's kernel-size-1 conv, `SparseDownsample` (upstream's
+//! "mean", which counts the zero it starts from: [`Downsample::mean`]),
+//! `SparseUpsample` (nearest), `SparseSubdivide` and the per-sample GroupNorm. Facts:
+//! `shared/fixtures/upstream/stage2/README.md` §4 and §7.
+//!
+//! **Layout.** A sparse tensor is `coords [N, 4]` int32 `(b, x, y, z)` plus `feats [N, C]`
+//! row-major f32; rows are batch-contiguous (`b` non-decreasing), sites unique. Every op keeps
+//! its input's row order except where the resolution changes (downsampled sites are sorted by
+//! `(b, x, y, z)`, subdivided rows are parent-major).
+//!
+//! **Submanifold conv** (output sites = input sites, same order):
+//! `out[p] = bias + Σ_{a,b,c ∈ {0,1,2}} W[:, a, b, c, :] · x[p + (a−1, b−1, c−1)]`, summed over the
+//! active neighbours of the same sample only; `W` is `[Co, kx, ky, kz, Ci]` (spconv KRSC). It runs
+//! as a gather-GEMM: for each of the 27 offsets the neighbour rows are gathered into `[N, Ci]`
+//! (zeros where absent) and multiplied by that offset's `[Ci, Co]` slice of the weight.
+
+use super::matmul::gemm;
+use crate::{Error, Result};
+use std::collections::HashMap;
+use std::ops::Range;
+
+/// Marks an absent neighbour in [`Neighbours`].
+pub const NONE: u32 = u32::MAX;
+
+/// A validated coordinate set: batch-contiguous rows, unique sites, non-negative spatial coords.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SparseCoords {
+    pub coords: Vec<[i32; 4]>,
+    /// Rows of sample `b` (samples `0..=max b`; a sample without rows has an empty range).
+    pub ranges: Vec<Range<usize>>,
+}
+
+impl SparseCoords {
+    /// Check and index `coords` (`what` names the tensor in errors).
+    pub fn new(coords: Vec<[i32; 4]>, what: &str) -> Result<SparseCoords> {
+        let mut ranges: Vec<Range<usize>> = Vec::new();
+        let mut seen: HashMap<[i32; 4], usize> = HashMap::with_capacity(coords.len());
+        for (i, c) in coords.iter().enumerate() {
+            if c.iter().any(|&v| v < 0) {
+                return Err(Error::shape(
+                    what,
+                    format!("row {i}: coords {c:?} must be non-negative (b, x, y, z)"),
+                ));
+            }
+            let b = c[0] as usize;
+            if b + 1 < ranges.len() {
+                return Err(Error::shape(
+                    what,
+                    format!(
+                        "row {i}: batch index {b} after {}: rows must be batch-contiguous",
+                        ranges.len() - 1
+                    ),
+                ));
+            }
+            while ranges.len() <= b {
+                ranges.push(i..i);
+            }
+            ranges[b].end = i + 1;
+            if let Some(j) = seen.insert(*c, i) {
+                return Err(Error::shape(
+                    what,
+                    format!("rows {j} and {i} are the same site {c:?}"),
+                ));
+            }
+        }
+        Ok(SparseCoords { coords, ranges })
+    }
+
+    /// From an `[N, 4]` int32 tensor.
+    pub fn from_flat(flat: &[i32], what: &str) -> Result<SparseCoords> {
+        if flat.len() % 4 != 0 {
+            return Err(Error::shape(
+                what,
+                format!("{} values is not [N, 4]", flat.len()),
+            ));
+        }
+        SparseCoords::new(
+            flat.chunks(4).map(|c| [c[0], c[1], c[2], c[3]]).collect(),
+            what,
+        )
+    }
+
+    pub fn len(&self) -> usize {
+        self.coords.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.coords.is_empty()
+    }
+
+    /// Number of samples (max batch index + 1).
+    pub fn batch(&self) -> usize {
+        self.ranges.len()
+    }
+
+    /// The sample of each row.
+    pub fn sample_of_rows(&self) -> Vec<usize> {
+        self.coords.iter().map(|c| c[0] as usize).collect()
+    }
+}
+
+/// Per row, the rows of its 27 neighbours at offsets `(a−1, b−1, c−1)`, index `9a + 3b + c`
+/// ([`NONE`] where absent). Built once per coordinate set, shared by every conv at that level.
+#[derive(Clone, Debug)]
+pub struct Neighbours {
+    pub rows: Vec<[u32; 27]>,
+}
+
+impl Neighbours {
+    pub fn new(c: &SparseCoords) -> Neighbours {
+        let index: HashMap<[i32; 4], u32> = c
+            .coords
+            .iter()
+            .enumerate()
+            .map(|(i, p)| (*p, i as u32))
+            .collect();
+        let rows = c
+            .coords
+            .iter()
+            .map(|p| {
+                let mut r = [NONE; 27];
+                for (k, slot) in r.iter_mut().enumerate() {
+                    let q = [
+                        p[0],
+                        p[1] + (k / 9) as i32 - 1,
+                        p[2] + (k / 3 % 3) as i32 - 1,
+                        p[3] + (k % 3) as i32 - 1,
+                    ];
+                    *slot = index.get(&q).copied().unwrap_or(NONE);
+                }
+                r
+            })
+            .collect();
+        Neighbours { rows }
+    }
+}
+
+fn check_len(op: &str, what: &str, v: &[f32], want: usize) -> Result<()> {
+    if v.len() != want {
+        return Err(Error::shape(
+            op,
+            format!("{what} has {} values, expected {want}", v.len()),
+        ));
+    }
+    Ok(())
+}
+
+/// `W [Co, 27, Ci]` → per offset `[Ci, Co]` (`out[k][i·Co + o] = W[o, k, i]`).
+fn weight_per_offset(w: &[f32], co: usize, ci: usize) -> Vec<f32> {
+    let mut t = vec![0f32; 27 * ci * co];
+    for o in 0..co {
+        for k in 0..27 {
+            for i in 0..ci {
+                t[(k * ci + i) * co + o] = w[(o * 27 + k) * ci + i];
+            }
+        }
+    }
+    t
+}
+
+/// Rows `nb[p][k]` of `x [N, C]` gathered into `[N, C]` (zeros where absent).
+fn gather(x: &[f32], c: usize, nb: &Neighbours, k: usize) -> Vec<f32> {
+    let mut g = vec![0f32; nb.rows.len() * c];
+    for (p, r) in nb.rows.iter().enumerate() {
+        if r[k] != NONE {
+            let q = r[k] as usize;
+            g[p * c..(p + 1) * c].copy_from_slice(&x[q * c..(q + 1) * c]);
+        }
+    }
+    g
+}
+
+/// Submanifold 3³ conv (see the module docs): `x [N, Ci]`, `w [Co, 3, 3, 3, Ci]`, `bias [Co]`
+/// → `[N, Co]`.
+pub fn subm_conv3(
+    x: &[f32],
+    ci: usize,
+    w: &[f32],
+    bias: Option<&[f32]>,
+    co: usize,
+    nb: &Neighbours,
+) -> Result<Vec<f32>> {
+    let n = nb.rows.len();
+    check_len("subm_conv3", "x", x, n * ci)?;
+    check_len("subm_conv3", "weight", w, co * 27 * ci)?;
+    if let Some(b) = bias {
+        check_len("subm_conv3", "bias", b, co)?;
+    }
+    let wt = weight_per_offset(w, co, ci);
+    let mut out = vec![0f32; n * co];
+    if let Some(b) = bias {
+        out.chunks_mut(co).for_each(|r| r.copy_from_slice(b));
+    }
+    for k in 0..27 {
+        let g = gather(x, ci, nb, k);
+        gemm(
+            n,
+            co,
+            ci,
+            &g,
+            ci,
+            &wt[k * ci * co..(k + 1) * ci * co],
+            co,
+            &mut out,
+            co,
+            true,
+        );
+    }
+    Ok(out)
+}
+
+/// Backward of [`subm_conv3`]: `(dx [N, Ci], dw [Co, 3, 3, 3, Ci], db [Co])` from `dy [N, Co]`.
+/// `dx[q] += W_kᵀ·dy[p]` for every `q = nb[p][k]`; `dW[:, k, :] = Σ_p dy[p] ⊗ x[nb[p][k]]`.
+pub fn subm_conv3_backward(
+    dy: &[f32],
+    x: &[f32],
+    ci: usize,
+    w: &[f32],
+    co: usize,
+    nb: &Neighbours,
+) -> Result<(Vec<f32>, Vec<f32>, Vec<f32>)> {
+    let n = nb.rows.len();
+    check_len("subm_conv3_backward", "dy", dy, n * co)?;
+    check_len("subm_conv3_backward", "x", x, n * ci)?;
+    check_len("subm_conv3_backward", "weight", w, co * 27 * ci)?;
+    let dyt = super::matmul::transpose(dy, n, co);
+    let mut dx = vec![0f32; n * ci];
+    let mut dw = vec![0f32; co * 27 * ci];
+    for k in 0..27 {
+        // W_k as [Co, Ci] (row stride 27·Ci inside w)
+        let mut dg = vec![0f32; n * ci];
+        gemm(n, ci, co, dy, co, &w[k * ci..], 27 * ci, &mut dg, ci, false);
+        for (p, r) in nb.rows.iter().enumerate() {
+            if r[k] != NONE {
+                let q = r[k] as usize;
+                for (d, s) in dx[q * ci..(q + 1) * ci]
+                    .iter_mut()
+                    .zip(&dg[p * ci..(p + 1) * ci])
+                {
+                    *d += s;
+                }
+            }
+        }
+        let g = gather(x, ci, nb, k);
+        // dW_k [Co, Ci] = dyᵀ [Co, N] · G [N, Ci], written at row stride 27·Ci
+        gemm(
+            co,
+            ci,
+            n,
+            &dyt,
+            n,
+            &g,
+            ci,
+            &mut dw[k * ci..],
+            27 * ci,
+            false,
+        );
+    }
+    let mut db = vec![0f32; co];
+    for r in dy.chunks(co) {
+        db.iter_mut().zip(r).for_each(|(d, s)| *d += s);
+    }
+    Ok((dx, dw, db))
+}
+
+/// spconv's kernel-size-1 conv as the released models compute it: the `[Co, 1, 1, 1, Ci]` weight's
+/// memory read as a row-major `[Ci, Co]` matrix `M` (not transposed; spconv issue #450):
+/// `out = x·M + bias`, `x [N, Ci]` → `[N, Co]`.
+pub fn spconv_1x1(
+    x: &[f32],
+    ci: usize,
+    w: &[f32],
+    bias: Option<&[f32]>,
+    co: usize,
+) -> Result<Vec<f32>> {
+    let n = x.len() / ci.max(1);
+    check_len("spconv_1x1", "x", x, n * ci)?;
+    check_len("spconv_1x1", "weight", w, co * ci)?;
+    let mut out = vec![0f32; n * co];
+    if let Some(b) = bias {
+        check_len("spconv_1x1", "bias", b, co)?;
+        out.chunks_mut(co).for_each(|r| r.copy_from_slice(b));
+    }
+    gemm(n, co, ci, x, ci, w, co, &mut out, co, true);
+    Ok(out)
+}
+
+/// The coarse level of `SparseDownsample(factor)`: coarse sites = unique `(b, x/f, y/f, z/f)`
+/// sorted by `(b, x, y, z)`, each fine row's coarse row, and the fine rows per coarse site.
+#[derive(Clone, Debug)]
+pub struct Downsample {
+    pub coarse: SparseCoords,
+    pub parent: Vec<u32>,
+    pub counts: Vec<u32>,
+}
+
+impl Downsample {
+    pub fn new(fine: &SparseCoords, factor: i32) -> Result<Downsample> {
+        if factor < 1 {
+            return Err(Error::invalid(format!(
+                "sparse downsample: factor {factor} must be ≥ 1"
+            )));
+        }
+        let key = |c: &[i32; 4]| [c[0], c[1] / factor, c[2] / factor, c[3] / factor];
+        let mut sites: Vec<[i32; 4]> = fine.coords.iter().map(key).collect();
+        sites.sort_unstable();
+        sites.dedup();
+        let index: HashMap<[i32; 4], u32> = sites
+            .iter()
+            .enumerate()
+            .map(|(i, c)| (*c, i as u32))
+            .collect();
+        let parent: Vec<u32> = fine.coords.iter().map(|c| index[&key(c)]).collect();
+        let mut counts = vec![0u32; sites.len()];
+        parent.iter().for_each(|&p| counts[p as usize] += 1);
+        Ok(Downsample {
+            coarse: SparseCoords::new(sites, "sparse downsample")?,
+            parent,
+            counts,
+        })
+    }
+
+    /// Pool `x [N_fine, C]` onto the coarse sites as upstream does: `Σ x / (count + 1)`.
+    ///
+    /// Upstream (`trellis/modules/sparse/spatial.py`, `SparseDownsample`) calls
+    /// `torch.scatter_reduce(zeros, 0, idx, feats, reduce='mean')` with the default
+    /// `include_self=True`, so the zero each output row starts from is one of the averaged
+    /// values: a coarse site with `n` fine voxels gets their sum over `n + 1`, not their mean.
+    /// The released models were trained with it; the stage-2 fixtures' `info.h.input_blocks.1`
+    /// matches only this way (`tests/ops_cpu_sparse.rs`).
+    pub fn mean(&self, x: &[f32], c: usize) -> Result<Vec<f32>> {
+        check_len("sparse downsample", "x", x, self.parent.len() * c)?;
+        let mut out = vec![0f32; self.counts.len() * c];
+        for (f, &p) in self.parent.iter().enumerate() {
+            let p = p as usize;
+            for (o, v) in out[p * c..(p + 1) * c]
+                .iter_mut()
+                .zip(&x[f * c..(f + 1) * c])
+            {
+                *o += v;
+            }
+        }
+        for (p, &n) in self.counts.iter().enumerate() {
+            let s = 1.0 / (n + 1) as f32;
+            out[p * c..(p + 1) * c].iter_mut().for_each(|v| *v *= s);
+        }
+        Ok(out)
+    }
+
+    /// Backward of [`Downsample::mean`]: `dx[f] = dy[parent f] / (count + 1)`.
+    pub fn mean_backward(&self, dy: &[f32], c: usize) -> Result<Vec<f32>> {
+        check_len(
+            "sparse downsample backward",
+            "dy",
+            dy,
+            self.counts.len() * c,
+        )?;
+        let mut dx = vec![0f32; self.parent.len() * c];
+        for (f, &p) in self.parent.iter().enumerate() {
+            let p = p as usize;
+            let s = 1.0 / (self.counts[p] + 1) as f32;
+            for (d, v) in dx[f * c..(f + 1) * c]
+                .iter_mut()
+                .zip(&dy[p * c..(p + 1) * c])
+            {
+                *d = v * s;
+            }
+        }
+        Ok(dx)
+    }
+
+    /// `SparseUpsample` (nearest): each fine row takes its coarse parent's row, fine rows in
+    /// their original order.
+    pub fn upsample(&self, y: &[f32], c: usize) -> Result<Vec<f32>> {
+        check_len("sparse upsample", "x", y, self.counts.len() * c)?;
+        let mut out = vec![0f32; self.parent.len() * c];
+        for (f, &p) in self.parent.iter().enumerate() {
+            let p = p as usize;
+            out[f * c..(f + 1) * c].copy_from_slice(&y[p * c..(p + 1) * c]);
+        }
+        Ok(out)
+    }
+
+    /// Backward of [`Downsample::upsample`]: the fine rows' gradients summed per parent.
+    pub fn upsample_backward(&self, dy: &[f32], c: usize) -> Result<Vec<f32>> {
+        check_len("sparse upsample backward", "dy", dy, self.parent.len() * c)?;
+        let mut dx = vec![0f32; self.counts.len() * c];
+        for (f, &p) in self.parent.iter().enumerate() {
+            let p = p as usize;
+            for (d, v) in dx[p * c..(p + 1) * c]
+                .iter_mut()
+                .zip(&dy[f * c..(f + 1) * c])
+            {
+                *d += v;
+            }
+        }
+        Ok(dx)
+    }
+}
+
+/// `SparseSubdivide`: parent row `r` at `c` becomes rows `8r + k` at `2c + (dx, dy, dz)`,
+/// `k = 4·dx + 2·dy + dz`; features copied.
+pub fn subdivide(c: &SparseCoords, x: &[f32], ch: usize) -> Result<(SparseCoords, Vec<f32>)> {
+    check_len("sparse subdivide", "x", x, c.len() * ch)?;
+    let mut coords = Vec::with_capacity(8 * c.len());
+    let mut out = Vec::with_capacity(8 * x.len());
+    for (r, p) in c.coords.iter().enumerate() {
+        for k in 0..8i32 {
+            coords.push([
+                p[0],
+                2 * p[1] + k / 4,
+                2 * p[2] + k / 2 % 2,
+                2 * p[3] + k % 2,
+            ]);
+            out.extend_from_slice(&x[r * ch..(r + 1) * ch]);
+        }
+    }
+    Ok((SparseCoords::new(coords, "sparse subdivide")?, out))
+}
+
+/// GroupNorm over a sparse tensor with statistics per sample: for sample `b` and group `g`
+/// (`C / groups` consecutive channels), mean and variance over all its rows and the group's
+/// channels (biased, in f64), `y = (x − μ)/√(σ² + eps)·w + b`. `x [N, C]`.
+pub fn group_norm(
+    x: &[f32],
+    c: usize,
+    coords: &SparseCoords,
+    groups: usize,
+    w: Option<&[f32]>,
+    b: Option<&[f32]>,
+    eps: f32,
+) -> Result<Vec<f32>> {
+    check_len("sparse group_norm", "x", x, coords.len() * c)?;
+    if groups == 0 || c % groups != 0 {
+        return Err(Error::shape(
+            "sparse group_norm",
+            format!("{c} channels do not split into {groups} groups"),
+        ));
+    }
+    let cg = c / groups;
+    let mut out = vec![0f32; x.len()];
+    for r in &coords.ranges {
+        for g in 0..groups {
+            let (mut s, mut s2) = (0f64, 0f64);
+            for row in r.clone() {
+                for &v in &x[row * c + g * cg..row * c + (g + 1) * cg] {
+                    s += v as f64;
+                    s2 += v as f64 * v as f64;
+                }
+            }
+            let n = (r.len() * cg).max(1) as f64;
+            let mean = s / n;
+            let var = (s2 / n - mean * mean).max(0.0);
+            let inv = 1.0 / (var + eps as f64).sqrt();
+            for row in r.clone() {
+                for ch in g * cg..(g + 1) * cg {
+                    let i = row * c + ch;
+                    let mut y = ((x[i] as f64 - mean) * inv) as f32;
+                    if let Some(w) = w {
+                        y *= w[ch];
+                    }
+                    if let Some(b) = b {
+                        y += b[ch];
+                    }
+                    out[i] = y;
+                }
+            }
+        }
+    }
+    Ok(out)
+}
