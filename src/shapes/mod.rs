@@ -1,5 +1,6 @@
-//! Procedural household shapes for training data (issue 6): closed, outward-oriented triangle
-//! meshes of boxes, cartons, cylinders, cans, bottles, cups, bowls, ellipsoids, eggs and prisms
+//! Procedural household shapes for training data (issues 6, 15): closed, outward-oriented triangle
+//! meshes of boxes, cartons, cylinders, cans, bottles, cups, bowls, ellipsoids, eggs, prisms,
+//! jars, fruit, pouches and squeeze tubes ([`groceries`])
 //! with seeded random proportions, posed upright (Z up) with a random turn about Z and fitted to
 //! the models' unit frame; their solid occupancy on the sparse-structure grid ([`occupancy`]);
 //! random image occluders ([`occluders`]); and a plausible colour per object.
@@ -8,11 +9,12 @@
 //! mesh's axis-aligned box is centred at the origin and its longest side scaled to a length drawn
 //! from [`ShapeParams::side_range`] (≤ 1), so the mesh lies in [-0.5, 0.5]³.
 //!
-//! Family constructors ([`boxes`], [`lathed`]) build in their own units, standing on `z = 0` and
+//! Family constructors ([`boxes`], [`lathed`], [`groceries`]) build in their own units, standing on `z = 0` and
 //! centred on the Z axis; [`random_raw`] draws their dimensions, [`place`] poses and fits.
 
 pub mod boxes;
 pub mod build;
+pub mod groceries;
 pub mod lathed;
 pub mod occluders;
 pub mod occupancy;
@@ -52,10 +54,18 @@ pub enum ShapeKind {
     Egg,
     TriPrism,
     HexPrism,
+    /// A jar with a shoulder and a lid.
+    Jar,
+    /// Fruit and vegetables: round, two-lobed (pear), pointed (lemon) or dimpled (apple).
+    Fruit,
+    /// A squared-off flat pouch standing upright.
+    Pouch,
+    /// A squeeze tube standing on its cap, flattening towards the top.
+    Tube,
 }
 
 impl ShapeKind {
-    pub const ALL: [ShapeKind; 11] = [
+    pub const ALL: [ShapeKind; 15] = [
         ShapeKind::Box,
         ShapeKind::Carton,
         ShapeKind::Cylinder,
@@ -67,6 +77,10 @@ impl ShapeKind {
         ShapeKind::Egg,
         ShapeKind::TriPrism,
         ShapeKind::HexPrism,
+        ShapeKind::Jar,
+        ShapeKind::Fruit,
+        ShapeKind::Pouch,
+        ShapeKind::Tube,
     ];
 
     /// Lower-case name (`box`, `carton`, …, `tri_prism`, `hex_prism`).
@@ -83,6 +97,10 @@ impl ShapeKind {
             ShapeKind::Egg => "egg",
             ShapeKind::TriPrism => "tri_prism",
             ShapeKind::HexPrism => "hex_prism",
+            ShapeKind::Jar => "jar",
+            ShapeKind::Fruit => "fruit",
+            ShapeKind::Pouch => "pouch",
+            ShapeKind::Tube => "tube",
         }
     }
 
@@ -254,6 +272,57 @@ pub fn random_raw(rng: &mut Rng, kind: ShapeKind, segments: usize) -> Result<Mes
         ShapeKind::Egg => egg(u(rng, 0.65, 0.8), 1.0, u(rng, 0.1, 0.25), segments),
         ShapeKind::TriPrism => prism(3, 1.0, u(rng, 0.3, 2.5)),
         ShapeKind::HexPrism => prism(6, 1.0, u(rng, 0.2, 2.5)),
+        ShapeKind::Jar => {
+            let radius = u(rng, 0.3, 0.55);
+            let shoulder = radius * u(rng, 0.1, 0.3);
+            let mouth = radius - shoulder;
+            groceries::jar(
+                radius,
+                u(rng, 0.5, 1.0),
+                shoulder,
+                mouth + (radius - mouth) * u(rng, 0.3, 0.9),
+                u(rng, 0.08, 0.2),
+                segments,
+            )
+        }
+        ShapeKind::Fruit => {
+            let (lobes, pointed, dimple) = match rng.below(4) {
+                // round: orange, tomato, melon
+                0 => (vec![(u(rng, 0.45, 0.6), 0.5, 0.5)], 0.0, 0.0),
+                // apple: round, dimpled
+                1 => (vec![(u(rng, 0.5, 0.6), 0.5, 0.5)], 0.0, u(rng, 0.04, 0.1)),
+                // pear / gourd: a big low lobe and a small high one
+                2 => (
+                    vec![
+                        (u(rng, 0.3, 0.4), 0.32, 0.32),
+                        (u(rng, 0.15, 0.25), 0.72, 0.28),
+                    ],
+                    0.0,
+                    u(rng, 0.0, 0.03),
+                ),
+                // lemon / pepper-like: pointed ends
+                _ => (vec![(u(rng, 0.3, 0.45), 0.5, 0.5)], u(rng, 0.3, 0.7), 0.0),
+            };
+            groceries::fruit(&lobes, pointed, dimple, segments)
+        }
+        ShapeKind::Pouch => groceries::pouch(
+            u(rng, 0.3, 0.5),
+            u(rng, 0.06, 0.15),
+            u(rng, 0.4, 0.6),
+            u(rng, 0.3, 0.7),
+            segments,
+        ),
+        ShapeKind::Tube => {
+            let radius = u(rng, 0.1, 0.18);
+            groceries::tube(
+                radius,
+                u(rng, 0.7, 1.0),
+                u(rng, 0.5, 0.9),
+                radius * u(rng, 0.4, 0.7),
+                u(rng, 0.05, 0.1),
+                segments,
+            )
+        }
     }
 }
 
@@ -339,6 +408,10 @@ pub fn household_colour(rng: &mut Rng, kind: ShapeKind) -> [f32; 3] {
         ShapeKind::Egg => &[WHITE, BROWN_EGG, BEIGE],
         ShapeKind::TriPrism => &[YELLOW, CARDBOARD, WOOD, RED],
         ShapeKind::HexPrism => &[WOOD, YELLOW, SILVER, GREEN, BLUE],
+        ShapeKind::Jar => &[CLEAR_BLUE, AMBER, WHITE, TERRACOTTA, GLASS_GREEN],
+        ShapeKind::Fruit => &[ORANGE, RED, GREEN, YELLOW, PURPLE, BROWN_EGG],
+        ShapeKind::Pouch => &[SILVER, RED, BLUE, GREEN, YELLOW, WHITE, BLACK],
+        ShapeKind::Tube => &[WHITE, RED, BLUE, SILVER, GREEN],
     };
     let base = palette[rng.below(palette.len())];
     let bright = uniform(rng, 0.85, 1.1);
