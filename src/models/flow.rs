@@ -253,13 +253,29 @@ pub struct FlowModel<B: Backend> {
     pub cfg: FlowConfig,
     t_mlp0: Linear<B>,
     t_mlp2: Linear<B>,
-    pos_emb: B::Tensor,
+    /// The fixed position-embedding buffer (`None` when the blocks are loaded for another token
+    /// layout: [`FlowModel::load_blocks`]).
+    pos_emb: Option<B::Tensor>,
     input_layer: Linear<B>,
     out_layer: Linear<B>,
     blocks: Vec<Block<B>>,
     /// Whether [`prepare_cond`](Self::prepare_cond) caches the per-block cross-attention keys
     /// and values (default: when they take at most 256 MiB).
     pub cache_cond_kv: bool,
+}
+
+/// [`FlowModel::forward_tokens`]' result: the last block's output and the tapped outputs.
+pub type TokensOut<B> = (<B as Backend>::Tensor, Vec<Option<<B as Backend>::Tensor>>);
+
+/// What [`FlowModel::run_blocks`] hands back: the last block's output, the tapped outputs and,
+/// when recording, the block inputs and modulations the backward needs.
+struct BlockRun<B: Backend> {
+    h: B::Tensor,
+    block_out: Vec<Option<B::Tensor>>,
+    block_in: Vec<B::Tensor>,
+    mods: Vec<Mods<B>>,
+    temb: B::Tensor,
+    temb_act: B::Tensor,
 }
 
 /// Bytes of cached cross-attention keys + values below which they are cached by default.
@@ -279,6 +295,19 @@ impl<B: Backend> FlowModel<B> {
                 ))
             }
         };
+        Self::load_parts(be, ck, cfg, true)
+    }
+
+    /// The timestep embedder, the transformer blocks and `input_layer` / `out_layer` of a
+    /// checkpoint whose other parts lay the tokens out differently (stage 2's SLat flow:
+    /// [`crate::models::slat_flow`]), read under the same keys; `cfg` gives the blocks' widths,
+    /// heads and condition layout (its resolution is not used). No `pos_emb` is read: only
+    /// [`FlowModel::forward_tokens`] runs such a model.
+    pub fn load_blocks(be: &B, ck: &Checkpoint, cfg: FlowConfig) -> Result<Self> {
+        Self::load_parts(be, ck, cfg, false)
+    }
+
+    fn load_parts(be: &B, ck: &Checkpoint, cfg: FlowConfig, pos_emb: bool) -> Result<Self> {
         let mut blocks = Vec::with_capacity(cfg.num_blocks);
         for i in 0..cfg.num_blocks {
             let p = format!("blocks.{i}");
@@ -319,7 +348,11 @@ impl<B: Backend> FlowModel<B> {
         Ok(FlowModel {
             t_mlp0: Linear::load(be, ck, "t_embedder.mlp.0", true)?,
             t_mlp2: Linear::load(be, ck, "t_embedder.mlp.2", true)?,
-            pos_emb: load_tensor(be, ck, "pos_emb")?,
+            pos_emb: if pos_emb {
+                Some(load_tensor(be, ck, "pos_emb")?)
+            } else {
+                None
+            },
             input_layer: Linear::load(be, ck, "input_layer", true)?,
             out_layer: Linear::load(be, ck, "out_layer", true)?,
             cache_cond_kv: {
@@ -937,7 +970,74 @@ impl<B: Backend> FlowModel<B> {
             )));
         }
         let xt = be.transpose_last2(&be.reshape(x, &[b, cin, n])?)?;
-        let mut h = be.add(&self.input_layer.fwd(be, &xt)?, &self.pos_emb)?;
+        let pos_emb = self.pos_emb.as_ref().ok_or_else(|| {
+            Error::invalid("flow forward: these blocks were loaded without a position embedding")
+        })?;
+        let h = be.add(&self.input_layer.fwd(be, &xt)?, pos_emb)?;
+        let run = self.run_blocks(be, h, t, cond, neg, taps, record)?;
+        let v = self.head(be, &run.h, b)?;
+        let tape = record.then(|| FlowTape {
+            block_in: run.block_in,
+            h_final: run.h,
+            mods: run.mods,
+            batch: b,
+            xt,
+            t: t.to_vec(),
+            temb: run.temb,
+            temb_act: run.temb_act,
+        });
+        Ok(FlowOutput {
+            v,
+            block_out: run.block_out,
+            tape,
+        })
+    }
+
+    /// The transformer part alone, forward only: `h [B, N, model_channels]` (embedded tokens of
+    /// any count N) through every block with timesteps `t` (×1000) and `cond`; returns the last
+    /// block's output and the `taps` outputs. Stage 2's SLat flow runs its sparse token sets
+    /// through this, one sample at a time.
+    pub fn forward_tokens(
+        &self,
+        be: &B,
+        h: &B::Tensor,
+        t: &[f32],
+        cond: &PreparedCond<B>,
+        taps: &[usize],
+    ) -> Result<TokensOut<B>> {
+        let s = h.shape();
+        let c = self.cfg.model_channels;
+        if s.len() != 3 || s[2] != c || s[0] != t.len() || s[0] != cond.batch {
+            return Err(Error::shape(
+                "flow forward_tokens",
+                format!(
+                    "h has shape {s:?}, expected [B, N, {c}] with B = {} timesteps = condition batch {}",
+                    t.len(),
+                    cond.batch
+                ),
+            ));
+        }
+        if let Some(&bad) = taps.iter().find(|&&i| i >= self.cfg.num_blocks) {
+            return Err(Error::invalid(format!(
+                "tap block {bad} out of range (model has {} blocks)",
+                self.cfg.num_blocks
+            )));
+        }
+        let run = self.run_blocks(be, h.clone(), t, cond, None, taps, false)?;
+        Ok((run.h, run.block_out))
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn run_blocks(
+        &self,
+        be: &B,
+        mut h: B::Tensor,
+        t: &[f32],
+        cond: &PreparedCond<B>,
+        neg: Option<&PreparedCond<B>>,
+        taps: &[usize],
+        record: bool,
+    ) -> Result<BlockRun<B>> {
         let temb = self.t_embed(be, t)?;
         let temb_act = be.act(Act::Silu, &temb)?;
         let mut block_out = vec![None; self.cfg.num_blocks];
@@ -957,18 +1057,14 @@ impl<B: Backend> FlowModel<B> {
                 mods.push(m);
             }
         }
-        let v = self.head(be, &h, b)?;
-        let tape = record.then(|| FlowTape {
+        Ok(BlockRun {
+            h,
+            block_out,
             block_in,
-            h_final: h,
             mods,
-            batch: b,
-            xt,
-            t: t.to_vec(),
             temb,
             temb_act,
-        });
-        Ok(FlowOutput { v, block_out, tape })
+        })
     }
 
     fn t_embed(&self, be: &B, t: &[f32]) -> Result<B::Tensor> {

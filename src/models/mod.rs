@@ -8,6 +8,7 @@
 pub mod dinov2;
 pub mod flow;
 pub mod random;
+pub mod slat_flow;
 pub mod vae;
 
 use crate::backend::{Backend, TensorInfo};

@@ -70,7 +70,7 @@ impl SparseCoords {
 
     /// From an `[N, 4]` int32 tensor.
     pub fn from_flat(flat: &[i32], what: &str) -> Result<SparseCoords> {
-        if flat.len() % 4 != 0 {
+        if !flat.len().is_multiple_of(4) {
             return Err(Error::shape(
                 what,
                 format!("{} values is not [N, 4]", flat.len()),
@@ -433,7 +433,7 @@ pub fn group_norm(
     eps: f32,
 ) -> Result<Vec<f32>> {
     check_len("sparse group_norm", "x", x, coords.len() * c)?;
-    if groups == 0 || c % groups != 0 {
+    if groups == 0 || !c.is_multiple_of(groups) {
         return Err(Error::shape(
             "sparse group_norm",
             format!("{c} channels do not split into {groups} groups"),
