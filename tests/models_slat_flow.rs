@@ -103,3 +103,76 @@ fn a_mismatched_slat_checkpoint_is_refused_before_loading() {
         "{e}"
     );
 }
+
+/// The stage-2 sampler as `sample_slat` runs it: 5 steps, the released CFG settings (TRELLIS
+/// cfg 5, Amodal3R cfg 3 via `inference.py`), the zero negative condition, de-normalisation.
+fn sampler_case(model: &str, case: &str, cfg_strength: f64) {
+    use contactgen::flow::slat::{sample_slat, SLAT_MEAN, SLAT_STD};
+    use contactgen::flow::SamplerParams;
+    let dir = common::fixture("stage2");
+    let m = SLatFlowModel::open(&CpuBackend, &dir.join(model)).unwrap();
+    let inp = SafeTensors::open(&dir.join(format!("{case}.in.safetensors"))).unwrap();
+    let exp = SafeTensors::open(&dir.join(format!("{case}.expected.safetensors"))).unwrap();
+    let flat: Vec<i32> = inp
+        .to_f64("coords")
+        .unwrap()
+        .iter()
+        .map(|&v| v as i32)
+        .collect();
+    let coords = SparseCoords::from_flat(&flat, "coords").unwrap();
+    let cond = inp.tensor("cond").unwrap();
+    let params = SamplerParams {
+        steps: 5,
+        cfg_strength,
+        ..SamplerParams::amodal3r()
+    };
+    let s = sample_slat(
+        &CpuBackend,
+        &m,
+        &coords,
+        &cond.to_f32(),
+        cond.shape,
+        &inp.tensor("noise").unwrap().to_f32(),
+        &params,
+        (&SLAT_MEAN, &SLAT_STD),
+    )
+    .unwrap();
+    let t_seq = exp.to_f64("t_seq").unwrap();
+    let model_t = exp.tensor("model_t").unwrap().to_f32();
+    let cfg = exp.to_f64("cfg_applied").unwrap();
+    for (k, st) in s.steps.iter().enumerate() {
+        assert!((st.t - t_seq[k]).abs() < 1e-12, "t_{k}");
+        assert_eq!(st.model_t, model_t[k], "model_t {k}");
+        assert_eq!(st.cfg, cfg[k] == 1.0, "cfg at step {k}");
+        for (name, got) in [
+            ("x_step", &st.x),
+            ("pred_x0", &st.pred_x0),
+            ("info.v_hat", &st.v_hat),
+        ] {
+            let want = exp.tensor(&format!("{name}.{k}")).unwrap().to_f32();
+            common::assert_close(&format!("{case} {name}.{k}"), got, &want, 5e-4);
+        }
+    }
+    common::assert_close(
+        &format!("{case} x0"),
+        &s.x0,
+        &exp.tensor("x0").unwrap().to_f32(),
+        5e-4,
+    );
+    let want = exp.tensor("slat").unwrap().to_f32();
+    eprintln!(
+        "{case}: slat normalised error {:.2e}",
+        common::norm_err(&s.slat, &want).0
+    );
+    common::assert_close(&format!("{case} slat"), &s.slat, &want, 5e-4);
+}
+
+#[test]
+fn trellis_slat_sampler_matches_upstream() {
+    sampler_case("tiny_slat_flow", "tiny_slat_sampler", 5.0);
+}
+
+#[test]
+fn amodal_slat_sampler_matches_upstream() {
+    sampler_case("tiny_amodal_slat_flow", "tiny_amodal_slat_sampler", 3.0);
+}

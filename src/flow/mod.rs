@@ -13,6 +13,7 @@
 //! and repeated; the last repetition's x_{t'} is kept.
 
 pub mod rng;
+pub mod slat;
 
 use crate::backend::{Backend, TensorInfo};
 use crate::models::flow::{FlowModel, FlowOutput, PreparedCond};
