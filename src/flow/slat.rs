@@ -18,26 +18,29 @@ use crate::models::slat_flow::SLatFlowModel;
 use crate::ops::sparse::SparseCoords;
 use crate::{Error, Result};
 
-/// TRELLIS's `slat_normalization` (also Amodal3R's; `shared/reference/trellis-stage1.md`).
+/// TRELLIS's `slat_normalization` (also Amodal3R's; `shared/reference/trellis-stage1.md`), with
+/// the digits of the released `pipeline.json` (each the float64 spelling of an f32 value).
+#[allow(clippy::excessive_precision)]
 pub const SLAT_MEAN: [f32; 8] = [
-    -2.168_754_6,
-    -0.004_347_046_4,
-    -0.133_523_49,
-    -0.084_180_73,
-    -0.527_120_65,
-    0.723_868_9,
-    -1.141_445,
-    1.203_936_3,
+    -2.1687545776367188,
+    -0.004347046371549368,
+    -0.13352349400520325,
+    -0.08418072760105133,
+    -0.5271206498146057,
+    0.7238689064979553,
+    -1.1414450407028198,
+    1.2039363384246826,
 ];
+#[allow(clippy::excessive_precision)]
 pub const SLAT_STD: [f32; 8] = [
-    2.377_650_7,
-    2.386_378_3,
-    2.124_418,
-    2.174_855_2,
-    2.663_944_7,
-    2.371_192_2,
-    2.621_744_6,
-    2.684_523_1,
+    2.377650737762451,
+    2.386378288269043,
+    2.124418020248413,
+    2.1748552322387695,
+    2.663944721221924,
+    2.371192216873169,
+    2.6217446327209473,
+    2.684523105621338,
 ];
 
 /// One step's record.
