@@ -176,3 +176,59 @@ fn trellis_slat_sampler_matches_upstream() {
 fn amodal_slat_sampler_matches_upstream() {
     sampler_case("tiny_amodal_slat_flow", "tiny_amodal_slat_sampler", 3.0);
 }
+
+#[test]
+fn mesh_decoder_matches_upstream() {
+    use contactgen::models::slat_mesh_decoder::{swin_windows, SLatMeshDecoder};
+    let dir = common::fixture("stage2");
+    let m = SLatMeshDecoder::open(&dir.join("tiny_mesh_dec")).unwrap();
+    let inp = SafeTensors::open(&dir.join("tiny_mesh_dec.in.safetensors")).unwrap();
+    let exp = SafeTensors::open(&dir.join("tiny_mesh_dec.expected.safetensors")).unwrap();
+    let ints = |st: &SafeTensors, k: &str| -> Vec<i32> {
+        st.to_f64(k).unwrap().iter().map(|&v| v as i32).collect()
+    };
+    let coords = SparseCoords::from_flat(&ints(&inp, "coords"), "coords").unwrap();
+    // the swin windows: sizes in upstream's window order, and each voxel's window
+    for i in 0..2usize {
+        let w = swin_windows(&coords, 8, 4 * (i % 2));
+        let sizes: Vec<i32> = w.iter().map(|r| r.len() as i32).collect();
+        assert_eq!(
+            sizes,
+            ints(&exp, &format!("info.window_seq_lens.{i}")),
+            "block {i} windows"
+        );
+        let mut id = vec![0i32; coords.len()];
+        for (k, rows) in w.iter().enumerate() {
+            rows.iter().for_each(|&r| id[r] = k as i32);
+        }
+        assert_eq!(
+            id,
+            ints(&exp, &format!("info.window_id.{i}")),
+            "block {i} window ids"
+        );
+    }
+    let out = m
+        .forward(&coords, &inp.tensor("x").unwrap().to_f32())
+        .unwrap();
+    for (i, b) in out.block_out.iter().enumerate() {
+        let want = exp.tensor(&format!("block_out.{i}")).unwrap().to_f32();
+        common::assert_close(&format!("mesh decoder block_out.{i}"), b, &want, TOL);
+    }
+    let want = exp.tensor("info.h.upsample.0").unwrap().to_f32();
+    common::assert_close("mesh decoder upsample.0", &out.upsample0, &want, TOL);
+    assert_eq!(
+        out.coords
+            .coords
+            .iter()
+            .flatten()
+            .copied()
+            .collect::<Vec<i32>>(),
+        ints(&exp, "out_coords")
+    );
+    let want = exp.tensor("out_feats").unwrap().to_f32();
+    eprintln!(
+        "mesh decoder: out_feats normalised error {:.2e}",
+        common::norm_err(&out.feats, &want).0
+    );
+    common::assert_close("mesh decoder out_feats", &out.feats, &want, TOL);
+}

@@ -9,6 +9,7 @@ pub mod dinov2;
 pub mod flow;
 pub mod random;
 pub mod slat_flow;
+pub mod slat_mesh_decoder;
 pub mod vae;
 
 use crate::backend::{Backend, TensorInfo};

@@ -1,0 +1,420 @@
+//! Stage 2's mesh decoder (issue 17): TRELLIS `SLatMeshDecoder` (Amodal3R ships the same class),
+//! forward on the CPU reference path up to the raw per-voxel features the mesh extractor reads
+//! (facts: `shared/fixtures/upstream/stage2/README.md` §4.3, §7.3–7.4, read against
+//! `trellis/models/structured_latent_vae/decoder_mesh.py`).
+//!
+//! For a sparse latent `x` (`coords [N, 4]` at `resolution`, `feats [N, latent]`):
+//! ```text
+//! h = input_layer(x) + APE(coords)                                  [N, C]
+//! per block i (shift s = (window/2)·(i mod 2)):
+//!   h += to_out(swin_attn(to_qkv(LN(h))))        windows ⌊(c + s)/window⌋ per axis and sample
+//!   h += mlp.2(GELU_tanh(mlp.0(LN(h))))          LN: eps 1e-6, no affine
+//! per upsample block (C → C/4, then C/4 → C/8):
+//!   a = SiLU(GN₃₂(h)); a, h ← subdivide(a), subdivide(h)
+//!   h = conv₂(SiLU(GN₃₂(conv₁(a)))) + skip(h)    GN: 32 groups, affine, eps 1e-5, per sample;
+//!                                                skip: spconv 1×1 (weight memory read [Ci, Co])
+//! out_feats = out_layer(h)                                          [64·N, 101] at 4·resolution
+//! ```
+//! Rows after the two subdivisions are parent-major (`64r + 8k₁ + k₂`).
+
+use crate::ops::attention::{attention, AttnDims};
+use crate::ops::elementwise::act;
+use crate::ops::matmul::linear;
+use crate::ops::norms::layer_norm;
+use crate::ops::sparse::{group_norm, spconv_1x1, subdivide, subm_conv3, Neighbours, SparseCoords};
+use crate::weights::layout::Expected;
+use crate::weights::safetensors::{FileDType, SafeTensors};
+use crate::weights::{check_layout, checkpoint_paths};
+use crate::{backend::Act, Error, Result};
+use serde_json::Value;
+use std::collections::BTreeMap;
+use std::path::Path;
+
+pub const MESH_DECODER_CLASS: &str = "SLatMeshDecoder";
+
+/// `SLatMeshDecoder` arguments.
+#[derive(Clone, Debug, PartialEq)]
+pub struct MeshDecoderConfig {
+    pub resolution: usize,
+    pub model_channels: usize,
+    pub latent_channels: usize,
+    pub num_blocks: usize,
+    pub num_heads: usize,
+    pub mlp_ratio: f64,
+    pub window_size: usize,
+    pub use_fp16: bool,
+    pub use_color: bool,
+}
+
+impl MeshDecoderConfig {
+    /// Parse `{"name", "args"}` (`path` for messages).
+    pub fn from_json(path: &Path, v: &Value) -> Result<MeshDecoderConfig> {
+        let fe = |m: String| Error::format(path, m);
+        if v["name"].as_str() != Some(MESH_DECODER_CLASS) {
+            return Err(fe(format!(
+                "model class {:?} is not {MESH_DECODER_CLASS}",
+                v["name"]
+            )));
+        }
+        let args = v["args"]
+            .as_object()
+            .ok_or_else(|| fe("model config has no \"args\" object".into()))?;
+        let known = [
+            "resolution",
+            "model_channels",
+            "latent_channels",
+            "num_blocks",
+            "num_heads",
+            "num_head_channels",
+            "mlp_ratio",
+            "attn_mode",
+            "window_size",
+            "pe_mode",
+            "use_fp16",
+            "use_checkpoint",
+            "qk_rms_norm",
+            "representation_config",
+        ];
+        if let Some(k) = args.keys().find(|k| !known.contains(&k.as_str())) {
+            return Err(fe(format!("{MESH_DECODER_CLASS}: unknown argument {k:?}")));
+        }
+        let u = |k: &str, d: Option<usize>| -> Result<usize> {
+            match args.get(k) {
+                Some(x) => x.as_u64().map(|x| x as usize).ok_or_else(|| {
+                    fe(format!(
+                        "{MESH_DECODER_CLASS}: {k} must be a non-negative integer"
+                    ))
+                }),
+                None => {
+                    d.ok_or_else(|| fe(format!("{MESH_DECODER_CLASS}: missing argument {k:?}")))
+                }
+            }
+        };
+        let s = |k: &str, d: &str| {
+            args.get(k)
+                .and_then(|x| x.as_str())
+                .unwrap_or(d)
+                .to_string()
+        };
+        if s("attn_mode", "swin") != "swin"
+            || s("pe_mode", "ape") != "ape"
+            || args
+                .get("qk_rms_norm")
+                .and_then(|x| x.as_bool())
+                .unwrap_or(false)
+        {
+            return Err(fe(format!(
+                "{MESH_DECODER_CLASS}: only attn_mode \"swin\", pe_mode \"ape\" and qk_rms_norm false are supported (the released settings)"
+            )));
+        }
+        let c = u("model_channels", None)?;
+        let num_heads = match args.get("num_heads") {
+            Some(_) => u("num_heads", None)?,
+            None => c / u("num_head_channels", Some(64))?.max(1),
+        };
+        let cfg = MeshDecoderConfig {
+            resolution: u("resolution", None)?,
+            model_channels: c,
+            latent_channels: u("latent_channels", None)?,
+            num_blocks: u("num_blocks", None)?,
+            num_heads,
+            mlp_ratio: args
+                .get("mlp_ratio")
+                .and_then(|x| x.as_f64())
+                .unwrap_or(4.0),
+            window_size: u("window_size", Some(8))?,
+            use_fp16: args
+                .get("use_fp16")
+                .and_then(|x| x.as_bool())
+                .unwrap_or(false),
+            use_color: args
+                .get("representation_config")
+                .and_then(|r| r.get("use_color"))
+                .and_then(|x| x.as_bool())
+                .unwrap_or(false),
+        };
+        if num_heads == 0
+            || !c.is_multiple_of(num_heads)
+            || !c.is_multiple_of(256)
+            || cfg.window_size == 0
+        {
+            return Err(fe(format!(
+                "{MESH_DECODER_CLASS}: model_channels {c} must split into {num_heads} heads and be a multiple of 256 (its GroupNorm32 layers need C/8 divisible by 32), window_size > 0"
+            )));
+        }
+        Ok(cfg)
+    }
+
+    /// Output channels: sdf 8 + deform 24 + weights 21 (+ colour 48).
+    pub fn out_channels(&self) -> usize {
+        if self.use_color {
+            101
+        } else {
+            53
+        }
+    }
+
+    fn mlp_hidden(&self) -> usize {
+        (self.model_channels as f64 * self.mlp_ratio) as usize
+    }
+
+    /// Every key, shape and dtype (README §4.3).
+    pub fn expected(&self) -> Vec<Expected> {
+        use FileDType::{F16, F32};
+        let c = self.model_channels;
+        let hdt = if self.use_fp16 { F16 } else { F32 };
+        let mut l = Vec::new();
+        let mut push = |k: String, s: &[usize], d: FileDType| {
+            l.push(Expected {
+                key: k,
+                shape: s.to_vec(),
+                dtype: d,
+            })
+        };
+        push("input_layer.weight".into(), &[c, self.latent_channels], F32);
+        push("input_layer.bias".into(), &[c], F32);
+        for i in 0..self.num_blocks {
+            for (k, o, inp) in [
+                ("attn.to_qkv", 3 * c, c),
+                ("attn.to_out", c, c),
+                ("mlp.mlp.0", self.mlp_hidden(), c),
+                ("mlp.mlp.2", c, self.mlp_hidden()),
+            ] {
+                push(format!("blocks.{i}.{k}.weight"), &[o, inp], hdt);
+                push(format!("blocks.{i}.{k}.bias"), &[o], hdt);
+            }
+        }
+        for (u, ci, co) in [(0, c, c / 4), (1, c / 4, c / 8)] {
+            let p = format!("upsample.{u}");
+            push(format!("{p}.act_layers.0.weight"), &[ci], F32);
+            push(format!("{p}.act_layers.0.bias"), &[ci], F32);
+            push(
+                format!("{p}.out_layers.0.conv.weight"),
+                &[co, 3, 3, 3, ci],
+                hdt,
+            );
+            push(format!("{p}.out_layers.0.conv.bias"), &[co], hdt);
+            push(format!("{p}.out_layers.1.weight"), &[co], F32);
+            push(format!("{p}.out_layers.1.bias"), &[co], F32);
+            push(
+                format!("{p}.out_layers.3.conv.weight"),
+                &[co, 3, 3, 3, co],
+                hdt,
+            );
+            push(format!("{p}.out_layers.3.conv.bias"), &[co], hdt);
+            push(
+                format!("{p}.skip_connection.conv.weight"),
+                &[co, 1, 1, 1, ci],
+                hdt,
+            );
+            push(format!("{p}.skip_connection.conv.bias"), &[co], hdt);
+        }
+        push(
+            "out_layer.weight".into(),
+            &[self.out_channels(), c / 8],
+            F32,
+        );
+        push("out_layer.bias".into(), &[self.out_channels()], F32);
+        l
+    }
+}
+
+/// The decoder's output.
+pub struct MeshDecoderOutput {
+    /// Sites at `4·resolution`, parent-major.
+    pub coords: SparseCoords,
+    /// `[N_out, out_channels]` raw features (before the extractor's sdf bias).
+    pub feats: Vec<f32>,
+    /// Per transformer block, `[N, C]` in input row order.
+    pub block_out: Vec<Vec<f32>>,
+    /// The first subdivide block's output `[8N, C/4]`.
+    pub upsample0: Vec<f32>,
+}
+
+/// A loaded mesh decoder (weights as f32 on the host).
+pub struct SLatMeshDecoder {
+    pub cfg: MeshDecoderConfig,
+    w: BTreeMap<String, Vec<f32>>,
+}
+
+/// The windows of one swin block: per non-empty window (in increasing window-code order) its
+/// rows. Code = `b·Wx·Wy·Wz + wx·Wy·Wz + wy·Wz + wz`, `w = ⌊(c + shift)/window⌋`, `W_* =
+/// ⌈(max shifted coord + 1)/window⌉` over the whole batch.
+pub fn swin_windows(coords: &SparseCoords, window: usize, shift: usize) -> Vec<Vec<usize>> {
+    let (win, sh) = (window as i64, shift as i64);
+    let mut dims = [1i64; 3];
+    for c in &coords.coords {
+        for a in 0..3 {
+            dims[a] = dims[a].max((c[a + 1] as i64 + sh + 1 + win - 1) / win);
+        }
+    }
+    let mut by_code: BTreeMap<i64, Vec<usize>> = BTreeMap::new();
+    for (r, c) in coords.coords.iter().enumerate() {
+        let w: Vec<i64> = (0..3).map(|a| (c[a + 1] as i64 + sh) / win).collect();
+        let code = ((c[0] as i64 * dims[0] + w[0]) * dims[1] + w[1]) * dims[2] + w[2];
+        by_code.entry(code).or_default().push(r);
+    }
+    by_code.into_values().collect()
+}
+
+impl SLatMeshDecoder {
+    /// Open `<ckpt>.json` + `.safetensors`, checking every key, shape and dtype first.
+    pub fn open(ckpt: &Path) -> Result<SLatMeshDecoder> {
+        let (_, json_path, st_path) = checkpoint_paths(ckpt);
+        let text = std::fs::read_to_string(&json_path).map_err(|e| Error::io(&json_path, e))?;
+        let raw: Value = serde_json::from_str(&text).map_err(|e| {
+            Error::format(&json_path, format!("model config is not valid JSON: {e}"))
+        })?;
+        let cfg = MeshDecoderConfig::from_json(&json_path, &raw)?;
+        let st = SafeTensors::open(&st_path)?;
+        let expected = cfg.expected();
+        check_layout(&st, &expected)?;
+        let mut w = BTreeMap::new();
+        for e in &expected {
+            w.insert(e.key.clone(), st.tensor(&e.key)?.to_f32());
+        }
+        Ok(SLatMeshDecoder { cfg, w })
+    }
+
+    fn p(&self, k: &str) -> &[f32] {
+        &self.w[k]
+    }
+
+    fn lin(&self, x: &[f32], rows: usize, inp: usize, p: &str, out: usize) -> Vec<f32> {
+        linear(
+            x,
+            rows,
+            inp,
+            self.p(&format!("{p}.weight")),
+            out,
+            Some(self.p(&format!("{p}.bias"))),
+        )
+    }
+
+    /// Decode (see the module docs).
+    pub fn forward(&self, coords: &SparseCoords, x: &[f32]) -> Result<MeshDecoderOutput> {
+        let cfg = &self.cfg;
+        let (n, c, heads) = (coords.len(), cfg.model_channels, cfg.num_heads);
+        if x.len() != n * cfg.latent_channels {
+            return Err(Error::shape(
+                "mesh decoder forward",
+                format!(
+                    "x has {} values for {n} sites × {} channels",
+                    x.len(),
+                    cfg.latent_channels
+                ),
+            ));
+        }
+        let mut h = self.lin(x, n, cfg.latent_channels, "input_layer", c);
+        let ape = super::slat_flow::ape_rows(coords, c);
+        h.iter_mut().zip(&ape).for_each(|(a, b)| *a += b);
+        let d = c / heads;
+        let scale = 1.0 / (d as f32).sqrt();
+        let mut block_out = Vec::new();
+        for i in 0..cfg.num_blocks {
+            let p = format!("blocks.{i}");
+            let h1 = layer_norm(&h, n, c, None, None, 1e-6);
+            let qkv = self.lin(&h1, n, c, &format!("{p}.attn.to_qkv"), 3 * c);
+            let shift = (cfg.window_size / 2) * (i % 2);
+            let mut a = vec![0f32; n * c];
+            for rows in swin_windows(coords, cfg.window_size, shift) {
+                let m = rows.len();
+                let (mut q, mut k, mut v) = (
+                    Vec::with_capacity(m * c),
+                    Vec::with_capacity(m * c),
+                    Vec::with_capacity(m * c),
+                );
+                for &r in &rows {
+                    let row = &qkv[r * 3 * c..(r + 1) * 3 * c];
+                    q.extend_from_slice(&row[..c]);
+                    k.extend_from_slice(&row[c..2 * c]);
+                    v.extend_from_slice(&row[2 * c..]);
+                }
+                let dims = AttnDims {
+                    b: 1,
+                    lq: m,
+                    lk: m,
+                    heads,
+                    d,
+                };
+                let o = attention(&q, &k, &v, dims, None, scale);
+                for (j, &r) in rows.iter().enumerate() {
+                    a[r * c..(r + 1) * c].copy_from_slice(&o[j * c..(j + 1) * c]);
+                }
+            }
+            let o = self.lin(&a, n, c, &format!("{p}.attn.to_out"), c);
+            h.iter_mut().zip(&o).for_each(|(x, y)| *x += y);
+            let h2 = layer_norm(&h, n, c, None, None, 1e-6);
+            let hid = cfg.mlp_hidden();
+            let g = act(
+                Act::GeluTanh,
+                &self.lin(&h2, n, c, &format!("{p}.mlp.mlp.0"), hid),
+            );
+            let f = self.lin(&g, n, hid, &format!("{p}.mlp.mlp.2"), c);
+            h.iter_mut().zip(&f).for_each(|(x, y)| *x += y);
+            block_out.push(h.clone());
+        }
+        let mut sites = coords.clone();
+        let mut ch = c;
+        let mut upsample0 = Vec::new();
+        for (u, co) in [(0, c / 4), (1, c / 8)] {
+            let p = format!("upsample.{u}");
+            let a = group_norm(
+                &h,
+                ch,
+                &sites,
+                32,
+                Some(self.p(&format!("{p}.act_layers.0.weight"))),
+                Some(self.p(&format!("{p}.act_layers.0.bias"))),
+                1e-5,
+            )?;
+            let a = act(Act::Silu, &a);
+            let (fine, a) = subdivide(&sites, &a, ch)?;
+            let (_, xs) = subdivide(&sites, &h, ch)?;
+            let nb = Neighbours::new(&fine);
+            let conv = |x: &[f32], ci: usize, k: &str| {
+                subm_conv3(
+                    x,
+                    ci,
+                    self.p(&format!("{p}.{k}.conv.weight")),
+                    Some(self.p(&format!("{p}.{k}.conv.bias"))),
+                    co,
+                    &nb,
+                )
+            };
+            let y = conv(&a, ch, "out_layers.0")?;
+            let y = group_norm(
+                &y,
+                co,
+                &fine,
+                32,
+                Some(self.p(&format!("{p}.out_layers.1.weight"))),
+                Some(self.p(&format!("{p}.out_layers.1.bias"))),
+                1e-5,
+            )?;
+            let y = act(Act::Silu, &y);
+            let mut y = conv(&y, co, "out_layers.3")?;
+            let skip = spconv_1x1(
+                &xs,
+                ch,
+                self.p(&format!("{p}.skip_connection.conv.weight")),
+                Some(self.p(&format!("{p}.skip_connection.conv.bias"))),
+                co,
+            )?;
+            y.iter_mut().zip(&skip).for_each(|(a, b)| *a += b);
+            h = y;
+            ch = co;
+            sites = fine;
+            if u == 0 {
+                upsample0 = h.clone();
+            }
+        }
+        let feats = self.lin(&h, sites.len(), ch, "out_layer", cfg.out_channels());
+        Ok(MeshDecoderOutput {
+            coords: sites,
+            feats,
+            block_out,
+            upsample0,
+        })
+    }
+}
