@@ -232,3 +232,43 @@ fn mesh_decoder_matches_upstream() {
     );
     common::assert_close("mesh decoder out_feats", &out.feats, &want, TOL);
 }
+
+/// The layouts the stage-2 loaders require reproduce the tiny fixtures' and the released files'
+/// sizes to the byte (fixture README §3, §4.4: 1,203,755,136 B flow, 181,903,412 B mesh decoder).
+#[test]
+fn stage2_layouts_reproduce_the_released_file_sizes() {
+    use contactgen::models::slat_flow::SLatFlowConfig;
+    use contactgen::models::slat_mesh_decoder::MeshDecoderConfig;
+    use contactgen::weights::layout::predicted_file_size;
+    let p = std::path::Path::new("released.json");
+    let flow = serde_json::json!({"name": "SLatFlowModel", "args": {
+        "resolution": 64, "in_channels": 8, "out_channels": 8, "model_channels": 1024,
+        "cond_channels": 1024, "num_blocks": 24, "num_heads": 16, "mlp_ratio": 4, "patch_size": 2,
+        "num_io_res_blocks": 2, "io_block_channels": [128], "pe_mode": "ape", "qk_rms_norm": true,
+        "use_fp16": true}});
+    let f = SLatFlowConfig::from_json(p, &flow).unwrap();
+    assert_eq!(predicted_file_size(&f.expected()), 1_203_755_136);
+    let dec = serde_json::json!({"name": "SLatMeshDecoder", "args": {
+        "resolution": 64, "model_channels": 768, "latent_channels": 8, "num_blocks": 12,
+        "num_heads": 12, "mlp_ratio": 4, "attn_mode": "swin", "window_size": 8, "use_fp16": true,
+        "representation_config": {"use_color": true}}});
+    let d = MeshDecoderConfig::from_json(p, &dec).unwrap();
+    assert_eq!(predicted_file_size(&d.expected()), 181_903_412);
+    let dir = common::fixture("stage2");
+    for (name, size) in [
+        ("tiny_slat_flow", 1_128_360u64),
+        ("tiny_amodal_slat_flow", 1_205_448),
+    ] {
+        let v: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(dir.join(format!("{name}.json"))).unwrap(),
+        )
+        .unwrap();
+        let c = SLatFlowConfig::from_json(p, &v).unwrap();
+        assert_eq!(predicted_file_size(&c.expected()), size, "{name}");
+    }
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("tiny_mesh_dec.json")).unwrap())
+            .unwrap();
+    let c = MeshDecoderConfig::from_json(p, &v).unwrap();
+    assert_eq!(predicted_file_size(&c.expected()), 4_493_844);
+}
