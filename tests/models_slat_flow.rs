@@ -272,3 +272,44 @@ fn stage2_layouts_reproduce_the_released_file_sizes() {
     let c = MeshDecoderConfig::from_json(p, &v).unwrap();
     assert_eq!(predicted_file_size(&c.expected()), 4_493_844);
 }
+
+/// The hand-written input gradient against upstream autograd (`grad.x` = ∂/∂x Σ grad_seed.v ⊙ v),
+/// at the fixture README's CPU tolerance 1e-3.
+fn grad_case(model: &str, case: &str) {
+    let dir = common::fixture("stage2");
+    let m = SLatFlowModel::open(&CpuBackend, &dir.join(model)).unwrap();
+    let inp = SafeTensors::open(&dir.join(format!("{case}.in.safetensors"))).unwrap();
+    let exp = SafeTensors::open(&dir.join(format!("{case}.expected.safetensors"))).unwrap();
+    let flat: Vec<i32> = inp
+        .to_f64("coords")
+        .unwrap()
+        .iter()
+        .map(|&v| v as i32)
+        .collect();
+    let coords = SparseCoords::from_flat(&flat, "coords").unwrap();
+    let cond = inp.tensor("cond").unwrap();
+    let g = m
+        .backward_input(
+            &CpuBackend,
+            &coords,
+            &inp.tensor("x").unwrap().to_f32(),
+            &inp.tensor("t").unwrap().to_f32(),
+            &cond.to_f32(),
+            cond.shape,
+            &inp.tensor("grad_seed.v").unwrap().to_f32(),
+        )
+        .unwrap();
+    let want = exp.tensor("grad.x").unwrap().to_f32();
+    eprintln!(
+        "{case}: grad.x normalised error {:.2e}",
+        common::norm_err(&g, &want).0
+    );
+    common::assert_close(&format!("{case} grad.x"), &g, &want, 1e-3);
+}
+
+#[test]
+fn slat_flow_input_gradients_match_upstream_autograd() {
+    grad_case("tiny_slat_flow", "tiny_slat_flow_b1");
+    grad_case("tiny_slat_flow", "tiny_slat_flow_b2");
+    grad_case("tiny_amodal_slat_flow", "tiny_amodal_slat_flow_b1");
+}

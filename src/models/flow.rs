@@ -267,6 +267,12 @@ pub struct FlowModel<B: Backend> {
 /// [`FlowModel::forward_tokens`]' result: the last block's output and the tapped outputs.
 pub type TokensOut<B> = (<B as Backend>::Tensor, Vec<Option<<B as Backend>::Tensor>>);
 
+/// What [`FlowModel::backward_tokens`] needs from a recorded token forward.
+pub struct TokensTape<B: Backend> {
+    block_in: Vec<B::Tensor>,
+    mods: Vec<Mods<B>>,
+}
+
 /// What [`FlowModel::run_blocks`] hands back: the last block's output, the tapped outputs and,
 /// when recording, the block inputs and modulations the backward needs.
 struct BlockRun<B: Backend> {
@@ -1005,6 +1011,19 @@ impl<B: Backend> FlowModel<B> {
         cond: &PreparedCond<B>,
         taps: &[usize],
     ) -> Result<TokensOut<B>> {
+        self.check_tokens(h, t, cond, taps)?;
+        let run = self.run_blocks(be, h.clone(), t, cond, None, taps, false)?;
+        Ok((run.h, run.block_out))
+    }
+
+    /// The shape checks of the token entry points.
+    fn check_tokens(
+        &self,
+        h: &B::Tensor,
+        t: &[f32],
+        cond: &PreparedCond<B>,
+        taps: &[usize],
+    ) -> Result<()> {
         let s = h.shape();
         let c = self.cfg.model_channels;
         if s.len() != 3 || s[2] != c || s[0] != t.len() || s[0] != cond.batch {
@@ -1023,8 +1042,46 @@ impl<B: Backend> FlowModel<B> {
                 self.cfg.num_blocks
             )));
         }
-        let run = self.run_blocks(be, h.clone(), t, cond, None, taps, false)?;
-        Ok((run.h, run.block_out))
+        Ok(())
+    }
+
+    /// [`FlowModel::forward_tokens`] keeping what [`FlowModel::backward_tokens`] needs (each
+    /// block's input and modulations; the block intermediates are recomputed in the backward).
+    pub fn forward_tokens_recorded(
+        &self,
+        be: &B,
+        h: &B::Tensor,
+        t: &[f32],
+        cond: &PreparedCond<B>,
+    ) -> Result<(B::Tensor, TokensTape<B>)> {
+        self.check_tokens(h, t, cond, &[])?;
+        let run = self.run_blocks(be, h.clone(), t, cond, None, &[], true)?;
+        Ok((
+            run.h,
+            TokensTape {
+                block_in: run.block_in,
+                mods: run.mods,
+            },
+        ))
+    }
+
+    /// Gradient w.r.t. the tokens `h` of [`FlowModel::forward_tokens_recorded`] given the
+    /// gradient `dh` on the last block's output (t and the condition held constant).
+    pub fn backward_tokens(
+        &self,
+        be: &B,
+        tape: &TokensTape<B>,
+        cond: &PreparedCond<B>,
+        dh: &B::Tensor,
+    ) -> Result<B::Tensor> {
+        let mut d = dh.clone();
+        for i in (0..self.cfg.num_blocks).rev() {
+            let (_, tp) =
+                self.block_fwd(be, i, &tape.block_in[i], &tape.mods[i], cond, None, true)?;
+            let tp = tp.ok_or_else(|| Error::invalid("flow backward: block kept no tape"))?;
+            d = self.block_bwd(be, i, &tp, &tape.mods[i], cond, &d, None)?;
+        }
+        Ok(d)
     }
 
     #[allow(clippy::too_many_arguments)]

@@ -23,12 +23,16 @@
 //! condition is the stage-1 one (`[1, 4112, C]`: image tokens, visibility ratios, occlusion
 //! tokens); upstream runs it only at batch 1, where per-sample and batched agree.
 
-use crate::backend::Backend;
+use crate::backend::{Act, Backend};
+use crate::models::flow::{PreparedCond, TokensTape};
 use crate::models::FlowModel;
+use crate::ops::elementwise::{act, act_backward};
 use crate::ops::embeddings::timestep_embedding;
-use crate::ops::matmul::linear;
-use crate::ops::norms::layer_norm;
-use crate::ops::sparse::{subm_conv3, Downsample, Neighbours, SparseCoords};
+use crate::ops::matmul::{linear, linear_backward_input};
+use crate::ops::norms::{layer_norm, layer_norm_backward};
+use crate::ops::sparse::{
+    subm_conv3, subm_conv3_backward_input, Downsample, Neighbours, SparseCoords,
+};
 use crate::weights::config::FlowConfig;
 use crate::weights::layout::Expected;
 use crate::weights::safetensors::{FileDType, SafeTensors};
@@ -320,6 +324,70 @@ impl ResBlock {
         }
         Ok(h)
     }
+
+    /// Gradient w.r.t. `x` of [`ResBlock::forward`] given `dy` (intermediates recomputed).
+    fn backward(
+        &self,
+        x: &[f32],
+        nb: &Neighbours,
+        row_sample: &[usize],
+        temb: &[f32],
+        c: usize,
+        dy: &[f32],
+    ) -> Result<Vec<f32>> {
+        let (ci, co) = (self.ci, self.co);
+        let n = row_sample.len();
+        let batch = temb.len() / c;
+        let mut e = temb.to_vec();
+        silu(&mut e);
+        let emb = linear(&e, batch, c, &self.emb.0, 2 * co, Some(&self.emb.1));
+        let a1 = layer_norm(x, n, ci, Some(&self.norm1.0), Some(&self.norm1.1), 1e-6);
+        let s1 = act(Act::Silu, &a1);
+        let c1 = subm_conv3(&s1, ci, &self.conv1.0, Some(&self.conv1.1), co, nb)?;
+        let mut m = layer_norm(&c1, n, co, None, None, 1e-6);
+        for (r, row) in m.chunks_mut(co).enumerate() {
+            let e = &emb[row_sample[r] * 2 * co..(row_sample[r] + 1) * 2 * co];
+            for (o, v) in row.iter_mut().enumerate() {
+                *v = *v * (1.0 + e[o]) + e[co + o];
+            }
+        }
+        let ds2 = subm_conv3_backward_input(dy, co, &self.conv2.0, co, nb)?;
+        let mut dn2 = act_backward(Act::Silu, &m, &ds2);
+        for (r, row) in dn2.chunks_mut(co).enumerate() {
+            let e = &emb[row_sample[r] * 2 * co..(row_sample[r] + 1) * 2 * co];
+            for (o, v) in row.iter_mut().enumerate() {
+                *v *= 1.0 + e[o];
+            }
+        }
+        let dc1 = layer_norm_backward(&c1, n, co, None, &dn2, 1e-6);
+        let ds1 = subm_conv3_backward_input(&dc1, ci, &self.conv1.0, co, nb)?;
+        let da1 = act_backward(Act::Silu, &a1, &ds1);
+        let mut dx = layer_norm_backward(x, n, ci, Some(&self.norm1.0), &da1, 1e-6);
+        match &self.skip {
+            Some((w, _)) => {
+                let d = linear_backward_input(dy, n, co, w, ci);
+                dx.iter_mut().zip(&d).for_each(|(a, b)| *a += b);
+            }
+            None => dx.iter_mut().zip(dy).for_each(|(a, b)| *a += b),
+        }
+        Ok(dx)
+    }
+}
+
+/// What [`SLatFlowModel::backward_input`] keeps from its forward pass.
+struct SLatTape<B: Backend> {
+    /// `levels[0]` = the input sites, `levels[i + 1]` = `downs[i].coarse`, with neighbours.
+    levels: Vec<(SparseCoords, Neighbours)>,
+    downs: Vec<Downsample>,
+    /// Per ResBlock: its input after resampling and the level it runs at.
+    res_in: Vec<Vec<f32>>,
+    res_level: Vec<usize>,
+    /// Per output block: the widths of `h` and of the skip in its concatenated input.
+    cat_split: Vec<(usize, usize)>,
+    /// Per sample: the transformer tape and the prepared condition.
+    tokens: Vec<(TokensTape<B>, PreparedCond<B>)>,
+    /// The last ResBlock's output (the final layer norm's input).
+    h_last: Vec<f32>,
 }
 
 /// What a forward pass returns.
@@ -422,6 +490,111 @@ impl<B: Backend> SLatFlowModel<B> {
         cond_shape: &[usize],
         taps: &[usize],
     ) -> Result<SLatFlowOutput> {
+        Ok(self.run(be, coords, x, t, cond, cond_shape, taps, false)?.0)
+    }
+
+    /// Hand-written gradient of `Σ grad_v ⊙ v` w.r.t. `x` (t and the condition held constant):
+    /// the forward is run once recording each ResBlock's input and each sample's transformer
+    /// tape, then every layer is differentiated in reverse (ResBlock intermediates recomputed).
+    #[allow(clippy::too_many_arguments)]
+    pub fn backward_input(
+        &self,
+        be: &B,
+        coords: &SparseCoords,
+        x: &[f32],
+        t: &[f32],
+        cond: &[f32],
+        cond_shape: &[usize],
+        grad_v: &[f32],
+    ) -> Result<Vec<f32>> {
+        let f = &self.cfg.blocks;
+        let (n, c, io0) = (
+            coords.len(),
+            f.model_channels,
+            self.cfg.io_block_channels[0],
+        );
+        if grad_v.len() != n * f.out_channels {
+            return Err(Error::shape(
+                "slat flow backward",
+                format!(
+                    "grad_v has {} values for {n} sites × {} channels",
+                    grad_v.len(),
+                    f.out_channels
+                ),
+            ));
+        }
+        let (_, tape) = self.run(be, coords, x, t, cond, cond_shape, &[], true)?;
+        let tape = tape.ok_or_else(|| Error::invalid("slat flow: no tape recorded"))?;
+        let temb = self.t_embed(t);
+        let dhn = linear_backward_input(grad_v, n, f.out_channels, &self.out_layer.0, io0);
+        let mut dh = layer_norm_backward(&tape.h_last, n, io0, None, &dhn, 1e-5);
+        let n_in = self.cfg.io_block_channels.len() * self.cfg.num_io_res_blocks;
+        let mut dskips: Vec<Option<Vec<f32>>> = vec![None; n_in];
+        // output blocks, last first
+        for k in (n_in..self.res.len()).rev() {
+            let rb = &self.res[k];
+            let (lc, nb) = &tape.levels[tape.res_level[k]];
+            let mut dcat = rb.backward(&tape.res_in[k], nb, &lc.sample_of_rows(), &temb, c, &dh)?;
+            if rb.resample == 1 {
+                // this block runs at the fine level l; the coarse level l + 1 came from downs[l]
+                dcat = tape.downs[tape.res_level[k]].upsample_backward(&dcat, rb.ci)?;
+            }
+            let (hc, sc) = tape.cat_split[k - n_in];
+            let rows = dcat.len() / (hc + sc);
+            let (mut dprev, mut dskip) =
+                (Vec::with_capacity(rows * hc), Vec::with_capacity(rows * sc));
+            for r in 0..rows {
+                let row = &dcat[r * (hc + sc)..(r + 1) * (hc + sc)];
+                dprev.extend_from_slice(&row[..hc]);
+                dskip.extend_from_slice(&row[hc..]);
+            }
+            dskips[n_in - 1 - (k - n_in)] = Some(dskip);
+            dh = dprev;
+        }
+        // the transformer, per sample
+        let coarse = &tape.levels[tape.levels.len() - 1].0;
+        let mut dtok = vec![0f32; dh.len()];
+        for (b, r) in coarse.ranges.iter().enumerate() {
+            let (tt, pc) = &tape.tokens[b];
+            let d = be.upload(&[1, r.len(), c], &dh[r.start * c..r.end * c])?;
+            let g = self.blocks.backward_tokens(be, tt, pc, &d)?;
+            dtok[r.start * c..r.end * c].copy_from_slice(&be.download(&g)?);
+        }
+        let mut dh = dtok;
+        // input blocks, last first: each output's gradient = the next part's + its skip's
+        for k in (0..n_in).rev() {
+            let rb = &self.res[k];
+            if let Some(ds) = &dskips[k] {
+                dh.iter_mut().zip(ds).for_each(|(a, b)| *a += b);
+            }
+            let (lc, nb) = &tape.levels[tape.res_level[k]];
+            let mut dx = rb.backward(&tape.res_in[k], nb, &lc.sample_of_rows(), &temb, c, &dh)?;
+            if rb.resample == -1 {
+                dx = tape.downs[tape.res_level[k] - 1].mean_backward(&dx, rb.ci)?;
+            }
+            dh = dx;
+        }
+        Ok(linear_backward_input(
+            &dh,
+            n,
+            io0,
+            &self.input_layer.0,
+            f.in_channels,
+        ))
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn run(
+        &self,
+        be: &B,
+        coords: &SparseCoords,
+        x: &[f32],
+        t: &[f32],
+        cond: &[f32],
+        cond_shape: &[usize],
+        taps: &[usize],
+        record: bool,
+    ) -> Result<(SLatFlowOutput, Option<SLatTape<B>>)> {
         let f = &self.cfg.blocks;
         let (n, c) = (coords.len(), f.model_channels);
         let batch = coords.batch();
@@ -455,6 +628,14 @@ impl<B: Backend> SLatFlowModel<B> {
                 "every sample needs at least one site",
             ));
         }
+        for &i in taps {
+            if i >= f.num_blocks {
+                return Err(Error::invalid(format!(
+                    "tap block {i} out of range ({} blocks)",
+                    f.num_blocks
+                )));
+            }
+        }
         let temb = self.t_embed(t);
         let io0 = self.cfg.io_block_channels[0];
         let mut h = linear(
@@ -465,44 +646,45 @@ impl<B: Backend> SLatFlowModel<B> {
             io0,
             Some(&self.input_layer.1),
         );
-        // the levels: fine coords and neighbours, then each coarser one
+        // levels[0] = the input sites; levels[i + 1] = downs[i].coarse
         let mut levels: Vec<(SparseCoords, Neighbours)> =
             vec![(coords.clone(), Neighbours::new(coords))];
         let mut downs: Vec<Downsample> = Vec::new();
+        let mut cur = 0usize;
         let mut skips: Vec<Vec<f32>> = Vec::new();
+        let (mut res_in, mut res_level, mut cat_split) = (Vec::new(), Vec::new(), Vec::new());
         let mut k = 0;
-        // input blocks
         while k < self.res.len() && self.is_input(k) {
             let rb = &self.res[k];
             let mut xin = h;
             if rb.resample == -1 {
-                let ds = Downsample::new(&levels.last().expect("level").0, 2)?;
+                let ds = Downsample::new(&levels[cur].0, 2)?;
                 xin = ds.mean(&xin, rb.ci)?;
                 let nb = Neighbours::new(&ds.coarse);
                 levels.push((ds.coarse.clone(), nb));
                 downs.push(ds);
+                cur = levels.len() - 1;
             }
-            let (lc, nb) = levels.last().expect("level");
+            let (lc, nb) = &levels[cur];
             h = rb.forward(&xin, nb, &lc.sample_of_rows(), &temb, c)?;
+            if record {
+                res_in.push(xin);
+                res_level.push(cur);
+            }
             skips.push(h.clone());
             k += 1;
         }
         // transformer on the coarse tokens, one sample at a time
-        let (coarse, _) = levels.last().expect("level").clone();
+        let coarse = levels[cur].0.clone();
         let ape = ape_rows(&coarse, c);
         h.iter_mut().zip(&ape).for_each(|(a, b)| *a += b);
         let per_cond = cond_shape[1] * cond_shape[2];
         let mut block_out: Vec<Option<Vec<f32>>> = vec![None; f.num_blocks];
         for &i in taps {
-            if i >= f.num_blocks {
-                return Err(Error::invalid(format!(
-                    "tap block {i} out of range ({} blocks)",
-                    f.num_blocks
-                )));
-            }
             block_out[i] = Some(vec![0f32; coarse.len() * c]);
         }
         let mut out_h = vec![0f32; h.len()];
+        let mut tokens = Vec::new();
         for (b, r) in coarse.ranges.iter().enumerate() {
             let hb = be.upload(&[1, r.len(), c], &h[r.start * c..r.end * c])?;
             let pc = self.blocks.prepare_cond(
@@ -510,19 +692,28 @@ impl<B: Backend> SLatFlowModel<B> {
                 &cond[b * per_cond..(b + 1) * per_cond],
                 &[1, cond_shape[1], cond_shape[2]],
             )?;
-            let (y, taps_b) = self
-                .blocks
-                .forward_tokens(be, &hb, &t[b..b + 1], &pc, taps)?;
-            out_h[r.start * c..r.end * c].copy_from_slice(&be.download(&y)?);
-            for (i, tb) in taps_b.into_iter().enumerate() {
-                if let (Some(tb), Some(dst)) = (tb, block_out[i].as_mut()) {
-                    dst[r.start * c..r.end * c].copy_from_slice(&be.download(&tb)?);
+            let y = if record {
+                let (y, tt) = self
+                    .blocks
+                    .forward_tokens_recorded(be, &hb, &t[b..b + 1], &pc)?;
+                tokens.push((tt, pc));
+                y
+            } else {
+                let (y, taps_b) = self
+                    .blocks
+                    .forward_tokens(be, &hb, &t[b..b + 1], &pc, taps)?;
+                for (i, tb) in taps_b.into_iter().enumerate() {
+                    if let (Some(tb), Some(dst)) = (tb, block_out[i].as_mut()) {
+                        dst[r.start * c..r.end * c].copy_from_slice(&be.download(&tb)?);
+                    }
                 }
-            }
+                y
+            };
+            out_h[r.start * c..r.end * c].copy_from_slice(&be.download(&y)?);
         }
         let mut h = out_h;
         let mut hc = c;
-        // output blocks
+        // output blocks on concat[h, skip], skips in reverse order
         while k < self.res.len() {
             let rb = &self.res[k];
             let skip = skips
@@ -536,14 +727,16 @@ impl<B: Backend> SLatFlowModel<B> {
                 cat.extend_from_slice(&skip[r * sc..(r + 1) * sc]);
             }
             if rb.resample == 1 {
-                let ds = downs
-                    .pop()
-                    .ok_or_else(|| Error::invalid("slat flow: no level to upsample to"))?;
-                cat = ds.upsample(&cat, rb.ci)?;
-                levels.pop();
+                cat = downs[cur - 1].upsample(&cat, rb.ci)?;
+                cur -= 1;
             }
-            let (lc, nb) = levels.last().expect("level");
+            let (lc, nb) = &levels[cur];
             h = rb.forward(&cat, nb, &lc.sample_of_rows(), &temb, c)?;
+            if record {
+                res_in.push(cat);
+                res_level.push(cur);
+                cat_split.push((hc, sc));
+            }
             hc = rb.co;
             k += 1;
         }
@@ -556,11 +749,23 @@ impl<B: Backend> SLatFlowModel<B> {
             f.out_channels,
             Some(&self.out_layer.1),
         );
-        Ok(SLatFlowOutput {
-            v,
-            block_out,
-            coarse,
-        })
+        let tape = record.then(|| SLatTape {
+            levels,
+            downs,
+            res_in,
+            res_level,
+            cat_split,
+            tokens,
+            h_last: h,
+        });
+        Ok((
+            SLatFlowOutput {
+                v,
+                block_out,
+                coarse,
+            },
+            tape,
+        ))
     }
 
     /// Whether ResBlock `k` is an input block (they come first: io stages × num_io_res_blocks).

@@ -211,26 +211,22 @@ pub fn subm_conv3(
     Ok(out)
 }
 
-/// Backward of [`subm_conv3`]: `(dx [N, Ci], dw [Co, 3, 3, 3, Ci], db [Co])` from `dy [N, Co]`.
-/// `dx[q] += W_kᵀ·dy[p]` for every `q = nb[p][k]`; `dW[:, k, :] = Σ_p dy[p] ⊗ x[nb[p][k]]`.
-pub fn subm_conv3_backward(
+/// Gradient of [`subm_conv3`] w.r.t. its input: `dx [N, Ci]` from `dy [N, Co]`,
+/// `dx[q] += W_kᵀ·dy[p]` for every `q = nb[p][k]`.
+pub fn subm_conv3_backward_input(
     dy: &[f32],
-    x: &[f32],
     ci: usize,
     w: &[f32],
     co: usize,
     nb: &Neighbours,
-) -> Result<(Vec<f32>, Vec<f32>, Vec<f32>)> {
+) -> Result<Vec<f32>> {
     let n = nb.rows.len();
     check_len("subm_conv3_backward", "dy", dy, n * co)?;
-    check_len("subm_conv3_backward", "x", x, n * ci)?;
     check_len("subm_conv3_backward", "weight", w, co * 27 * ci)?;
-    let dyt = super::matmul::transpose(dy, n, co);
     let mut dx = vec![0f32; n * ci];
-    let mut dw = vec![0f32; co * 27 * ci];
+    let mut dg = vec![0f32; n * ci];
     for k in 0..27 {
         // W_k as [Co, Ci] (row stride 27·Ci inside w)
-        let mut dg = vec![0f32; n * ci];
         gemm(n, ci, co, dy, co, &w[k * ci..], 27 * ci, &mut dg, ci, false);
         for (p, r) in nb.rows.iter().enumerate() {
             if r[k] != NONE {
@@ -243,6 +239,26 @@ pub fn subm_conv3_backward(
                 }
             }
         }
+    }
+    Ok(dx)
+}
+
+/// Backward of [`subm_conv3`]: `(dx [N, Ci], dw [Co, 3, 3, 3, Ci], db [Co])` from `dy [N, Co]`.
+/// dx as [`subm_conv3_backward_input`]; `dW[:, k, :] = Σ_p dy[p] ⊗ x[nb[p][k]]`.
+pub fn subm_conv3_backward(
+    dy: &[f32],
+    x: &[f32],
+    ci: usize,
+    w: &[f32],
+    co: usize,
+    nb: &Neighbours,
+) -> Result<(Vec<f32>, Vec<f32>, Vec<f32>)> {
+    let n = nb.rows.len();
+    check_len("subm_conv3_backward", "x", x, n * ci)?;
+    let dx = subm_conv3_backward_input(dy, ci, w, co, nb)?;
+    let dyt = super::matmul::transpose(dy, n, co);
+    let mut dw = vec![0f32; co * 27 * ci];
+    for k in 0..27 {
         let g = gather(x, ci, nb, k);
         // dW_k [Co, Ci] = dyᵀ [Co, N] · G [N, Ci], written at row stride 27·Ci
         gemm(
