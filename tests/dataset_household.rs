@@ -11,7 +11,7 @@ use contactgen::geometry::rng::Rng;
 use contactgen::geometry::Similarity;
 use contactgen::render::camera::{trellis_view, TRELLIS_FOV_DEG, TRELLIS_RADIUS};
 use contactgen::render::{Camera, Renderer, SceneObject};
-use contactgen::shapes::{random_object, surface_occupancy, ShapeKind, ShapeParams};
+use contactgen::shapes::{occupancy, random_object, surface_occupancy, ShapeKind, ShapeParams};
 use contactgen::synthetic::scene::{input_image, visible_crop_similarity, Occluder};
 use contactgen::vision::amodal::{preprocess, AmodalParams};
 use contactgen::vision::crop::CropParams;
@@ -99,9 +99,22 @@ fn household_samples_are_deterministic_and_in_the_crop_frame() {
         assert_eq!(a.input.image.data, b.input.image.data);
         assert_eq!(a.occupancy.len(), RES * RES * RES);
         assert_eq!(a.input.vis_ratio.len(), 1369);
-        // the target is the occupancy of S(mesh), not of the mesh
-        let want = surface_occupancy(&a.mesh.map_vertices(|p| a.similarity.apply(p)), RES).unwrap();
+        // the target is the (solid, by default) occupancy of S(mesh), not of the mesh
+        let want = occupancy(&a.mesh.map_vertices(|p| a.similarity.apply(p)), RES).unwrap();
         assert_eq!(a.occupancy, want);
+        let surf = household_sample(
+            &mut Rng::new(seed),
+            &HouseholdConfig {
+                surface: true,
+                ..cfg.clone()
+            },
+            &[],
+            &Renderer::Cpu,
+        )
+        .unwrap();
+        let want =
+            surface_occupancy(&surf.mesh.map_vertices(|p| surf.similarity.apply(p)), RES).unwrap();
+        assert_eq!(surf.occupancy, want);
         match &a.input.crop {
             Some(_) => {
                 cropped += 1;
@@ -151,6 +164,10 @@ fn the_scan_library_holds_scans_out_and_batches_use_them() {
     );
     for v in &lib.val {
         assert!(lib.train.iter().all(|t| t.id != v.id));
+    }
+    // inward-stored scans are turned outward (the solid occupancy is a winding number)
+    for s in lib.train.iter().chain(&lib.val) {
+        assert!(s.mesh.signed_volume() > 0.0, "{} is inward-facing", s.id);
     }
     let scans: Vec<Scan> = lib.train.into_iter().take(4).collect();
     let ds = HouseholdDataset {

@@ -164,7 +164,8 @@ pub fn run(rest: &[String]) -> Result<i32> {
 
 /// `"data": "household"` (issue 15, [`crate::dataset::household`]): procedural shapes and the
 /// scans of `"data_scans"` (a `manifest.json` folder, relative to the config file; optional),
-/// `"data_scan_prob"` (default 0.6) and `"data_crop_prob"` (default 0.85). Returns the training
+/// `"data_scan_prob"` (default 0.6), `"data_crop_prob"` (default 0.85) and `"data_surface"`
+/// (default false: solid occupancy). Returns the training
 /// dataset and the fixed validation batch (`"val_samples"`, default 16: half held-out scans, half
 /// procedural shapes from a fixed seed); writes `out/val-meshes/manifest.json` listing the
 /// held-out scans for `bench synthetic`.
@@ -186,10 +187,17 @@ fn household_data(
                 }),
         }
     };
+    let surface = match v.get("data_surface") {
+        None => false,
+        Some(b) => b
+            .as_bool()
+            .ok_or_else(|| Error::format(cfg_path, "\"data_surface\" must be true or false"))?,
+    };
     let cfg = HouseholdConfig {
         res,
         scan_prob: num("data_scan_prob", 0.6)?,
         crop_prob: num("data_crop_prob", 0.85)?,
+        surface,
         ..Default::default()
     };
     let lib = match v.get("data_scans").and_then(|d| d.as_str()) {

@@ -11,6 +11,11 @@
 //! cropped image shows it — clipped to the unit cube, so training and inference agree on the
 //! frame. A sample without a crop (`crop_prob`) targets the mesh itself (`S` = identity).
 //!
+//! **Solid or surface.** The target is the solid occupancy by default (`surface = false`):
+//! the default model has no stage 2 and meshes its logits directly, and a barely trained flow
+//! decodes to blobs on solids but to fragmented, sponge-like shells on TRELLIS's surface voxels
+//! (`docs/training.md`). `surface = true` gives TRELLIS's surface voxels.
+//!
 //! **Augmentation** per draw: scans stand on their own Z axis or lie on a side (90° about their
 //! X or Y axis), turn uniformly about Z, are mirrored (x → −x, faces flipped) half the time and
 //! scaled anisotropically (per axis `1 ± aniso`) before being refitted to the unit frame with the
@@ -28,7 +33,7 @@ use crate::geometry::{read_mesh, Mesh, Similarity};
 use crate::render::camera::{trellis_view, TRELLIS_FOV_DEG, TRELLIS_RADIUS};
 use crate::render::{Camera, Renderer, SceneObject};
 use crate::shapes::occluders::{occlude, OccluderParams};
-use crate::shapes::{fit_unit, random_object, surface_occupancy, ShapeParams};
+use crate::shapes::{fit_unit, occupancy, random_object, surface_occupancy, ShapeParams};
 use crate::synthetic::scene::{input_image, visible_crop_similarity, Occluder};
 use crate::vision::amodal::{self, AmodalInput, AmodalParams};
 use crate::vision::crop::CropParams;
@@ -86,8 +91,13 @@ impl ScanLibrary {
         entries.sort();
         let mut lib = ScanLibrary::default();
         for (i, (id, path)) in entries.into_iter().enumerate() {
-            let mesh = read_mesh(&path)?;
+            let mut mesh = read_mesh(&path)?;
             mesh.validate(&format!("scan {id} ({})", path.display()))?;
+            // some scans are stored inward-facing: the solid occupancy (a winding number) needs
+            // them outward
+            if mesh.signed_volume() < 0.0 {
+                mesh.faces.iter_mut().for_each(|f| f.swap(1, 2));
+            }
             let scan = Scan { id, path, mesh };
             if i % VAL_EVERY == VAL_OFFSET {
                 lib.val.push(scan);
@@ -142,6 +152,9 @@ pub struct HouseholdConfig {
     pub kernel_size: usize,
     /// A draw is retried when fewer object pixels stay visible.
     pub min_visible_pixels: usize,
+    /// Target occupancy: the voxels the surface passes through (TRELLIS's sparse-structure
+    /// data) or the solid (winding number inside the closed mesh).
+    pub surface: bool,
 }
 
 impl Default for HouseholdConfig {
@@ -160,6 +173,7 @@ impl Default for HouseholdConfig {
             lying_prob: 0.25,
             kernel_size: 3,
             min_visible_pixels: 400,
+            surface: false,
         }
     }
 }
@@ -171,7 +185,7 @@ pub struct HouseholdSample {
     pub source: String,
     /// The augmented mesh in the unit frame (the GT of a reconstruction).
     pub mesh: Mesh,
-    /// `[res³]` surface voxels of `similarity(mesh)` (index `x·R² + y·R + z`).
+    /// `[res³]` occupancy (solid or surface voxels) of `similarity(mesh)` (index `x·R² + y·R + z`).
     pub occupancy: Vec<f32>,
     /// The preprocessed image and patch ratios, as at inference.
     pub input: AmodalInput,
@@ -294,7 +308,12 @@ pub fn household_sample(
             Some(ci) => visible_crop_similarity(&cam, ci),
             None => Similarity::IDENTITY,
         };
-        let occupancy = surface_occupancy(&mesh.map_vertices(|p| similarity.apply(p)), cfg.res)?;
+        let framed = mesh.map_vertices(|p| similarity.apply(p));
+        let occupancy = if cfg.surface {
+            surface_occupancy(&framed, cfg.res)?
+        } else {
+            occupancy(&framed, cfg.res)?
+        };
         if !occupancy.iter().any(|&o| o > 0.0) {
             last = "the cropped object leaves the cube".into();
             continue;
@@ -333,9 +352,21 @@ impl HouseholdDataset {
     ) -> Result<crate::train::Batch> {
         use rayon::prelude::*;
         let seeds: Vec<u64> = (0..batch).map(|_| rng.next_u64()).collect();
+        // a draw that finds no usable view (e.g. a crop that leaves nothing of the object in the
+        // cube) is redrawn from a derived seed, a few times, before the batch fails
         let samples: Vec<HouseholdSample> = seeds
             .par_iter()
-            .map(|&s| household_sample(&mut Rng::new(s), &self.cfg, &self.scans, &Renderer::Cpu))
+            .map(|&s| {
+                let mut last = None;
+                for k in 0..4u64 {
+                    let mut rng = Rng::new(s ^ k.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+                    match household_sample(&mut rng, &self.cfg, &self.scans, &Renderer::Cpu) {
+                        Ok(x) => return Ok(x),
+                        Err(e) => last = Some(e),
+                    }
+                }
+                Err(last.expect("four tries"))
+            })
             .collect::<Result<_>>()?;
         let mut b = crate::train::Batch {
             batch,
