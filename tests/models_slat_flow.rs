@@ -313,3 +313,41 @@ fn slat_flow_input_gradients_match_upstream_autograd() {
     grad_case("tiny_slat_flow", "tiny_slat_flow_b2");
     grad_case("tiny_amodal_slat_flow", "tiny_amodal_slat_flow_b1");
 }
+
+#[test]
+fn inspect_understands_stage2_checkpoints() {
+    let bin = env!("CARGO_BIN_EXE_contactgen");
+    let dir = common::fixture("stage2");
+    for m in ["tiny_slat_flow", "tiny_amodal_slat_flow", "tiny_mesh_dec"] {
+        let o = std::process::Command::new(bin)
+            .arg("inspect")
+            .arg(dir.join(m))
+            .output()
+            .unwrap();
+        let out = String::from_utf8_lossy(&o.stdout);
+        assert!(o.status.success(), "{m}: {out}");
+        assert!(
+            out.contains("layout      OK") && out.contains("(equal)"),
+            "{m}: {out}"
+        );
+    }
+    // a mismatched file: exit code 1 and the missing keys named
+    let scratch = common::scratch_dir("slat_inspect_bad");
+    std::fs::copy(
+        dir.join("tiny_amodal_slat_flow.json"),
+        scratch.join("m.json"),
+    )
+    .unwrap();
+    std::fs::copy(
+        dir.join("tiny_slat_flow.safetensors"),
+        scratch.join("m.safetensors"),
+    )
+    .unwrap();
+    let o = std::process::Command::new(bin)
+        .arg("inspect")
+        .arg(scratch.join("m"))
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("cross_attn_mask"));
+}
