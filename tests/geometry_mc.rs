@@ -181,3 +181,32 @@ fn voxelize_marks_the_voxels_a_triangle_passes_through() {
     let far = t.map_vertices(|p| p + Vec3::splat(2.0));
     assert!(voxelize(&far, res, true).iter().all(|&o| !o));
 }
+
+#[test]
+fn keep_largest_component_drops_floaters_and_leaves_the_kept_surface_unchanged() {
+    use contactgen::geometry::keep_largest_component;
+    let r = 12;
+    let idx = |x: usize, y: usize, z: usize| (x * r + y) * r + z;
+    let mut big = vec![-1.0f32; r * r * r];
+    for x in 2..7 {
+        for y in 2..7 {
+            for z in 2..7 {
+                big[idx(x, y, z)] = 1.0;
+            }
+        }
+    }
+    let mut field = big.clone();
+    field[idx(10, 10, 10)] = 0.5; // a floater
+    field[idx(9, 1, 9)] = 0.7; // another
+    field[idx(7, 7, 7)] = 0.3; // diagonal neighbour of the block's corner: same region
+    let mut want = big.clone();
+    want[idx(7, 7, 7)] = 0.3;
+    let cleared = keep_largest_component(&mut field, r, 0.0);
+    assert_eq!(cleared, 2);
+    let m = marching_cubes(&field, r, 0.0).unwrap();
+    let w = marching_cubes(&want, r, 0.0).unwrap();
+    assert_eq!(m.vertices, w.vertices);
+    assert_eq!(m.faces, w.faces);
+    assert_eq!(m.components(), 1);
+    assert_eq!(keep_largest_component(&mut vec![-1.0; 8], 2, 0.0), 0);
+}

@@ -23,6 +23,8 @@ contactgen bench synthetic --model DIR --meshes DIR [--objects N] [--seed S] --o
   --contacts N           contacts per object (default 10)
   --contacts-on hidden|unobserved   hidden by the depth buffer (default), or also behind the occluder
   --crop-fraction F  --crop-left-offset F   the visible-part crop (0.68, 0)
+  --components largest|all   score the largest connected occupied region of each prediction
+                         (default, as reconstruct meshes it) or every region
   --erode-kernel N       dilation of the occluded mask (default 3)
   --dinov2 PATH          DINOv2 weights (default: in --model)
   --backend auto|gpu|cpu networks and renderer; auto (default): the GPU on a hardware adapter,
@@ -68,6 +70,15 @@ pub fn run(argv: &[String]) -> Result<i32> {
     o.kernel_size = a.parse_or("erode-kernel", o.kernel_size)?;
     o.dinov2 = a.get("dinov2").map(PathBuf::from);
     o.quiet = a.flag("quiet");
+    o.largest_only = match a.get("components").unwrap_or("largest") {
+        "largest" => true,
+        "all" => false,
+        c => {
+            return Err(crate::Error::usage(format!(
+                "--components {c:?}: expected largest or all"
+            )))
+        }
+    };
     let request = BackendRequest::parse(a.get("backend").unwrap_or("auto"))?;
     a.finish()?;
     if !a.positional.is_empty() {

@@ -50,6 +50,8 @@ contactgen reconstruct [--model DIR] (--image RGB --mask MASK | --cond COND.safe
                          model's pipeline.json contact_guidance)
   --no-batch-cfg         run CFG's two branches as separate forwards (less memory)
   --mesh-format ply|obj|glb (default ply)   --quiet
+  --components largest|all   mesh only the largest 26-connected occupied region (default; small
+                         floating pieces are dropped, counted in report.json) or every region
   --backend auto|gpu|cpu auto (default): the GPU when the adapter wgpu would use is a hardware
                          GPU, the CPU backend on a software adapter (lavapipe, SwiftShader, WARP)
                          or with no adapter; gpu / cpu force either (choice in report.json)
@@ -102,6 +104,15 @@ pub fn run(argv: &[String]) -> Result<i32> {
     let seed: u64 = a.parse_or("seed", 42)?;
     let backend_req = BackendRequest::parse(a.get("backend").unwrap_or("auto"))?;
     let mesh_format = a.get("mesh-format").unwrap_or("ply").to_string();
+    let largest_only = match a.get("components").unwrap_or("largest") {
+        "largest" => true,
+        "all" => false,
+        o => {
+            return Err(Error::usage(format!(
+                "--components {o:?}: expected largest or all"
+            )))
+        }
+    };
     if !["ply", "obj", "glb"].contains(&mesh_format.as_str()) {
         return Err(Error::usage(format!(
             "--mesh-format {mesh_format:?}: expected ply, obj or glb"
@@ -312,7 +323,10 @@ pub fn run(argv: &[String]) -> Result<i32> {
         &out,
         &rec,
         &contacts,
-        &mesh_format,
+        &MeshOptions {
+            format: mesh_format,
+            largest_only,
+        },
         &model,
         t0.elapsed().as_secs_f64(),
         extra,
@@ -330,20 +344,38 @@ fn read_tensor(path: &Path, name: &str) -> Result<(Vec<f32>, Vec<usize>)> {
     Ok((v.to_f32(), v.shape.to_vec()))
 }
 
+/// How the result's logits become `mesh.*`.
+pub struct MeshOptions {
+    /// `ply`, `obj` or `glb`.
+    pub format: String,
+    /// Mesh only the largest connected occupied region ([`crate::geometry::keep_largest_component`]).
+    pub largest_only: bool,
+}
+
 /// Write mesh, occupancy.safetensors and report.json (with the `extra` keys added at its top
-/// level).
+/// level). `occupancy.safetensors` keeps the raw logits; only the meshes drop other regions.
 pub fn write_outputs(
     out: &Path,
     rec: &Reconstruction,
     contacts: &[[f32; 3]],
-    mesh_format: &str,
+    mesh_opts: &MeshOptions,
     model: &Path,
     total_seconds: f64,
     extra: serde_json::Map<String, serde_json::Value>,
 ) -> Result<()> {
     let res = rec.logits_shape[2];
     let t_mesh = std::time::Instant::now();
-    let mesh = crate::geometry::marching_cubes(&rec.logits, res, 0.0)?;
+    let mesh_format = &mesh_opts.format;
+    let mesh_of = |logits: &[f32]| -> Result<(crate::geometry::Mesh, usize)> {
+        let mut l = logits.to_vec();
+        let cleared = if mesh_opts.largest_only {
+            crate::geometry::keep_largest_component(&mut l, res, 0.0)
+        } else {
+            0
+        };
+        Ok((crate::geometry::marching_cubes(&l, res, 0.0)?, cleared))
+    };
+    let (mesh, cleared) = mesh_of(&rec.logits)?;
     let mesh_path = out.join(format!("mesh.{mesh_format}"));
     crate::geometry::write_mesh(&mesh_path, &mesh)?;
     let preview_path = out.join("preview.png");
@@ -367,7 +399,7 @@ pub fn write_outputs(
     };
     let result_distance = dist(&mesh)?;
     let reference_distance = match &rec.reference {
-        Some(r) if !pts.is_empty() => dist(&crate::geometry::marching_cubes(&r.logits, res, 0.0)?)?,
+        Some(r) if !pts.is_empty() => dist(&mesh_of(&r.logits)?.0)?,
         _ => result_distance.clone(),
     };
     let mut tensors: Vec<(&str, &[usize], &[f32])> = vec![
@@ -400,7 +432,8 @@ pub fn write_outputs(
         },
         "occupied_voxels": rec.logits.iter().filter(|&&l| l > 0.0).count(),
         "mesh": {"path": mesh_path.display().to_string(), "vertices": mesh.vertices.len(), "faces": mesh.faces.len(),
-                 "components": mesh.components(), "closed": mesh.is_closed(), "preview": preview_path.display().to_string()},
+                 "components": mesh.components(), "closed": mesh.is_closed(), "preview": preview_path.display().to_string(),
+                 "regions": if mesh_opts.largest_only { "largest" } else { "all" }, "voxels_dropped": cleared},
         "timings_s": rec.timings.iter().map(|(k, v)| (k.clone(), json!(v))).chain([("mesh".to_string(), json!(mesh_secs)), ("total".to_string(), json!(total_seconds))]).collect::<serde_json::Map<_, _>>(),
     });
     if let Some(m) = report.as_object_mut() {

@@ -215,3 +215,66 @@ pub fn mesh_from_binary(occ: &[bool], res: usize) -> Result<Mesh> {
     let field: Vec<f32> = occ.iter().map(|&o| if o { 1.0 } else { -1.0 }).collect();
     marching_cubes_padded(&field, res, 0.0, -1.0)
 }
+
+/// Keep only the largest connected region of a logit grid: the samples `> level` are grouped
+/// into 26-connected components (every pair of corners of one marching cube is 26-adjacent, so
+/// separate components never share a cube and mesh separately), and every sample of the other
+/// components is set to `level − 1`, which removes their surfaces and leaves the kept one's
+/// untouched. Returns the number of samples cleared. Ties keep the component found first (lowest
+/// index). `field` is `[res³]`, index `x·R² + y·R + z`.
+pub fn keep_largest_component(field: &mut [f32], res: usize, level: f32) -> usize {
+    let n = res * res * res;
+    if field.len() != n || n == 0 {
+        return 0;
+    }
+    let mut label = vec![u32::MAX; n];
+    let mut sizes: Vec<usize> = Vec::new();
+    let mut stack = Vec::new();
+    for start in 0..n {
+        if field[start] <= level || label[start] != u32::MAX {
+            continue;
+        }
+        let id = sizes.len() as u32;
+        let mut size = 0;
+        label[start] = id;
+        stack.push(start);
+        while let Some(v) = stack.pop() {
+            size += 1;
+            let (x, y, z) = (v / (res * res), v / res % res, v % res);
+            for dx in -1i64..=1 {
+                for dy in -1i64..=1 {
+                    for dz in -1i64..=1 {
+                        let (a, b, c) = (x as i64 + dx, y as i64 + dy, z as i64 + dz);
+                        if a < 0
+                            || b < 0
+                            || c < 0
+                            || a >= res as i64
+                            || b >= res as i64
+                            || c >= res as i64
+                        {
+                            continue;
+                        }
+                        let u = (a as usize * res + b as usize) * res + c as usize;
+                        if field[u] > level && label[u] == u32::MAX {
+                            label[u] = id;
+                            stack.push(u);
+                        }
+                    }
+                }
+            }
+        }
+        sizes.push(size);
+    }
+    let Some(keep) = (0..sizes.len()).max_by(|&a, &b| sizes[a].cmp(&sizes[b]).then(b.cmp(&a)))
+    else {
+        return 0;
+    };
+    let mut cleared = 0;
+    for (v, l) in field.iter_mut().zip(&label) {
+        if *l != u32::MAX && *l as usize != keep {
+            *v = level - 1.0;
+            cleared += 1;
+        }
+    }
+    cleared
+}

@@ -21,7 +21,9 @@ pub mod voxelize;
 pub use contacts::{read_contacts, read_contacts_in_frame, write_contacts, OutsideFrame};
 pub use fps::fps;
 pub use frames::{normalize_to_unit, obb, obb_scale_match, read_pose, Obb, Similarity};
-pub use mc::{marching_cubes, marching_cubes_padded, mesh_from_binary, PAD_LOGIT};
+pub use mc::{
+    keep_largest_component, marching_cubes, marching_cubes_padded, mesh_from_binary, PAD_LOGIT,
+};
 pub use mesh::{read_mesh, write_mesh, Mesh};
 pub use metrics::{
     contact_distance, evaluate, point_mesh_distance, volumetric_iou, ContactStats, Metrics,

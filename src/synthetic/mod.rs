@@ -137,6 +137,8 @@ pub struct SyntheticOptions {
     pub kernel_size: usize,
     pub dinov2: Option<PathBuf>,
     pub quiet: bool,
+    /// Mesh only the largest connected occupied region of each prediction (as `reconstruct`).
+    pub largest_only: bool,
 }
 
 impl Default for SyntheticOptions {
@@ -165,6 +167,7 @@ impl Default for SyntheticOptions {
             kernel_size: 3,
             dinov2: None,
             quiet: false,
+            largest_only: true,
         }
     }
 }
@@ -624,6 +627,10 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
                         let mut v = match logits {
                             Ok(l) => {
                                 let res = (l.len() as f64).cbrt().round() as usize;
+                                let mut l = l;
+                                if o.largest_only {
+                                    crate::geometry::keep_largest_component(&mut l, res, 0.0);
+                                }
                                 let m =
                                     marching_cubes(&l, res, 0.0)?.map_vertices(|p| inv.apply(p));
                                 if !m.faces.is_empty() {
@@ -717,6 +724,7 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
         format!("metrics in the GT unit frame, {} surface samples per mesh; visible condition: crop fraction {}, left offset {}", o.samples, o.crop.fraction, o.crop.left_offset),
         "box: the visible pixels' depths back-projected, the box they span in camera axes, extruded along the view to the median of its three sides (no network; the same under every condition)".to_string(),
         format!("sampler steps: {}", net.as_ref().map(|n| n.2.steps.to_string()).unwrap_or_else(|| "–".into())),
+        format!("meshes: {}", if o.largest_only { "the largest connected occupied region of each prediction" } else { "every occupied region" }),
     ];
     let md = table::table_md(&rows, &names, &cond_names, &notes);
     let tp = o.out.join("table.md");
@@ -730,6 +738,7 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
             "steps": net.as_ref().map(|n| n.2.steps),
             "crop": {"fraction": o.crop.fraction, "left_offset": o.crop.left_offset, "out_size": o.crop.out_size},
             "kernel_size": o.kernel_size, "renderer": renderer.name(),
+            "regions": if o.largest_only { "largest" } else { "all" },
             "seconds": prog.t0.elapsed().as_secs_f64(),
         },
         "objects": objects,
