@@ -208,5 +208,5 @@ fn keep_largest_component_drops_floaters_and_leaves_the_kept_surface_unchanged()
     assert_eq!(m.vertices, w.vertices);
     assert_eq!(m.faces, w.faces);
     assert_eq!(m.components(), 1);
-    assert_eq!(keep_largest_component(&mut vec![-1.0; 8], 2, 0.0), 0);
+    assert_eq!(keep_largest_component(&mut [-1.0; 8], 2, 0.0), 0);
 }
