@@ -33,7 +33,7 @@ use crate::ops::norms::{layer_norm, layer_norm_backward};
 use crate::ops::sparse::{
     subm_conv3, subm_conv3_backward_input, Downsample, Neighbours, SparseCoords,
 };
-use crate::weights::config::FlowConfig;
+use crate::weights::config::{ArgReader, FlowConfig};
 use crate::weights::layout::Expected;
 use crate::weights::safetensors::{FileDType, SafeTensors};
 use crate::weights::{check_layout, checkpoint_paths, Checkpoint};
@@ -96,26 +96,15 @@ impl SLatFlowConfig {
             "qk_rms_norm_cross",
             "mask_cond_type",
         ];
-        if let Some(k) = args.keys().find(|k| !known.contains(&k.as_str())) {
-            return Err(fe(format!("{class}: unknown argument {k:?}")));
-        }
+        let a = ArgReader { path, class, args };
+        a.reject_unknown(&known)?;
         let u = |k: &str, d: Option<usize>| -> Result<usize> {
-            match args.get(k) {
-                Some(x) => x
-                    .as_u64()
-                    .map(|x| x as usize)
-                    .ok_or_else(|| fe(format!("{class}: {k} must be a non-negative integer"))),
-                None => d.ok_or_else(|| fe(format!("{class}: missing argument {k:?}"))),
+            match d {
+                Some(d) => Ok(a.usize_opt(k)?.unwrap_or(d)),
+                None => a.usize_req(k),
             }
         };
-        let b = |k: &str, d: bool| -> Result<bool> {
-            match args.get(k) {
-                Some(x) => x
-                    .as_bool()
-                    .ok_or_else(|| fe(format!("{class}: {k} must be true or false"))),
-                None => Ok(d),
-            }
-        };
+        let b = |k: &str, d: bool| -> Result<bool> { Ok(a.bool_opt(k)?.unwrap_or(d)) };
         let model_channels = u("model_channels", None)?;
         let num_heads = match args.get("num_heads") {
             Some(_) => u("num_heads", None)?,
@@ -282,10 +271,6 @@ struct ResBlock {
     skip: Option<(Vec<f32>, Vec<f32>)>,
 }
 
-fn silu(v: &mut [f32]) {
-    v.iter_mut().for_each(|x| *x /= 1.0 + (-*x).exp());
-}
-
 impl ResBlock {
     /// `x [N, ci]` already resampled to `coords`; `row_sample[r]` = sample of row r; `temb
     /// [B, C]`.
@@ -300,11 +285,12 @@ impl ResBlock {
         let (ci, co) = (self.ci, self.co);
         let n = row_sample.len();
         let batch = temb.len() / c;
-        let mut e = temb.to_vec();
-        silu(&mut e);
+        let e = act(Act::Silu, temb);
         let emb = linear(&e, batch, c, &self.emb.0, 2 * co, Some(&self.emb.1));
-        let mut h = layer_norm(x, n, ci, Some(&self.norm1.0), Some(&self.norm1.1), 1e-6);
-        silu(&mut h);
+        let h = act(
+            Act::Silu,
+            &layer_norm(x, n, ci, Some(&self.norm1.0), Some(&self.norm1.1), 1e-6),
+        );
         let h = subm_conv3(&h, ci, &self.conv1.0, Some(&self.conv1.1), co, nb)?;
         let mut h = layer_norm(&h, n, co, None, None, 1e-6);
         for (r, row) in h.chunks_mut(co).enumerate() {
@@ -313,7 +299,7 @@ impl ResBlock {
                 *v = *v * (1.0 + m[o]) + m[co + o];
             }
         }
-        silu(&mut h);
+        let h = act(Act::Silu, &h);
         let mut h = subm_conv3(&h, co, &self.conv2.0, Some(&self.conv2.1), co, nb)?;
         match &self.skip {
             Some((w, b)) => {
@@ -338,8 +324,7 @@ impl ResBlock {
         let (ci, co) = (self.ci, self.co);
         let n = row_sample.len();
         let batch = temb.len() / c;
-        let mut e = temb.to_vec();
-        silu(&mut e);
+        let e = act(Act::Silu, temb);
         let emb = linear(&e, batch, c, &self.emb.0, 2 * co, Some(&self.emb.1));
         let a1 = layer_norm(x, n, ci, Some(&self.norm1.0), Some(&self.norm1.1), 1e-6);
         let s1 = act(Act::Silu, &a1);
@@ -464,7 +449,7 @@ impl<B: Backend> SLatFlowModel<B> {
         let c = self.cfg.blocks.model_channels;
         let te = timestep_embedding(t, crate::models::flow::T_FREQ_DIM);
         let (w0, b0) = &self.t_mlp[0];
-        let mut h = linear(
+        let h = linear(
             &te,
             t.len(),
             crate::models::flow::T_FREQ_DIM,
@@ -472,7 +457,7 @@ impl<B: Backend> SLatFlowModel<B> {
             c,
             Some(b0),
         );
-        silu(&mut h);
+        let h = act(Act::Silu, &h);
         let (w2, b2) = &self.t_mlp[1];
         linear(&h, t.len(), c, w2, c, Some(b2))
     }

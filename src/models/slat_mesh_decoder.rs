@@ -22,6 +22,7 @@ use crate::ops::elementwise::act;
 use crate::ops::matmul::linear;
 use crate::ops::norms::layer_norm;
 use crate::ops::sparse::{group_norm, spconv_1x1, subdivide, subm_conv3, Neighbours, SparseCoords};
+use crate::weights::config::ArgReader;
 use crate::weights::layout::Expected;
 use crate::weights::safetensors::{FileDType, SafeTensors};
 use crate::weights::{check_layout, checkpoint_paths};
@@ -75,19 +76,16 @@ impl MeshDecoderConfig {
             "qk_rms_norm",
             "representation_config",
         ];
-        if let Some(k) = args.keys().find(|k| !known.contains(&k.as_str())) {
-            return Err(fe(format!("{MESH_DECODER_CLASS}: unknown argument {k:?}")));
-        }
+        let a = ArgReader {
+            path,
+            class: MESH_DECODER_CLASS,
+            args,
+        };
+        a.reject_unknown(&known)?;
         let u = |k: &str, d: Option<usize>| -> Result<usize> {
-            match args.get(k) {
-                Some(x) => x.as_u64().map(|x| x as usize).ok_or_else(|| {
-                    fe(format!(
-                        "{MESH_DECODER_CLASS}: {k} must be a non-negative integer"
-                    ))
-                }),
-                None => {
-                    d.ok_or_else(|| fe(format!("{MESH_DECODER_CLASS}: missing argument {k:?}")))
-                }
+            match d {
+                Some(d) => Ok(a.usize_opt(k)?.unwrap_or(d)),
+                None => a.usize_req(k),
             }
         };
         let s = |k: &str, d: &str| {

@@ -301,17 +301,20 @@ impl VaeConfig {
     }
 }
 
-struct ArgReader<'a> {
-    path: &'a Path,
-    class: &'a str,
-    args: &'a Map<String, Value>,
+/// Typed reads of a model config's `args`, with errors naming the file and the class (shared by
+/// the stage-1 configs here and the stage-2 ones in [`crate::models::slat_flow`] and
+/// [`crate::models::slat_mesh_decoder`]).
+pub(crate) struct ArgReader<'a> {
+    pub(crate) path: &'a Path,
+    pub(crate) class: &'a str,
+    pub(crate) args: &'a Map<String, Value>,
 }
 
 impl ArgReader<'_> {
-    fn err(&self, m: &str) -> Error {
+    pub(crate) fn err(&self, m: &str) -> Error {
         Error::format(self.path, format!("{} args: {m}", self.class))
     }
-    fn reject_unknown(&self, known: &[&str]) -> Result<()> {
+    pub(crate) fn reject_unknown(&self, known: &[&str]) -> Result<()> {
         for k in self.args.keys() {
             if !known.contains(&k.as_str()) {
                 return Err(self.err(&format!(
@@ -321,7 +324,7 @@ impl ArgReader<'_> {
         }
         Ok(())
     }
-    fn usize_opt(&self, k: &str) -> Result<Option<usize>> {
+    pub(crate) fn usize_opt(&self, k: &str) -> Result<Option<usize>> {
         match self.args.get(k) {
             None | Some(Value::Null) => Ok(None),
             Some(v) => v
@@ -331,11 +334,11 @@ impl ArgReader<'_> {
                 .ok_or_else(|| self.err(&format!("{k} = {v} is not a non-negative integer"))),
         }
     }
-    fn usize_req(&self, k: &str) -> Result<usize> {
+    pub(crate) fn usize_req(&self, k: &str) -> Result<usize> {
         self.usize_opt(k)?
             .ok_or_else(|| self.err(&format!("missing required argument {k:?}")))
     }
-    fn f64_opt(&self, k: &str) -> Result<Option<f64>> {
+    pub(crate) fn f64_opt(&self, k: &str) -> Result<Option<f64>> {
         match self.args.get(k) {
             None | Some(Value::Null) => Ok(None),
             Some(v) => v
@@ -344,7 +347,7 @@ impl ArgReader<'_> {
                 .ok_or_else(|| self.err(&format!("{k} = {v} is not a number"))),
         }
     }
-    fn bool_opt(&self, k: &str) -> Result<Option<bool>> {
+    pub(crate) fn bool_opt(&self, k: &str) -> Result<Option<bool>> {
         match self.args.get(k) {
             None | Some(Value::Null) => Ok(None),
             Some(v) => v
@@ -353,7 +356,7 @@ impl ArgReader<'_> {
                 .ok_or_else(|| self.err(&format!("{k} = {v} is not true/false"))),
         }
     }
-    fn str_opt(&self, k: &str) -> Result<Option<&str>> {
+    pub(crate) fn str_opt(&self, k: &str) -> Result<Option<&str>> {
         match self.args.get(k) {
             None | Some(Value::Null) => Ok(None),
             Some(v) => v
