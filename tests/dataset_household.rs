@@ -2,6 +2,8 @@
 //! (the GT's own voxelisation in the generator frame maps back onto the GT within voxel error),
 //! draws are deterministic by seed, the split holds scans out, mirroring keeps meshes outward.
 
+mod common;
+
 use contactgen::dataset::household::{
     household_sample, mirror_x, HouseholdConfig, HouseholdDataset, Scan, ScanLibrary, VAL_EVERY,
 };
@@ -151,11 +153,8 @@ fn mirroring_keeps_the_mesh_closed_and_outward() {
 
 #[test]
 fn the_scan_library_holds_scans_out_and_batches_use_them() {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/train-meshes");
-    if !dir.join("manifest.json").is_file() {
-        eprintln!("skipped: {} not found", dir.display());
-        return;
-    }
+    // ../shared (or $CONTACTGEN_SHARED) must be there: the test fails rather than skips
+    let dir = common::shared_dir().join("data/train-meshes");
     let lib = ScanLibrary::open(&dir).unwrap();
     let n = lib.train.len() + lib.val.len();
     assert_eq!(
