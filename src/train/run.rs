@@ -428,21 +428,13 @@ impl Task {
                     } else {
                         let img = &batch.images[i * 3 * s * s..(i + 1) * 3 * s * s];
                         let (c, tape) = dino.condition_with_tape(be, img, s)?;
-                        let tokens = be.download(&c)?;
-                        if flow.cfg.amodal {
-                            let np = crate::models::flow::AMODAL_MASK_TOKENS;
-                            if batch.vis_ratio.len() != b * np || batch.occ_ratio.len() != b * np {
-                                return Err(Error::invalid("train flow: an Amodal3R model needs vis_ratio and occ_ratio [B, 1369] in the batch"));
-                            }
-                            cond.extend(crate::vision::amodal::assemble_condition(
-                                &tokens,
-                                &batch.vis_ratio[i * np..(i + 1) * np],
-                                &batch.occ_ratio[i * np..(i + 1) * np],
-                                cc,
-                            )?);
-                        } else {
-                            cond.extend(tokens);
-                        }
+                        cond.extend(sample_condition(
+                            batch,
+                            i,
+                            be.download(&c)?,
+                            flow.cfg.amodal,
+                            cc,
+                        )?);
                         tapes.push(Some(tape));
                     }
                     let t = logit_normal(rng, *t_mean, *t_std);
@@ -481,6 +473,33 @@ impl Task {
             }
         }
     }
+}
+
+/// Batch item `i`'s flow condition from its image tokens: the tokens themselves (TRELLIS), or
+/// Amodal3R's tokens + visibility + occlusion rows from the batch's patch ratios.
+fn sample_condition(
+    batch: &Batch,
+    i: usize,
+    tokens: Vec<f32>,
+    amodal: bool,
+    cc: usize,
+) -> Result<Vec<f32>> {
+    if !amodal {
+        return Ok(tokens);
+    }
+    let np = crate::models::flow::AMODAL_MASK_TOKENS;
+    let b = batch.batch;
+    if batch.vis_ratio.len() != b * np || batch.occ_ratio.len() != b * np {
+        return Err(Error::invalid(
+            "train flow: an Amodal3R model needs vis_ratio and occ_ratio [B, 1369] in the batch",
+        ));
+    }
+    crate::vision::amodal::assemble_condition(
+        &tokens,
+        &batch.vis_ratio[i * np..(i + 1) * np],
+        &batch.occ_ratio[i * np..(i + 1) * np],
+        cc,
+    )
 }
 
 /// The flow-matching times of the validation loss (a fixed grid, so the curve does not move
@@ -547,7 +566,6 @@ impl Task {
                 let venc = Encoder::load(be, vae_encoder)?;
                 let s = image_encoder.img_size;
                 let cc = flow.cfg.cond_channels;
-                let np = crate::models::flow::AMODAL_MASK_TOKENS;
                 let mut rng = Rng::new(seed);
                 let mut sums = vec![0f64; VAL_T_GRID.len()];
                 for c0 in (0..b).step_by(VAL_CHUNK) {
@@ -562,16 +580,7 @@ impl Task {
                     for i in c0..c0 + n {
                         let img = &batch.images[i * 3 * s * s..(i + 1) * 3 * s * s];
                         let tokens = be.download(&dino.condition(be, img, s)?)?;
-                        if flow.cfg.amodal {
-                            cond.extend(crate::vision::amodal::assemble_condition(
-                                &tokens,
-                                &batch.vis_ratio[i * np..(i + 1) * np],
-                                &batch.occ_ratio[i * np..(i + 1) * np],
-                                cc,
-                            )?);
-                        } else {
-                            cond.extend(tokens);
-                        }
+                        cond.extend(sample_condition(batch, i, tokens, flow.cfg.amodal, cc)?);
                     }
                     let n_tok = cond.len() / (n * cc);
                     let pc = flow.prepare_cond(be, &cond, &[n, n_tok, cc])?;
