@@ -5,6 +5,7 @@
 //! `x·R² + y·R + z` (tensor dims 2, 3, 4 of `[1, 1, R, R, R]` are x, y, z).
 
 pub mod contacts;
+pub mod flexicubes;
 pub mod fps;
 pub mod frames;
 pub mod io_gltf;
