@@ -21,6 +21,7 @@ pub mod ops;
 pub mod pipeline;
 pub mod render;
 pub mod shapes;
+pub mod stage2;
 pub mod synthetic;
 pub mod train;
 pub mod vision;

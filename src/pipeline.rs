@@ -24,6 +24,7 @@ use crate::guidance::sources::{
 use crate::guidance::{GuidanceKind, GuidanceParams};
 use crate::models::{Decoder, Encoder, FlowModel};
 use crate::ops::guidance::PairKind;
+use crate::stage2::{Stage2, Stage2Files, Stage2Mode, Stage2Result};
 use crate::weights::Checkpoint;
 use crate::{Error, Result};
 use std::path::{Path, PathBuf};
@@ -39,6 +40,8 @@ pub struct ModelDir {
     pub sampler: SamplerParams,
     /// `image_cond_model` of pipeline.json, if any.
     pub image_cond_model: Option<String>,
+    /// Stage 2's checkpoints and settings, or why there are none.
+    pub stage2: Stage2Files,
 }
 
 impl ModelDir {
@@ -81,6 +84,7 @@ impl ModelDir {
             .get("image_cond_model")
             .and_then(|v| v.as_str())
             .map(|s| s.to_string());
+        let stage2 = Stage2Files::detect(dir, args, &pj)?;
         Ok(ModelDir {
             dir: dir.to_path_buf(),
             pipeline,
@@ -89,6 +93,7 @@ impl ModelDir {
             encoder,
             sampler,
             image_cond_model,
+            stage2,
         })
     }
 }
@@ -109,6 +114,10 @@ pub struct ReconstructOptions {
     /// Contacts outside the generator's frame [-0.5, 0.5]³: an error (the default), or clamped
     /// onto the frame / dropped (listed in [`Reconstruction::contacts_outside`]).
     pub contacts_outside: OutsideFrame,
+    /// Stage 2 (structured latent → FlexiCubes mesh): `Auto` = when the folder has it.
+    pub stage2: Stage2Mode,
+    /// `None` = the folder's `slat_sampler`.
+    pub stage2_sampler: Option<SamplerParams>,
 }
 
 impl Default for ReconstructOptions {
@@ -121,6 +130,8 @@ impl Default for ReconstructOptions {
             quiet: true,
             features_on_host: None,
             contacts_outside: OutsideFrame::Error,
+            stage2: Stage2Mode::Auto,
+            stage2_sampler: None,
         }
     }
 }
@@ -162,6 +173,9 @@ pub struct Reconstruction {
     pub timings: Vec<(String, f64)>,
     /// What the image preprocessing did (filled by the caller that built the condition).
     pub preprocessing: serde_json::Value,
+    /// Stage 2's result when it ran, else why not.
+    pub stage2: Option<Stage2Result>,
+    pub stage2_skipped: Option<String>,
 }
 
 /// A loaded model folder on a backend.
@@ -173,6 +187,9 @@ pub struct Reconstructor<'b, B: Backend> {
     pub sampler: SamplerParams,
     pub options: ReconstructOptions,
     pub image_cond_model: Option<String>,
+    /// Loaded when [`ReconstructOptions::stage2`] resolves to on; else why it is off.
+    pub stage2: Option<Stage2<B>>,
+    pub stage2_off: Option<String>,
 }
 
 impl<'b, B: Backend> Reconstructor<'b, B> {
@@ -201,11 +218,24 @@ impl<'b, B: Backend> Reconstructor<'b, B> {
             (Some(e), GuidanceKind::Latent) => Some(Encoder::load(be, e)?),
             _ => None,
         };
+        let (stage2, stage2_off) = match (options.stage2, &md.stage2) {
+            (Stage2Mode::Off, _) => (None, Some("--stage2 off".to_string())),
+            (_, Stage2Files::Present(d)) => (
+                Some(Stage2::load(be, d, options.stage2_sampler.clone())?),
+                None,
+            ),
+            (Stage2Mode::On, Stage2Files::Absent(why)) => {
+                return Err(Error::invalid(format!("stage 2 requested, but {why}")))
+            }
+            (Stage2Mode::Auto, Stage2Files::Absent(why)) => (None, Some(why.clone())),
+        };
         Ok(Reconstructor {
             be,
             flow,
             decoder,
             encoder,
+            stage2,
+            stage2_off,
             sampler: options
                 .sampler
                 .clone()
@@ -294,8 +324,40 @@ impl<'b, B: Backend> Reconstructor<'b, B> {
     /// Reconstruct from a host condition `[1, N, C]` and contact points in the generator's frame
     /// [-0.5, 0.5]³. Zero contacts (or guidance `none`) = plain unguided generation. A contact
     /// with a non-finite coordinate is an error; one outside the frame is an error too unless
-    /// [`ReconstructOptions::contacts_outside`] says to clamp or drop it.
+    /// [`ReconstructOptions::contacts_outside`] says to clamp or drop it. Stage 2, when loaded,
+    /// runs on the final (guided) occupancy with the same condition.
     pub fn reconstruct(
+        &self,
+        cond: &[f32],
+        cond_shape: &[usize],
+        contacts: &[[f32; 3]],
+    ) -> Result<Reconstruction> {
+        let mut rec = self.reconstruct_stage1(cond, cond_shape, contacts)?;
+        rec.stage2_skipped = self.stage2_off.clone();
+        if let Some(s2) = &self.stage2 {
+            let res = rec.logits_shape[2];
+            if rec.logits.iter().any(|&l| l > 0.0) {
+                profiler::set_stage("stage 2");
+                self.be.trim_memory();
+                let r = s2.run(
+                    self.be,
+                    &rec.logits,
+                    res,
+                    cond,
+                    cond_shape,
+                    self.options.seed.wrapping_add(3),
+                    self.options.quiet,
+                )?;
+                rec.timings.extend(r.timings.iter().cloned());
+                rec.stage2 = Some(r);
+            } else {
+                rec.stage2_skipped = Some("the stage-1 occupancy is empty".to_string());
+            }
+        }
+        Ok(rec)
+    }
+
+    fn reconstruct_stage1(
         &self,
         cond: &[f32],
         cond_shape: &[usize],
@@ -396,6 +458,8 @@ impl<'b, B: Backend> Reconstructor<'b, B> {
                 seed: self.options.seed,
                 timings,
                 preprocessing: serde_json::Value::Null,
+                stage2: None,
+                stage2_skipped: None,
             });
         }
 
@@ -537,6 +601,8 @@ impl<'b, B: Backend> Reconstructor<'b, B> {
             seed: self.options.seed,
             timings,
             preprocessing: serde_json::Value::Null,
+            stage2: None,
+            stage2_skipped: None,
         })
     }
 

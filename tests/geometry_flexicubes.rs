@@ -139,9 +139,9 @@ fn a_sphere_gives_one_closed_mesh_on_the_sphere() {
                 }
                 coords.push([x, y, z]);
                 let mut f = vec![0f32; nf];
-                for k in 0..8 {
+                for (k, v) in f.iter_mut().take(8).enumerate() {
                     // undo the extractor's −1/res bias
-                    f[k] = corner_sdf(k) + 1.0 / res as f32;
+                    *v = corner_sdf(k) + 1.0 / res as f32;
                 }
                 feats.extend(f);
             }

@@ -55,6 +55,12 @@ contactgen reconstruct [--model DIR] (--image RGB --mask MASK | --cond COND.safe
   --backend auto|gpu|cpu auto (default): the GPU when the adapter wgpu would use is a hardware
                          GPU, the CPU backend on a software adapter (lavapipe, SwiftShader, WARP)
                          or with no adapter; gpu / cpu force either (choice in report.json)
+  --stage2 auto|on|off   stage 2 (structured latent → FlexiCubes mesh at 4× the occupancy
+                         resolution) on the final occupancy: auto (default) when pipeline.json
+                         names models.slat_flow_model + models.slat_decoder_mesh and both are
+                         there. With stage 2, mesh.* is its mesh and mesh_coarse.* the stage-1 one
+  --stage2-steps N  --stage2-cfg W                     stage-2 sampler overrides (default: the
+                         folder's slat_sampler)
 ";
 
 fn parse_list<T: std::str::FromStr + Clone>(s: &str, n: usize, what: &str) -> Result<Vec<T>> {
@@ -119,6 +125,9 @@ pub fn run(argv: &[String]) -> Result<i32> {
         )));
     }
     let quiet = a.flag("quiet");
+    let stage2 = crate::stage2::Stage2Mode::parse(a.get("stage2").unwrap_or("auto"))?;
+    let stage2_steps: Option<usize> = a.parse_opt("stage2-steps")?;
+    let stage2_cfg: Option<f64> = a.parse_opt("stage2-cfg")?;
     let cond_path = a.get("cond").map(PathBuf::from);
     let image = a.get("image").map(PathBuf::from);
     let mask = a.get("mask").map(PathBuf::from);
@@ -147,6 +156,25 @@ pub fn run(argv: &[String]) -> Result<i32> {
 
     // every file is read and checked before any GPU work
     let md = ModelDir::open(&model)?;
+    let stage2_sampler = match (&md.stage2, stage2) {
+        (crate::stage2::Stage2Files::Absent(why), crate::stage2::Stage2Mode::On) => {
+            return Err(Error::invalid(format!("--stage2 on: {why}")))
+        }
+        (crate::stage2::Stage2Files::Present(d), _)
+            if stage2_steps.is_some() || stage2_cfg.is_some() =>
+        {
+            let mut p = d.sampler.clone();
+            if let Some(n) = stage2_steps {
+                p.steps = n;
+            }
+            if let Some(w) = stage2_cfg {
+                p.cfg_strength = w;
+            }
+            p.validate()?;
+            Some(p)
+        }
+        _ => None,
+    };
     // the model folder's own guidance defaults (pipeline.json contact_guidance), then the flags
     let mut gp = GuidanceParams::for_model(kind, &md.pipeline)
         .map_err(|e| Error::format(model.join("pipeline.json"), e.to_string()))?;
@@ -279,6 +307,8 @@ pub fn run(argv: &[String]) -> Result<i32> {
         features_on_host: None,
         // already applied to the file's contacts above (with file and line in messages)
         contacts_outside: outside,
+        stage2,
+        stage2_sampler,
     };
     std::fs::create_dir_all(&out).map_err(|e| Error::io(&out, e))?;
     let t0 = std::time::Instant::now();
@@ -375,8 +405,17 @@ pub fn write_outputs(
         };
         Ok((crate::geometry::marching_cubes(&l, res, 0.0)?, cleared))
     };
-    let (mesh, cleared) = mesh_of(&rec.logits)?;
+    let (coarse, cleared) = mesh_of(&rec.logits)?;
     let mesh_path = out.join(format!("mesh.{mesh_format}"));
+    // with stage 2, mesh.* is its FlexiCubes mesh and mesh_coarse.* the stage-1 surface
+    let (mesh, coarse_path) = match &rec.stage2 {
+        Some(s2) => {
+            let p = out.join(format!("mesh_coarse.{mesh_format}"));
+            crate::geometry::write_mesh(&p, &coarse)?;
+            (s2.mesh.to_mesh(), Some(p))
+        }
+        None => (coarse.clone(), None),
+    };
     crate::geometry::write_mesh(&mesh_path, &mesh)?;
     let preview_path = out.join("preview.png");
     crate::vision::image_io::save_png(&preview(&mesh, contacts)?, &preview_path)?;
@@ -398,9 +437,14 @@ pub fn write_outputs(
         Ok(json!({"mean": s.mean, "max": s.max, "signed_mean": s.signed_mean}))
     };
     let result_distance = dist(&mesh)?;
+    let coarse_distance = if rec.stage2.is_some() {
+        dist(&coarse)?
+    } else {
+        result_distance.clone()
+    };
     let reference_distance = match &rec.reference {
         Some(r) if !pts.is_empty() => dist(&mesh_of(&r.logits)?.0)?,
-        _ => result_distance.clone(),
+        _ => coarse_distance.clone(),
     };
     let mut tensors: Vec<(&str, &[usize], &[f32])> = vec![
         ("logits", &rec.logits_shape, &rec.logits),
@@ -429,6 +473,7 @@ pub fn write_outputs(
         "contact_distance": {
             "reference": reference_distance,
             "result": result_distance,
+            "result_coarse": coarse_distance,
         },
         "occupied_voxels": rec.logits.iter().filter(|&&l| l > 0.0).count(),
         "mesh": {"path": mesh_path.display().to_string(), "vertices": mesh.vertices.len(), "faces": mesh.faces.len(),
@@ -436,7 +481,23 @@ pub fn write_outputs(
                  "regions": if mesh_opts.largest_only { "largest" } else { "all" }, "voxels_dropped": cleared},
         "timings_s": rec.timings.iter().map(|(k, v)| (k.clone(), json!(v))).chain([("mesh".to_string(), json!(mesh_secs)), ("total".to_string(), json!(total_seconds))]).collect::<serde_json::Map<_, _>>(),
     });
+    let stage2 = match &rec.stage2 {
+        Some(r) => {
+            let s = &r.sampler;
+            json!({"ran": true, "voxels": r.voxels, "fine_voxels": r.fine_voxels,
+                   "mesh_resolution": r.mesh_resolution,
+                   "sampler": {"steps": s.steps, "cfg_strength": s.cfg_strength, "cfg_interval": s.cfg_interval,
+                               "rescale_t": s.rescale_t, "sigma_min": s.sigma_min},
+                   "mesh": {"path": mesh_path.display().to_string(), "vertices": mesh.vertices.len(),
+                            "faces": mesh.faces.len(), "components": mesh.components(), "closed": mesh.is_closed()},
+                   "timings_s": r.timings.iter().map(|(k, v)| (k.clone(), json!(v))).collect::<serde_json::Map<_, _>>(),
+                   "coarse_mesh": {"path": coarse_path.as_ref().map(|p| p.display().to_string()),
+                                   "vertices": coarse.vertices.len(), "faces": coarse.faces.len()}})
+        }
+        None => json!({"ran": false, "why": rec.stage2_skipped}),
+    };
     if let Some(m) = report.as_object_mut() {
+        m.insert("stage2".into(), stage2);
         m.extend(extra);
     }
     let rp = out.join("report.json");

@@ -61,15 +61,36 @@ impl SamplerParams {
     /// "params": {"steps", "cfg_strength", "cfg_interval", "rescale_t"}}`); absent fields keep
     /// Amodal3R's defaults. `path` is for messages.
     pub fn from_pipeline(v: &serde_json::Value, path: &std::path::Path) -> Result<Self> {
-        let mut p = Self::amodal3r();
+        Self::from_pipeline_key(v, path, "sparse_structure_sampler", Self::amodal3r())
+    }
+
+    /// Amodal3R's released stage-2 sampler (`slat_sampler` of its `pipeline.json`, and what its
+    /// `inference.py` passes): 12 steps, cfg 3.0 on [0.5, 1], rescale_t 3.
+    pub fn amodal3r_slat() -> Self {
+        SamplerParams {
+            cfg_strength: 3.0,
+            batch_cfg: false,
+            ..Self::amodal3r()
+        }
+    }
+
+    /// [`SamplerParams::from_pipeline`] for the sampler entry `key` (`sparse_structure_sampler`,
+    /// `slat_sampler`), absent fields keeping `defaults`.
+    pub fn from_pipeline_key(
+        v: &serde_json::Value,
+        path: &std::path::Path,
+        key: &str,
+        defaults: SamplerParams,
+    ) -> Result<Self> {
+        let mut p = defaults;
         let Some(s) = v
             .get("args")
-            .and_then(|a| a.get("sparse_structure_sampler"))
-            .or_else(|| v.get("sparse_structure_sampler"))
+            .and_then(|a| a.get(key))
+            .or_else(|| v.get(key))
         else {
             return Ok(p);
         };
-        let bad = |what: &str| Error::format(path, format!("sparse_structure_sampler: {what}"));
+        let bad = |what: &str| Error::format(path, format!("{key}: {what}"));
         if let Some(name) = s.get("name").and_then(|n| n.as_str()) {
             if name != "FlowEulerGuidanceIntervalSampler"
                 && name != "FlowEulerCfgSampler"

@@ -477,8 +477,7 @@ pub fn sparse_features_to_mesh(
     // 5. quads on sign-changing edges shared by 4 surface cubes, in (v₀, v₁) order
     let mut occ: Vec<(u64, u64, u32)> = Vec::with_capacity(cubes.len() * 12);
     for (i, cube) in cubes.iter().enumerate() {
-        for e in 0..12 {
-            let [k0, k1] = EDGES[e];
+        for (e, &[k0, k1]) in EDGES.iter().enumerate() {
             occ.push((cube.verts[k0], cube.verts[k1], (i * 12 + e) as u32));
         }
     }

@@ -20,8 +20,17 @@ fn random_tensors(
     seed: u64,
     constants: &[(&str, f32)],
 ) -> Vec<(String, Vec<usize>, FileDType, Vec<f32>)> {
+    random_tensors_for(expected_layout(config), seed, constants)
+}
+
+/// Random values for the tensors of a layout.
+fn random_tensors_for(
+    layout: Vec<crate::weights::layout::Expected>,
+    seed: u64,
+    constants: &[(&str, f32)],
+) -> Vec<(String, Vec<usize>, FileDType, Vec<f32>)> {
     let mut rng = Rng::new(seed);
-    expected_layout(config)
+    layout
         .into_iter()
         .map(|e| {
             let n = e.numel();
@@ -110,6 +119,124 @@ pub fn write_random_checkpoint(ckpt: &Path, config_json: &Value, seed: u64) -> R
         .map_err(|e| Error::io(&j, e))?;
     let s = ckpt.with_extension("safetensors");
     std::fs::write(&s, serialise(&t)?).map_err(|e| Error::io(&s, e))?;
+    Ok(())
+}
+
+/// Write a random stage-2 checkpoint (`SLatFlowModel`, `SLatFlowModelMaskAsCondWeighted` or
+/// `SLatMeshDecoder`, chosen by the config's name) in the released layout.
+pub fn write_random_stage2_checkpoint(ckpt: &Path, config_json: &Value, seed: u64) -> Result<()> {
+    use crate::models::slat_flow::{SLatFlowConfig, AMODAL_SLAT_FLOW_CLASS, SLAT_FLOW_CLASS};
+    use crate::models::slat_mesh_decoder::{MeshDecoderConfig, MESH_DECODER_CLASS};
+    let name = config_json
+        .get("name")
+        .and_then(|n| n.as_str())
+        .unwrap_or("");
+    let layout = match name {
+        SLAT_FLOW_CLASS | AMODAL_SLAT_FLOW_CLASS => {
+            SLatFlowConfig::from_json(ckpt, config_json)?.expected()
+        }
+        MESH_DECODER_CLASS => MeshDecoderConfig::from_json(ckpt, config_json)?.expected(),
+        o => {
+            return Err(Error::invalid(format!(
+                "random stage-2 checkpoint: unknown class {o:?}"
+            )))
+        }
+    };
+    let t = random_tensors_for(layout, seed, &[]);
+    if let Some(d) = ckpt.parent() {
+        std::fs::create_dir_all(d).map_err(|e| Error::io(d, e))?;
+    }
+    let j = ckpt.with_extension("json");
+    std::fs::write(&j, serde_json::to_string_pretty(config_json).expect("json"))
+        .map_err(|e| Error::io(&j, e))?;
+    let s = ckpt.with_extension("safetensors");
+    std::fs::write(&s, serialise(&t)?).map_err(|e| Error::io(&s, e))?;
+    Ok(())
+}
+
+/// JSON of a SLat flow config (TRELLIS `SLatFlowModel` unless `amodal`), patch 2, two IO
+/// ResBlocks per level at `io_channels`.
+pub fn slat_flow_json(
+    amodal: bool,
+    resolution: usize,
+    model: usize,
+    cond: usize,
+    blocks: usize,
+    heads: usize,
+    io_channels: usize,
+) -> Value {
+    json!({
+        "name": if amodal { "SLatFlowModelMaskAsCondWeighted" } else { "SLatFlowModel" },
+        "args": {
+            "resolution": resolution, "in_channels": 8, "out_channels": 8,
+            "model_channels": model, "cond_channels": cond, "num_blocks": blocks,
+            "num_heads": heads, "mlp_ratio": 4, "patch_size": 2, "num_io_res_blocks": 2,
+            "io_block_channels": [io_channels], "pe_mode": "ape", "qk_rms_norm": true,
+            "use_fp16": true
+        }
+    })
+}
+
+/// JSON of a `SLatMeshDecoder` config (swin windows of 8, colour; `model` ≥ 256 so that both
+/// upsampling widths `model/4`, `model/8` split into 32 norm groups).
+pub fn mesh_decoder_json(resolution: usize, model: usize, blocks: usize, heads: usize) -> Value {
+    json!({
+        "name": "SLatMeshDecoder",
+        "args": {
+            "resolution": resolution, "model_channels": model, "latent_channels": 8,
+            "num_blocks": blocks, "num_heads": heads, "mlp_ratio": 4, "attn_mode": "swin",
+            "window_size": 8, "use_fp16": true, "representation_config": {"use_color": true}
+        }
+    })
+}
+
+/// The released TRELLIS / Amodal3R stage-2 configurations (fixture README §4.4).
+pub fn full_slat_flow_json(amodal: bool) -> Value {
+    slat_flow_json(amodal, 64, 1024, 1024, 24, 16, 128)
+}
+pub fn full_mesh_decoder_json() -> Value {
+    mesh_decoder_json(64, 768, 12, 12)
+}
+
+/// Add a random stage 2 to a tiny model folder written by [`write_tiny_model_dir`]: a SLat flow
+/// and a mesh decoder at `resolution` (= the folder's occupancy resolution) reading condition
+/// channels `cond`, and pipeline.json's `slat_sampler` / `slat_normalization` entries.
+pub fn add_tiny_stage2(
+    dir: &Path,
+    amodal: bool,
+    resolution: usize,
+    cond: usize,
+    seed: u64,
+) -> Result<()> {
+    let ck = dir.join("ckpts");
+    write_random_stage2_checkpoint(
+        &ck.join("slat_flow"),
+        &slat_flow_json(amodal, resolution, 32, cond, 2, 2, 16),
+        seed,
+    )?;
+    write_random_stage2_checkpoint(
+        &ck.join("slat_dec_mesh"),
+        &mesh_decoder_json(resolution, 256, 1, 4),
+        seed + 1,
+    )?;
+    let pj = dir.join("pipeline.json");
+    let text = std::fs::read_to_string(&pj).map_err(|e| Error::io(&pj, e))?;
+    let mut p: Value = serde_json::from_str(&text)
+        .map_err(|e| Error::format(&pj, format!("not valid JSON: {e}")))?;
+    let args = &mut p["args"];
+    args["models"]["slat_flow_model"] = json!("ckpts/slat_flow");
+    args["models"]["slat_decoder_mesh"] = json!("ckpts/slat_dec_mesh");
+    args["slat_sampler"] = json!({
+        "name": "FlowEulerGuidanceIntervalSampler",
+        "args": {"sigma_min": 1e-5},
+        "params": {"steps": 12, "cfg_strength": 3.0, "cfg_interval": [0.5, 1.0], "rescale_t": 3.0}
+    });
+    args["slat_normalization"] = json!({
+        "mean": crate::flow::slat::SLAT_MEAN.to_vec(),
+        "std": crate::flow::slat::SLAT_STD.to_vec()
+    });
+    std::fs::write(&pj, serde_json::to_string_pretty(&p).expect("json"))
+        .map_err(|e| Error::io(&pj, e))?;
     Ok(())
 }
 

@@ -429,6 +429,9 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
                 // hidden-side contacts mapped by a visible-part crop can leave the frame: they
                 // are clamped onto it (recorded per row) instead of failing the row
                 contacts_outside: crate::geometry::OutsideFrame::Clamp,
+                // the benchmark scores the stage-1 occupancy
+                stage2: crate::stage2::Stage2Mode::Off,
+                stage2_sampler: None,
             };
             Some((dino, Reconstructor::from_dir(be, md, opts)?))
         }

@@ -1,0 +1,186 @@
+//! Stage 2 behind `contactgen reconstruct --stage2` (issue 17) on a tiny stage-2-capable model
+//! folder (random TRELLIS-class checkpoints: stage 1 at 4³ → 16³ occupancy, a SLat flow and a mesh
+//! decoder at 16³ → FlexiCubes at 64³): `mesh.ply` comes from stage 2 and `mesh_coarse.ply` from
+//! stage 1, report.json has both stages' times and voxel counts; `auto` leaves stage 2 off on a
+//! folder without it, `on` there is a clear error, `off` keeps stage 1 only. Random stage-2
+//! checkpoints in the released configurations reproduce the published file sizes and load
+//! strictly.
+
+mod common;
+
+use common::scratch_dir;
+use contactgen::flow::rng::Rng;
+use contactgen::models::random::{add_tiny_stage2, write_tiny_model_dir};
+use contactgen::weights::safetensors::write_f32;
+use serde_json::Value;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn run(args: &[&str]) -> (bool, String) {
+    let o = Command::new(env!("CARGO_BIN_EXE_contactgen"))
+        .args(args)
+        .output()
+        .unwrap();
+    (
+        o.status.success(),
+        String::from_utf8_lossy(&o.stderr).to_string(),
+    )
+}
+
+/// A TRELLIS-class tiny folder (flow at 4³, condition `[1, 9, 16]`), with or without stage 2.
+fn folder(name: &str, stage2: bool) -> (PathBuf, PathBuf, PathBuf) {
+    let d = scratch_dir(name);
+    write_tiny_model_dir(&d, false, 4, 32, 16, &[16, 8, 8], 21).unwrap();
+    if stage2 {
+        add_tiny_stage2(&d, false, 16, 16, 31).unwrap();
+    }
+    let cond = d.join("cond.safetensors");
+    write_f32(
+        &cond,
+        &[("cond", &[1, 9, 16], &Rng::new(2).normals(9 * 16))],
+    )
+    .unwrap();
+    let contacts = d.join("contacts.txt");
+    std::fs::write(&contacts, "0.2 -0.1 0.1\n-0.2 0.2 -0.2\n").unwrap();
+    (d, cond, contacts)
+}
+
+fn reconstruct(
+    d: &Path,
+    cond: &Path,
+    contacts: &Path,
+    out: &Path,
+    extra: &[&str],
+) -> (bool, String) {
+    let mut args = vec![
+        "reconstruct",
+        "--model",
+        d.to_str().unwrap(),
+        "--cond",
+        cond.to_str().unwrap(),
+        "--contacts",
+        contacts.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--backend",
+        "cpu",
+        "--steps",
+        "2",
+        "--fine-radius",
+        "2",
+        "--quiet",
+    ];
+    args.extend_from_slice(extra);
+    run(&args)
+}
+
+fn report(out: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap()
+}
+
+#[test]
+fn reconstruct_writes_the_stage2_mesh_and_keeps_the_coarse_one() {
+    let (d, cond, contacts) = folder("stage2_on", true);
+    let out = d.join("out");
+    let (ok, err) = reconstruct(&d, &cond, &contacts, &out, &["--stage2-steps", "2"]);
+    assert!(ok, "{err}");
+    let r = report(&out);
+    let s2 = &r["stage2"];
+    assert_eq!(s2["ran"], true, "{s2}");
+    let voxels = s2["voxels"].as_u64().unwrap();
+    assert_eq!(voxels, r["occupied_voxels"].as_u64().unwrap());
+    assert_eq!(s2["fine_voxels"].as_u64().unwrap(), 64 * voxels);
+    assert_eq!(s2["mesh_resolution"], 64);
+    assert_eq!(s2["sampler"]["steps"], 2);
+    assert_eq!(s2["sampler"]["cfg_strength"], 3.0);
+    for k in [
+        "stage2_sample",
+        "stage2_decode",
+        "stage2_extract",
+        "guided_pass",
+    ] {
+        assert!(r["timings_s"][k].as_f64().unwrap() >= 0.0, "timing {k}");
+    }
+    let mesh = contactgen::geometry::read_mesh(out.join("mesh.ply")).unwrap();
+    let coarse = contactgen::geometry::read_mesh(out.join("mesh_coarse.ply")).unwrap();
+    assert_eq!(
+        r["mesh"]["faces"].as_u64().unwrap() as usize,
+        mesh.faces.len()
+    );
+    assert_eq!(
+        s2["coarse_mesh"]["faces"].as_u64().unwrap() as usize,
+        coarse.faces.len()
+    );
+    assert!(!coarse.faces.is_empty());
+    mesh.validate("stage-2 mesh").unwrap();
+    // FlexiCubes vertices lie in the unit frame grown by the deformation's half cell at 64³, and
+    // the stage-2 mesh differs from stage 1's marching-cubes surface (another extractor at 4×
+    // the resolution)
+    for v in &mesh.vertices {
+        assert!(
+            v.iter().all(|c| c.abs() <= 0.5 + 0.5 / 64.0 + 1e-6),
+            "{v:?}"
+        );
+    }
+    assert_ne!(mesh.vertices.len(), coarse.vertices.len());
+}
+
+#[test]
+fn stage2_modes_auto_on_off() {
+    // a folder without stage 2: auto runs stage 1 only and says why; on is refused early
+    let (d, cond, contacts) = folder("stage2_absent", false);
+    let out = d.join("auto");
+    let (ok, err) = reconstruct(&d, &cond, &contacts, &out, &[]);
+    assert!(ok, "{err}");
+    let r = report(&out);
+    assert_eq!(r["stage2"]["ran"], false);
+    assert!(r["stage2"]["why"]
+        .as_str()
+        .unwrap()
+        .contains("slat_flow_model"));
+    assert!(!out.join("mesh_coarse.ply").exists());
+    let (ok, err) = reconstruct(&d, &cond, &contacts, &d.join("on"), &["--stage2", "on"]);
+    assert!(!ok);
+    assert!(
+        err.contains("--stage2 on") && err.contains("slat_flow_model"),
+        "{err}"
+    );
+    let (ok, err) = reconstruct(&d, &cond, &contacts, &d.join("bad"), &["--stage2", "yes"]);
+    assert!(!ok && err.contains("auto, on or off"), "{err}");
+
+    // a folder with stage 2 whose decoder file is missing: auto says which file
+    let (d, cond, contacts) = folder("stage2_missing", true);
+    std::fs::remove_file(d.join("ckpts/slat_dec_mesh.safetensors")).unwrap();
+    let out = d.join("auto");
+    let (ok, err) = reconstruct(&d, &cond, &contacts, &out, &[]);
+    assert!(ok, "{err}");
+    let why = report(&out)["stage2"]["why"].as_str().unwrap().to_string();
+    assert!(why.contains("slat_dec_mesh.safetensors"), "{why}");
+
+    // off on a stage-2 folder
+    let (d, cond, contacts) = folder("stage2_off", true);
+    let out = d.join("off");
+    let (ok, err) = reconstruct(&d, &cond, &contacts, &out, &["--stage2", "off"]);
+    assert!(ok, "{err}");
+    assert_eq!(report(&out)["stage2"]["ran"], false);
+    assert!(!out.join("mesh_coarse.ply").exists());
+}
+
+/// The mesh decoder in the released configuration, written with random weights: the published
+/// size to the byte, and a strict load. (The 1.2 GB flow's layout size is checked in
+/// `models_slat_flow.rs`; `contactgen bench model --model slat-flow` writes and loads it.)
+#[test]
+fn a_random_released_mesh_decoder_has_the_published_size_and_loads() {
+    use contactgen::models::random::{full_mesh_decoder_json, write_random_stage2_checkpoint};
+    use contactgen::models::slat_mesh_decoder::SLatMeshDecoder;
+    let d = scratch_dir("stage2_full_dec");
+    let ck = d.join("slat_dec_mesh_swin8_B_64l8m256c_fp16");
+    write_random_stage2_checkpoint(&ck, &full_mesh_decoder_json(), 1).unwrap();
+    let size = std::fs::metadata(ck.with_extension("safetensors"))
+        .unwrap()
+        .len();
+    assert_eq!(size, 181_903_412);
+    let m = SLatMeshDecoder::open(&ck).unwrap();
+    assert_eq!(m.cfg.model_channels, 768);
+    std::fs::remove_dir_all(&d).ok();
+}
