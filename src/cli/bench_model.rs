@@ -70,9 +70,11 @@ fn report(rows: &[serde_json::Value], as_json: bool) {
 /// ratio per model (issue 4's same-run comparison). `--backward` adds a row for the DiT forward
 /// with a tape + `backward_input` (the guided step: a gradient on v and on the two
 /// feature-guidance taps); `--blocks N` builds the DiT (and the ViT) with N blocks at full width,
-/// for partial runs (upstream_bench.py's `--blocks`).
+/// for partial runs (upstream_bench.py's `--blocks`). `--stage2 [--voxels N]` adds the stage-2
+/// rows ([`super::bench_stage2`]: SLat flow forward at N sites, default 20000, mesh decoder,
+/// FlexiCubes at 256³); `--skip flow,decoder,dinov2 --stage2` runs only those.
 pub fn run_model(argv: &[String]) -> Result<i32> {
-    let a = Args::parse(argv, &["json", "amodal", "backward"])?;
+    let a = Args::parse(argv, &["json", "amodal", "backward", "stage2"])?;
     let backend = a.get("backend").unwrap_or("auto").to_string();
     let request = if backend == "both" {
         None
@@ -89,7 +91,14 @@ pub fn run_model(argv: &[String]) -> Result<i32> {
         amodal,
         backward: a.flag("backward"),
         blocks: a.parse_opt("blocks")?,
+        stage2: a
+            .flag("stage2")
+            .then(|| a.parse_or("voxels", 20_000usize))
+            .transpose()?,
     };
+    if opts.stage2.is_some_and(|v| v == 0 || v > 64 * 64 * 64) {
+        return Err(crate::Error::usage("--voxels must be in 1..=262144"));
+    }
     if opts.blocks == Some(0) {
         return Err(crate::Error::usage("--blocks must be at least 1"));
     }
@@ -144,6 +153,8 @@ struct ModelBench {
     amodal: bool,
     backward: bool,
     blocks: Option<usize>,
+    /// `--stage2 [--voxels N]`: the stage-2 rows at N sites ([`super::bench_stage2`]).
+    stage2: Option<usize>,
 }
 
 fn bench_model<B: Backend>(
@@ -240,6 +251,19 @@ fn bench_model<B: Backend>(
         let model = format!("DINOv2 ViT-L/14-reg forward 518²{blocks_note}");
         let secs = t0.elapsed().as_secs_f64();
         rows.push(row(be, format!("{model} [{name}]"), model, secs));
+    }
+    if let Some(voxels) = opts.stage2 {
+        rows.extend(super::bench_stage2::rows(
+            be,
+            amodal,
+            voxels,
+            |what, secs| {
+                let model = what
+                    .rsplit_once(" [")
+                    .map_or(what.clone(), |(m, _)| m.to_string());
+                row(be, what, model, secs)
+            },
+        )?);
     }
     Ok(rows)
 }

@@ -4,6 +4,7 @@ pub mod args;
 pub mod backend_choice;
 pub mod bench_kernels;
 pub mod bench_model;
+pub mod bench_stage2;
 pub mod bench_synthetic;
 pub mod devices;
 pub mod forward;

@@ -1,0 +1,115 @@
+//! Stage-2 rows of `contactgen bench model --stage2` (issue 17): the released SLat flow
+//! (`slat_flow_img_dit_L_64l8p2_fp16`, or Amodal3R's `…_doubleattn_weighted` with `--amodal`) one
+//! forward at a realistic voxel count, and the released mesh decoder
+//! (`slat_dec_mesh_swin8_B_64l8m256c_fp16`) + FlexiCubes extraction at 256³, random weights.
+//!
+//! The checkpoints are written to a temporary folder (1.2 GB + 182 MB) and opened through the
+//! strict loaders, as a user's would be; they are removed afterwards.
+//!
+//! The sites are a hollow ball shell at 64³ (the `voxels` sites nearest to a sphere of radius
+//! 24 voxels), like the surface voxels stage 1 gives an object.
+
+use crate::backend::Backend;
+use crate::flow::rng::Rng;
+use crate::geometry::flexicubes::sparse_features_to_mesh;
+use crate::models::random::{
+    full_mesh_decoder_json, full_slat_flow_json, write_random_stage2_checkpoint,
+};
+use crate::models::slat_flow::SLatFlowModel;
+use crate::models::slat_mesh_decoder::SLatMeshDecoder;
+use crate::ops::sparse::SparseCoords;
+use crate::Result;
+use std::time::Instant;
+
+/// The `n` sites of the 64³ grid nearest to a sphere of radius 24 around the centre,
+/// lexicographic.
+pub fn shell_sites(n: usize) -> Vec<[i32; 4]> {
+    let r = 64i32;
+    let mut all: Vec<(f32, [i32; 4])> = Vec::with_capacity((r * r * r) as usize);
+    for x in 0..r {
+        for y in 0..r {
+            for z in 0..r {
+                let d = [x, y, z].map(|v| v as f32 + 0.5 - 32.0);
+                let dist = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+                all.push(((dist - 24.0).abs(), [0, x, y, z]));
+            }
+        }
+    }
+    all.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    let mut s: Vec<[i32; 4]> = all.into_iter().take(n).map(|(_, c)| c).collect();
+    s.sort_unstable();
+    s
+}
+
+/// The rows (see the module docs); `row(what, seconds)` formats one.
+pub fn rows<B: Backend>(
+    be: &B,
+    amodal: bool,
+    voxels: usize,
+    mut row: impl FnMut(String, f64) -> serde_json::Value,
+) -> Result<Vec<serde_json::Value>> {
+    let name = be.name();
+    let dir = std::env::temp_dir().join(format!("contactgen-bench-stage2-{}", std::process::id()));
+    let mut rows = Vec::new();
+    let coords = SparseCoords::new(shell_sites(voxels), "bench shell")?;
+    let n = coords.len();
+    let family = if amodal { "Amodal3R" } else { "TRELLIS" };
+    {
+        let ck = dir.join("slat_flow");
+        write_random_stage2_checkpoint(&ck, &full_slat_flow_json(amodal), 21)?;
+        be.reset_peak_memory();
+        let m = SLatFlowModel::open(be, &ck)?;
+        std::fs::remove_dir_all(&dir).ok();
+        let l = if amodal { 4112 } else { 1374 };
+        let mut cond = Rng::new(22).normals(l * 1024);
+        if amodal {
+            // visibility ratios in [0, 1] on rows 1374..2743 (channel 0 is read), occlusion
+            // ratios on the last 1369 rows
+            for v in cond[1374 * 1024..].iter_mut() {
+                *v = v.abs().min(1.0);
+            }
+        }
+        let x = Rng::new(23).normals(n * 8);
+        let t0 = Instant::now();
+        let out = m.forward(be, &coords, &x, &[500.0], &cond, &[1, l, 1024], &[])?;
+        let secs = t0.elapsed().as_secs_f64();
+        let model = format!(
+            "SLat flow forward ({family}, L, {n} voxels at 64³, {} tokens, {l} cond)",
+            out.coarse.len()
+        );
+        rows.push(row(format!("{model} [{name}]"), secs));
+    }
+    {
+        let ck = dir.join("slat_dec_mesh");
+        write_random_stage2_checkpoint(&ck, &full_mesh_decoder_json(), 24)?;
+        be.reset_peak_memory();
+        let d = SLatMeshDecoder::open(&ck)?;
+        std::fs::remove_dir_all(&dir).ok();
+        let z = Rng::new(25).normals(n * 8);
+        let t0 = Instant::now();
+        let out = d.forward(&coords, &z)?;
+        let dec_secs = t0.elapsed().as_secs_f64();
+        let fine: Vec<[i32; 3]> = out
+            .coords
+            .coords
+            .iter()
+            .map(|c| [c[1], c[2], c[3]])
+            .collect();
+        let t1 = Instant::now();
+        let mesh = sparse_features_to_mesh(&fine, &out.feats, 256, true)?;
+        let ext_secs = t1.elapsed().as_secs_f64();
+        let model = format!(
+            "mesh decoder forward (B, {n} voxels → {} at 256³)",
+            fine.len()
+        );
+        rows.push(row(format!("{model} [{name}]"), dec_secs));
+        let model = format!(
+            "FlexiCubes extraction 256³ ({} voxels → {} vertices, {} faces)",
+            fine.len(),
+            mesh.vertices.len(),
+            mesh.faces.len()
+        );
+        rows.push(row(format!("{model} [cpu]"), ext_secs));
+    }
+    Ok(rows)
+}
