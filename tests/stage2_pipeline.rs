@@ -184,3 +184,67 @@ fn a_random_released_mesh_decoder_has_the_published_size_and_loads() {
     assert_eq!(m.cfg.model_channels, 768);
     std::fs::remove_dir_all(&d).ok();
 }
+
+/// `contactgen forward` on the stage-2 fixture checkpoints with the fixtures' own input files:
+/// the outputs carry the fixtures' names and values (CPU tolerance 1e-4; grad.x 1e-3).
+#[test]
+fn forward_cli_runs_stage2_checkpoints_on_the_fixture_inputs() {
+    use contactgen::weights::safetensors::SafeTensors;
+    let dir = common::fixture("stage2");
+    let out_dir = scratch_dir("stage2_forward");
+    for (model, case, keys) in [
+        (
+            "tiny_amodal_slat_flow",
+            "tiny_amodal_slat_flow_b1",
+            &[
+                "v",
+                "grad.x",
+                "block_out.0",
+                "block_out.2",
+                "info.coords_coarse",
+            ][..],
+        ),
+        (
+            "tiny_mesh_dec",
+            "tiny_mesh_dec",
+            &["out_feats", "out_coords", "block_out.1"][..],
+        ),
+    ] {
+        let out = out_dir.join(format!("{case}.safetensors"));
+        let (ok, err) = run(&[
+            "forward",
+            dir.join(model).to_str().unwrap(),
+            "--inputs",
+            dir.join(format!("{case}.in.safetensors")).to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--backend",
+            "cpu",
+            "--taps",
+            "all",
+        ]);
+        assert!(ok, "{case}: {err}");
+        let got = SafeTensors::open(&out).unwrap();
+        let exp = SafeTensors::open(&dir.join(format!("{case}.expected.safetensors"))).unwrap();
+        for k in keys {
+            let a: Vec<f32> = got.to_f64(k).unwrap().iter().map(|&v| v as f32).collect();
+            let b: Vec<f32> = exp.to_f64(k).unwrap().iter().map(|&v| v as f32).collect();
+            let tol = if *k == "grad.x" { 1e-3 } else { 1e-4 };
+            common::assert_close(&format!("{case} {k}"), &a, &b, tol);
+        }
+    }
+    // a missing input is named
+    let (ok, err) = run(&[
+        "forward",
+        dir.join("tiny_mesh_dec").to_str().unwrap(),
+        "--inputs",
+        dir.join("tiny_slat_sampler.expected.safetensors")
+            .to_str()
+            .unwrap(),
+        "--out",
+        out_dir.join("bad.safetensors").to_str().unwrap(),
+        "--backend",
+        "cpu",
+    ]);
+    assert!(!ok && err.contains("`coords` is missing"), "{err}");
+}

@@ -26,12 +26,22 @@ pub fn run(argv: &[String]) -> Result<i32> {
         None => Taps::None,
     };
     a.finish()?;
-    // every file check happens before any GPU work
-    let ck = Checkpoint::open(Path::new(ckpt))?;
+    // every file check happens before any GPU work (the stage-2 loaders check theirs first too)
+    let stage2 = super::forward_stage2::stage2_class(Path::new(ckpt));
+    let ck = match stage2 {
+        Some(_) => None,
+        None => Some(Checkpoint::open(Path::new(ckpt))?),
+    };
     let named = read_named(Path::new(&inputs))?;
     let choice = BackendChoice::resolve(request)?;
     choice.announce(false);
-    let outputs = crate::with_backend!(choice.kind, |be| run_forward(be, &ck, &named, &taps))?;
+    let outputs = crate::with_backend!(choice.kind, |be| match (&ck, &stage2) {
+        (Some(ck), _) => run_forward(be, ck, &named, &taps),
+        (None, Some(class)) => {
+            super::forward_stage2::run_forward_stage2(be, Path::new(ckpt), class, &named, &taps)
+        }
+        (None, None) => unreachable!("one of the two is set"),
+    })?;
     let views: Vec<(&str, &[usize], &[f32])> = outputs
         .iter()
         .map(|n| (n.name.as_str(), n.shape.as_slice(), n.data.as_slice()))
@@ -43,18 +53,24 @@ pub fn run(argv: &[String]) -> Result<i32> {
     Ok(0)
 }
 
-/// Every tensor of a safetensors file as f32.
+/// Every tensor of a safetensors file as f32 (integer tensors, e.g. stage 2's I32 `coords`,
+/// through their exact f64 values).
 pub fn read_named(path: &Path) -> Result<Vec<Named>> {
     let st = SafeTensors::open(path)?;
     let names: Vec<String> = st.names().map(|s| s.to_string()).collect();
     names
         .iter()
         .map(|n| {
-            let v = st.tensor(n)?;
+            let (dtype, shape) = st.info(n)?;
+            let data = if ["F16", "BF16", "F32"].contains(&dtype) {
+                st.tensor(n)?.to_f32()
+            } else {
+                st.to_f64(n)?.iter().map(|&v| v as f32).collect()
+            };
             Ok(Named {
                 name: n.clone(),
-                shape: v.shape.to_vec(),
-                data: v.to_f32(),
+                shape: shape.to_vec(),
+                data,
             })
         })
         .collect()

@@ -8,6 +8,7 @@ pub mod bench_stage2;
 pub mod bench_synthetic;
 pub mod devices;
 pub mod forward;
+pub mod forward_stage2;
 pub mod geometry;
 pub mod inspect;
 pub mod profile;
