@@ -268,8 +268,10 @@ fn bench_model<B: Backend>(
     Ok(rows)
 }
 
-/// `bench reconstruct [--backend auto|gpu|cpu] [--steps N] [--contacts K] [--only unguided|feature] [--json]`: full-size
-/// Amodal3R (random weights): one unguided sample and one feature-guided sample.
+/// `bench reconstruct [--backend auto|gpu|cpu] [--steps N] [--contacts K]
+/// [--only unguided|feature|stage2] [--stage2-steps N] [--voxels N] [--json]`: full-size Amodal3R
+/// (random weights): one unguided sample and one feature-guided sample; `--only stage2` the
+/// stage-2 sample instead ([`super::bench_stage2::sample_row`], default 20000 voxels).
 pub fn run_reconstruct(argv: &[String]) -> Result<i32> {
     let a = Args::parse(argv, &["json"])?;
     let request = BackendRequest::parse(a.get("backend").unwrap_or("auto"))?;
@@ -277,19 +279,36 @@ pub fn run_reconstruct(argv: &[String]) -> Result<i32> {
     let steps: usize = a.parse_or("steps", 12)?;
     let k: usize = a.parse_or("contacts", 10)?;
     let only = a.get("only").map(|s| s.to_string());
+    let stage2_steps: Option<usize> = a.parse_opt("stage2-steps")?;
+    let voxels: usize = a.parse_or("voxels", 20_000)?;
     a.finish()?;
     let which = match only.as_deref() {
         None => [true, true],
         Some("unguided") => [true, false],
         Some("feature") => [false, true],
+        Some("stage2") => [false, false],
         Some(o) => {
             return Err(crate::Error::usage(format!(
-                "--only {o:?}: expected unguided or feature"
+                "--only {o:?}: expected unguided, feature or stage2"
             )))
         }
     };
+    if voxels == 0 || voxels > 64 * 64 * 64 {
+        return Err(crate::Error::usage("--voxels must be in 1..=262144"));
+    }
     let choice = BackendChoice::resolve(request)?;
     choice.announce(false);
+    if only.as_deref() == Some("stage2") {
+        let cond = amodal_random_cond(2);
+        let row = crate::with_backend!(choice.kind, |be| super::bench_stage2::sample_row(
+            be,
+            voxels,
+            stage2_steps,
+            &cond
+        ))?;
+        report(&[row], as_json);
+        return Ok(0);
+    }
     let rows = crate::with_backend!(choice.kind, |be| bench_reconstruct(be, steps, k, which))?;
     report(&rows, as_json);
     Ok(0)

@@ -113,3 +113,58 @@ pub fn rows<B: Backend>(
     }
     Ok(rows)
 }
+
+/// `bench reconstruct --only stage2`: the full-size Amodal3R stage-2 sample (released
+/// `slat_sampler`: 12 steps, cfg 3 on [0.5, 1], unless `steps` overrides) on the shell's `voxels`
+/// sites, then the mesh decoder and FlexiCubes: one row with the stage's timings.
+pub fn sample_row<B: Backend>(
+    be: &B,
+    voxels: usize,
+    steps: Option<usize>,
+    cond: &[f32],
+) -> Result<serde_json::Value> {
+    use crate::flow::slat::{SLAT_MEAN, SLAT_STD};
+    use crate::flow::SamplerParams;
+    use crate::stage2::{Stage2, Stage2Dir};
+    let dir = std::env::temp_dir().join(format!(
+        "contactgen-bench-stage2-sample-{}",
+        std::process::id()
+    ));
+    let d = Stage2Dir {
+        slat_flow: dir.join("slat_flow"),
+        mesh_decoder: dir.join("slat_dec_mesh"),
+        sampler: SamplerParams::amodal3r_slat(),
+        mean: SLAT_MEAN.to_vec(),
+        std: SLAT_STD.to_vec(),
+    };
+    write_random_stage2_checkpoint(&d.slat_flow, &full_slat_flow_json(true), 21)?;
+    write_random_stage2_checkpoint(&d.mesh_decoder, &full_mesh_decoder_json(), 24)?;
+    let mut params = d.sampler.clone();
+    if let Some(n) = steps {
+        params.steps = n;
+    }
+    be.reset_peak_memory();
+    let s2 = Stage2::load(be, &d, Some(params.clone()))?;
+    std::fs::remove_dir_all(&dir).ok();
+    let mut logits = vec![-1f32; 64 * 64 * 64];
+    for s in shell_sites(voxels) {
+        logits[((s[1] * 64 + s[2]) * 64 + s[3]) as usize] = 1.0;
+    }
+    let t0 = Instant::now();
+    let r = s2.run(be, &logits, 64, cond, &[1, 4112, 1024], 7, false)?;
+    let secs = t0.elapsed().as_secs_f64();
+    let calls = params
+        .schedule()
+        .iter()
+        .take(params.steps)
+        .map(|&t| if params.cfg_applies(t) { 2 } else { 1 })
+        .sum::<usize>();
+    Ok(serde_json::json!({
+        "what": format!("stage-2 sample, Amodal3R L, {} steps ({calls} SLat flow calls), {} voxels → {} faces [{}]",
+                        params.steps, r.voxels, r.mesh.faces.len(), be.name()),
+        "seconds": secs,
+        "peak_mib": be.memory_stats().map(|(_, p)| p as f64 / (1024.0 * 1024.0)),
+        "peak_rss_mib": super::bench_model::peak_rss_mib(),
+        "timings": r.timings.iter().map(|(a, b)| serde_json::json!([a, b])).collect::<Vec<_>>(),
+    }))
+}
