@@ -157,6 +157,46 @@ fn linear_shape_errors_name_op_and_shapes() {
     assert_eq!(cpu.reshape(&x, &[91]).unwrap().shape, vec![91]);
 }
 
+/// Every micro-kernel the CPU has (portable, AVX2 6×16, and the AVX-512 6×32 panel pairs with
+/// their AVX2 edges where present) against an f64 product, on shapes with partial row strips,
+/// an odd panel count, a partial last panel and several K blocks.
+#[test]
+fn every_gemm_micro_kernel_matches_naive() {
+    for (m, k, n) in [(13, 300, 40), (12, 70, 64), (7, 513, 33), (25, 16, 96)] {
+        let (lda, ldb, ldc) = (k + 3, n + 5, n + 2);
+        let a = rand_vec(50 + m as u64, m * lda);
+        let b = rand_vec(60 + n as u64, k * ldb);
+        let want = |i: usize, j: usize| -> f64 {
+            0.5 + (0..k)
+                .map(|p| a[i * lda + p] as f64 * b[p * ldb + j] as f64)
+                .sum::<f64>()
+        };
+        for path in ["auto", "avx2", "portable"] {
+            let mut c = vec![0.5f32; m * ldc];
+            match path {
+                "auto" => matmul::gemm(m, n, k, &a, lda, &b, ldb, &mut c, ldc, true),
+                "avx2" => {
+                    if !matmul::gemm_serial_avx2_only(m, n, k, &a, lda, &b, ldb, &mut c, ldc) {
+                        continue;
+                    }
+                }
+                _ => matmul::gemm_serial_portable(m, n, k, &a, lda, &b, ldb, &mut c, ldc),
+            }
+            for i in 0..m {
+                for j in 0..ldc {
+                    let w = if j < n { want(i, j) } else { 0.5 };
+                    let tol = 1e-5 * (1.0 + w.abs()) * (k as f64).sqrt();
+                    assert!(
+                        (c[i * ldc + j] as f64 - w).abs() < tol,
+                        "{path} {m}×{k}×{n} ({i},{j}): {} vs {w}",
+                        c[i * ldc + j]
+                    );
+                }
+            }
+        }
+    }
+}
+
 #[test]
 fn portable_gemm_kernel_matches_naive() {
     // C (+)= A·B with leading dims larger than the widths: A [9, 20] in a 24-wide buffer,

@@ -336,6 +336,16 @@ unsafe fn exp_sub_sum_avx2(x: &mut [f32], m: f32) -> f32 {
     exp_sub_sum_body::<true>(x, m)
 }
 
+/// Whether the CPU has AVX-512F (cached by std's feature detection; `CONTACTGEN_NO_AVX512=1`
+/// turns the AVX-512 paths off, to compare with the AVX2 ones on one machine).
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+pub fn has_avx512f() -> bool {
+    static OFF: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    !*OFF.get_or_init(|| std::env::var_os("CONTACTGEN_NO_AVX512").is_some_and(|v| v == "1"))
+        && std::arch::is_x86_feature_detected!("avx512f")
+}
+
 /// Whether the CPU has AVX2 and FMA (cached by std's feature detection).
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]

@@ -7,7 +7,10 @@
 //! - A is read in place in strips of [`MR`] rows (row stride `lda`), [`MC`] rows per L2 block.
 //! - The micro-kernel keeps an `MR × NR` = 6 × 16 tile of C in twelve 8-lane registers (AVX2 +
 //!   FMA, detected at run time) and adds it into C; a portable kernel of the same shape is the
-//!   fallback (and what the tests compare the SIMD one against).
+//!   fallback (and what the tests compare the SIMD one against). Where the CPU has AVX-512F, two
+//!   neighbouring panels are done at once: a 6 × 32 tile in twelve 16-lane registers (one B load
+//!   per panel and one broadcast per row for 12 FMAs), twice the FLOPs per instruction; the
+//!   ragged edges fall back to the AVX2 tile.
 //! - [`gemm`] packs B once and splits C over the thread pool by row blocks, or by column panels
 //!   when C has too few rows to share out.
 
@@ -343,13 +346,69 @@ fn kernel(
     assert!(m == 0 || c.len() >= (m - 1) * ldc + n.min(pans.end * NR));
     #[cfg(target_arch = "x86_64")]
     {
+        if vmath::has_avx512f() && vmath::has_avx2_fma() {
+            // SAFETY: the CPU has AVX-512F, AVX2 and FMA; the bounds are asserted above.
+            unsafe { kernel_avx512(m, pans, n, kc, a, rows, b, c, ldc) };
+            return;
+        }
         if vmath::has_avx2_fma() {
             // SAFETY: the CPU has AVX2 and FMA; the bounds are asserted above.
             unsafe { kernel_avx2(m, pans, n, kc, a, rows, b, c, ldc) };
             return;
         }
     }
-    kernel_body::<false>(m, pans, n, kc, a, rows, b, c, ldc);
+    kernel_body::<0>(m, pans, n, kc, a, rows, b, c, ldc);
+}
+
+/// [`kernel`] on the AVX2 micro-kernel (no AVX-512 tile), for tests on CPUs that have both.
+#[allow(clippy::too_many_arguments)]
+pub fn gemm_avx2_only(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[f32],
+    lda: usize,
+    b: &[f32],
+    ldb: usize,
+    c: &mut [f32],
+    ldc: usize,
+) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if !vmath::has_avx2_fma() {
+            return false;
+        }
+        if m == 0 || n == 0 || k == 0 {
+            return true;
+        }
+        let stride = k * NR;
+        let mut buf = vec![0f32; n.div_ceil(NR) * stride];
+        pack_b(b, ldb, k, n, &mut buf, stride);
+        let p = Packed {
+            data: &buf,
+            panel_stride: stride,
+        };
+        // SAFETY: the CPU has AVX2 and FMA; the shapes are consistent by construction.
+        unsafe {
+            kernel_avx2(
+                m,
+                0..n.div_ceil(NR),
+                n,
+                k,
+                a,
+                ARows::Strided(lda),
+                p,
+                c,
+                ldc,
+            )
+        };
+        true
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = (m, n, k, a, lda, b, ldb, c, ldc);
+        false
+    }
 }
 
 /// [`kernel`] on the portable micro-kernel whatever the CPU (for tests).
@@ -375,7 +434,7 @@ pub fn gemm_portable(
         data: &buf,
         panel_stride: stride,
     };
-    kernel_body::<false>(
+    kernel_body::<0>(
         m,
         0..n.div_ceil(NR),
         n,
@@ -402,12 +461,31 @@ unsafe fn kernel_avx2(
     c: &mut [f32],
     ldc: usize,
 ) {
-    kernel_body::<true>(m, pans, n, kc, a, rows, b, c, ldc);
+    kernel_body::<1>(m, pans, n, kc, a, rows, b, c, ldc);
 }
 
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn kernel_avx512(
+    m: usize,
+    pans: std::ops::Range<usize>,
+    n: usize,
+    kc: usize,
+    a: &[f32],
+    rows: ARows<'_>,
+    b: Packed<'_>,
+    c: &mut [f32],
+    ldc: usize,
+) {
+    kernel_body::<2>(m, pans, n, kc, a, rows, b, c, ldc);
+}
+
+/// The blocked loops over row blocks, panels and row strips; `SIMD` = 0 portable, 1 AVX2 + FMA,
+/// 2 AVX-512F (panel pairs, AVX2 at the edges).
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn kernel_body<const SIMD: bool>(
+fn kernel_body<const SIMD: u8>(
     m: usize,
     pans: std::ops::Range<usize>,
     n: usize,
@@ -419,41 +497,63 @@ fn kernel_body<const SIMD: bool>(
     ldc: usize,
 ) {
     let mut tmp = [[0f32; NR]; MR];
+    let step = if SIMD == 2 { 2 } else { 1 };
     for i0b in (0..m).step_by(MC) {
         let mc = MC.min(m - i0b);
-        for pj in pans.clone() {
-            let j0 = pj * NR;
-            let nr = NR.min(n - j0);
-            let panel = &b.data[pj * b.panel_stride..pj * b.panel_stride + kc * NR];
+        for pj0 in pans.clone().step_by(step) {
+            let pair = SIMD == 2 && pj0 + 1 < pans.end && (pj0 + 2) * NR <= n;
             for i0 in (i0b..i0b + mc).step_by(MR) {
                 let mr = MR.min(m - i0);
                 // rows past the end repeat the last row (computed, not stored)
                 let rows: [*const f32; MR] =
                     std::array::from_fn(|r| a[arows.at(i0 + r.min(mr - 1))..].as_ptr());
-                let cblk = &mut c[i0 * ldc + j0..];
-                let full = mr == MR && nr == NR;
-                if SIMD {
+                if pair && mr == MR {
                     #[cfg(target_arch = "x86_64")]
-                    // SAFETY: SIMD is only true on the AVX2+FMA path; each row pointer has kc
-                    // elements behind it and the panel kc·NR (asserted in `kernel`); C's tile
-                    // is written directly only when it is whole (rows × NR inside C).
+                    // SAFETY: SIMD == 2 only on the AVX-512F path; both panels hold kc·NR
+                    // values (asserted in `kernel`) and the 6 × 32 tile lies inside C.
                     unsafe {
-                        if full {
-                            micro_avx2(kc, &rows, panel.as_ptr(), cblk.as_mut_ptr(), ldc);
-                        } else {
-                            tmp = [[0f32; NR]; MR];
-                            micro_avx2(kc, &rows, panel.as_ptr(), tmp.as_mut_ptr().cast(), NR);
-                        }
+                        let p0 = b.data[pj0 * b.panel_stride..].as_ptr();
+                        let p1 = b.data[(pj0 + 1) * b.panel_stride..].as_ptr();
+                        micro_avx512(
+                            kc,
+                            &rows,
+                            p0,
+                            p1,
+                            c[i0 * ldc + pj0 * NR..].as_mut_ptr(),
+                            ldc,
+                        );
                     }
-                } else {
-                    tmp = [[0f32; NR]; MR];
-                    micro_generic(kc, &rows, panel, &mut tmp);
+                    continue;
                 }
-                if !(SIMD && full) {
-                    for r in 0..mr {
-                        let crow = &mut cblk[r * ldc..r * ldc + nr];
-                        for (x, &t) in crow.iter_mut().zip(&tmp[r][..nr]) {
-                            *x += t;
+                for pj in pj0..(pj0 + step).min(pans.end) {
+                    let j0 = pj * NR;
+                    let nr = NR.min(n - j0);
+                    let panel = &b.data[pj * b.panel_stride..pj * b.panel_stride + kc * NR];
+                    let cblk = &mut c[i0 * ldc + j0..];
+                    let full = mr == MR && nr == NR;
+                    if SIMD > 0 {
+                        #[cfg(target_arch = "x86_64")]
+                        // SAFETY: SIMD > 0 only on the AVX2+FMA paths; each row pointer has kc
+                        // elements behind it and the panel kc·NR (asserted in `kernel`); C's
+                        // tile is written directly only when it is whole (rows × NR inside C).
+                        unsafe {
+                            if full {
+                                micro_avx2(kc, &rows, panel.as_ptr(), cblk.as_mut_ptr(), ldc);
+                            } else {
+                                tmp = [[0f32; NR]; MR];
+                                micro_avx2(kc, &rows, panel.as_ptr(), tmp.as_mut_ptr().cast(), NR);
+                            }
+                        }
+                    } else {
+                        tmp = [[0f32; NR]; MR];
+                        micro_generic(kc, &rows, panel, &mut tmp);
+                    }
+                    if !(SIMD > 0 && full) {
+                        for r in 0..mr {
+                            let crow = &mut cblk[r * ldc..r * ldc + nr];
+                            for (x, &t) in crow.iter_mut().zip(&tmp[r][..nr]) {
+                                *x += t;
+                            }
                         }
                     }
                 }
@@ -524,6 +624,54 @@ unsafe fn micro_avx2(
         _mm256_storeu_ps(
             cr.add(8),
             _mm256_add_ps(_mm256_loadu_ps(cr.add(8)), acc[2 * r + 1]),
+        );
+    }
+}
+
+/// `C[r][j] += Σ_p rows[r][p]·B[p][j]` for a 6 × 32 tile of C at `c` (row stride `ldc`), B's
+/// columns 0..16 in panel `p0` and 16..32 in panel `p1`; twelve 16-lane accumulators.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn micro_avx512(
+    kc: usize,
+    rows: &[*const f32; MR],
+    p0: *const f32,
+    p1: *const f32,
+    c: *mut f32,
+    ldc: usize,
+) {
+    use std::arch::x86_64::*;
+    let [r0, r1, r2, r3, r4, r5] = *rows;
+    let mut acc = [_mm512_setzero_ps(); 12];
+    for p in 0..kc {
+        let b0 = _mm512_loadu_ps(p0.add(p * NR));
+        let b1 = _mm512_loadu_ps(p1.add(p * NR));
+        let a = _mm512_set1_ps(*r0.add(p));
+        acc[0] = _mm512_fmadd_ps(a, b0, acc[0]);
+        acc[1] = _mm512_fmadd_ps(a, b1, acc[1]);
+        let a = _mm512_set1_ps(*r1.add(p));
+        acc[2] = _mm512_fmadd_ps(a, b0, acc[2]);
+        acc[3] = _mm512_fmadd_ps(a, b1, acc[3]);
+        let a = _mm512_set1_ps(*r2.add(p));
+        acc[4] = _mm512_fmadd_ps(a, b0, acc[4]);
+        acc[5] = _mm512_fmadd_ps(a, b1, acc[5]);
+        let a = _mm512_set1_ps(*r3.add(p));
+        acc[6] = _mm512_fmadd_ps(a, b0, acc[6]);
+        acc[7] = _mm512_fmadd_ps(a, b1, acc[7]);
+        let a = _mm512_set1_ps(*r4.add(p));
+        acc[8] = _mm512_fmadd_ps(a, b0, acc[8]);
+        acc[9] = _mm512_fmadd_ps(a, b1, acc[9]);
+        let a = _mm512_set1_ps(*r5.add(p));
+        acc[10] = _mm512_fmadd_ps(a, b0, acc[10]);
+        acc[11] = _mm512_fmadd_ps(a, b1, acc[11]);
+    }
+    for r in 0..MR {
+        let cr = c.add(r * ldc);
+        _mm512_storeu_ps(cr, _mm512_add_ps(_mm512_loadu_ps(cr), acc[2 * r]));
+        _mm512_storeu_ps(
+            cr.add(16),
+            _mm512_add_ps(_mm512_loadu_ps(cr.add(16)), acc[2 * r + 1]),
         );
     }
 }

@@ -139,3 +139,20 @@ pub fn gemm_serial_portable(
 ) {
     gemm::gemm_portable(m, n, k, a, lda, b, ldb, c, ldc);
 }
+
+/// `C += A·B` on the AVX2 micro-kernel even where the CPU has AVX-512 (for tests comparing the
+/// two tiles); `false` (nothing done) on CPUs without AVX2 + FMA.
+#[allow(clippy::too_many_arguments)]
+pub fn gemm_serial_avx2_only(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[f32],
+    lda: usize,
+    b: &[f32],
+    ldb: usize,
+    c: &mut [f32],
+    ldc: usize,
+) -> bool {
+    gemm::gemm_avx2_only(m, n, k, a, lda, b, ldb, c, ldc)
+}
