@@ -493,6 +493,111 @@ pub trait Backend {
         y: &Self::Tensor,
         pairs: &PairSet<Self::Tensor>,
     ) -> Result<(Self::Tensor, Self::Tensor)>;
+
+    // ---- sparse (stage 2) ----------------------------------------------------------------
+    // Index data are f32 tensors holding integers (exact below 2²⁴, see
+    // [`crate::ops::sparse`]): build them with the `upload_*` helpers below. The CPU reference
+    // refuses an index that is not such an integer in range (`Error::Shape`); the GPU, which
+    // cannot read device data back without a stall, treats it as absent.
+
+    /// Upload a level's neighbour table for [`Backend::subm_conv3`]: `[N, 27]`, row `p`'s
+    /// neighbour at offset `(a−1, b−1, c−1)` in column `9a + 3b + c`, −1 where absent.
+    fn upload_neighbours(&self, nb: &crate::ops::sparse::Neighbours) -> Result<Self::Tensor> {
+        let t = crate::ops::sparse::neighbour_table(nb)?;
+        self.upload(&[nb.rows.len(), 27], &t)
+    }
+    /// Upload a row index `[R]` for [`Backend::gather_rows`]
+    /// ([`crate::ops::sparse::NONE`] = a zero row).
+    fn upload_index(&self, idx: &[u32]) -> Result<Self::Tensor> {
+        let v = crate::ops::sparse::index_f32("upload_index", idx)?;
+        self.upload(&[idx.len()], &v)
+    }
+    /// Upload segment offsets `[S + 1]` (from 0, non-decreasing; segment s = rows
+    /// `offsets[s] .. offsets[s + 1]`) for [`Backend::sparse_group_norm`] (one segment per
+    /// sample) and [`Backend::segment_attention`].
+    fn upload_offsets(&self, offsets: &[usize]) -> Result<Self::Tensor> {
+        let v = crate::ops::sparse::offsets_f32("upload_offsets", offsets)?;
+        self.upload(&[offsets.len()], &v)
+    }
+    /// Upload the fine → coarse map of a [`crate::ops::sparse::Downsample`] for
+    /// [`Backend::sparse_pool`] / [`Backend::sparse_unpool`].
+    fn upload_pooling(&self, ds: &crate::ops::sparse::Downsample) -> Result<Pooling<Self::Tensor>> {
+        let (offsets, members) = ds.segments();
+        Ok(Pooling {
+            parent: self.upload_index(&ds.parent)?,
+            offsets: self.upload_offsets(&offsets)?,
+            members: self.upload_index(&members)?,
+            fine: ds.parent.len(),
+            coarse: ds.counts.len(),
+        })
+    }
+
+    /// Submanifold 3³ conv over a neighbour table: `x [N, Ci]`, `w [Co, 3, 3, 3, Ci]` (spconv
+    /// KRSC), `b [Co]`, `nbr [N, 27]` → `[N, Co]`,
+    /// `y[p] = b + Σ_k W[:, k, :]·x[nbr[p, k]]` over the present neighbours
+    /// ([`crate::ops::sparse::subm_conv3`]).
+    fn subm_conv3(
+        &self,
+        x: &Self::Tensor,
+        w: &Self::Tensor,
+        b: Option<&Self::Tensor>,
+        nbr: &Self::Tensor,
+    ) -> Result<Self::Tensor>;
+    /// Gradient w.r.t. x of [`Backend::subm_conv3`]: `dy [N, Co]` → `[N, Ci]`,
+    /// `dx[q] = Σ_k W[:, k, :]ᵀ·dy[nbr[q, 26 − k]]` (the neighbour relation is symmetric).
+    fn subm_conv3_backward(
+        &self,
+        dy: &Self::Tensor,
+        w: &Self::Tensor,
+        nbr: &Self::Tensor,
+    ) -> Result<Self::Tensor>;
+    /// Row gather: `x [M, C]`, `idx [R]` → `[R, C]`, `y[r] = x[idx[r]]`, zeros where
+    /// `idx[r] = −1` (subdivision, nearest upsampling, window reordering).
+    fn gather_rows(&self, x: &Self::Tensor, idx: &Self::Tensor) -> Result<Self::Tensor>;
+    /// Fine rows onto their coarse sites: `x [N_fine, C]` → `[N_coarse, C]`, the sum over each
+    /// site's fine rows, with `mean` divided by `count + 1` (upstream's `SparseDownsample`,
+    /// [`crate::ops::sparse::Downsample::mean`]); without it the backward of the nearest
+    /// upsampling.
+    fn sparse_pool(
+        &self,
+        x: &Self::Tensor,
+        pool: &Pooling<Self::Tensor>,
+        mean: bool,
+    ) -> Result<Self::Tensor>;
+    /// The adjoint of [`Backend::sparse_pool`]: `y [N_coarse, C]` → `[N_fine, C]`, each fine row
+    /// its parent's row, with `mean` divided by the parent's `count + 1` (the downsample's
+    /// backward); without it the nearest upsampling (`SparseUpsample`).
+    fn sparse_unpool(
+        &self,
+        y: &Self::Tensor,
+        pool: &Pooling<Self::Tensor>,
+        mean: bool,
+    ) -> Result<Self::Tensor>;
+    /// GroupNorm with statistics per sample: `x [N, C]`, samples = the row segments of
+    /// `offsets [B + 1]`, `groups` groups of C/groups consecutive channels, biased variance,
+    /// optional affine `w`, `b [C]` ([`crate::ops::sparse::group_norm`]).
+    fn sparse_group_norm(
+        &self,
+        x: &Self::Tensor,
+        offsets: &Self::Tensor,
+        groups: usize,
+        w: Option<&Self::Tensor>,
+        b: Option<&Self::Tensor>,
+        eps: f32,
+    ) -> Result<Self::Tensor>;
+    /// Variable-length multi-head attention: `q`, `k`, `v [N, H·D]`, rows grouped into the
+    /// contiguous segments of `offsets [S + 1]` (ending at N); each query attends only to the
+    /// keys of its own segment: `softmax(q·K_sᵀ·scale)·V_s` per head, `[N, H·D]`
+    /// ([`crate::ops::sparse::segment_attention`]).
+    fn segment_attention(
+        &self,
+        q: &Self::Tensor,
+        k: &Self::Tensor,
+        v: &Self::Tensor,
+        offsets: &Self::Tensor,
+        heads: usize,
+        scale: f32,
+    ) -> Result<Self::Tensor>;
 }
 
 /// A pair list on a backend (see [`Backend::upload_pairs`]).
@@ -503,6 +608,19 @@ pub struct PairSet<T> {
     /// `[U, 3]`: (x row, start, end) into `pairs` per distinct x row.
     pub segs: T,
     pub count: usize,
+}
+
+/// A downsample's fine → coarse map on a backend (see [`Backend::upload_pooling`]).
+#[derive(Clone, Debug)]
+pub struct Pooling<T> {
+    /// `[N_fine]`: each fine row's coarse row.
+    pub parent: T,
+    /// `[N_coarse + 1]`: coarse row p's fine rows are `members[offsets[p] .. offsets[p + 1]]`.
+    pub offsets: T,
+    /// `[N_fine]`: the fine rows grouped by coarse row, increasing within a group.
+    pub members: T,
+    pub fine: usize,
+    pub coarse: usize,
 }
 
 /// Shape of rows `start .. start + len` of the first dim of a tensor of `shape` (an error

@@ -3,7 +3,7 @@
 
 use super::{GpuBackend, GpuTensor};
 use crate::backend::{Act, Backend, Conv3dKind, HostData, TensorInfo};
-use crate::ops::{attention, conv3d, elementwise as ew, embeddings, layout, matmul, norms};
+use crate::ops::{attention, conv3d, elementwise as ew, embeddings, layout, matmul, norms, sparse};
 use crate::{Error, Result};
 
 impl GpuBackend {
@@ -359,6 +359,65 @@ impl Backend for GpuBackend {
         pairs: &crate::backend::PairSet<GpuTensor>,
     ) -> Result<(GpuTensor, GpuTensor)> {
         crate::ops::guidance::gpu::pair_energy(self, kind, x, y, pairs)
+    }
+
+    fn subm_conv3(
+        &self,
+        x: &GpuTensor,
+        w: &GpuTensor,
+        b: Option<&GpuTensor>,
+        nbr: &GpuTensor,
+    ) -> Result<GpuTensor> {
+        sparse::gpu::subm_conv3(self, x, w, b, nbr)
+    }
+    fn subm_conv3_backward(
+        &self,
+        dy: &GpuTensor,
+        w: &GpuTensor,
+        nbr: &GpuTensor,
+    ) -> Result<GpuTensor> {
+        sparse::gpu::subm_conv3_backward(self, dy, w, nbr)
+    }
+    fn gather_rows(&self, x: &GpuTensor, idx: &GpuTensor) -> Result<GpuTensor> {
+        sparse::gpu::gather_rows(self, x, idx)
+    }
+    fn sparse_pool(
+        &self,
+        x: &GpuTensor,
+        pool: &crate::backend::Pooling<GpuTensor>,
+        mean: bool,
+    ) -> Result<GpuTensor> {
+        sparse::gpu::sparse_pool(self, x, pool, mean)
+    }
+    fn sparse_unpool(
+        &self,
+        y: &GpuTensor,
+        pool: &crate::backend::Pooling<GpuTensor>,
+        mean: bool,
+    ) -> Result<GpuTensor> {
+        sparse::gpu::sparse_unpool(self, y, pool, mean)
+    }
+    fn sparse_group_norm(
+        &self,
+        x: &GpuTensor,
+        offsets: &GpuTensor,
+        groups: usize,
+        w: Option<&GpuTensor>,
+        b: Option<&GpuTensor>,
+        eps: f32,
+    ) -> Result<GpuTensor> {
+        sparse::gpu::sparse_group_norm(self, x, offsets, groups, w, b, eps)
+    }
+    fn segment_attention(
+        &self,
+        q: &GpuTensor,
+        k: &GpuTensor,
+        v: &GpuTensor,
+        offsets: &GpuTensor,
+        heads: usize,
+        scale: f32,
+    ) -> Result<GpuTensor> {
+        sparse::gpu::segment_attention(self, q, k, v, offsets, heads, scale)
     }
 
     fn sync(&self) -> Result<()> {

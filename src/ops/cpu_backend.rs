@@ -1,8 +1,8 @@
 //! `impl Backend for CpuBackend`: shape checks, then the plain-Rust references of each family.
 
-use super::{attention, conv3d, elementwise, embeddings, guidance, layout, matmul, norms};
+use super::{attention, conv3d, elementwise, embeddings, guidance, layout, matmul, norms, sparse};
 use super::{CpuBackend, CpuTensor};
-use crate::backend::{Act, Backend, Conv3dKind, HostData, PairSet, TensorInfo};
+use crate::backend::{Act, Backend, Conv3dKind, HostData, PairSet, Pooling, TensorInfo};
 use crate::gpu::profiler;
 use crate::{Error, Result};
 use std::sync::Arc;
@@ -905,6 +905,148 @@ impl Backend for CpuBackend {
         let (j, g) = guidance::pair_energy(kind, &x.data, &y.data, c, &list);
         Ok((tensor(vec![1], vec![j]), tensor(x.shape.clone(), g)))
     }
+
+    // ---- sparse ----
+    fn subm_conv3(
+        &self,
+        x: &CpuTensor,
+        w: &CpuTensor,
+        b: Option<&CpuTensor>,
+        nbr: &CpuTensor,
+    ) -> Result<CpuTensor> {
+        let op = "subm_conv3";
+        let mut _op = OpTimer::start(op);
+        let (n, ci, co) =
+            sparse::conv_shapes(op, &x.shape, &w.shape, b.map(|b| &b.shape[..]), &nbr.shape)?;
+        let nb = neighbours(op, nbr, n)?;
+        _op.flops(2.0 * 27.0 * (n * ci * co) as f64);
+        let y = sparse::subm_conv3(&x.data, ci, &w.data, b.map(|b| &b.data[..]), co, &nb)?;
+        Ok(tensor(vec![n, co], y))
+    }
+
+    fn subm_conv3_backward(
+        &self,
+        dy: &CpuTensor,
+        w: &CpuTensor,
+        nbr: &CpuTensor,
+    ) -> Result<CpuTensor> {
+        let op = "subm_conv3_backward";
+        let mut _op = OpTimer::start(op);
+        let (n, ci, co) = sparse::conv_backward_shapes(op, &dy.shape, &w.shape, &nbr.shape)?;
+        let nb = neighbours(op, nbr, n)?;
+        _op.flops(2.0 * 27.0 * (n * ci * co) as f64);
+        let dx = sparse::subm_conv3_backward_input(&dy.data, ci, &w.data, co, &nb)?;
+        Ok(tensor(vec![n, ci], dx))
+    }
+
+    fn gather_rows(&self, x: &CpuTensor, idx: &CpuTensor) -> Result<CpuTensor> {
+        let op = "gather_rows";
+        let _op = OpTimer::start(op);
+        let (m, c) = sparse::rows_cols(op, "x", &x.shape)?;
+        let r = sparse::len1(op, "index", &idx.shape)?;
+        let idx = sparse::decode_index(op, "index", &idx.data, m)?;
+        Ok(tensor(vec![r, c], sparse::gather_rows(&x.data, c, &idx)?))
+    }
+
+    fn sparse_pool(
+        &self,
+        x: &CpuTensor,
+        pool: &Pooling<CpuTensor>,
+        mean: bool,
+    ) -> Result<CpuTensor> {
+        let op = "sparse_pool";
+        let _op = OpTimer::start(op);
+        let (nf, c) = sparse::rows_cols(op, "x", &x.shape)?;
+        let parent = parents(op, pool, nf)?;
+        Ok(tensor(
+            vec![pool.coarse, c],
+            sparse::pool_rows(&x.data, c, &parent, pool.coarse, mean)?,
+        ))
+    }
+
+    fn sparse_unpool(
+        &self,
+        y: &CpuTensor,
+        pool: &Pooling<CpuTensor>,
+        mean: bool,
+    ) -> Result<CpuTensor> {
+        let op = "sparse_unpool";
+        let _op = OpTimer::start(op);
+        let (nc, c) = sparse::rows_cols(op, "y", &y.shape)?;
+        if nc != pool.coarse {
+            return Err(Error::shape(
+                op,
+                format!("y {:?} must have {} coarse rows", y.shape, pool.coarse),
+            ));
+        }
+        let parent = parents(op, pool, pool.fine)?;
+        Ok(tensor(
+            vec![pool.fine, c],
+            sparse::unpool_rows(&y.data, c, &parent, pool.coarse, mean)?,
+        ))
+    }
+
+    fn sparse_group_norm(
+        &self,
+        x: &CpuTensor,
+        offsets: &CpuTensor,
+        groups: usize,
+        w: Option<&CpuTensor>,
+        b: Option<&CpuTensor>,
+        eps: f32,
+    ) -> Result<CpuTensor> {
+        let op = "sparse_group_norm";
+        let _op = OpTimer::start(op);
+        let (n, c) = sparse::rows_cols(op, "x", &x.shape)?;
+        sparse::len1(op, "offsets", &offsets.shape)?;
+        let off = sparse::decode_offsets(op, &offsets.data, n)?;
+        if off.len() < 2 {
+            return Err(Error::shape(op, "offsets need at least one sample"));
+        }
+        let ranges: Vec<std::ops::Range<usize>> = off.windows(2).map(|w| w[0]..w[1]).collect();
+        for (name, t) in [("w", w), ("b", b)] {
+            if let Some(t) = t {
+                want_shape(op, name, t, &[c])?;
+            }
+        }
+        let y = sparse::group_norm_ranges(
+            &x.data,
+            c,
+            &ranges,
+            groups,
+            w.map(|w| &w.data[..]),
+            b.map(|b| &b.data[..]),
+            eps,
+        )?;
+        Ok(tensor(vec![n, c], y))
+    }
+
+    fn segment_attention(
+        &self,
+        q: &CpuTensor,
+        k: &CpuTensor,
+        v: &CpuTensor,
+        offsets: &CpuTensor,
+        heads: usize,
+        scale: f32,
+    ) -> Result<CpuTensor> {
+        let op = "segment_attention";
+        let mut _op = OpTimer::start(op);
+        let (n, c) = sparse::rows_cols(op, "q", &q.shape)?;
+        want_shape(op, "k", k, &q.shape)?;
+        want_shape(op, "v", v, &q.shape)?;
+        sparse::len1(op, "offsets", &offsets.shape)?;
+        let off = sparse::decode_offsets(op, &offsets.data, n)?;
+        _op.flops(
+            4.0 * off
+                .windows(2)
+                .map(|w| ((w[1] - w[0]) * (w[1] - w[0])) as f64)
+                .sum::<f64>()
+                * c as f64,
+        );
+        let o = sparse::segment_attention(&q.data, &k.data, &v.data, c, &off, heads, scale)?;
+        Ok(tensor(vec![n, c], o))
+    }
 }
 
 /// The forward's `(o [B, Lq, H·D], lse [B·H, Lq])` handed to a backward, shape-checked.
@@ -940,4 +1082,33 @@ fn head_dims(op: &str, x: &CpuTensor, gamma: &CpuTensor) -> Result<(usize, usize
             ),
         )),
     }
+}
+
+/// A `[N, 27]` neighbour-table tensor back as [`sparse::Neighbours`] over `n` rows.
+fn neighbours(op: &str, nbr: &CpuTensor, n: usize) -> Result<sparse::Neighbours> {
+    let v = sparse::decode_index(op, "neighbours", &nbr.data, n)?;
+    Ok(sparse::Neighbours {
+        rows: v
+            .chunks_exact(27)
+            .map(|r| <[u32; 27]>::try_from(r).expect("chunks of 27"))
+            .collect(),
+    })
+}
+
+/// A pooling's parent list, checked against `fine` rows and its coarse count.
+fn parents(op: &str, pool: &Pooling<CpuTensor>, fine: usize) -> Result<Vec<u32>> {
+    if fine != pool.fine || pool.parent.shape != [pool.fine] {
+        return Err(Error::shape(
+            op,
+            format!(
+                "{fine} fine rows for a pooling of {} fine rows (parent {:?})",
+                pool.fine, pool.parent.shape
+            ),
+        ));
+    }
+    let p = sparse::decode_index(op, "parent", &pool.parent.data, pool.coarse)?;
+    if p.contains(&sparse::NONE) {
+        return Err(Error::shape(op, "every fine row needs a parent"));
+    }
+    Ok(p)
 }

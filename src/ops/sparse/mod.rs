@@ -2,8 +2,11 @@
 //! neighbour index, the submanifold 3³ convolution (spconv `SubMConv3d` = TRELLIS `SparseConv3d`
 //! with stride 1) with its backward, spconv's kernel-size-1 conv, `SparseDownsample` (upstream's
 //! "mean", which counts the zero it starts from: [`Downsample::mean`]),
-//! `SparseUpsample` (nearest), `SparseSubdivide` and the per-sample GroupNorm. Facts:
-//! `shared/fixtures/upstream/stage2/README.md` §4 and §7.
+//! `SparseUpsample` (nearest), `SparseSubdivide`, the per-sample GroupNorm, the row gather and
+//! the variable-length (segment) attention of the swin windows. Facts:
+//! `shared/fixtures/upstream/stage2/README.md` §4 and §7. The WGSL dispatch of the same maths
+//! (`kernels/sparse.wgsl`) is in [`gpu`]; both are reached through the sparse methods of
+//! [`crate::Backend`].
 //!
 //! **Layout.** A sparse tensor is `coords [N, 4]` int32 `(b, x, y, z)` plus `feats [N, C]`
 //! row-major f32; rows are batch-contiguous (`b` non-decreasing), sites unique. Every op keeps
@@ -15,14 +18,163 @@
 //! active neighbours of the same sample only; `W` is `[Co, kx, ky, kz, Ci]` (spconv KRSC). It runs
 //! as a gather-GEMM: for each of the 27 offsets the neighbour rows are gathered into `[N, Ci]`
 //! (zeros where absent) and multiplied by that offset's `[Ci, Co]` slice of the weight.
+//!
+//! **Index data on a backend.** Neighbour tables, row indices, pooling lists and segment offsets
+//! travel as ordinary f32 tensors holding integers (as [`crate::Backend::upload_pairs`] stores
+//! its pairs), exact below [`MAX_ROWS`] = 2²⁴; `-1` marks an absent neighbour / a zero row. The
+//! encoders are [`neighbour_table`], [`index_f32`] and [`offsets_f32`]; [`decode_index`] reads
+//! them back, refusing anything that is not such an integer.
 
 use super::matmul::gemm;
 use crate::{Error, Result};
 use std::collections::HashMap;
 use std::ops::Range;
 
-/// Marks an absent neighbour in [`Neighbours`].
+pub mod gpu;
+
+/// Marks an absent neighbour in [`Neighbours`] (and a zero row in a [`gather_rows`] index).
 pub const NONE: u32 = u32::MAX;
+
+/// Rows an index tensor can address: integers are stored as f32, exact below 2²⁴.
+pub const MAX_ROWS: usize = 1 << 24;
+
+fn check_rows(op: &str, n: usize) -> Result<()> {
+    if n >= MAX_ROWS {
+        return Err(Error::invalid(format!(
+            "{op}: {n} rows: sparse indices are stored as f32 and must stay below 2^24"
+        )));
+    }
+    Ok(())
+}
+
+/// `idx` as f32 ([`NONE`] → −1), for an index tensor over fewer than [`MAX_ROWS`] rows.
+pub fn index_f32(op: &str, idx: &[u32]) -> Result<Vec<f32>> {
+    check_rows(op, idx.len())?;
+    idx.iter()
+        .map(|&i| {
+            if i == NONE {
+                Ok(-1.0)
+            } else if (i as usize) < MAX_ROWS {
+                Ok(i as f32)
+            } else {
+                Err(Error::invalid(format!(
+                    "{op}: index {i} does not fit an f32 index (below 2^24)"
+                )))
+            }
+        })
+        .collect()
+}
+
+/// A [`Neighbours`] table as `[N, 27]` f32 (−1 = absent).
+pub fn neighbour_table(nb: &Neighbours) -> Result<Vec<f32>> {
+    check_rows("neighbour table", nb.rows.len())?;
+    Ok(nb
+        .rows
+        .iter()
+        .flat_map(|r| r.iter().map(|&q| if q == NONE { -1.0 } else { q as f32 }))
+        .collect())
+}
+
+/// Segment offsets as f32, checked: from 0, non-decreasing, below [`MAX_ROWS`].
+pub fn offsets_f32(op: &str, offsets: &[usize]) -> Result<Vec<f32>> {
+    let n = offsets.last().copied().unwrap_or(0);
+    check_rows(op, n)?;
+    check_offsets(op, offsets, n)?;
+    Ok(offsets.iter().map(|&o| o as f32).collect())
+}
+
+/// Read an f32 index tensor back: −1 → [`NONE`]; anything else must be an integer in
+/// `0..limit` (an error naming `op` and `what` otherwise).
+pub fn decode_index(op: &str, what: &str, v: &[f32], limit: usize) -> Result<Vec<u32>> {
+    v.iter()
+        .enumerate()
+        .map(|(i, &x)| {
+            if x == -1.0 {
+                Ok(NONE)
+            } else if x >= 0.0 && x.fract() == 0.0 && (x as usize) < limit {
+                Ok(x as u32)
+            } else {
+                Err(Error::shape(
+                    op,
+                    format!("{what}[{i}] = {x} is not −1 or a row index below {limit}"),
+                ))
+            }
+        })
+        .collect()
+}
+
+/// Read f32 segment offsets back and check them over `n` rows.
+pub fn decode_offsets(op: &str, v: &[f32], n: usize) -> Result<Vec<usize>> {
+    let o: Vec<usize> = decode_index(op, "offsets", v, n + 1)?
+        .into_iter()
+        .map(|x| if x == NONE { usize::MAX } else { x as usize })
+        .collect();
+    check_offsets(op, &o, n)?;
+    Ok(o)
+}
+
+/// Shapes of a submanifold conv: `x [N, Ci]`, `w [Co, 3, 3, 3, Ci]`, `b [Co]`, `nbr [N, 27]`
+/// → `(N, Ci, Co)`.
+pub fn conv_shapes(
+    op: &str,
+    x: &[usize],
+    w: &[usize],
+    b: Option<&[usize]>,
+    nbr: &[usize],
+) -> Result<(usize, usize, usize)> {
+    let bad = || {
+        Error::shape(
+            op,
+            format!(
+                "x {x:?} must be [N, Ci], w {w:?} [Co, 3, 3, 3, Ci], neighbours {nbr:?} [N, 27]{}",
+                b.map_or(String::new(), |b| format!(", bias {b:?} [Co]"))
+            ),
+        )
+    };
+    if x.len() != 2 || w.len() != 5 || w[1..4] != [3, 3, 3] || w[4] != x[1] || nbr != [x[0], 27] {
+        return Err(bad());
+    }
+    if b.is_some_and(|b| b != [w[0]]) {
+        return Err(bad());
+    }
+    Ok((x[0], x[1], w[0]))
+}
+
+/// Shapes of a submanifold conv's input gradient: `dy [N, Co]`, `w [Co, 3, 3, 3, Ci]`,
+/// `nbr [N, 27]` → `(N, Ci, Co)`.
+pub fn conv_backward_shapes(
+    op: &str,
+    dy: &[usize],
+    w: &[usize],
+    nbr: &[usize],
+) -> Result<(usize, usize, usize)> {
+    if dy.len() != 2 || w.len() != 5 || w[1..4] != [3, 3, 3] || w[0] != dy[1] || nbr != [dy[0], 27]
+    {
+        return Err(Error::shape(
+            op,
+            format!(
+                "dy {dy:?} must be [N, Co], w {w:?} [Co, 3, 3, 3, Ci], neighbours {nbr:?} [N, 27]"
+            ),
+        ));
+    }
+    Ok((dy[0], w[4], w[0]))
+}
+
+/// `(rows, cols)` of a rank-2 shape.
+pub fn rows_cols(op: &str, what: &str, s: &[usize]) -> Result<(usize, usize)> {
+    match s {
+        [r, c] => Ok((*r, *c)),
+        _ => Err(Error::shape(op, format!("{what} {s:?} must be [rows, C]"))),
+    }
+}
+
+/// A rank-1 shape's length.
+pub fn len1(op: &str, what: &str, s: &[usize]) -> Result<usize> {
+    match s {
+        [n] => Ok(*n),
+        _ => Err(Error::shape(op, format!("{what} {s:?} must be rank 1"))),
+    }
+}
 
 /// A validated coordinate set: batch-contiguous rows, unique sites, non-negative spatial coords.
 #[derive(Clone, Debug, PartialEq)]
@@ -347,82 +499,234 @@ impl Downsample {
     /// The released models were trained with it; the stage-2 fixtures' `info.h.input_blocks.1`
     /// matches only this way (`tests/ops_cpu_sparse.rs`).
     pub fn mean(&self, x: &[f32], c: usize) -> Result<Vec<f32>> {
-        check_len("sparse downsample", "x", x, self.parent.len() * c)?;
-        let mut out = vec![0f32; self.counts.len() * c];
-        for (f, &p) in self.parent.iter().enumerate() {
-            let p = p as usize;
-            for (o, v) in out[p * c..(p + 1) * c]
-                .iter_mut()
-                .zip(&x[f * c..(f + 1) * c])
-            {
-                *o += v;
-            }
-        }
-        for (p, &n) in self.counts.iter().enumerate() {
-            let s = 1.0 / (n + 1) as f32;
-            out[p * c..(p + 1) * c].iter_mut().for_each(|v| *v *= s);
-        }
-        Ok(out)
+        pool_rows(x, c, &self.parent, self.counts.len(), true)
     }
 
     /// Backward of [`Downsample::mean`]: `dx[f] = dy[parent f] / (count + 1)`.
     pub fn mean_backward(&self, dy: &[f32], c: usize) -> Result<Vec<f32>> {
-        check_len(
-            "sparse downsample backward",
-            "dy",
-            dy,
-            self.counts.len() * c,
-        )?;
-        let mut dx = vec![0f32; self.parent.len() * c];
-        for (f, &p) in self.parent.iter().enumerate() {
-            let p = p as usize;
-            let s = 1.0 / (self.counts[p] + 1) as f32;
-            for (d, v) in dx[f * c..(f + 1) * c]
-                .iter_mut()
-                .zip(&dy[p * c..(p + 1) * c])
-            {
-                *d = v * s;
-            }
-        }
-        Ok(dx)
+        unpool_rows(dy, c, &self.parent, self.counts.len(), true)
     }
 
     /// `SparseUpsample` (nearest): each fine row takes its coarse parent's row, fine rows in
     /// their original order.
     pub fn upsample(&self, y: &[f32], c: usize) -> Result<Vec<f32>> {
-        check_len("sparse upsample", "x", y, self.counts.len() * c)?;
-        let mut out = vec![0f32; self.parent.len() * c];
-        for (f, &p) in self.parent.iter().enumerate() {
-            let p = p as usize;
-            out[f * c..(f + 1) * c].copy_from_slice(&y[p * c..(p + 1) * c]);
-        }
-        Ok(out)
+        unpool_rows(y, c, &self.parent, self.counts.len(), false)
     }
 
     /// Backward of [`Downsample::upsample`]: the fine rows' gradients summed per parent.
     pub fn upsample_backward(&self, dy: &[f32], c: usize) -> Result<Vec<f32>> {
-        check_len("sparse upsample backward", "dy", dy, self.parent.len() * c)?;
-        let mut dx = vec![0f32; self.counts.len() * c];
-        for (f, &p) in self.parent.iter().enumerate() {
-            let p = p as usize;
-            for (d, v) in dx[p * c..(p + 1) * c]
-                .iter_mut()
-                .zip(&dy[f * c..(f + 1) * c])
-            {
-                *d += v;
-            }
-        }
-        Ok(dx)
+        pool_rows(dy, c, &self.parent, self.counts.len(), false)
     }
+
+    /// The fine rows grouped by coarse site, for a kernel that reduces per coarse row:
+    /// `(offsets [N_coarse + 1], members [N_fine])`, coarse site `p`'s fine rows being
+    /// `members[offsets[p] .. offsets[p + 1]]` in increasing order (the order
+    /// [`Downsample::mean`] sums them in).
+    pub fn segments(&self) -> (Vec<usize>, Vec<u32>) {
+        let mut offsets = Vec::with_capacity(self.counts.len() + 1);
+        offsets.push(0usize);
+        for &n in &self.counts {
+            offsets.push(offsets[offsets.len() - 1] + n as usize);
+        }
+        let mut next = offsets[..self.counts.len()].to_vec();
+        let mut members = vec![0u32; self.parent.len()];
+        for (f, &p) in self.parent.iter().enumerate() {
+            members[next[p as usize]] = f as u32;
+            next[p as usize] += 1;
+        }
+        (offsets, members)
+    }
+}
+
+/// Pooling of fine rows onto their parents: `x [N_fine, C]`, `parent [N_fine]` (each `<
+/// coarse`) → `[coarse, C]`, `y[p] = Σ_{parent f = p} x[f]`, then with `mean` scaled by
+/// `1/(count_p + 1)` (upstream's mean, [`Downsample::mean`]); without, the plain sum (the
+/// backward of [`unpool_rows`] without `mean`, i.e. of the nearest upsampling). Fine rows are
+/// summed in increasing order.
+pub fn pool_rows(
+    x: &[f32],
+    c: usize,
+    parent: &[u32],
+    coarse: usize,
+    mean: bool,
+) -> Result<Vec<f32>> {
+    let op = "sparse pool";
+    check_len(op, "x", x, parent.len() * c)?;
+    check_parents(op, parent, coarse)?;
+    let mut out = vec![0f32; coarse * c];
+    let mut counts = vec![0u32; coarse];
+    for (f, &p) in parent.iter().enumerate() {
+        let p = p as usize;
+        counts[p] += 1;
+        for (o, v) in out[p * c..(p + 1) * c]
+            .iter_mut()
+            .zip(&x[f * c..(f + 1) * c])
+        {
+            *o += v;
+        }
+    }
+    if mean {
+        for (p, &n) in counts.iter().enumerate() {
+            let s = 1.0 / (n + 1) as f32;
+            out[p * c..(p + 1) * c].iter_mut().for_each(|v| *v *= s);
+        }
+    }
+    Ok(out)
+}
+
+/// The adjoint of [`pool_rows`]: `y [coarse, C]` → `[N_fine, C]`, `out[f] = y[parent f]`, with
+/// `mean` times `1/(count + 1)` ([`Downsample::mean_backward`]); without, the nearest
+/// upsampling ([`Downsample::upsample`]).
+pub fn unpool_rows(
+    y: &[f32],
+    c: usize,
+    parent: &[u32],
+    coarse: usize,
+    mean: bool,
+) -> Result<Vec<f32>> {
+    let op = "sparse unpool";
+    check_len(op, "y", y, coarse * c)?;
+    check_parents(op, parent, coarse)?;
+    let mut counts = vec![0u32; coarse];
+    parent.iter().for_each(|&p| counts[p as usize] += 1);
+    let mut out = vec![0f32; parent.len() * c];
+    for (f, &p) in parent.iter().enumerate() {
+        let p = p as usize;
+        let s = if mean {
+            1.0 / (counts[p] + 1) as f32
+        } else {
+            1.0
+        };
+        for (d, v) in out[f * c..(f + 1) * c]
+            .iter_mut()
+            .zip(&y[p * c..(p + 1) * c])
+        {
+            *d = if mean { v * s } else { *v };
+        }
+    }
+    Ok(out)
+}
+
+fn check_parents(op: &str, parent: &[u32], coarse: usize) -> Result<()> {
+    if let Some((f, p)) = parent
+        .iter()
+        .enumerate()
+        .find(|(_, &p)| p as usize >= coarse)
+    {
+        return Err(Error::shape(
+            op,
+            format!("fine row {f} has parent {p}, outside the {coarse} coarse rows"),
+        ));
+    }
+    Ok(())
+}
+
+/// Row gather: `x [M, C]`, `idx [R]` → `[R, C]`, `out[r] = x[idx[r]]`, a zero row where
+/// `idx[r]` is [`NONE`]. Subdivision (`idx[r] = r / 8`, [`subdivide_index`]), nearest
+/// upsampling (`idx = parent`) and the swin windows' reordering are all this gather.
+pub fn gather_rows(x: &[f32], c: usize, idx: &[u32]) -> Result<Vec<f32>> {
+    let m = x.len().checked_div(c).unwrap_or(0);
+    check_len("gather_rows", "x", x, m * c)?;
+    let mut out = vec![0f32; idx.len() * c];
+    for (r, &q) in idx.iter().enumerate() {
+        if q == NONE {
+            continue;
+        }
+        let q = q as usize;
+        if q >= m {
+            return Err(Error::shape(
+                "gather_rows",
+                format!("index {q} at row {r} is outside the {m} rows of x"),
+            ));
+        }
+        out[r * c..(r + 1) * c].copy_from_slice(&x[q * c..(q + 1) * c]);
+    }
+    Ok(out)
+}
+
+/// Check segment offsets over `n` rows: `offsets[0] = 0`, non-decreasing, last = `n`.
+pub fn check_offsets(op: &str, offsets: &[usize], n: usize) -> Result<()> {
+    let ok = offsets.first() == Some(&0)
+        && offsets.last() == Some(&n)
+        && offsets.windows(2).all(|w| w[0] <= w[1]);
+    if !ok {
+        let shown: Vec<usize> = offsets.iter().take(8).copied().collect();
+        return Err(Error::shape(
+            op,
+            format!(
+                "segment offsets {shown:?}{} ({} values) must rise from 0 to the {n} rows",
+                if offsets.len() > 8 { "…" } else { "" },
+                offsets.len()
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// Variable-length multi-head attention over segments: rows `offsets[s] .. offsets[s + 1]` of
+/// `q`, `k`, `v [N, H·D]` form segment s, and each query attends only to the keys of its own
+/// segment: `out[r] = softmax(q_r·K_sᵀ·scale)·V_s` per head, `[N, H·D]`. (The swin windows of
+/// the mesh decoder, gathered into window order.)
+pub fn segment_attention(
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    c: usize,
+    offsets: &[usize],
+    heads: usize,
+    scale: f32,
+) -> Result<Vec<f32>> {
+    let op = "segment_attention";
+    if heads == 0 || c == 0 || !c.is_multiple_of(heads) {
+        return Err(Error::shape(
+            op,
+            format!("width {c} does not split into {heads} heads"),
+        ));
+    }
+    let n = q.len() / c;
+    for (name, t) in [("q", q), ("k", k), ("v", v)] {
+        check_len(op, name, t, n * c)?;
+    }
+    check_offsets(op, offsets, n)?;
+    let mut out = vec![0f32; n * c];
+    for w in offsets.windows(2) {
+        let (a, b) = (w[0], w[1]);
+        if a == b {
+            continue;
+        }
+        let dims = super::attention::AttnDims {
+            b: 1,
+            lq: b - a,
+            lk: b - a,
+            heads,
+            d: c / heads,
+        };
+        let r = a * c..b * c;
+        let o = super::attention::attention(
+            &q[r.clone()],
+            &k[r.clone()],
+            &v[r.clone()],
+            dims,
+            None,
+            scale,
+        );
+        out[r].copy_from_slice(&o);
+    }
+    Ok(out)
 }
 
 /// `SparseSubdivide`: parent row `r` at `c` becomes rows `8r + k` at `2c + (dx, dy, dz)`,
 /// `k = 4·dx + 2·dy + dz`; features copied.
 pub fn subdivide(c: &SparseCoords, x: &[f32], ch: usize) -> Result<(SparseCoords, Vec<f32>)> {
     check_len("sparse subdivide", "x", x, c.len() * ch)?;
+    let out = gather_rows(x, ch, &subdivide_index(c.len()))?;
+    Ok((subdivide_coords(c)?, out))
+}
+
+/// The sites of [`subdivide`]: rows `8r + k` at `2c + (k / 4, k / 2 mod 2, k mod 2)`.
+pub fn subdivide_coords(c: &SparseCoords) -> Result<SparseCoords> {
     let mut coords = Vec::with_capacity(8 * c.len());
-    let mut out = Vec::with_capacity(8 * x.len());
-    for (r, p) in c.coords.iter().enumerate() {
+    for p in &c.coords {
         for k in 0..8i32 {
             coords.push([
                 p[0],
@@ -430,10 +734,14 @@ pub fn subdivide(c: &SparseCoords, x: &[f32], ch: usize) -> Result<(SparseCoords
                 2 * p[2] + k / 2 % 2,
                 2 * p[3] + k % 2,
             ]);
-            out.extend_from_slice(&x[r * ch..(r + 1) * ch]);
         }
     }
-    Ok((SparseCoords::new(coords, "sparse subdivide")?, out))
+    SparseCoords::new(coords, "sparse subdivide")
+}
+
+/// The [`gather_rows`] index of [`subdivide`] over `n` parents: `idx[r] = r / 8`.
+pub fn subdivide_index(n: usize) -> Vec<u32> {
+    (0..8 * n).map(|r| (r / 8) as u32).collect()
 }
 
 /// GroupNorm over a sparse tensor with statistics per sample: for sample `b` and group `g`
@@ -449,6 +757,40 @@ pub fn group_norm(
     eps: f32,
 ) -> Result<Vec<f32>> {
     check_len("sparse group_norm", "x", x, coords.len() * c)?;
+    group_norm_ranges(x, c, &coords.ranges, groups, w, b, eps)
+}
+
+/// [`group_norm`] with the samples given as row ranges (each sample's statistics over its
+/// rows; rows outside every range are left 0). `x [N, C]`, `w`, `b [C]`.
+pub fn group_norm_ranges(
+    x: &[f32],
+    c: usize,
+    ranges: &[Range<usize>],
+    groups: usize,
+    w: Option<&[f32]>,
+    b: Option<&[f32]>,
+    eps: f32,
+) -> Result<Vec<f32>> {
+    let op = "sparse group_norm";
+    if c == 0 || !x.len().is_multiple_of(c) {
+        return Err(Error::shape(
+            op,
+            format!("x has {} values, not rows of {c}", x.len()),
+        ));
+    }
+    let n = x.len() / c;
+    if let Some(r) = ranges.iter().find(|r| r.start > r.end || r.end > n) {
+        return Err(Error::shape(
+            op,
+            format!("sample rows {r:?} outside the {n} rows of x"),
+        ));
+    }
+    if let Some(w) = w {
+        check_len(op, "weight", w, c)?;
+    }
+    if let Some(b) = b {
+        check_len(op, "bias", b, c)?;
+    }
     if groups == 0 || !c.is_multiple_of(groups) {
         return Err(Error::shape(
             "sparse group_norm",
@@ -457,7 +799,7 @@ pub fn group_norm(
     }
     let cg = c / groups;
     let mut out = vec![0f32; x.len()];
-    for r in &coords.ranges {
+    for r in ranges {
         for g in 0..groups {
             let (mut s, mut s2) = (0f64, 0f64);
             for row in r.clone() {
