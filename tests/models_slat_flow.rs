@@ -1,21 +1,48 @@
-//! Stage 2's SLat flow (issue 17) against the upstream fixtures of
-//! `../shared/fixtures/upstream/stage2/` on the CPU reference path: velocities and per-block taps
-//! of TRELLIS `SLatFlowModel` at batch 1 and at batch 2 with different voxel counts and
-//! per-sample t, of Amodal3R `SLatFlowModelMaskAsCondWeighted` at batch 1, at the fixture
-//! README's suggested CPU tolerance (1e-4 normalised); the coarse sites exactly; strict loading.
+//! Stage 2 (issue 17) against the upstream fixtures of `../shared/fixtures/upstream/stage2/`, on
+//! both backends (the CPU reference and the WGSL kernels on the GPU adapter, lavapipe in CI):
+//! velocities and per-block taps of TRELLIS `SLatFlowModel` at batch 1 and at batch 2 with
+//! different voxel counts and per-sample t, of Amodal3R `SLatFlowModelMaskAsCondWeighted` at
+//! batch 1, their input gradients, the two samplers and the mesh decoder, at the fixture
+//! README's suggested tolerances (§9, normalised): CPU 1e-4 (v, taps, out_feats), 1e-3 (grad.x),
+//! 5e-4 (sampler); GPU 1e-3, 5e-3, 5e-3. Coarse sites and output coords exactly; strict loading.
 
 mod common;
+mod gpu_support;
 
 use contactgen::models::slat_flow::SLatFlowModel;
 use contactgen::ops::sparse::SparseCoords;
 use contactgen::ops::CpuBackend;
 use contactgen::weights::safetensors::SafeTensors;
+use contactgen::Backend;
 
-const TOL: f32 = 1e-4;
+/// README §9 tolerances of one backend.
+#[derive(Clone, Copy)]
+struct Tol {
+    name: &'static str,
+    /// v, block_out.*, out_feats
+    out: f32,
+    /// grad.x
+    grad: f32,
+    /// x_step, pred_x0, v_hat, x0, slat
+    sampler: f32,
+}
 
-fn case(model: &str, case: &str) {
+const CPU: Tol = Tol {
+    name: "cpu",
+    out: 1e-4,
+    grad: 1e-3,
+    sampler: 5e-4,
+};
+const GPU: Tol = Tol {
+    name: "gpu",
+    out: 1e-3,
+    grad: 5e-3,
+    sampler: 5e-3,
+};
+
+fn case<B: Backend>(be: &B, tol: Tol, model: &str, case: &str) {
     let dir = common::fixture("stage2");
-    let m = SLatFlowModel::open(&CpuBackend, &dir.join(model)).unwrap();
+    let m = SLatFlowModel::open(be, &dir.join(model)).unwrap();
     let inp = SafeTensors::open(&dir.join(format!("{case}.in.safetensors"))).unwrap();
     let exp = SafeTensors::open(&dir.join(format!("{case}.expected.safetensors"))).unwrap();
     let ints = |st: &SafeTensors, k: &str| -> Vec<i32> {
@@ -27,15 +54,7 @@ fn case(model: &str, case: &str) {
     let cond = inp.tensor("cond").unwrap();
     let taps: Vec<usize> = (0..m.cfg.blocks.num_blocks).collect();
     let out = m
-        .forward(
-            &CpuBackend,
-            &coords,
-            &x,
-            &t,
-            &cond.to_f32(),
-            cond.shape,
-            &taps,
-        )
+        .forward(be, &coords, &x, &t, &cond.to_f32(), cond.shape, &taps)
         .unwrap();
     assert_eq!(
         out.coarse
@@ -49,34 +68,60 @@ fn case(model: &str, case: &str) {
     );
     for (i, b) in out.block_out.iter().enumerate() {
         let want = exp.tensor(&format!("block_out.{i}")).unwrap().to_f32();
+        let b = b.as_ref().unwrap();
+        eprintln!(
+            "{} {case}: block_out.{i} normalised error {:.2e}",
+            tol.name,
+            common::norm_err(b, &want).0
+        );
         common::assert_close(
-            &format!("{case} block_out.{i}"),
-            b.as_ref().unwrap(),
+            &format!("{} {case} block_out.{i}", tol.name),
+            b,
             &want,
-            TOL,
+            tol.out,
         );
     }
     let want = exp.tensor("v").unwrap().to_f32();
     eprintln!(
-        "{case}: v normalised error {:.2e}",
+        "{} {case}: v normalised error {:.2e}",
+        tol.name,
         common::norm_err(&out.v, &want).0
     );
-    common::assert_close(&format!("{case} v"), &out.v, &want, TOL);
+    common::assert_close(&format!("{} {case} v", tol.name), &out.v, &want, tol.out);
 }
 
 #[test]
 fn slat_flow_batch1_matches_upstream() {
-    case("tiny_slat_flow", "tiny_slat_flow_b1");
+    case(&CpuBackend, CPU, "tiny_slat_flow", "tiny_slat_flow_b1");
 }
 
 #[test]
 fn slat_flow_batch2_with_different_voxel_counts_matches_upstream() {
-    case("tiny_slat_flow", "tiny_slat_flow_b2");
+    case(&CpuBackend, CPU, "tiny_slat_flow", "tiny_slat_flow_b2");
 }
 
 #[test]
 fn amodal_slat_flow_batch1_matches_upstream() {
-    case("tiny_amodal_slat_flow", "tiny_amodal_slat_flow_b1");
+    case(
+        &CpuBackend,
+        CPU,
+        "tiny_amodal_slat_flow",
+        "tiny_amodal_slat_flow_b1",
+    );
+}
+
+/// The three flow cases on the GPU (one test: one adapter, its pipelines compiled once).
+#[test]
+fn slat_flow_on_the_gpu_matches_upstream() {
+    let be = gpu_support::gpu();
+    case(&*be, GPU, "tiny_slat_flow", "tiny_slat_flow_b1");
+    case(&*be, GPU, "tiny_slat_flow", "tiny_slat_flow_b2");
+    case(
+        &*be,
+        GPU,
+        "tiny_amodal_slat_flow",
+        "tiny_amodal_slat_flow_b1",
+    );
 }
 
 #[test]
@@ -106,11 +151,11 @@ fn a_mismatched_slat_checkpoint_is_refused_before_loading() {
 
 /// The stage-2 sampler as `sample_slat` runs it: 5 steps, the released CFG settings (TRELLIS
 /// cfg 5, Amodal3R cfg 3 via `inference.py`), the zero negative condition, de-normalisation.
-fn sampler_case(model: &str, case: &str, cfg_strength: f64) {
+fn sampler_case<B: Backend>(be: &B, tol: Tol, model: &str, case: &str, cfg_strength: f64) {
     use contactgen::flow::slat::{sample_slat, SLAT_MEAN, SLAT_STD};
     use contactgen::flow::SamplerParams;
     let dir = common::fixture("stage2");
-    let m = SLatFlowModel::open(&CpuBackend, &dir.join(model)).unwrap();
+    let m = SLatFlowModel::open(be, &dir.join(model)).unwrap();
     let inp = SafeTensors::open(&dir.join(format!("{case}.in.safetensors"))).unwrap();
     let exp = SafeTensors::open(&dir.join(format!("{case}.expected.safetensors"))).unwrap();
     let flat: Vec<i32> = inp
@@ -127,7 +172,7 @@ fn sampler_case(model: &str, case: &str, cfg_strength: f64) {
         ..SamplerParams::amodal3r()
     };
     let s = sample_slat(
-        &CpuBackend,
+        be,
         &m,
         &coords,
         &cond.to_f32(),
@@ -150,38 +195,67 @@ fn sampler_case(model: &str, case: &str, cfg_strength: f64) {
             ("info.v_hat", &st.v_hat),
         ] {
             let want = exp.tensor(&format!("{name}.{k}")).unwrap().to_f32();
-            common::assert_close(&format!("{case} {name}.{k}"), got, &want, 5e-4);
+            common::assert_close(
+                &format!("{} {case} {name}.{k}", tol.name),
+                got,
+                &want,
+                tol.sampler,
+            );
         }
     }
     common::assert_close(
-        &format!("{case} x0"),
+        &format!("{} {case} x0", tol.name),
         &s.x0,
         &exp.tensor("x0").unwrap().to_f32(),
-        5e-4,
+        tol.sampler,
     );
     let want = exp.tensor("slat").unwrap().to_f32();
     eprintln!(
-        "{case}: slat normalised error {:.2e}",
+        "{} {case}: slat normalised error {:.2e}",
+        tol.name,
         common::norm_err(&s.slat, &want).0
     );
-    common::assert_close(&format!("{case} slat"), &s.slat, &want, 5e-4);
+    common::assert_close(
+        &format!("{} {case} slat", tol.name),
+        &s.slat,
+        &want,
+        tol.sampler,
+    );
 }
 
 #[test]
 fn trellis_slat_sampler_matches_upstream() {
-    sampler_case("tiny_slat_flow", "tiny_slat_sampler", 5.0);
+    sampler_case(&CpuBackend, CPU, "tiny_slat_flow", "tiny_slat_sampler", 5.0);
 }
 
 #[test]
 fn amodal_slat_sampler_matches_upstream() {
-    sampler_case("tiny_amodal_slat_flow", "tiny_amodal_slat_sampler", 3.0);
+    sampler_case(
+        &CpuBackend,
+        CPU,
+        "tiny_amodal_slat_flow",
+        "tiny_amodal_slat_sampler",
+        3.0,
+    );
 }
 
 #[test]
-fn mesh_decoder_matches_upstream() {
+fn slat_samplers_on_the_gpu_match_upstream() {
+    let be = gpu_support::gpu();
+    sampler_case(&*be, GPU, "tiny_slat_flow", "tiny_slat_sampler", 5.0);
+    sampler_case(
+        &*be,
+        GPU,
+        "tiny_amodal_slat_flow",
+        "tiny_amodal_slat_sampler",
+        3.0,
+    );
+}
+
+fn mesh_decoder_case<B: Backend>(be: &B, tol: Tol) {
     use contactgen::models::slat_mesh_decoder::{swin_windows, SLatMeshDecoder};
     let dir = common::fixture("stage2");
-    let m = SLatMeshDecoder::open(&dir.join("tiny_mesh_dec")).unwrap();
+    let m = SLatMeshDecoder::open(be, &dir.join("tiny_mesh_dec")).unwrap();
     let inp = SafeTensors::open(&dir.join("tiny_mesh_dec.in.safetensors")).unwrap();
     let exp = SafeTensors::open(&dir.join("tiny_mesh_dec.expected.safetensors")).unwrap();
     let ints = |st: &SafeTensors, k: &str| -> Vec<i32> {
@@ -208,14 +282,33 @@ fn mesh_decoder_matches_upstream() {
         );
     }
     let out = m
-        .forward(&coords, &inp.tensor("x").unwrap().to_f32())
+        .forward(be, &coords, &inp.tensor("x").unwrap().to_f32())
         .unwrap();
+    let t = tol.name;
     for (i, b) in out.block_out.iter().enumerate() {
         let want = exp.tensor(&format!("block_out.{i}")).unwrap().to_f32();
-        common::assert_close(&format!("mesh decoder block_out.{i}"), b, &want, TOL);
+        eprintln!(
+            "{t} mesh decoder: block_out.{i} normalised error {:.2e}",
+            common::norm_err(b, &want).0
+        );
+        common::assert_close(
+            &format!("{t} mesh decoder block_out.{i}"),
+            b,
+            &want,
+            tol.out,
+        );
     }
     let want = exp.tensor("info.h.upsample.0").unwrap().to_f32();
-    common::assert_close("mesh decoder upsample.0", &out.upsample0, &want, TOL);
+    eprintln!(
+        "{t} mesh decoder: upsample.0 normalised error {:.2e}",
+        common::norm_err(&out.upsample0, &want).0
+    );
+    common::assert_close(
+        &format!("{t} mesh decoder upsample.0"),
+        &out.upsample0,
+        &want,
+        tol.out,
+    );
     assert_eq!(
         out.coords
             .coords
@@ -223,14 +316,30 @@ fn mesh_decoder_matches_upstream() {
             .flatten()
             .copied()
             .collect::<Vec<i32>>(),
-        ints(&exp, "out_coords")
+        ints(&exp, "out_coords"),
+        "{t} out_coords"
     );
     let want = exp.tensor("out_feats").unwrap().to_f32();
     eprintln!(
-        "mesh decoder: out_feats normalised error {:.2e}",
+        "{t} mesh decoder: out_feats normalised error {:.2e}",
         common::norm_err(&out.feats, &want).0
     );
-    common::assert_close("mesh decoder out_feats", &out.feats, &want, TOL);
+    common::assert_close(
+        &format!("{t} mesh decoder out_feats"),
+        &out.feats,
+        &want,
+        tol.out,
+    );
+}
+
+#[test]
+fn mesh_decoder_matches_upstream() {
+    mesh_decoder_case(&CpuBackend, CPU);
+}
+
+#[test]
+fn mesh_decoder_on_the_gpu_matches_upstream() {
+    mesh_decoder_case(&*gpu_support::gpu(), GPU);
 }
 
 /// The layouts the stage-2 loaders require reproduce the tiny fixtures' and the released files'
@@ -274,10 +383,10 @@ fn stage2_layouts_reproduce_the_released_file_sizes() {
 }
 
 /// The hand-written input gradient against upstream autograd (`grad.x` = ∂/∂x Σ grad_seed.v ⊙ v),
-/// at the fixture README's CPU tolerance 1e-3.
-fn grad_case(model: &str, case: &str) {
+/// at the fixture README's tolerance (CPU 1e-3, GPU 5e-3).
+fn grad_case<B: Backend>(be: &B, tol: Tol, model: &str, case: &str) {
     let dir = common::fixture("stage2");
-    let m = SLatFlowModel::open(&CpuBackend, &dir.join(model)).unwrap();
+    let m = SLatFlowModel::open(be, &dir.join(model)).unwrap();
     let inp = SafeTensors::open(&dir.join(format!("{case}.in.safetensors"))).unwrap();
     let exp = SafeTensors::open(&dir.join(format!("{case}.expected.safetensors"))).unwrap();
     let flat: Vec<i32> = inp
@@ -290,7 +399,7 @@ fn grad_case(model: &str, case: &str) {
     let cond = inp.tensor("cond").unwrap();
     let g = m
         .backward_input(
-            &CpuBackend,
+            be,
             &coords,
             &inp.tensor("x").unwrap().to_f32(),
             &inp.tensor("t").unwrap().to_f32(),
@@ -301,17 +410,27 @@ fn grad_case(model: &str, case: &str) {
         .unwrap();
     let want = exp.tensor("grad.x").unwrap().to_f32();
     eprintln!(
-        "{case}: grad.x normalised error {:.2e}",
+        "{} {case}: grad.x normalised error {:.2e}",
+        tol.name,
         common::norm_err(&g, &want).0
     );
-    common::assert_close(&format!("{case} grad.x"), &g, &want, 1e-3);
+    common::assert_close(&format!("{} {case} grad.x", tol.name), &g, &want, tol.grad);
+}
+
+fn grad_cases<B: Backend>(be: &B, tol: Tol) {
+    grad_case(be, tol, "tiny_slat_flow", "tiny_slat_flow_b1");
+    grad_case(be, tol, "tiny_slat_flow", "tiny_slat_flow_b2");
+    grad_case(be, tol, "tiny_amodal_slat_flow", "tiny_amodal_slat_flow_b1");
 }
 
 #[test]
 fn slat_flow_input_gradients_match_upstream_autograd() {
-    grad_case("tiny_slat_flow", "tiny_slat_flow_b1");
-    grad_case("tiny_slat_flow", "tiny_slat_flow_b2");
-    grad_case("tiny_amodal_slat_flow", "tiny_amodal_slat_flow_b1");
+    grad_cases(&CpuBackend, CPU);
+}
+
+#[test]
+fn slat_flow_input_gradients_on_the_gpu_match_upstream_autograd() {
+    grad_cases(&*gpu_support::gpu(), GPU);
 }
 
 #[test]

@@ -1,8 +1,11 @@
 //! Stage 2's structured-latent flow (issue 17): TRELLIS `SLatFlowModel` and Amodal3R
 //! `SLatFlowModelMaskAsCondWeighted` (facts: `shared/fixtures/upstream/stage2/README.md` §4.1–4.2,
-//! read against `trellis/models/structured_latent_flow.py`). Forward on the CPU reference path:
-//! the sparse in/out ResBlocks run on the host ([`crate::ops::sparse`]); the transformer blocks
-//! are stage 1's ([`FlowModel::forward_tokens`], same keys), one sample's token set at a time.
+//! read against `trellis/models/structured_latent_flow.py`). Everything runs on a [`Backend`]:
+//! the sparse in/out ResBlocks through its sparse ops (neighbour-table convs, pooling; index
+//! data built on the host per level, [`crate::ops::sparse`]), the transformer blocks as stage 1's
+//! ([`FlowModel::forward_tokens`], same keys), one sample's token set at a time. Only `x`,
+//! `grad_v`, the APE rows and the index tables go up, and only `v` / `grad x` (and the taps)
+//! come back.
 //!
 //! Forward, for a sparse `x` (`coords [N, 4]`, `feats [N, in]`), `t [B]` (×1000), `cond [B, L, Cc]`:
 //! ```text
@@ -23,16 +26,10 @@
 //! condition is the stage-1 one (`[1, 4112, C]`: image tokens, visibility ratios, occlusion
 //! tokens); upstream runs it only at batch 1, where per-sample and batched agree.
 
-use crate::backend::{Act, Backend};
-use crate::models::flow::{PreparedCond, TokensTape};
+use crate::backend::{Act, Backend, Pooling, TensorInfo};
+use crate::models::flow::{load_tensor, PreparedCond, TokensTape};
 use crate::models::FlowModel;
-use crate::ops::elementwise::{act, act_backward};
-use crate::ops::embeddings::timestep_embedding;
-use crate::ops::matmul::{linear, linear_backward_input};
-use crate::ops::norms::{layer_norm, layer_norm_backward};
-use crate::ops::sparse::{
-    subm_conv3, subm_conv3_backward_input, Downsample, Neighbours, SparseCoords,
-};
+use crate::ops::sparse::{Downsample, Neighbours, SparseCoords};
 use crate::weights::config::{ArgReader, FlowConfig};
 use crate::weights::layout::Expected;
 use crate::weights::safetensors::{FileDType, SafeTensors};
@@ -259,120 +256,134 @@ impl SLatFlowConfig {
     }
 }
 
-/// One ResBlock's weights (f32 on the host).
-struct ResBlock {
-    ci: usize,
-    co: usize,
-    resample: i32,
-    norm1: (Vec<f32>, Vec<f32>),
-    conv1: (Vec<f32>, Vec<f32>),
-    emb: (Vec<f32>, Vec<f32>),
-    conv2: (Vec<f32>, Vec<f32>),
-    skip: Option<(Vec<f32>, Vec<f32>)>,
+/// A sparse level on the backend: its sites, their neighbour table `[N, 27]` and each row's
+/// sample `[N]` (the index that spreads per-sample rows of the adaLN onto the sites).
+struct Level<B: Backend> {
+    coords: SparseCoords,
+    nbr: B::Tensor,
+    row_sample: B::Tensor,
 }
 
-impl ResBlock {
-    /// `x [N, ci]` already resampled to `coords`; `row_sample[r]` = sample of row r; `temb
-    /// [B, C]`.
-    fn forward(
-        &self,
-        x: &[f32],
-        nb: &Neighbours,
-        row_sample: &[usize],
-        temb: &[f32],
-        c: usize,
-    ) -> Result<Vec<f32>> {
-        let (ci, co) = (self.ci, self.co);
-        let n = row_sample.len();
-        let batch = temb.len() / c;
-        let e = act(Act::Silu, temb);
-        let emb = linear(&e, batch, c, &self.emb.0, 2 * co, Some(&self.emb.1));
-        let h = act(
-            Act::Silu,
-            &layer_norm(x, n, ci, Some(&self.norm1.0), Some(&self.norm1.1), 1e-6),
-        );
-        let h = subm_conv3(&h, ci, &self.conv1.0, Some(&self.conv1.1), co, nb)?;
-        let mut h = layer_norm(&h, n, co, None, None, 1e-6);
-        for (r, row) in h.chunks_mut(co).enumerate() {
-            let m = &emb[row_sample[r] * 2 * co..(row_sample[r] + 1) * 2 * co];
-            for (o, v) in row.iter_mut().enumerate() {
-                *v = *v * (1.0 + m[o]) + m[co + o];
-            }
-        }
-        let h = act(Act::Silu, &h);
-        let mut h = subm_conv3(&h, co, &self.conv2.0, Some(&self.conv2.1), co, nb)?;
-        match &self.skip {
-            Some((w, b)) => {
-                let s = linear(x, n, ci, w, co, Some(b));
-                h.iter_mut().zip(&s).for_each(|(a, b)| *a += b);
-            }
-            None => h.iter_mut().zip(x).for_each(|(a, b)| *a += b),
-        }
-        Ok(h)
+impl<B: Backend> Level<B> {
+    fn new(be: &B, coords: SparseCoords) -> Result<Self> {
+        let nb = Neighbours::new(&coords);
+        let rs: Vec<u32> = coords.coords.iter().map(|c| c[0] as u32).collect();
+        Ok(Level {
+            nbr: be.upload_neighbours(&nb)?,
+            row_sample: be.upload_index(&rs)?,
+            coords,
+        })
+    }
+}
+
+/// A `(weight, bias)` pair on the backend.
+type Wb<B> = (<B as Backend>::Tensor, <B as Backend>::Tensor);
+
+/// One ResBlock's weights on the backend (F16 where the checkpoint stores F16).
+struct ResBlock<B: Backend> {
+    co: usize,
+    resample: i32,
+    norm1: Wb<B>,
+    conv1: Wb<B>,
+    emb: Wb<B>,
+    conv2: Wb<B>,
+    skip: Option<Wb<B>>,
+}
+
+impl<B: Backend> ResBlock<B> {
+    /// Per row `(scale, shift)`, each `[N, co]`: `emb_layers(SiLU(temb))` split scale first,
+    /// spread from the samples onto the level's rows.
+    fn row_mods(&self, be: &B, silu_temb: &B::Tensor, lv: &Level<B>) -> Result<Wb<B>> {
+        let co = self.co;
+        let emb = be.linear(silu_temb, &self.emb.0, Some(&self.emb.1))?;
+        let rows = be.gather_rows(&emb, &lv.row_sample)?;
+        Ok((be.slice_last(&rows, 0, co)?, be.slice_last(&rows, co, co)?))
     }
 
-    /// Gradient w.r.t. `x` of [`ResBlock::forward`] given `dy` (intermediates recomputed).
+    /// `h [N, co]·(1 + scale) + shift` row by row ([`Backend::modulate`] with one token per
+    /// "batch" row).
+    fn modulate(
+        &self,
+        be: &B,
+        h: &B::Tensor,
+        scale: &B::Tensor,
+        shift: &B::Tensor,
+    ) -> Result<B::Tensor> {
+        let n = h.shape()[0];
+        let y = be.modulate(&be.reshape(h, &[n, 1, self.co])?, shift, scale)?;
+        be.reshape(&y, &[n, self.co])
+    }
+
+    /// `x [N, ci]` already resampled to `lv`; `silu_temb = SiLU(temb) [B, C]`.
+    fn forward(
+        &self,
+        be: &B,
+        x: &B::Tensor,
+        lv: &Level<B>,
+        silu_temb: &B::Tensor,
+    ) -> Result<B::Tensor> {
+        let (scale, shift) = self.row_mods(be, silu_temb, lv)?;
+        let h = be.layer_norm(x, Some(&self.norm1.0), Some(&self.norm1.1), 1e-6)?;
+        let h = be.act(Act::Silu, &h)?;
+        let h = be.subm_conv3(&h, &self.conv1.0, Some(&self.conv1.1), &lv.nbr)?;
+        let h = be.layer_norm(&h, None, None, 1e-6)?;
+        let h = self.modulate(be, &h, &scale, &shift)?;
+        let h = be.act(Act::Silu, &h)?;
+        let h = be.subm_conv3(&h, &self.conv2.0, Some(&self.conv2.1), &lv.nbr)?;
+        match &self.skip {
+            Some((w, b)) => be.add(&h, &be.linear(x, w, Some(b))?),
+            None => be.add(&h, x),
+        }
+    }
+
+    /// Gradient w.r.t. `x` of [`ResBlock::forward`] given `dy [N, co]` (intermediates
+    /// recomputed).
     fn backward(
         &self,
-        x: &[f32],
-        nb: &Neighbours,
-        row_sample: &[usize],
-        temb: &[f32],
-        c: usize,
-        dy: &[f32],
-    ) -> Result<Vec<f32>> {
-        let (ci, co) = (self.ci, self.co);
-        let n = row_sample.len();
-        let batch = temb.len() / c;
-        let e = act(Act::Silu, temb);
-        let emb = linear(&e, batch, c, &self.emb.0, 2 * co, Some(&self.emb.1));
-        let a1 = layer_norm(x, n, ci, Some(&self.norm1.0), Some(&self.norm1.1), 1e-6);
-        let s1 = act(Act::Silu, &a1);
-        let c1 = subm_conv3(&s1, ci, &self.conv1.0, Some(&self.conv1.1), co, nb)?;
-        let mut m = layer_norm(&c1, n, co, None, None, 1e-6);
-        for (r, row) in m.chunks_mut(co).enumerate() {
-            let e = &emb[row_sample[r] * 2 * co..(row_sample[r] + 1) * 2 * co];
-            for (o, v) in row.iter_mut().enumerate() {
-                *v = *v * (1.0 + e[o]) + e[co + o];
-            }
-        }
-        let ds2 = subm_conv3_backward_input(dy, co, &self.conv2.0, co, nb)?;
-        let mut dn2 = act_backward(Act::Silu, &m, &ds2);
-        for (r, row) in dn2.chunks_mut(co).enumerate() {
-            let e = &emb[row_sample[r] * 2 * co..(row_sample[r] + 1) * 2 * co];
-            for (o, v) in row.iter_mut().enumerate() {
-                *v *= 1.0 + e[o];
-            }
-        }
-        let dc1 = layer_norm_backward(&c1, n, co, None, &dn2, 1e-6);
-        let ds1 = subm_conv3_backward_input(&dc1, ci, &self.conv1.0, co, nb)?;
-        let da1 = act_backward(Act::Silu, &a1, &ds1);
-        let mut dx = layer_norm_backward(x, n, ci, Some(&self.norm1.0), &da1, 1e-6);
+        be: &B,
+        x: &B::Tensor,
+        lv: &Level<B>,
+        silu_temb: &B::Tensor,
+        dy: &B::Tensor,
+    ) -> Result<B::Tensor> {
+        let (n, co) = (lv.coords.len(), self.co);
+        let (scale, shift) = self.row_mods(be, silu_temb, lv)?;
+        let a1 = be.layer_norm(x, Some(&self.norm1.0), Some(&self.norm1.1), 1e-6)?;
+        let s1 = be.act(Act::Silu, &a1)?;
+        let c1 = be.subm_conv3(&s1, &self.conv1.0, Some(&self.conv1.1), &lv.nbr)?;
+        let n2 = be.layer_norm(&c1, None, None, 1e-6)?;
+        let m = self.modulate(be, &n2, &scale, &shift)?;
+        let ds2 = be.subm_conv3_backward(dy, &self.conv2.0, &lv.nbr)?;
+        let dm = be.act_backward(Act::Silu, &m, &ds2)?;
+        let dn2 = be.modulate_backward(&be.reshape(&dm, &[n, 1, co])?, &scale)?;
+        let dn2 = be.reshape(&dn2, &[n, co])?;
+        let dc1 = be.layer_norm_backward(&c1, None, &dn2, 1e-6)?;
+        let ds1 = be.subm_conv3_backward(&dc1, &self.conv1.0, &lv.nbr)?;
+        let da1 = be.act_backward(Act::Silu, &a1, &ds1)?;
+        let dx = be.layer_norm_backward(x, Some(&self.norm1.0), &da1, 1e-6)?;
         match &self.skip {
-            Some((w, _)) => {
-                let d = linear_backward_input(dy, n, co, w, ci);
-                dx.iter_mut().zip(&d).for_each(|(a, b)| *a += b);
-            }
-            None => dx.iter_mut().zip(dy).for_each(|(a, b)| *a += b),
+            Some((w, _)) => be.add(&dx, &be.linear_backward(dy, w)?),
+            None => be.add(&dx, dy),
         }
-        Ok(dx)
     }
 }
 
 /// What [`SLatFlowModel::backward_input`] keeps from its forward pass.
 struct SLatTape<B: Backend> {
-    /// `levels[0]` = the input sites, `levels[i + 1]` = `downs[i].coarse`, with neighbours.
-    levels: Vec<(SparseCoords, Neighbours)>,
-    downs: Vec<Downsample>,
+    /// `levels[0]` = the input sites, `levels[i + 1]` = the coarse sites of `downs[i]`.
+    levels: Vec<Level<B>>,
+    downs: Vec<Pooling<B::Tensor>>,
+    /// `SiLU(t_embedder(t))`, `[B, C]`.
+    silu_temb: B::Tensor,
     /// Per ResBlock: its input after resampling and the level it runs at.
-    res_in: Vec<Vec<f32>>,
+    res_in: Vec<B::Tensor>,
     res_level: Vec<usize>,
     /// Per output block: the widths of `h` and of the skip in its concatenated input.
     cat_split: Vec<(usize, usize)>,
     /// Per sample: the transformer tape and the prepared condition.
     tokens: Vec<(TokensTape<B>, PreparedCond<B>)>,
     /// The last ResBlock's output (the final layer norm's input).
-    h_last: Vec<f32>,
+    h_last: B::Tensor,
 }
 
 /// What a forward pass returns.
@@ -389,10 +400,10 @@ pub struct SLatFlowOutput {
 pub struct SLatFlowModel<B: Backend> {
     pub cfg: SLatFlowConfig,
     blocks: FlowModel<B>,
-    t_mlp: [(Vec<f32>, Vec<f32>); 2],
-    input_layer: (Vec<f32>, Vec<f32>),
-    out_layer: (Vec<f32>, Vec<f32>),
-    res: Vec<ResBlock>,
+    t_mlp: [Wb<B>; 2],
+    input_layer: Wb<B>,
+    out_layer: Wb<B>,
+    res: Vec<ResBlock<B>>,
 }
 
 impl<B: Backend> SLatFlowModel<B> {
@@ -413,14 +424,15 @@ impl<B: Backend> SLatFlowModel<B> {
             config: crate::weights::config::ModelConfig::Flow(cfg.blocks.clone()),
             raw_args: raw,
         };
-        let f = |k: &str| -> Result<Vec<f32>> { Ok(ck.get(k)?.to_f32()) };
-        let pair = |p: &str| -> Result<(Vec<f32>, Vec<f32>)> {
-            Ok((f(&format!("{p}.weight"))?, f(&format!("{p}.bias"))?))
+        let pair = |p: &str| -> Result<Wb<B>> {
+            Ok((
+                load_tensor(be, &ck, &format!("{p}.weight"))?,
+                load_tensor(be, &ck, &format!("{p}.bias"))?,
+            ))
         };
         let mut res = Vec::new();
         for (p, ci, co, resample) in cfg.res_blocks() {
             res.push(ResBlock {
-                ci,
                 co,
                 resample,
                 norm1: pair(&format!("{p}.norm1"))?,
@@ -445,21 +457,12 @@ impl<B: Backend> SLatFlowModel<B> {
     }
 
     /// `t_embedder(t)`: 256 frequencies → C → SiLU → C, `[B, C]`.
-    fn t_embed(&self, t: &[f32]) -> Vec<f32> {
-        let c = self.cfg.blocks.model_channels;
-        let te = timestep_embedding(t, crate::models::flow::T_FREQ_DIM);
+    fn t_embed(&self, be: &B, t: &[f32]) -> Result<B::Tensor> {
+        let te = be.timestep_embedding(t, crate::models::flow::T_FREQ_DIM)?;
         let (w0, b0) = &self.t_mlp[0];
-        let h = linear(
-            &te,
-            t.len(),
-            crate::models::flow::T_FREQ_DIM,
-            w0,
-            c,
-            Some(b0),
-        );
-        let h = act(Act::Silu, &h);
+        let h = be.act(Act::Silu, &be.linear(&te, w0, Some(b0))?)?;
         let (w2, b2) = &self.t_mlp[1];
-        linear(&h, t.len(), c, w2, c, Some(b2))
+        be.linear(&h, w2, Some(b2))
     }
 
     /// Forward pass (see the module docs): `coords` (batch-contiguous), `x [N, in]`, `t [B]`
@@ -493,11 +496,7 @@ impl<B: Backend> SLatFlowModel<B> {
         grad_v: &[f32],
     ) -> Result<Vec<f32>> {
         let f = &self.cfg.blocks;
-        let (n, c, io0) = (
-            coords.len(),
-            f.model_channels,
-            self.cfg.io_block_channels[0],
-        );
+        let (n, c) = (coords.len(), f.model_channels);
         if grad_v.len() != n * f.out_channels {
             return Err(Error::shape(
                 "slat flow backward",
@@ -510,62 +509,48 @@ impl<B: Backend> SLatFlowModel<B> {
         }
         let (_, tape) = self.run(be, coords, x, t, cond, cond_shape, &[], true)?;
         let tape = tape.ok_or_else(|| Error::invalid("slat flow: no tape recorded"))?;
-        let temb = self.t_embed(t);
-        let dhn = linear_backward_input(grad_v, n, f.out_channels, &self.out_layer.0, io0);
-        let mut dh = layer_norm_backward(&tape.h_last, n, io0, None, &dhn, 1e-5);
+        let gv = be.upload(&[n, f.out_channels], grad_v)?;
+        let dhn = be.linear_backward(&gv, &self.out_layer.0)?;
+        let mut dh = be.layer_norm_backward(&tape.h_last, None, &dhn, 1e-5)?;
         let n_in = self.cfg.io_block_channels.len() * self.cfg.num_io_res_blocks;
-        let mut dskips: Vec<Option<Vec<f32>>> = vec![None; n_in];
+        let mut dskips: Vec<Option<B::Tensor>> = vec![None; n_in];
         // output blocks, last first
         for k in (n_in..self.res.len()).rev() {
             let rb = &self.res[k];
-            let (lc, nb) = &tape.levels[tape.res_level[k]];
-            let mut dcat = rb.backward(&tape.res_in[k], nb, &lc.sample_of_rows(), &temb, c, &dh)?;
+            let lv = &tape.levels[tape.res_level[k]];
+            let mut dcat = rb.backward(be, &tape.res_in[k], lv, &tape.silu_temb, &dh)?;
             if rb.resample == 1 {
                 // this block runs at the fine level l; the coarse level l + 1 came from downs[l]
-                dcat = tape.downs[tape.res_level[k]].upsample_backward(&dcat, rb.ci)?;
+                dcat = be.sparse_pool(&dcat, &tape.downs[tape.res_level[k]], false)?;
             }
             let (hc, sc) = tape.cat_split[k - n_in];
-            let rows = dcat.len() / (hc + sc);
-            let (mut dprev, mut dskip) =
-                (Vec::with_capacity(rows * hc), Vec::with_capacity(rows * sc));
-            for r in 0..rows {
-                let row = &dcat[r * (hc + sc)..(r + 1) * (hc + sc)];
-                dprev.extend_from_slice(&row[..hc]);
-                dskip.extend_from_slice(&row[hc..]);
-            }
-            dskips[n_in - 1 - (k - n_in)] = Some(dskip);
-            dh = dprev;
+            dskips[n_in - 1 - (k - n_in)] = Some(be.slice_last(&dcat, hc, sc)?);
+            dh = be.slice_last(&dcat, 0, hc)?;
         }
         // the transformer, per sample
-        let coarse = &tape.levels[tape.levels.len() - 1].0;
-        let mut dtok = vec![0f32; dh.len()];
+        let coarse = &tape.levels[tape.levels.len() - 1].coords;
+        let mut parts = Vec::with_capacity(coarse.batch());
         for (b, r) in coarse.ranges.iter().enumerate() {
             let (tt, pc) = &tape.tokens[b];
-            let d = be.upload(&[1, r.len(), c], &dh[r.start * c..r.end * c])?;
+            let d = be.reshape(&be.slice_batch(&dh, r.start, r.len())?, &[1, r.len(), c])?;
             let g = self.blocks.backward_tokens(be, tt, pc, &d)?;
-            dtok[r.start * c..r.end * c].copy_from_slice(&be.download(&g)?);
+            parts.push(be.reshape(&g, &[r.len(), c])?);
         }
-        let mut dh = dtok;
+        let mut dh = concat_rows(be, parts)?;
         // input blocks, last first: each output's gradient = the next part's + its skip's
         for k in (0..n_in).rev() {
             let rb = &self.res[k];
             if let Some(ds) = &dskips[k] {
-                dh.iter_mut().zip(ds).for_each(|(a, b)| *a += b);
+                dh = be.add(&dh, ds)?;
             }
-            let (lc, nb) = &tape.levels[tape.res_level[k]];
-            let mut dx = rb.backward(&tape.res_in[k], nb, &lc.sample_of_rows(), &temb, c, &dh)?;
+            let lv = &tape.levels[tape.res_level[k]];
+            let mut dx = rb.backward(be, &tape.res_in[k], lv, &tape.silu_temb, &dh)?;
             if rb.resample == -1 {
-                dx = tape.downs[tape.res_level[k] - 1].mean_backward(&dx, rb.ci)?;
+                dx = be.sparse_unpool(&dx, &tape.downs[tape.res_level[k] - 1], true)?;
             }
             dh = dx;
         }
-        Ok(linear_backward_input(
-            &dh,
-            n,
-            io0,
-            &self.input_layer.0,
-            f.in_channels,
-        ))
+        be.download(&be.linear_backward(&dh, &self.input_layer.0)?)
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -621,37 +606,28 @@ impl<B: Backend> SLatFlowModel<B> {
                 )));
             }
         }
-        let temb = self.t_embed(t);
-        let io0 = self.cfg.io_block_channels[0];
-        let mut h = linear(
-            x,
-            n,
-            f.in_channels,
-            &self.input_layer.0,
-            io0,
-            Some(&self.input_layer.1),
-        );
-        // levels[0] = the input sites; levels[i + 1] = downs[i].coarse
-        let mut levels: Vec<(SparseCoords, Neighbours)> =
-            vec![(coords.clone(), Neighbours::new(coords))];
-        let mut downs: Vec<Downsample> = Vec::new();
+        let silu_temb = be.act(Act::Silu, &self.t_embed(be, t)?)?;
+        let xt = be.upload(&[n, f.in_channels], x)?;
+        let mut h = be.linear(&xt, &self.input_layer.0, Some(&self.input_layer.1))?;
+        // levels[0] = the input sites; levels[i + 1] = the coarse sites of downs[i]
+        let mut levels: Vec<Level<B>> = vec![Level::new(be, coords.clone())?];
+        let mut downs: Vec<Pooling<B::Tensor>> = Vec::new();
         let mut cur = 0usize;
-        let mut skips: Vec<Vec<f32>> = Vec::new();
+        let mut skips: Vec<B::Tensor> = Vec::new();
         let (mut res_in, mut res_level, mut cat_split) = (Vec::new(), Vec::new(), Vec::new());
         let mut k = 0;
         while k < self.res.len() && self.is_input(k) {
             let rb = &self.res[k];
             let mut xin = h;
             if rb.resample == -1 {
-                let ds = Downsample::new(&levels[cur].0, 2)?;
-                xin = ds.mean(&xin, rb.ci)?;
-                let nb = Neighbours::new(&ds.coarse);
-                levels.push((ds.coarse.clone(), nb));
-                downs.push(ds);
+                let ds = Downsample::new(&levels[cur].coords, 2)?;
+                let pool = be.upload_pooling(&ds)?;
+                xin = be.sparse_pool(&xin, &pool, true)?;
+                levels.push(Level::new(be, ds.coarse)?);
+                downs.push(pool);
                 cur = levels.len() - 1;
             }
-            let (lc, nb) = &levels[cur];
-            h = rb.forward(&xin, nb, &lc.sample_of_rows(), &temb, c)?;
+            h = rb.forward(be, &xin, &levels[cur], &silu_temb)?;
             if record {
                 res_in.push(xin);
                 res_level.push(cur);
@@ -660,18 +636,18 @@ impl<B: Backend> SLatFlowModel<B> {
             k += 1;
         }
         // transformer on the coarse tokens, one sample at a time
-        let coarse = levels[cur].0.clone();
-        let ape = ape_rows(&coarse, c);
-        h.iter_mut().zip(&ape).for_each(|(a, b)| *a += b);
+        let coarse = levels[cur].coords.clone();
+        let ape = be.upload(&[coarse.len(), c], &ape_rows(&coarse, c))?;
+        h = be.add(&h, &ape)?;
         let per_cond = cond_shape[1] * cond_shape[2];
         let mut block_out: Vec<Option<Vec<f32>>> = vec![None; f.num_blocks];
         for &i in taps {
             block_out[i] = Some(vec![0f32; coarse.len() * c]);
         }
-        let mut out_h = vec![0f32; h.len()];
+        let mut parts = Vec::with_capacity(batch);
         let mut tokens = Vec::new();
         for (b, r) in coarse.ranges.iter().enumerate() {
-            let hb = be.upload(&[1, r.len(), c], &h[r.start * c..r.end * c])?;
+            let hb = be.reshape(&be.slice_batch(&h, r.start, r.len())?, &[1, r.len(), c])?;
             let pc = self.blocks.prepare_cond(
                 be,
                 &cond[b * per_cond..(b + 1) * per_cond],
@@ -694,49 +670,35 @@ impl<B: Backend> SLatFlowModel<B> {
                 }
                 y
             };
-            out_h[r.start * c..r.end * c].copy_from_slice(&be.download(&y)?);
+            parts.push(be.reshape(&y, &[r.len(), c])?);
         }
-        let mut h = out_h;
-        let mut hc = c;
+        let mut h = concat_rows(be, parts)?;
         // output blocks on concat[h, skip], skips in reverse order
         while k < self.res.len() {
             let rb = &self.res[k];
             let skip = skips
                 .pop()
                 .ok_or_else(|| Error::invalid("slat flow: skip stack empty"))?;
-            let rows = h.len() / hc;
-            let sc = skip.len() / rows;
-            let mut cat = Vec::with_capacity(rows * (hc + sc));
-            for r in 0..rows {
-                cat.extend_from_slice(&h[r * hc..(r + 1) * hc]);
-                cat.extend_from_slice(&skip[r * sc..(r + 1) * sc]);
-            }
+            let (hc, sc) = (h.shape()[1], skip.shape()[1]);
+            let mut cat = be.concat_last(&[&h, &skip])?;
             if rb.resample == 1 {
-                cat = downs[cur - 1].upsample(&cat, rb.ci)?;
+                cat = be.sparse_unpool(&cat, &downs[cur - 1], false)?;
                 cur -= 1;
             }
-            let (lc, nb) = &levels[cur];
-            h = rb.forward(&cat, nb, &lc.sample_of_rows(), &temb, c)?;
+            h = rb.forward(be, &cat, &levels[cur], &silu_temb)?;
             if record {
                 res_in.push(cat);
                 res_level.push(cur);
                 cat_split.push((hc, sc));
             }
-            hc = rb.co;
             k += 1;
         }
-        let hn = layer_norm(&h, n, io0, None, None, 1e-5);
-        let v = linear(
-            &hn,
-            n,
-            io0,
-            &self.out_layer.0,
-            f.out_channels,
-            Some(&self.out_layer.1),
-        );
+        let hn = be.layer_norm(&h, None, None, 1e-5)?;
+        let v = be.download(&be.linear(&hn, &self.out_layer.0, Some(&self.out_layer.1))?)?;
         let tape = record.then(|| SLatTape {
             levels,
             downs,
+            silu_temb,
             res_in,
             res_level,
             cat_split,
@@ -757,6 +719,16 @@ impl<B: Backend> SLatFlowModel<B> {
     fn is_input(&self, k: usize) -> bool {
         k < self.cfg.io_block_channels.len() * self.cfg.num_io_res_blocks
     }
+}
+
+/// The per-sample row blocks `[n_b, C]` stacked back into `[N, C]` (no copy for one sample).
+fn concat_rows<B: Backend>(be: &B, mut parts: Vec<B::Tensor>) -> Result<B::Tensor> {
+    if parts.len() == 1 {
+        return parts
+            .pop()
+            .ok_or_else(|| Error::invalid("slat flow: no samples"));
+    }
+    be.concat_batch(&parts.iter().collect::<Vec<_>>())
 }
 
 /// TRELLIS `AbsolutePositionEmbedder(C)` of each site's integer `(x, y, z)` (no batch column):

@@ -1,5 +1,5 @@
 //! Stage 2's mesh decoder (issue 17): TRELLIS `SLatMeshDecoder` (Amodal3R ships the same class),
-//! forward on the CPU reference path up to the raw per-voxel features the mesh extractor reads
+//! forward on any [`Backend`] up to the raw per-voxel features the mesh extractor reads
 //! (facts: `shared/fixtures/upstream/stage2/README.md` §4.3, §7.3–7.4, read against
 //! `trellis/models/structured_latent_vae/decoder_mesh.py`).
 //!
@@ -16,17 +16,19 @@
 //! out_feats = out_layer(h)                                          [64·N, 101] at 4·resolution
 //! ```
 //! Rows after the two subdivisions are parent-major (`64r + 8k₁ + k₂`).
+//!
+//! On the backend, the swin attention gathers the qkv rows into window order, runs
+//! [`Backend::segment_attention`] over the windows as segments and gathers the result back;
+//! subdivision is a [`Backend::gather_rows`] (`idx[r] = r / 8`); the sites, windows and
+//! neighbour tables are built on the host.
 
-use crate::ops::attention::{attention, AttnDims};
-use crate::ops::elementwise::act;
-use crate::ops::matmul::linear;
-use crate::ops::norms::layer_norm;
-use crate::ops::sparse::{group_norm, spconv_1x1, subdivide, subm_conv3, Neighbours, SparseCoords};
+use crate::backend::{Act, Backend, HostData};
+use crate::ops::sparse::{subdivide_coords, subdivide_index, Neighbours, SparseCoords};
 use crate::weights::config::ArgReader;
 use crate::weights::layout::Expected;
-use crate::weights::safetensors::{FileDType, SafeTensors};
+use crate::weights::safetensors::{FileDType, HostTensor, SafeTensors};
 use crate::weights::{check_layout, checkpoint_paths};
-use crate::{backend::Act, Error, Result};
+use crate::{Error, Result};
 use serde_json::Value;
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -217,7 +219,7 @@ impl MeshDecoderConfig {
     }
 }
 
-/// The decoder's output.
+/// The decoder's output (downloaded to the host).
 pub struct MeshDecoderOutput {
     /// Sites at `4·resolution`, parent-major.
     pub coords: SparseCoords,
@@ -229,10 +231,13 @@ pub struct MeshDecoderOutput {
     pub upsample0: Vec<f32>,
 }
 
-/// A loaded mesh decoder (weights as f32 on the host).
-pub struct SLatMeshDecoder {
+/// A loaded mesh decoder: every weight on the backend as the checkpoint stores it (F16 stays
+/// F16), except that the kernel-size-1 skip weights are uploaded transposed (their
+/// `[Co, 1, 1, 1, Ci]` memory read as `[Ci, Co]`, README §7.2, is `[Co, Ci]` for
+/// [`Backend::linear`]).
+pub struct SLatMeshDecoder<B: Backend> {
     pub cfg: MeshDecoderConfig,
-    w: BTreeMap<String, Vec<f32>>,
+    w: BTreeMap<String, B::Tensor>,
 }
 
 /// The windows of one swin block: per non-empty window (in increasing window-code order) its
@@ -255,9 +260,59 @@ pub fn swin_windows(coords: &SparseCoords, window: usize, shift: usize) -> Vec<V
     by_code.into_values().collect()
 }
 
-impl SLatMeshDecoder {
+/// One swin layout on the backend: the rows in window order (`order [N]`), its inverse
+/// (`back [N]`) and the windows as segments of the reordered rows (`offsets [S + 1]`).
+struct Windows<T> {
+    order: T,
+    back: T,
+    offsets: T,
+}
+
+impl<T> Windows<T> {
+    fn new<B: Backend<Tensor = T>>(
+        be: &B,
+        coords: &SparseCoords,
+        window: usize,
+        shift: usize,
+    ) -> Result<Self> {
+        let wins = swin_windows(coords, window, shift);
+        let mut order = Vec::with_capacity(coords.len());
+        let mut offsets = vec![0usize];
+        for w in &wins {
+            order.extend(w.iter().map(|&r| r as u32));
+            offsets.push(order.len());
+        }
+        let mut back = vec![0u32; order.len()];
+        for (i, &r) in order.iter().enumerate() {
+            back[r as usize] = i as u32;
+        }
+        Ok(Windows {
+            order: be.upload_index(&order)?,
+            back: be.upload_index(&back)?,
+            offsets: be.upload_offsets(&offsets)?,
+        })
+    }
+}
+
+/// `M [Ci, Co]` (row-major) → `Mᵀ [Co, Ci]`.
+fn transpose_ci_co<T: Copy>(m: &[T], co: usize, ci: usize) -> Vec<T> {
+    (0..co * ci).map(|k| m[(k % ci) * co + k / ci]).collect()
+}
+
+/// Per-sample row offsets `[B + 1]` of a coordinate set (for the GroupNorms).
+fn sample_offsets<B: Backend>(be: &B, c: &SparseCoords) -> Result<B::Tensor> {
+    let mut off = vec![0usize];
+    off.extend(c.ranges.iter().map(|r| r.end));
+    // a sample without rows has an empty range at the previous end
+    for i in 1..off.len() {
+        off[i] = off[i].max(off[i - 1]);
+    }
+    be.upload_offsets(&off)
+}
+
+impl<B: Backend> SLatMeshDecoder<B> {
     /// Open `<ckpt>.json` + `.safetensors`, checking every key, shape and dtype first.
-    pub fn open(ckpt: &Path) -> Result<SLatMeshDecoder> {
+    pub fn open(be: &B, ckpt: &Path) -> Result<Self> {
         let (_, json_path, st_path) = checkpoint_paths(ckpt);
         let text = std::fs::read_to_string(&json_path).map_err(|e| Error::io(&json_path, e))?;
         let raw: Value = serde_json::from_str(&text).map_err(|e| {
@@ -269,28 +324,43 @@ impl SLatMeshDecoder {
         check_layout(&st, &expected)?;
         let mut w = BTreeMap::new();
         for e in &expected {
-            w.insert(e.key.clone(), st.tensor(&e.key)?.to_f32());
+            let view = st.tensor(&e.key)?;
+            let host = view.to_host();
+            let t = if e.key.ends_with("skip_connection.conv.weight") {
+                // [Co, 1, 1, 1, Ci] memory = M [Ci, Co]; linear wants Mᵀ [Co, Ci]
+                let (co, ci) = (e.shape[0], e.shape[4]);
+                match host {
+                    HostTensor::F32(v) => {
+                        be.upload_weight(&[co, ci], HostData::F32(&transpose_ci_co(&v, co, ci)))?
+                    }
+                    HostTensor::F16(v) => {
+                        be.upload_weight(&[co, ci], HostData::F16(&transpose_ci_co(&v, co, ci)))?
+                    }
+                }
+            } else {
+                be.upload_weight(view.shape, host.as_host_data())?
+            };
+            w.insert(e.key.clone(), t);
         }
         Ok(SLatMeshDecoder { cfg, w })
     }
 
-    fn p(&self, k: &str) -> &[f32] {
-        &self.w[k]
+    fn p(&self, k: &str) -> Result<&B::Tensor> {
+        self.w
+            .get(k)
+            .ok_or_else(|| Error::invalid(format!("mesh decoder: no weight {k}")))
     }
 
-    fn lin(&self, x: &[f32], rows: usize, inp: usize, p: &str, out: usize) -> Vec<f32> {
-        linear(
+    fn lin(&self, be: &B, x: &B::Tensor, p: &str) -> Result<B::Tensor> {
+        be.linear(
             x,
-            rows,
-            inp,
-            self.p(&format!("{p}.weight")),
-            out,
-            Some(self.p(&format!("{p}.bias"))),
+            self.p(&format!("{p}.weight"))?,
+            Some(self.p(&format!("{p}.bias"))?),
         )
     }
 
     /// Decode (see the module docs).
-    pub fn forward(&self, coords: &SparseCoords, x: &[f32]) -> Result<MeshDecoderOutput> {
+    pub fn forward(&self, be: &B, coords: &SparseCoords, x: &[f32]) -> Result<MeshDecoderOutput> {
         let cfg = &self.cfg;
         let (n, c, heads) = (coords.len(), cfg.model_channels, cfg.num_heads);
         if x.len() != n * cfg.latent_channels {
@@ -303,111 +373,96 @@ impl SLatMeshDecoder {
                 ),
             ));
         }
-        let mut h = self.lin(x, n, cfg.latent_channels, "input_layer", c);
-        let ape = super::slat_flow::ape_rows(coords, c);
-        h.iter_mut().zip(&ape).for_each(|(a, b)| *a += b);
-        let d = c / heads;
-        let scale = 1.0 / (d as f32).sqrt();
+        if n == 0 {
+            return Err(Error::shape("mesh decoder forward", "no sites to decode"));
+        }
+        let xt = be.upload(&[n, cfg.latent_channels], x)?;
+        let ape = be.upload(&[n, c], &super::slat_flow::ape_rows(coords, c))?;
+        let mut h = be.add(&self.lin(be, &xt, "input_layer")?, &ape)?;
+        let scale = 1.0 / ((c / heads) as f32).sqrt();
+        // the two window layouts (shift 0 and window/2), built once
+        let mut windows: Vec<Option<Windows<B::Tensor>>> = vec![None, None];
         let mut block_out = Vec::new();
         for i in 0..cfg.num_blocks {
             let p = format!("blocks.{i}");
-            let h1 = layer_norm(&h, n, c, None, None, 1e-6);
-            let qkv = self.lin(&h1, n, c, &format!("{p}.attn.to_qkv"), 3 * c);
-            let shift = (cfg.window_size / 2) * (i % 2);
-            let mut a = vec![0f32; n * c];
-            for rows in swin_windows(coords, cfg.window_size, shift) {
-                let m = rows.len();
-                let (mut q, mut k, mut v) = (
-                    Vec::with_capacity(m * c),
-                    Vec::with_capacity(m * c),
-                    Vec::with_capacity(m * c),
-                );
-                for &r in &rows {
-                    let row = &qkv[r * 3 * c..(r + 1) * 3 * c];
-                    q.extend_from_slice(&row[..c]);
-                    k.extend_from_slice(&row[c..2 * c]);
-                    v.extend_from_slice(&row[2 * c..]);
-                }
-                let dims = AttnDims {
-                    b: 1,
-                    lq: m,
-                    lk: m,
-                    heads,
-                    d,
-                };
-                let o = attention(&q, &k, &v, dims, None, scale);
-                for (j, &r) in rows.iter().enumerate() {
-                    a[r * c..(r + 1) * c].copy_from_slice(&o[j * c..(j + 1) * c]);
-                }
+            if windows[i % 2].is_none() {
+                let shift = (cfg.window_size / 2) * (i % 2);
+                windows[i % 2] = Some(Windows::new(be, coords, cfg.window_size, shift)?);
             }
-            let o = self.lin(&a, n, c, &format!("{p}.attn.to_out"), c);
-            h.iter_mut().zip(&o).for_each(|(x, y)| *x += y);
-            let h2 = layer_norm(&h, n, c, None, None, 1e-6);
-            let hid = cfg.mlp_hidden();
-            let g = act(
+            let win = windows[i % 2]
+                .as_ref()
+                .ok_or_else(|| Error::invalid("mesh decoder: windows missing"))?;
+            let h1 = be.layer_norm(&h, None, None, 1e-6)?;
+            let qkv = self.lin(be, &h1, &format!("{p}.attn.to_qkv"))?;
+            let qkv = be.gather_rows(&qkv, &win.order)?;
+            let a = be.segment_attention(
+                &be.slice_last(&qkv, 0, c)?,
+                &be.slice_last(&qkv, c, c)?,
+                &be.slice_last(&qkv, 2 * c, c)?,
+                &win.offsets,
+                heads,
+                scale,
+            )?;
+            let a = be.gather_rows(&a, &win.back)?;
+            h = be.add(&h, &self.lin(be, &a, &format!("{p}.attn.to_out"))?)?;
+            let h2 = be.layer_norm(&h, None, None, 1e-6)?;
+            let g = be.linear_act(
+                &h2,
+                self.p(&format!("{p}.mlp.mlp.0.weight"))?,
+                Some(self.p(&format!("{p}.mlp.mlp.0.bias"))?),
                 Act::GeluTanh,
-                &self.lin(&h2, n, c, &format!("{p}.mlp.mlp.0"), hid),
-            );
-            let f = self.lin(&g, n, hid, &format!("{p}.mlp.mlp.2"), c);
-            h.iter_mut().zip(&f).for_each(|(x, y)| *x += y);
-            block_out.push(h.clone());
+            )?;
+            h = be.add(&h, &self.lin(be, &g, &format!("{p}.mlp.mlp.2"))?)?;
+            block_out.push(be.download(&h)?);
         }
         let mut sites = coords.clone();
-        let mut ch = c;
         let mut upsample0 = Vec::new();
-        for (u, co) in [(0, c / 4), (1, c / 8)] {
+        for u in 0..2 {
             let p = format!("upsample.{u}");
-            let a = group_norm(
+            let offsets = sample_offsets(be, &sites)?;
+            let a = be.sparse_group_norm(
                 &h,
-                ch,
-                &sites,
+                &offsets,
                 32,
-                Some(self.p(&format!("{p}.act_layers.0.weight"))),
-                Some(self.p(&format!("{p}.act_layers.0.bias"))),
+                Some(self.p(&format!("{p}.act_layers.0.weight"))?),
+                Some(self.p(&format!("{p}.act_layers.0.bias"))?),
                 1e-5,
             )?;
-            let a = act(Act::Silu, &a);
-            let (fine, a) = subdivide(&sites, &a, ch)?;
-            let (_, xs) = subdivide(&sites, &h, ch)?;
-            let nb = Neighbours::new(&fine);
-            let conv = |x: &[f32], ci: usize, k: &str| {
-                subm_conv3(
+            let a = be.act(Act::Silu, &a)?;
+            let fine = subdivide_coords(&sites)?;
+            let idx = be.upload_index(&subdivide_index(sites.len()))?;
+            let a = be.gather_rows(&a, &idx)?;
+            let xs = be.gather_rows(&h, &idx)?;
+            let nbr = be.upload_neighbours(&Neighbours::new(&fine))?;
+            let conv = |x: &B::Tensor, k: &str| -> Result<B::Tensor> {
+                be.subm_conv3(
                     x,
-                    ci,
-                    self.p(&format!("{p}.{k}.conv.weight")),
-                    Some(self.p(&format!("{p}.{k}.conv.bias"))),
-                    co,
-                    &nb,
+                    self.p(&format!("{p}.{k}.conv.weight"))?,
+                    Some(self.p(&format!("{p}.{k}.conv.bias"))?),
+                    &nbr,
                 )
             };
-            let y = conv(&a, ch, "out_layers.0")?;
-            let y = group_norm(
+            let y = conv(&a, "out_layers.0")?;
+            let y = be.sparse_group_norm(
                 &y,
-                co,
-                &fine,
+                &sample_offsets(be, &fine)?,
                 32,
-                Some(self.p(&format!("{p}.out_layers.1.weight"))),
-                Some(self.p(&format!("{p}.out_layers.1.bias"))),
+                Some(self.p(&format!("{p}.out_layers.1.weight"))?),
+                Some(self.p(&format!("{p}.out_layers.1.bias"))?),
                 1e-5,
             )?;
-            let y = act(Act::Silu, &y);
-            let mut y = conv(&y, co, "out_layers.3")?;
-            let skip = spconv_1x1(
-                &xs,
-                ch,
-                self.p(&format!("{p}.skip_connection.conv.weight")),
-                Some(self.p(&format!("{p}.skip_connection.conv.bias"))),
-                co,
+            let y = be.act(Act::Silu, &y)?;
+            let y = conv(&y, "out_layers.3")?;
+            h = be.add(
+                &y,
+                &self.lin(be, &xs, &format!("{p}.skip_connection.conv"))?,
             )?;
-            y.iter_mut().zip(&skip).for_each(|(a, b)| *a += b);
-            h = y;
-            ch = co;
             sites = fine;
             if u == 0 {
-                upsample0 = h.clone();
+                upsample0 = be.download(&h)?;
             }
         }
-        let feats = self.lin(&h, sites.len(), ch, "out_layer", cfg.out_channels());
+        let feats = be.download(&self.lin(be, &h, "out_layer")?)?;
         Ok(MeshDecoderOutput {
             coords: sites,
             feats,
