@@ -49,41 +49,46 @@ fn sites(side: i32, p: f32, seed: u64) -> SparseCoords {
 
 #[test]
 fn subm_conv3_forward_and_input_gradient() {
-    parity_report!("subm_conv3 5→70 f16 + bias / 20→3 f32 / sparse 5→70", 1e-5, |be| {
-        let s = sites(7, 0.3, 1);
-        let n = s.len();
-        let nbr = be.upload_neighbours(&Neighbours::new(&s))?;
-        let (ci, co) = (5, 70);
-        let x = be.upload(&[n, ci], &rnd(n * ci, 2))?;
-        let w = be.upload_weight(
-            &[co, 3, 3, 3, ci],
-            HostData::F16(&f16s(&rnd(co * 27 * ci, 3))),
-        )?;
-        let b = be.upload_weight(&[co], HostData::F16(&f16s(&rnd(co, 4))))?;
-        let y = be.subm_conv3(&x, &w, Some(&b), &nbr)?;
-        let dy = be.upload(&[n, co], &rnd(n * co, 5))?;
-        let dx = be.subm_conv3_backward(&dy, &w, &nbr)?;
-        let (ci2, co2) = (20, 3);
-        let x2 = be.upload(&[n, ci2], &rnd(n * ci2, 6))?;
-        let w2 = be.upload_weight(&[co2, 3, 3, 3, ci2], HostData::F32(&rnd(co2 * 27 * ci2, 7)))?;
-        let y2 = be.subm_conv3(&x2, &w2, None, &nbr)?;
-        let dx2 = be.subm_conv3_backward(&y2, &w2, &nbr)?;
-        // very sparse sites: most neighbour offsets are absent from whole tiles (skipped)
-        let s3 = sites(9, 0.04, 8);
-        let n3 = s3.len();
-        let nbr3 = be.upload_neighbours(&Neighbours::new(&s3))?;
-        let x3 = be.upload(&[n3, ci], &rnd(n3 * ci, 9))?;
-        let y3 = be.subm_conv3(&x3, &w, Some(&b), &nbr3)?;
-        let dx3 = be.subm_conv3_backward(&y3, &w, &nbr3)?;
-        Ok(vec![
-            be.download(&y)?,
-            be.download(&dx)?,
-            be.download(&y2)?,
-            be.download(&dx2)?,
-            be.download(&y3)?,
-            be.download(&dx3)?,
-        ])
-    });
+    parity_report!(
+        "subm_conv3 5→70 f16 + bias / 20→3 f32 / sparse 5→70",
+        1e-5,
+        |be| {
+            let s = sites(7, 0.3, 1);
+            let n = s.len();
+            let nbr = be.upload_neighbours(&Neighbours::new(&s))?;
+            let (ci, co) = (5, 70);
+            let x = be.upload(&[n, ci], &rnd(n * ci, 2))?;
+            let w = be.upload_weight(
+                &[co, 3, 3, 3, ci],
+                HostData::F16(&f16s(&rnd(co * 27 * ci, 3))),
+            )?;
+            let b = be.upload_weight(&[co], HostData::F16(&f16s(&rnd(co, 4))))?;
+            let y = be.subm_conv3(&x, &w, Some(&b), &nbr)?;
+            let dy = be.upload(&[n, co], &rnd(n * co, 5))?;
+            let dx = be.subm_conv3_backward(&dy, &w, &nbr)?;
+            let (ci2, co2) = (20, 3);
+            let x2 = be.upload(&[n, ci2], &rnd(n * ci2, 6))?;
+            let w2 =
+                be.upload_weight(&[co2, 3, 3, 3, ci2], HostData::F32(&rnd(co2 * 27 * ci2, 7)))?;
+            let y2 = be.subm_conv3(&x2, &w2, None, &nbr)?;
+            let dx2 = be.subm_conv3_backward(&y2, &w2, &nbr)?;
+            // very sparse sites: most neighbour offsets are absent from whole tiles (skipped)
+            let s3 = sites(9, 0.04, 8);
+            let n3 = s3.len();
+            let nbr3 = be.upload_neighbours(&Neighbours::new(&s3))?;
+            let x3 = be.upload(&[n3, ci], &rnd(n3 * ci, 9))?;
+            let y3 = be.subm_conv3(&x3, &w, Some(&b), &nbr3)?;
+            let dx3 = be.subm_conv3_backward(&y3, &w, &nbr3)?;
+            Ok(vec![
+                be.download(&y)?,
+                be.download(&dx)?,
+                be.download(&y2)?,
+                be.download(&dx2)?,
+                be.download(&y3)?,
+                be.download(&dx3)?,
+            ])
+        }
+    );
 }
 
 #[test]

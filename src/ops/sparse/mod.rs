@@ -47,9 +47,8 @@ fn check_rows(op: &str, n: usize) -> Result<()> {
     Ok(())
 }
 
-/// `idx` as f32 ([`NONE`] → −1), for an index tensor over fewer than [`MAX_ROWS`] rows.
+/// `idx` as f32 ([`NONE`] → −1); every index must be below [`MAX_ROWS`].
 pub fn index_f32(op: &str, idx: &[u32]) -> Result<Vec<f32>> {
-    check_rows(op, idx.len())?;
     idx.iter()
         .map(|&i| {
             if i == NONE {
