@@ -141,7 +141,7 @@ impl Stage2Files {
 /// Stage 2's networks on a backend.
 pub struct Stage2<B: Backend> {
     pub flow: SLatFlowModel<B>,
-    pub decoder: SLatMeshDecoder,
+    pub decoder: SLatMeshDecoder<B>,
     pub sampler: SamplerParams,
     pub mean: Vec<f32>,
     pub std: Vec<f32>,
@@ -168,7 +168,7 @@ impl<B: Backend> Stage2<B> {
     /// its resolution).
     pub fn load(be: &B, d: &Stage2Dir, sampler: Option<SamplerParams>) -> Result<Stage2<B>> {
         let flow = SLatFlowModel::open(be, &d.slat_flow)?;
-        let decoder = SLatMeshDecoder::open(&d.mesh_decoder)?;
+        let decoder = SLatMeshDecoder::open(be, &d.mesh_decoder)?;
         let (fc, dc) = (&flow.cfg.blocks, &decoder.cfg);
         if dc.latent_channels != fc.out_channels || dc.resolution != fc.resolution {
             return Err(Error::invalid(format!(
@@ -267,7 +267,7 @@ impl<B: Backend> Stage2<B> {
         }
         timings.push(("stage2_sample".to_string(), t0.elapsed().as_secs_f64()));
         let t1 = Instant::now();
-        let out = self.decoder.forward(&coords, &s.slat)?;
+        let out = self.decoder.forward(be, &coords, &s.slat)?;
         timings.push(("stage2_decode".to_string(), t1.elapsed().as_secs_f64()));
         let t2 = Instant::now();
         let fine: Vec<[i32; 3]> = out

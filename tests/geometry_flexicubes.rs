@@ -5,6 +5,7 @@
 //! (fixture README §9); an analytic sphere gives a closed mesh on the sphere.
 
 mod common;
+mod gpu_support;
 
 use contactgen::geometry::flexicubes::{
     feature_channels, sparse_features_to_mesh, CaseTables, EDGES,
@@ -182,8 +183,9 @@ fn bad_extraction_input_is_refused() {
 fn decoder_output_extracts_to_the_upstream_mesh() {
     use contactgen::models::slat_mesh_decoder::SLatMeshDecoder;
     use contactgen::ops::sparse::SparseCoords;
+    use contactgen::ops::CpuBackend;
     let dir = common::fixture("stage2");
-    let m = SLatMeshDecoder::open(&dir.join("tiny_mesh_dec")).unwrap();
+    let m = SLatMeshDecoder::open(&CpuBackend, &dir.join("tiny_mesh_dec")).unwrap();
     let inp = SafeTensors::open(&dir.join("tiny_mesh_dec.in.safetensors")).unwrap();
     let exp = SafeTensors::open(&dir.join("tiny_mesh_extract.expected.safetensors")).unwrap();
     let ints = |st: &SafeTensors, k: &str| -> Vec<i32> {
@@ -191,7 +193,7 @@ fn decoder_output_extracts_to_the_upstream_mesh() {
     };
     let coords = SparseCoords::from_flat(&ints(&inp, "coords"), "coords").unwrap();
     let out = m
-        .forward(&coords, &inp.tensor("x").unwrap().to_f32())
+        .forward(&CpuBackend, &coords, &inp.tensor("x").unwrap().to_f32())
         .unwrap();
     let fine: Vec<[i32; 3]> = out
         .coords
@@ -222,4 +224,48 @@ fn decoder_output_extracts_to_the_upstream_mesh() {
         differing <= 32,
         "{differing} triangles differ (≤ 16 diagonal flips)"
     );
+}
+
+/// Decoder → mesh end to end with the decoder on the GPU (lavapipe): at GPU accuracy the
+/// occupancy stays that of upstream here, so vertex and face counts match and the vertices lie
+/// within 1e-4 of upstream's (fixture README §9 expects counts within a few and Chamfer ≤ 1e-4).
+#[test]
+fn decoder_on_the_gpu_extracts_to_the_upstream_mesh() {
+    use contactgen::models::slat_mesh_decoder::SLatMeshDecoder;
+    use contactgen::ops::sparse::SparseCoords;
+    let be = gpu_support::gpu();
+    let dir = common::fixture("stage2");
+    let m = SLatMeshDecoder::open(&*be, &dir.join("tiny_mesh_dec")).unwrap();
+    let inp = SafeTensors::open(&dir.join("tiny_mesh_dec.in.safetensors")).unwrap();
+    let exp = SafeTensors::open(&dir.join("tiny_mesh_extract.expected.safetensors")).unwrap();
+    let ints = |st: &SafeTensors, k: &str| -> Vec<i32> {
+        st.to_f64(k).unwrap().iter().map(|&v| v as i32).collect()
+    };
+    let coords = SparseCoords::from_flat(&ints(&inp, "coords"), "coords").unwrap();
+    let out = m
+        .forward(&*be, &coords, &inp.tensor("x").unwrap().to_f32())
+        .unwrap();
+    let fine: Vec<[i32; 3]> = out
+        .coords
+        .coords
+        .iter()
+        .map(|c| [c[1], c[2], c[3]])
+        .collect();
+    let mesh = sparse_features_to_mesh(&fine, &out.feats, 4 * m.cfg.resolution, true).unwrap();
+    let want_v = exp.tensor("mesh.vertices").unwrap().to_f32();
+    assert_eq!(mesh.vertices.len() * 3, want_v.len(), "vertex count");
+    assert_eq!(
+        mesh.faces.len() * 3,
+        ints(&exp, "mesh.faces").len(),
+        "face count"
+    );
+    let e = mesh
+        .vertices
+        .iter()
+        .flatten()
+        .zip(&want_v)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
+    eprintln!("GPU decoder → mesh: vertex max abs error {e:.2e}");
+    assert!(e <= 1e-4, "vertices: max abs error {e:.2e}");
 }

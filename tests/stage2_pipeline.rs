@@ -62,14 +62,15 @@ fn reconstruct(
         contacts.to_str().unwrap(),
         "--out",
         out.to_str().unwrap(),
-        "--backend",
-        "cpu",
         "--steps",
         "2",
         "--fine-radius",
         "2",
         "--quiet",
     ];
+    if !extra.contains(&"--backend") {
+        args.extend_from_slice(&["--backend", "cpu"]);
+    }
     args.extend_from_slice(extra);
     run(&args)
 }
@@ -180,7 +181,7 @@ fn a_random_released_mesh_decoder_has_the_published_size_and_loads() {
         .unwrap()
         .len();
     assert_eq!(size, 181_903_412);
-    let m = SLatMeshDecoder::open(&ck).unwrap();
+    let m = SLatMeshDecoder::open(&contactgen::ops::CpuBackend, &ck).unwrap();
     assert_eq!(m.cfg.model_channels, 768);
     std::fs::remove_dir_all(&d).ok();
 }
@@ -247,4 +248,33 @@ fn forward_cli_runs_stage2_checkpoints_on_the_fixture_inputs() {
         "cpu",
     ]);
     assert!(!ok && err.contains("`coords` is missing"), "{err}");
+}
+
+/// The same folder with `--backend gpu` (lavapipe): stage 2 runs on the GPU path (SLat flow,
+/// sparse kernels, mesh decoder) and writes a stage-2 mesh.
+#[test]
+fn reconstruct_with_stage2_on_the_gpu_backend() {
+    let (d, cond, contacts) = folder("stage2_gpu", true);
+    let out = d.join("out");
+    let (ok, err) = reconstruct(
+        &d,
+        &cond,
+        &contacts,
+        &out,
+        &[
+            "--stage2-steps",
+            "1",
+            "--backend",
+            "gpu",
+            "--guidance",
+            "none",
+        ],
+    );
+    assert!(ok, "{err}");
+    let r = report(&out);
+    assert_eq!(r["stage2"]["ran"], true);
+    assert_eq!(r["backend"]["chosen"], "gpu", "{}", r["backend"]);
+    let mesh = contactgen::geometry::read_mesh(out.join("mesh.ply")).unwrap();
+    assert!(!mesh.faces.is_empty());
+    assert!(out.join("mesh_coarse.ply").exists());
 }

@@ -83,11 +83,11 @@ pub fn rows<B: Backend>(
         let ck = dir.join("slat_dec_mesh");
         write_random_stage2_checkpoint(&ck, &full_mesh_decoder_json(), 24)?;
         be.reset_peak_memory();
-        let d = SLatMeshDecoder::open(&ck)?;
+        let d = SLatMeshDecoder::open(be, &ck)?;
         std::fs::remove_dir_all(&dir).ok();
         let z = Rng::new(25).normals(n * 8);
         let t0 = Instant::now();
-        let out = d.forward(&coords, &z)?;
+        let out = d.forward(be, &coords, &z)?;
         let dec_secs = t0.elapsed().as_secs_f64();
         let fine: Vec<[i32; 3]> = out
             .coords

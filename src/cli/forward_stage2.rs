@@ -82,9 +82,9 @@ pub fn run_forward_stage2<B: Backend>(
     let rows =
         |v: &SparseCoords| -> Vec<f32> { v.coords.iter().flatten().map(|&i| i as f32).collect() };
     if class == MESH_DECODER_CLASS {
-        let m = SLatMeshDecoder::open(ckpt)?;
+        let m = SLatMeshDecoder::open(be, ckpt)?;
         let taps = tap_list(taps, m.cfg.num_blocks)?;
-        let out = m.forward(&coords, &x.data)?;
+        let out = m.forward(be, &coords, &x.data)?;
         let n = out.coords.len();
         let mut res = vec![
             named("out_feats", vec![n, out.feats.len() / n.max(1)], out.feats),
