@@ -4,7 +4,9 @@
 //!   zero padded), from a row-major B or from Bᵀ (a PyTorch Linear weight `[out, in]` is Bᵀ, so
 //!   no transposed copy of the weight is ever made). Callers that reuse one B many times (the
 //!   attention tiles) pack it once with [`pack_b`] / [`pack_bt`] and call [`gemm_packed`].
-//! - A is read in place in strips of [`MR`] rows (row stride `lda`), [`MC`] rows per L2 block.
+//! - A is packed per [`MC`]-row block into strips of [`MR`] rows, `[strip][p][MR]` (rows past the
+//!   end repeat the last one), so the micro-kernel reads one contiguous stream; the block is
+//!   packed once and reused by every panel.
 //! - The micro-kernel keeps an `MR × NR` = 6 × 16 tile of C in twelve 8-lane registers (AVX2 +
 //!   FMA, detected at run time) and adds it into C; a portable kernel of the same shape is the
 //!   fallback (and what the tests compare the SIMD one against). Where the CPU has AVX-512F, two
@@ -103,6 +105,8 @@ fn pack_block(src: BSource<'_>, k0: usize, kc: usize, n: usize, out: &mut [f32],
 }
 
 thread_local! {
+    /// Each thread's packed-A block for [`kernel_body`].
+    static APACK: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
     /// Each thread's packed-B buffer for [`gemm_serial`] (no allocation per call: the
     /// convolution and attention tiles call it thousands of times per op).
     static PACK: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
@@ -272,7 +276,10 @@ pub fn gemm(
     let kblocks = k.div_ceil(KC);
     // every K-block packed once, side by side: block q's panels start at q·panels·KC·NR
     let stride = KC.min(k) * NR;
-    let mut packed = vec![0f32; kblocks * panels * stride];
+    // 64-byte aligned, so that every 16-wide panel row is one cache line
+    let mut store = vec![0f32; kblocks * panels * stride + 16];
+    let off = store.as_ptr().align_offset(64).min(16);
+    let packed = &mut store[off..off + kblocks * panels * stride];
     packed
         .par_chunks_mut(panels * stride)
         .enumerate()
@@ -496,27 +503,64 @@ fn kernel_body<const SIMD: u8>(
     c: &mut [f32],
     ldc: usize,
 ) {
+    APACK.with(|buf| {
+        let mut buf = buf.borrow_mut();
+        let need = MC.min(m).div_ceil(MR) * MR * kc;
+        if buf.len() < need {
+            buf.resize(need, 0.0);
+        }
+        kernel_blocks::<SIMD>(m, pans, n, kc, a, arows, b, c, ldc, &mut buf);
+    });
+}
+
+/// [`kernel_body`] with its packed-A buffer.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn kernel_blocks<const SIMD: u8>(
+    m: usize,
+    pans: std::ops::Range<usize>,
+    n: usize,
+    kc: usize,
+    a: &[f32],
+    arows: ARows<'_>,
+    b: Packed<'_>,
+    c: &mut [f32],
+    ldc: usize,
+    apack: &mut [f32],
+) {
     let mut tmp = [[0f32; NR]; MR];
     let step = if SIMD == 2 { 2 } else { 1 };
     for i0b in (0..m).step_by(MC) {
         let mc = MC.min(m - i0b);
+        // pack the block's rows: strip s, depth p, row r at (s·kc + p)·MR + r
+        for (s, strip) in apack[..mc.div_ceil(MR) * MR * kc]
+            .chunks_exact_mut(MR * kc)
+            .enumerate()
+        {
+            for r in 0..MR {
+                let i = (i0b + s * MR + r).min(m - 1);
+                let row = &a[arows.at(i)..arows.at(i) + kc];
+                for (p, &v) in row.iter().enumerate() {
+                    strip[p * MR + r] = v;
+                }
+            }
+        }
         for pj0 in pans.clone().step_by(step) {
             let pair = SIMD == 2 && pj0 + 1 < pans.end && (pj0 + 2) * NR <= n;
             for i0 in (i0b..i0b + mc).step_by(MR) {
                 let mr = MR.min(m - i0);
-                // rows past the end repeat the last row (computed, not stored)
-                let rows: [*const f32; MR] =
-                    std::array::from_fn(|r| a[arows.at(i0 + r.min(mr - 1))..].as_ptr());
+                let ap = &apack[(i0 - i0b) / MR * MR * kc..][..MR * kc];
                 if pair && mr == MR {
                     #[cfg(target_arch = "x86_64")]
                     // SAFETY: SIMD == 2 only on the AVX-512F path; both panels hold kc·NR
-                    // values (asserted in `kernel`) and the 6 × 32 tile lies inside C.
+                    // values (asserted in `kernel`), the strip MR·kc, and the 6 × 32 tile lies
+                    // inside C.
                     unsafe {
                         let p0 = b.data[pj0 * b.panel_stride..].as_ptr();
                         let p1 = b.data[(pj0 + 1) * b.panel_stride..].as_ptr();
                         micro_avx512(
                             kc,
-                            &rows,
+                            ap.as_ptr(),
                             p0,
                             p1,
                             c[i0 * ldc + pj0 * NR..].as_mut_ptr(),
@@ -533,20 +577,26 @@ fn kernel_body<const SIMD: u8>(
                     let full = mr == MR && nr == NR;
                     if SIMD > 0 {
                         #[cfg(target_arch = "x86_64")]
-                        // SAFETY: SIMD > 0 only on the AVX2+FMA paths; each row pointer has kc
-                        // elements behind it and the panel kc·NR (asserted in `kernel`); C's
-                        // tile is written directly only when it is whole (rows × NR inside C).
+                        // SAFETY: SIMD > 0 only on the AVX2+FMA paths; the strip holds MR·kc
+                        // values and the panel kc·NR (asserted in `kernel`); C's tile is
+                        // written directly only when it is whole (rows × NR inside C).
                         unsafe {
                             if full {
-                                micro_avx2(kc, &rows, panel.as_ptr(), cblk.as_mut_ptr(), ldc);
+                                micro_avx2(kc, ap.as_ptr(), panel.as_ptr(), cblk.as_mut_ptr(), ldc);
                             } else {
                                 tmp = [[0f32; NR]; MR];
-                                micro_avx2(kc, &rows, panel.as_ptr(), tmp.as_mut_ptr().cast(), NR);
+                                micro_avx2(
+                                    kc,
+                                    ap.as_ptr(),
+                                    panel.as_ptr(),
+                                    tmp.as_mut_ptr().cast(),
+                                    NR,
+                                );
                             }
                         }
                     } else {
                         tmp = [[0f32; NR]; MR];
-                        micro_generic(kc, &rows, panel, &mut tmp);
+                        micro_generic(kc, ap, panel, &mut tmp);
                     }
                     if !(SIMD > 0 && full) {
                         for r in 0..mr {
@@ -562,61 +612,39 @@ fn kernel_body<const SIMD: u8>(
     }
 }
 
-/// `acc[r][j] += Σ_p rows[r][p]·panel[p·NR + j]` (portable).
+/// `acc[r][j] += Σ_p ap[p·MR + r]·panel[p·NR + j]` (portable; `ap` a packed A strip).
 #[inline(always)]
-fn micro_generic(kc: usize, rows: &[*const f32; MR], panel: &[f32], acc: &mut [[f32; NR]; MR]) {
-    // SAFETY: every row pointer has kc readable elements (checked by `kernel`).
-    let rows: [&[f32]; MR] =
-        std::array::from_fn(|r| unsafe { std::slice::from_raw_parts(rows[r], kc) });
+fn micro_generic(kc: usize, ap: &[f32], panel: &[f32], acc: &mut [[f32; NR]; MR]) {
     for p in 0..kc {
         let bp: &[f32; NR] = panel[p * NR..(p + 1) * NR].try_into().unwrap();
+        let av: &[f32; MR] = ap[p * MR..(p + 1) * MR].try_into().unwrap();
         for r in 0..MR {
-            let av = rows[r][p];
             for j in 0..NR {
-                acc[r][j] += av * bp[j];
+                acc[r][j] += av[r] * bp[j];
             }
         }
     }
 }
 
-/// `C[r][j] += Σ_p rows[r][p]·panel[p·NR + j]` for a 6 × 16 tile of C at `c` (row stride `ldc`),
-/// twelve accumulators.
+/// `C[r][j] += Σ_p ap[p·MR + r]·panel[p·NR + j]` (`ap` a packed A strip) for a 6 × 16 tile of C
+/// at `c` (row stride `ldc`), twelve accumulators.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[inline]
-unsafe fn micro_avx2(
-    kc: usize,
-    rows: &[*const f32; MR],
-    panel: *const f32,
-    c: *mut f32,
-    ldc: usize,
-) {
+unsafe fn micro_avx2(kc: usize, ap: *const f32, panel: *const f32, c: *mut f32, ldc: usize) {
     use std::arch::x86_64::*;
-    let [r0, r1, r2, r3, r4, r5] = *rows;
     let mut acc = [_mm256_setzero_ps(); 12];
     let mut bp = panel;
     for p in 0..kc {
         let b0 = _mm256_loadu_ps(bp);
         let b1 = _mm256_loadu_ps(bp.add(8));
         bp = bp.add(NR);
-        let a = _mm256_broadcast_ss(&*r0.add(p));
-        acc[0] = _mm256_fmadd_ps(a, b0, acc[0]);
-        acc[1] = _mm256_fmadd_ps(a, b1, acc[1]);
-        let a = _mm256_broadcast_ss(&*r1.add(p));
-        acc[2] = _mm256_fmadd_ps(a, b0, acc[2]);
-        acc[3] = _mm256_fmadd_ps(a, b1, acc[3]);
-        let a = _mm256_broadcast_ss(&*r2.add(p));
-        acc[4] = _mm256_fmadd_ps(a, b0, acc[4]);
-        acc[5] = _mm256_fmadd_ps(a, b1, acc[5]);
-        let a = _mm256_broadcast_ss(&*r3.add(p));
-        acc[6] = _mm256_fmadd_ps(a, b0, acc[6]);
-        acc[7] = _mm256_fmadd_ps(a, b1, acc[7]);
-        let a = _mm256_broadcast_ss(&*r4.add(p));
-        acc[8] = _mm256_fmadd_ps(a, b0, acc[8]);
-        acc[9] = _mm256_fmadd_ps(a, b1, acc[9]);
-        let a = _mm256_broadcast_ss(&*r5.add(p));
-        acc[10] = _mm256_fmadd_ps(a, b0, acc[10]);
-        acc[11] = _mm256_fmadd_ps(a, b1, acc[11]);
+        let a0 = ap.add(p * MR);
+        for r in 0..MR {
+            let a = _mm256_broadcast_ss(&*a0.add(r));
+            acc[2 * r] = _mm256_fmadd_ps(a, b0, acc[2 * r]);
+            acc[2 * r + 1] = _mm256_fmadd_ps(a, b1, acc[2 * r + 1]);
+        }
     }
     for r in 0..MR {
         let cr = c.add(r * ldc);
@@ -628,43 +656,31 @@ unsafe fn micro_avx2(
     }
 }
 
-/// `C[r][j] += Σ_p rows[r][p]·B[p][j]` for a 6 × 32 tile of C at `c` (row stride `ldc`), B's
-/// columns 0..16 in panel `p0` and 16..32 in panel `p1`; twelve 16-lane accumulators.
+/// `C[r][j] += Σ_p ap[p·MR + r]·B[p][j]` (`ap` a packed A strip) for a 6 × 32 tile of C at `c`
+/// (row stride `ldc`), B's columns 0..16 in panel `p0` and 16..32 in panel `p1`; twelve 16-lane
+/// accumulators.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[inline]
 unsafe fn micro_avx512(
     kc: usize,
-    rows: &[*const f32; MR],
+    ap: *const f32,
     p0: *const f32,
     p1: *const f32,
     c: *mut f32,
     ldc: usize,
 ) {
     use std::arch::x86_64::*;
-    let [r0, r1, r2, r3, r4, r5] = *rows;
     let mut acc = [_mm512_setzero_ps(); 12];
     for p in 0..kc {
         let b0 = _mm512_loadu_ps(p0.add(p * NR));
         let b1 = _mm512_loadu_ps(p1.add(p * NR));
-        let a = _mm512_set1_ps(*r0.add(p));
-        acc[0] = _mm512_fmadd_ps(a, b0, acc[0]);
-        acc[1] = _mm512_fmadd_ps(a, b1, acc[1]);
-        let a = _mm512_set1_ps(*r1.add(p));
-        acc[2] = _mm512_fmadd_ps(a, b0, acc[2]);
-        acc[3] = _mm512_fmadd_ps(a, b1, acc[3]);
-        let a = _mm512_set1_ps(*r2.add(p));
-        acc[4] = _mm512_fmadd_ps(a, b0, acc[4]);
-        acc[5] = _mm512_fmadd_ps(a, b1, acc[5]);
-        let a = _mm512_set1_ps(*r3.add(p));
-        acc[6] = _mm512_fmadd_ps(a, b0, acc[6]);
-        acc[7] = _mm512_fmadd_ps(a, b1, acc[7]);
-        let a = _mm512_set1_ps(*r4.add(p));
-        acc[8] = _mm512_fmadd_ps(a, b0, acc[8]);
-        acc[9] = _mm512_fmadd_ps(a, b1, acc[9]);
-        let a = _mm512_set1_ps(*r5.add(p));
-        acc[10] = _mm512_fmadd_ps(a, b0, acc[10]);
-        acc[11] = _mm512_fmadd_ps(a, b1, acc[11]);
+        let a0 = ap.add(p * MR);
+        for r in 0..MR {
+            let a = _mm512_set1_ps(*a0.add(r));
+            acc[2 * r] = _mm512_fmadd_ps(a, b0, acc[2 * r]);
+            acc[2 * r + 1] = _mm512_fmadd_ps(a, b1, acc[2 * r + 1]);
+        }
     }
     for r in 0..MR {
         let cr = c.add(r * ldc);
