@@ -278,3 +278,81 @@ fn reconstruct_with_stage2_on_the_gpu_backend() {
     assert!(!mesh.faces.is_empty());
     assert!(out.join("mesh_coarse.ply").exists());
 }
+
+/// Truncated stage-2 files are refused with the file named, before anything is loaded: the
+/// SLat flow and the mesh decoder cut short, and the decoder's weights under a mismatched
+/// config (another width).
+#[test]
+fn truncated_or_mismatched_stage2_files_are_refused() {
+    use contactgen::models::slat_flow::SLatFlowModel;
+    use contactgen::models::slat_mesh_decoder::SLatMeshDecoder;
+    use contactgen::ops::CpuBackend;
+    let dir = common::fixture("stage2");
+    let scratch = scratch_dir("stage2_truncated");
+    for name in ["tiny_slat_flow", "tiny_mesh_dec"] {
+        std::fs::copy(
+            dir.join(format!("{name}.json")),
+            scratch.join(format!("{name}.json")),
+        )
+        .unwrap();
+        let bytes = std::fs::read(dir.join(format!("{name}.safetensors"))).unwrap();
+        std::fs::write(
+            scratch.join(format!("{name}.safetensors")),
+            &bytes[..bytes.len() - 1000],
+        )
+        .unwrap();
+    }
+    let e = SLatFlowModel::open(&CpuBackend, &scratch.join("tiny_slat_flow"))
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        e.contains("tiny_slat_flow.safetensors") && e.contains("truncated"),
+        "{e}"
+    );
+    let e = SLatMeshDecoder::open(&CpuBackend, &scratch.join("tiny_mesh_dec"))
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        e.contains("tiny_mesh_dec.safetensors") && e.contains("truncated"),
+        "{e}"
+    );
+    // the fixture decoder's weights under a config of another width
+    let mut cfg: Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("tiny_mesh_dec.json")).unwrap())
+            .unwrap();
+    cfg["args"]["model_channels"] = serde_json::json!(512);
+    std::fs::write(scratch.join("wide.json"), cfg.to_string()).unwrap();
+    std::fs::copy(
+        dir.join("tiny_mesh_dec.safetensors"),
+        scratch.join("wide.safetensors"),
+    )
+    .unwrap();
+    let e = SLatMeshDecoder::open(&CpuBackend, &scratch.join("wide"))
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("wide.safetensors") && e.contains("512"), "{e}");
+}
+
+/// The released TRELLIS SLat flow written with random weights: 1,203,755,136 B, the published
+/// size, and its layout passes the strict check the loader runs first.
+#[test]
+fn a_random_released_slat_flow_has_the_published_size_and_a_strict_layout() {
+    use contactgen::models::random::{full_slat_flow_json, write_random_stage2_checkpoint};
+    use contactgen::models::slat_flow::SLatFlowConfig;
+    use contactgen::weights::check_layout;
+    use contactgen::weights::safetensors::SafeTensors;
+    let d = scratch_dir("stage2_full_flow");
+    let ck = d.join("slat_flow_img_dit_L_64l8p2_fp16");
+    let cfg_json = full_slat_flow_json(false);
+    write_random_stage2_checkpoint(&ck, &cfg_json, 1).unwrap();
+    let path = ck.with_extension("safetensors");
+    assert_eq!(std::fs::metadata(&path).unwrap().len(), 1_203_755_136);
+    let st = SafeTensors::open(&path).unwrap();
+    let cfg = SLatFlowConfig::from_json(&ck.with_extension("json"), &cfg_json).unwrap();
+    check_layout(&st, &cfg.expected()).unwrap();
+    drop(st);
+    std::fs::remove_dir_all(&d).ok();
+}
