@@ -258,3 +258,34 @@ fn spconv_1x1_is_a_linear_with_the_transposed_weight() {
         common::assert_close(&format!("spconv 1x1 on {name}"), &got, &want, 1e-5);
     }
 }
+
+/// An adapter that binds at most 1 MiB (as llvmpipe's 128 MiB binds too little for the
+/// full-size mesh decoder's last level): the sparse ops on oversized tensors fall back to the
+/// CPU reference and the row-local ops run in chunks, so the fixture decoder still matches
+/// upstream at the GPU tolerance (1e-3), with the same output sites.
+#[test]
+fn mesh_decoder_beyond_the_binding_limit_matches_upstream() {
+    use contactgen::models::slat_mesh_decoder::SLatMeshDecoder;
+    use contactgen::weights::safetensors::SafeTensors;
+    let be = gpu_support::gpu();
+    be.set_binding_limit(Some(1 << 20));
+    let dir = common::fixture("stage2");
+    let m = SLatMeshDecoder::open(&*be, &dir.join("tiny_mesh_dec")).unwrap();
+    let inp = SafeTensors::open(&dir.join("tiny_mesh_dec.in.safetensors")).unwrap();
+    let exp = SafeTensors::open(&dir.join("tiny_mesh_dec.expected.safetensors")).unwrap();
+    let ints = |st: &SafeTensors, k: &str| -> Vec<i32> {
+        st.to_f64(k).unwrap().iter().map(|&v| v as i32).collect()
+    };
+    let coords = SparseCoords::from_flat(&ints(&inp, "coords"), "coords").unwrap();
+    let out = m.forward(&*be, &coords, &inp.tensor("x").unwrap().to_f32());
+    be.set_binding_limit(None);
+    let out = out.unwrap();
+    let flat: Vec<i32> = out.coords.coords.iter().flatten().copied().collect();
+    assert_eq!(flat, ints(&exp, "out_coords"));
+    let want = exp.tensor("out_feats").unwrap().to_f32();
+    eprintln!(
+        "binding limit 1 MiB: out_feats normalised error {:.2e}",
+        common::norm_err(&out.feats, &want).0
+    );
+    common::assert_close("out_feats (1 MiB bindings)", &out.feats, &want, 1e-3);
+}

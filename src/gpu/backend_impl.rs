@@ -368,6 +368,14 @@ impl Backend for GpuBackend {
         b: Option<&GpuTensor>,
         nbr: &GpuTensor,
     ) -> Result<GpuTensor> {
+        let co = w.shape().first().copied().unwrap_or(0);
+        if self.oversized(&[x, nbr]) || self.oversized_shape(&[x.rows_cols().0, co]) {
+            let mut ins = vec![x, w, nbr];
+            ins.extend(b);
+            return sparse::gpu::on_host(self, "subm_conv3", &ins, |cpu, t| {
+                cpu.subm_conv3(&t[0], &t[1], t.get(3), &t[2])
+            });
+        }
         sparse::gpu::subm_conv3(self, x, w, b, nbr)
     }
     fn subm_conv3_backward(
@@ -376,9 +384,20 @@ impl Backend for GpuBackend {
         w: &GpuTensor,
         nbr: &GpuTensor,
     ) -> Result<GpuTensor> {
+        let ci = w.shape().last().copied().unwrap_or(0);
+        if self.oversized(&[dy, nbr]) || self.oversized_shape(&[dy.rows_cols().0, ci]) {
+            return sparse::gpu::on_host(self, "subm_conv3_backward", &[dy, w, nbr], |cpu, t| {
+                cpu.subm_conv3_backward(&t[0], &t[1], &t[2])
+            });
+        }
         sparse::gpu::subm_conv3_backward(self, dy, w, nbr)
     }
     fn gather_rows(&self, x: &GpuTensor, idx: &GpuTensor) -> Result<GpuTensor> {
+        if self.oversized(&[x, idx]) || self.oversized_shape(&[idx.numel(), x.rows_cols().1]) {
+            return sparse::gpu::on_host(self, "gather_rows", &[x, idx], |cpu, t| {
+                cpu.gather_rows(&t[0], &t[1])
+            });
+        }
         sparse::gpu::gather_rows(self, x, idx)
     }
     fn sparse_pool(
@@ -387,6 +406,27 @@ impl Backend for GpuBackend {
         pool: &crate::backend::Pooling<GpuTensor>,
         mean: bool,
     ) -> Result<GpuTensor> {
+        let c = x.rows_cols().1;
+        if self.oversized(&[x, &pool.parent, &pool.members])
+            || self.oversized_shape(&[pool.coarse, c])
+        {
+            let (fine, coarse) = (pool.fine, pool.coarse);
+            return sparse::gpu::on_host(
+                self,
+                "sparse_pool",
+                &[x, &pool.parent, &pool.offsets, &pool.members],
+                |cpu, t| {
+                    let p = crate::backend::Pooling {
+                        parent: t[1].clone(),
+                        offsets: t[2].clone(),
+                        members: t[3].clone(),
+                        fine,
+                        coarse,
+                    };
+                    cpu.sparse_pool(&t[0], &p, mean)
+                },
+            );
+        }
         sparse::gpu::sparse_pool(self, x, pool, mean)
     }
     fn sparse_unpool(
@@ -395,6 +435,27 @@ impl Backend for GpuBackend {
         pool: &crate::backend::Pooling<GpuTensor>,
         mean: bool,
     ) -> Result<GpuTensor> {
+        let c = y.rows_cols().1;
+        if self.oversized(&[y, &pool.parent, &pool.members])
+            || self.oversized_shape(&[pool.fine, c])
+        {
+            let (fine, coarse) = (pool.fine, pool.coarse);
+            return sparse::gpu::on_host(
+                self,
+                "sparse_unpool",
+                &[y, &pool.parent, &pool.offsets, &pool.members],
+                |cpu, t| {
+                    let p = crate::backend::Pooling {
+                        parent: t[1].clone(),
+                        offsets: t[2].clone(),
+                        members: t[3].clone(),
+                        fine,
+                        coarse,
+                    };
+                    cpu.sparse_unpool(&t[0], &p, mean)
+                },
+            );
+        }
         sparse::gpu::sparse_unpool(self, y, pool, mean)
     }
     fn sparse_group_norm(
@@ -406,6 +467,17 @@ impl Backend for GpuBackend {
         b: Option<&GpuTensor>,
         eps: f32,
     ) -> Result<GpuTensor> {
+        if self.oversized(&[x]) {
+            let mut ins = vec![x, offsets];
+            let (hw, hb) = (w.is_some(), b.is_some());
+            ins.extend(w);
+            ins.extend(b);
+            return sparse::gpu::on_host(self, "sparse_group_norm", &ins, |cpu, t| {
+                let wt = hw.then(|| &t[2]);
+                let bt = hb.then(|| &t[if hw { 3 } else { 2 }]);
+                cpu.sparse_group_norm(&t[0], &t[1], groups, wt, bt, eps)
+            });
+        }
         sparse::gpu::sparse_group_norm(self, x, offsets, groups, w, b, eps)
     }
     fn segment_attention(
@@ -417,6 +489,14 @@ impl Backend for GpuBackend {
         heads: usize,
         scale: f32,
     ) -> Result<GpuTensor> {
+        if self.oversized(&[q, k, v]) {
+            return sparse::gpu::on_host(
+                self,
+                "segment_attention",
+                &[q, k, v, offsets],
+                |cpu, t| cpu.segment_attention(&t[0], &t[1], &t[2], &t[3], heads, scale),
+            );
+        }
         sparse::gpu::segment_attention(self, q, k, v, offsets, heads, scale)
     }
 

@@ -322,3 +322,36 @@ pub fn segment_attention(
     )?;
     Ok(o)
 }
+
+/// The sparse ops' fallback for tensors larger than one storage binding (128 MiB on llvmpipe and
+/// on some drivers; e.g. the full-size mesh decoder's last level, 64·N rows × 96 channels): the
+/// inputs are read back, the op runs on the CPU reference (the same arithmetic the kernels are
+/// tested against) and the result is uploaded. Announced once per process on stderr. Real GPUs
+/// bind far more and never take it.
+pub(crate) fn on_host(
+    be: &GpuBackend,
+    op: &str,
+    inputs: &[&GpuTensor],
+    run: impl FnOnce(&crate::ops::CpuBackend, &[crate::ops::CpuTensor]) -> Result<crate::ops::CpuTensor>,
+) -> Result<GpuTensor> {
+    use crate::backend::{Backend, TensorInfo};
+    static ANNOUNCED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+    if !ANNOUNCED.swap(true, std::sync::atomic::Ordering::Relaxed) {
+        eprintln!(
+            "note: {op}: a tensor exceeds the adapter's storage binding limit ({} MiB); the \
+             sparse ops that do run on the CPU reference",
+            be.max_binding() >> 20
+        );
+    }
+    let host: Vec<crate::ops::CpuTensor> = inputs
+        .iter()
+        .map(|t| {
+            Ok(crate::ops::CpuTensor::new(
+                t.shape().to_vec(),
+                be.download(t)?,
+            ))
+        })
+        .collect::<Result<_>>()?;
+    let y = run(&crate::ops::CpuBackend, &host)?;
+    be.upload(&y.shape, &y.data)
+}
