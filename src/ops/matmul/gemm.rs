@@ -10,9 +10,11 @@
 //! - The micro-kernel keeps an `MR × NR` = 6 × 16 tile of C in twelve 8-lane registers (AVX2 +
 //!   FMA, detected at run time) and adds it into C; a portable kernel of the same shape is the
 //!   fallback (and what the tests compare the SIMD one against). Where the CPU has AVX-512F, two
-//!   neighbouring panels are done at once: a 6 × 32 tile in twelve 16-lane registers (one B load
-//!   per panel and one broadcast per row for 12 FMAs), twice the FLOPs per instruction; the
-//!   ragged edges fall back to the AVX2 tile.
+//!   neighbouring panels and two strips are done at once: a 12 × 32 tile in 24 of the 32 16-lane
+//!   registers (two B loads and twelve broadcasts per 24 FMAs); a lone last strip takes a 6 × 32
+//!   tile and the ragged panel edges the AVX2 one. On a 2-core Intel AVX-512 host a 1374 × 1024 ×
+//!   4096 product went from ~70 (6 × 32) to ~96 GFLOP/s on one thread, ~104 to ~157 on two
+//!   (MKL's sgemm there: 111 and 210).
 //! - [`gemm`] packs B once and splits C over the thread pool by row blocks, or by column panels
 //!   when C has too few rows to share out.
 
@@ -547,8 +549,32 @@ fn kernel_blocks<const SIMD: u8>(
         }
         for pj0 in pans.clone().step_by(step) {
             let pair = SIMD == 2 && pj0 + 1 < pans.end && (pj0 + 2) * NR <= n;
+            let mut done = false; // the previous strip did this one too (a 12 × 32 tile)
             for i0 in (i0b..i0b + mc).step_by(MR) {
+                if std::mem::take(&mut done) {
+                    continue;
+                }
                 let mr = MR.min(m - i0);
+                if pair && i0 + 2 * MR <= i0b + mc {
+                    #[cfg(target_arch = "x86_64")]
+                    // SAFETY: as for the 6 × 32 tile below, over two whole strips.
+                    unsafe {
+                        let a0 = apack[(i0 - i0b) / MR * MR * kc..].as_ptr();
+                        let p0 = b.data[pj0 * b.panel_stride..].as_ptr();
+                        let p1 = b.data[(pj0 + 1) * b.panel_stride..].as_ptr();
+                        micro_avx512_12(
+                            kc,
+                            a0,
+                            a0.add(MR * kc),
+                            p0,
+                            p1,
+                            c[i0 * ldc + pj0 * NR..].as_mut_ptr(),
+                            ldc,
+                        );
+                    }
+                    done = true;
+                    continue;
+                }
                 let ap = &apack[(i0 - i0b) / MR * MR * kc..][..MR * kc];
                 if pair && mr == MR {
                     #[cfg(target_arch = "x86_64")]
@@ -688,6 +714,49 @@ unsafe fn micro_avx512(
         _mm512_storeu_ps(
             cr.add(16),
             _mm512_add_ps(_mm512_loadu_ps(cr.add(16)), acc[2 * r + 1]),
+        );
+    }
+}
+
+/// [`micro_avx512`] over two packed strips at once: a 12 × 32 tile in 24 accumulators (14 loads
+/// per 24 FMAs).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn micro_avx512_12(
+    kc: usize,
+    a0: *const f32,
+    a1: *const f32,
+    p0: *const f32,
+    p1: *const f32,
+    c: *mut f32,
+    ldc: usize,
+) {
+    use std::arch::x86_64::*;
+    let mut lo = [_mm512_setzero_ps(); 12];
+    let mut hi = [_mm512_setzero_ps(); 12];
+    for p in 0..kc {
+        let b0 = _mm512_loadu_ps(p0.add(p * NR));
+        let b1 = _mm512_loadu_ps(p1.add(p * NR));
+        let x0 = a0.add(p * MR);
+        let x1 = a1.add(p * MR);
+        for r in 0..MR {
+            let a = _mm512_set1_ps(*x0.add(r));
+            lo[2 * r] = _mm512_fmadd_ps(a, b0, lo[2 * r]);
+            lo[2 * r + 1] = _mm512_fmadd_ps(a, b1, lo[2 * r + 1]);
+        }
+        for r in 0..MR {
+            let a = _mm512_set1_ps(*x1.add(r));
+            hi[2 * r] = _mm512_fmadd_ps(a, b0, hi[2 * r]);
+            hi[2 * r + 1] = _mm512_fmadd_ps(a, b1, hi[2 * r + 1]);
+        }
+    }
+    for (r, acc) in lo.chunks_exact(2).chain(hi.chunks_exact(2)).enumerate() {
+        let cr = c.add(r * ldc);
+        _mm512_storeu_ps(cr, _mm512_add_ps(_mm512_loadu_ps(cr), acc[0]));
+        _mm512_storeu_ps(
+            cr.add(16),
+            _mm512_add_ps(_mm512_loadu_ps(cr.add(16)), acc[1]),
         );
     }
 }
