@@ -15,7 +15,7 @@ use crate::backend::Backend;
 use crate::flow::rng::Rng;
 use crate::flow::slat::{sample_slat, SLAT_MEAN, SLAT_STD};
 use crate::flow::SamplerParams;
-use crate::geometry::flexicubes::{sparse_features_to_mesh, FlexiMesh};
+use crate::geometry::flexicubes::FlexiMesh;
 use crate::models::slat_flow::SLatFlowModel;
 use crate::models::slat_mesh_decoder::SLatMeshDecoder;
 use crate::ops::sparse::SparseCoords;
@@ -270,18 +270,8 @@ impl<B: Backend> Stage2<B> {
         let out = self.decoder.forward(be, &coords, &s.slat)?;
         timings.push(("stage2_decode".to_string(), t1.elapsed().as_secs_f64()));
         let t2 = Instant::now();
-        let fine: Vec<[i32; 3]> = out
-            .coords
-            .coords
-            .iter()
-            .map(|c| [c[1], c[2], c[3]])
-            .collect();
-        let mesh = sparse_features_to_mesh(
-            &fine,
-            &out.feats,
-            mesh_resolution,
-            self.decoder.cfg.use_color,
-        )?;
+        let fine_voxels = out.coords.len();
+        let mesh = self.decoder.extract(&out)?;
         timings.push(("stage2_extract".to_string(), t2.elapsed().as_secs_f64()));
         if !quiet {
             eprintln!(
@@ -293,7 +283,7 @@ impl<B: Backend> Stage2<B> {
         }
         Ok(Stage2Result {
             voxels: n,
-            fine_voxels: fine.len(),
+            fine_voxels,
             mesh_resolution,
             mesh,
             coords,

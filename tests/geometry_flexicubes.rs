@@ -195,13 +195,7 @@ fn decoder_output_extracts_to_the_upstream_mesh() {
     let out = m
         .forward(&CpuBackend, &coords, &inp.tensor("x").unwrap().to_f32())
         .unwrap();
-    let fine: Vec<[i32; 3]> = out
-        .coords
-        .coords
-        .iter()
-        .map(|c| [c[1], c[2], c[3]])
-        .collect();
-    let mesh = sparse_features_to_mesh(&fine, &out.feats, 4 * m.cfg.resolution, true).unwrap();
+    let mesh = m.extract(&out).unwrap();
     let want_f = ints(&exp, "mesh.faces");
     assert_eq!(mesh.faces.len() * 3, want_f.len(), "face count");
     let want_v = exp.tensor("mesh.vertices").unwrap().to_f32();
@@ -245,13 +239,7 @@ fn decoder_on_the_gpu_extracts_to_the_upstream_mesh() {
     let out = m
         .forward(&*be, &coords, &inp.tensor("x").unwrap().to_f32())
         .unwrap();
-    let fine: Vec<[i32; 3]> = out
-        .coords
-        .coords
-        .iter()
-        .map(|c| [c[1], c[2], c[3]])
-        .collect();
-    let mesh = sparse_features_to_mesh(&fine, &out.feats, 4 * m.cfg.resolution, true).unwrap();
+    let mesh = m.extract(&out).unwrap();
     let want_v = exp.tensor("mesh.vertices").unwrap().to_f32();
     assert_eq!(mesh.vertices.len() * 3, want_v.len(), "vertex count");
     assert_eq!(

@@ -11,7 +11,6 @@
 
 use crate::backend::Backend;
 use crate::flow::rng::Rng;
-use crate::geometry::flexicubes::sparse_features_to_mesh;
 use crate::models::random::{
     full_mesh_decoder_json, full_slat_flow_json, write_random_stage2_checkpoint,
 };
@@ -89,23 +88,17 @@ pub fn rows<B: Backend>(
         let t0 = Instant::now();
         let out = d.forward(be, &coords, &z)?;
         let dec_secs = t0.elapsed().as_secs_f64();
-        let fine: Vec<[i32; 3]> = out
-            .coords
-            .coords
-            .iter()
-            .map(|c| [c[1], c[2], c[3]])
-            .collect();
         let t1 = Instant::now();
-        let mesh = sparse_features_to_mesh(&fine, &out.feats, 256, true)?;
+        let mesh = d.extract(&out)?;
         let ext_secs = t1.elapsed().as_secs_f64();
         let model = format!(
             "mesh decoder forward (B, {n} voxels → {} at 256³)",
-            fine.len()
+            out.coords.len()
         );
         rows.push(row(format!("{model} [{name}]"), dec_secs));
         let model = format!(
             "FlexiCubes extraction 256³ ({} voxels → {} vertices, {} faces)",
-            fine.len(),
+            out.coords.len(),
             mesh.vertices.len(),
             mesh.faces.len()
         );

@@ -410,22 +410,9 @@ impl Backend for GpuBackend {
         if self.oversized(&[x, &pool.parent, &pool.members])
             || self.oversized_shape(&[pool.coarse, c])
         {
-            let (fine, coarse) = (pool.fine, pool.coarse);
-            return sparse::gpu::on_host(
-                self,
-                "sparse_pool",
-                &[x, &pool.parent, &pool.offsets, &pool.members],
-                |cpu, t| {
-                    let p = crate::backend::Pooling {
-                        parent: t[1].clone(),
-                        offsets: t[2].clone(),
-                        members: t[3].clone(),
-                        fine,
-                        coarse,
-                    };
-                    cpu.sparse_pool(&t[0], &p, mean)
-                },
-            );
+            return sparse::gpu::pooling_on_host(self, "sparse_pool", x, pool, |cpu, x, p| {
+                cpu.sparse_pool(x, p, mean)
+            });
         }
         sparse::gpu::sparse_pool(self, x, pool, mean)
     }
@@ -439,22 +426,9 @@ impl Backend for GpuBackend {
         if self.oversized(&[y, &pool.parent, &pool.members])
             || self.oversized_shape(&[pool.fine, c])
         {
-            let (fine, coarse) = (pool.fine, pool.coarse);
-            return sparse::gpu::on_host(
-                self,
-                "sparse_unpool",
-                &[y, &pool.parent, &pool.offsets, &pool.members],
-                |cpu, t| {
-                    let p = crate::backend::Pooling {
-                        parent: t[1].clone(),
-                        offsets: t[2].clone(),
-                        members: t[3].clone(),
-                        fine,
-                        coarse,
-                    };
-                    cpu.sparse_unpool(&t[0], &p, mean)
-                },
-            );
+            return sparse::gpu::pooling_on_host(self, "sparse_unpool", y, pool, |cpu, y, p| {
+                cpu.sparse_unpool(y, p, mean)
+            });
         }
         sparse::gpu::sparse_unpool(self, y, pool, mean)
     }

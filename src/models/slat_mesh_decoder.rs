@@ -311,6 +311,33 @@ fn sample_offsets<B: Backend>(be: &B, c: &SparseCoords) -> Result<B::Tensor> {
 }
 
 impl<B: Backend> SLatMeshDecoder<B> {
+    /// FlexiCubes on this decoder's output ([`crate::geometry::flexicubes`]) at 4 × its
+    /// resolution, with colour when the decoder has it; one sample (upstream drops the batch
+    /// column, so a batch of several is refused rather than merged).
+    pub fn extract(
+        &self,
+        out: &MeshDecoderOutput,
+    ) -> Result<crate::geometry::flexicubes::FlexiMesh> {
+        if out.coords.batch() > 1 {
+            return Err(Error::invalid(format!(
+                "mesh extraction: {} samples in one decoder output; extract one at a time",
+                out.coords.batch()
+            )));
+        }
+        let fine: Vec<[i32; 3]> = out
+            .coords
+            .coords
+            .iter()
+            .map(|c| [c[1], c[2], c[3]])
+            .collect();
+        crate::geometry::flexicubes::sparse_features_to_mesh(
+            &fine,
+            &out.feats,
+            4 * self.cfg.resolution,
+            self.cfg.use_color,
+        )
+    }
+
     /// Open `<ckpt>.json` + `.safetensors`, checking every key, shape and dtype first.
     pub fn open(be: &B, ckpt: &Path) -> Result<Self> {
         let (_, json_path, st_path) = checkpoint_paths(ckpt);

@@ -562,10 +562,9 @@ fn kernel_blocks<const SIMD: u8>(
                         let a0 = apack[(i0 - i0b) / MR * MR * kc..].as_ptr();
                         let p0 = b.data[pj0 * b.panel_stride..].as_ptr();
                         let p1 = b.data[(pj0 + 1) * b.panel_stride..].as_ptr();
-                        micro_avx512_12(
+                        micro_avx512::<2>(
                             kc,
-                            a0,
-                            a0.add(MR * kc),
+                            [a0, a0.add(MR * kc)],
                             p0,
                             p1,
                             c[i0 * ldc + pj0 * NR..].as_mut_ptr(),
@@ -584,9 +583,9 @@ fn kernel_blocks<const SIMD: u8>(
                     unsafe {
                         let p0 = b.data[pj0 * b.panel_stride..].as_ptr();
                         let p1 = b.data[(pj0 + 1) * b.panel_stride..].as_ptr();
-                        micro_avx512(
+                        micro_avx512::<1>(
                             kc,
-                            ap.as_ptr(),
+                            [ap.as_ptr()],
                             p0,
                             p1,
                             c[i0 * ldc + pj0 * NR..].as_mut_ptr(),
@@ -682,81 +681,40 @@ unsafe fn micro_avx2(kc: usize, ap: *const f32, panel: *const f32, c: *mut f32, 
     }
 }
 
-/// `C[r][j] += Σ_p ap[p·MR + r]·B[p][j]` (`ap` a packed A strip) for a 6 × 32 tile of C at `c`
-/// (row stride `ldc`), B's columns 0..16 in panel `p0` and 16..32 in panel `p1`; twelve 16-lane
-/// accumulators.
+/// `C[s·MR + r][j] += Σ_p strips[s][p·MR + r]·B[p][j]` for an `S·MR` × 32 tile of C at `c` (row
+/// stride `ldc`): `S` packed A strips (1: a 6 × 32 tile, 2: 12 × 32), B's columns 0..16 in panel
+/// `p0` and 16..32 in panel `p1`; `2·MR·S` 16-lane accumulators (24 of the 32 registers at S = 2:
+/// two B loads and twelve broadcasts per 24 FMAs).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[inline]
-unsafe fn micro_avx512(
+unsafe fn micro_avx512<const S: usize>(
     kc: usize,
-    ap: *const f32,
+    strips: [*const f32; S],
     p0: *const f32,
     p1: *const f32,
     c: *mut f32,
     ldc: usize,
 ) {
     use std::arch::x86_64::*;
-    let mut acc = [_mm512_setzero_ps(); 12];
+    let mut acc = [[[_mm512_setzero_ps(); 2]; MR]; S];
     for p in 0..kc {
         let b0 = _mm512_loadu_ps(p0.add(p * NR));
         let b1 = _mm512_loadu_ps(p1.add(p * NR));
-        let a0 = ap.add(p * MR);
-        for r in 0..MR {
-            let a = _mm512_set1_ps(*a0.add(r));
-            acc[2 * r] = _mm512_fmadd_ps(a, b0, acc[2 * r]);
-            acc[2 * r + 1] = _mm512_fmadd_ps(a, b1, acc[2 * r + 1]);
+        for (st, acc) in strips.iter().zip(acc.iter_mut()) {
+            let x = st.add(p * MR);
+            for (r, acc) in acc.iter_mut().enumerate() {
+                let a = _mm512_set1_ps(*x.add(r));
+                acc[0] = _mm512_fmadd_ps(a, b0, acc[0]);
+                acc[1] = _mm512_fmadd_ps(a, b1, acc[1]);
+            }
         }
     }
-    for r in 0..MR {
-        let cr = c.add(r * ldc);
-        _mm512_storeu_ps(cr, _mm512_add_ps(_mm512_loadu_ps(cr), acc[2 * r]));
-        _mm512_storeu_ps(
-            cr.add(16),
-            _mm512_add_ps(_mm512_loadu_ps(cr.add(16)), acc[2 * r + 1]),
-        );
-    }
-}
-
-/// [`micro_avx512`] over two packed strips at once: a 12 × 32 tile in 24 accumulators (14 loads
-/// per 24 FMAs).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-#[inline]
-unsafe fn micro_avx512_12(
-    kc: usize,
-    a0: *const f32,
-    a1: *const f32,
-    p0: *const f32,
-    p1: *const f32,
-    c: *mut f32,
-    ldc: usize,
-) {
-    use std::arch::x86_64::*;
-    let mut lo = [_mm512_setzero_ps(); 12];
-    let mut hi = [_mm512_setzero_ps(); 12];
-    for p in 0..kc {
-        let b0 = _mm512_loadu_ps(p0.add(p * NR));
-        let b1 = _mm512_loadu_ps(p1.add(p * NR));
-        let x0 = a0.add(p * MR);
-        let x1 = a1.add(p * MR);
-        for r in 0..MR {
-            let a = _mm512_set1_ps(*x0.add(r));
-            lo[2 * r] = _mm512_fmadd_ps(a, b0, lo[2 * r]);
-            lo[2 * r + 1] = _mm512_fmadd_ps(a, b1, lo[2 * r + 1]);
+    for (si, acc) in acc.iter().enumerate() {
+        for (r, a) in acc.iter().enumerate() {
+            let cr = c.add((si * MR + r) * ldc);
+            _mm512_storeu_ps(cr, _mm512_add_ps(_mm512_loadu_ps(cr), a[0]));
+            _mm512_storeu_ps(cr.add(16), _mm512_add_ps(_mm512_loadu_ps(cr.add(16)), a[1]));
         }
-        for r in 0..MR {
-            let a = _mm512_set1_ps(*x1.add(r));
-            hi[2 * r] = _mm512_fmadd_ps(a, b0, hi[2 * r]);
-            hi[2 * r + 1] = _mm512_fmadd_ps(a, b1, hi[2 * r + 1]);
-        }
-    }
-    for (r, acc) in lo.chunks_exact(2).chain(hi.chunks_exact(2)).enumerate() {
-        let cr = c.add(r * ldc);
-        _mm512_storeu_ps(cr, _mm512_add_ps(_mm512_loadu_ps(cr), acc[0]));
-        _mm512_storeu_ps(
-            cr.add(16),
-            _mm512_add_ps(_mm512_loadu_ps(cr.add(16)), acc[1]),
-        );
     }
 }

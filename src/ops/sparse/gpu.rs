@@ -355,3 +355,34 @@ pub(crate) fn on_host(
     let y = run(&crate::ops::CpuBackend, &host)?;
     be.upload(&y.shape, &y.data)
 }
+
+/// [`on_host`] for the pooling ops: `x` and the pooling tables read back as a CPU
+/// [`Pooling`].
+pub(crate) fn pooling_on_host(
+    be: &GpuBackend,
+    op: &str,
+    x: &GpuTensor,
+    pool: &Pooling<GpuTensor>,
+    run: impl FnOnce(
+        &crate::ops::CpuBackend,
+        &crate::ops::CpuTensor,
+        &Pooling<crate::ops::CpuTensor>,
+    ) -> Result<crate::ops::CpuTensor>,
+) -> Result<GpuTensor> {
+    let (fine, coarse) = (pool.fine, pool.coarse);
+    on_host(
+        be,
+        op,
+        &[x, &pool.parent, &pool.offsets, &pool.members],
+        |cpu, t| {
+            let p = Pooling {
+                parent: t[1].clone(),
+                offsets: t[2].clone(),
+                members: t[3].clone(),
+                fine,
+                coarse,
+            };
+            run(cpu, &t[0], &p)
+        },
+    )
+}
