@@ -67,7 +67,8 @@ pub struct Stage2Dir {
     pub slat_flow: PathBuf,
     pub mesh_decoder: PathBuf,
     pub sampler: SamplerParams,
-    /// `slat_normalization` (per channel).
+    /// `slat_normalization` (per channel); a pipeline.json without it gets TRELLIS's released
+    /// values ([`SLAT_MEAN`], [`SLAT_STD`]), which Amodal3R ships unchanged.
     pub mean: Vec<f32>,
     pub std: Vec<f32>,
 }

@@ -12,7 +12,7 @@
 use crate::backend::Backend;
 use crate::models::slat_flow::{SLatFlowModel, AMODAL_SLAT_FLOW_CLASS, SLAT_FLOW_CLASS};
 use crate::models::slat_mesh_decoder::{SLatMeshDecoder, MESH_DECODER_CLASS};
-use crate::models::{Named, Taps};
+use crate::models::{take, Named, Taps};
 use crate::ops::sparse::SparseCoords;
 use crate::weights::checkpoint_paths;
 use crate::{Error, Result};
@@ -37,21 +37,6 @@ fn named(name: &str, shape: Vec<usize>, data: Vec<f32>) -> Named {
     }
 }
 
-fn tap_list(taps: &Taps, blocks: usize) -> Result<Vec<usize>> {
-    Ok(match taps {
-        Taps::None => vec![],
-        Taps::All => (0..blocks).collect(),
-        Taps::Blocks(v) => {
-            if let Some(b) = v.iter().find(|&&b| b >= blocks) {
-                return Err(Error::usage(format!(
-                    "--taps: block {b} does not exist (the model has {blocks})"
-                )));
-            }
-            v.clone()
-        }
-    })
-}
-
 /// Run a stage-2 checkpoint on named inputs (see the module docs).
 pub fn run_forward_stage2<B: Backend>(
     be: &B,
@@ -61,14 +46,8 @@ pub fn run_forward_stage2<B: Backend>(
     taps: &Taps,
 ) -> Result<Vec<Named>> {
     let by: BTreeMap<&str, &Named> = inputs.iter().map(|n| (n.name.as_str(), n)).collect();
-    let get = |k: &str| -> Result<&Named> {
-        by.get(k).copied().ok_or_else(|| {
-            Error::invalid(format!(
-                "forward {class}: input `{k}` is missing (have: {})",
-                by.keys().copied().collect::<Vec<_>>().join(", ")
-            ))
-        })
-    };
+    let ctx = format!("forward {class}");
+    let get = |k: &str| take(&by, k, &ctx);
     let c = get("coords")?;
     let flat: Vec<i32> = c.data.iter().map(|&v| v as i32).collect();
     if c.shape.len() != 2 || c.shape[1] != 4 {
@@ -78,12 +57,24 @@ pub fn run_forward_stage2<B: Backend>(
         ));
     }
     let coords = SparseCoords::from_flat(&flat, "coords")?;
+    // a typo must not be silently ignored
+    let known: &[&str] = if class == MESH_DECODER_CLASS {
+        &["coords", "x"]
+    } else {
+        &["coords", "x", "t", "cond", "grad_seed.v"]
+    };
+    if let Some(k) = by.keys().find(|k| !known.contains(k)) {
+        return Err(Error::invalid(format!(
+            "{ctx}: unknown input `{k}` (expected {})",
+            known.join(", ")
+        )));
+    }
     let x = get("x")?;
     let rows =
         |v: &SparseCoords| -> Vec<f32> { v.coords.iter().flatten().map(|&i| i as f32).collect() };
     if class == MESH_DECODER_CLASS {
         let m = SLatMeshDecoder::open(be, ckpt)?;
-        let taps = tap_list(taps, m.cfg.num_blocks)?;
+        let taps = taps.indices(m.cfg.num_blocks)?;
         let out = m.forward(be, &coords, &x.data)?;
         let n = out.coords.len();
         let mut res = vec![
@@ -103,7 +94,7 @@ pub fn run_forward_stage2<B: Backend>(
     let m = SLatFlowModel::open(be, ckpt)?;
     let t = get("t")?;
     let cond = get("cond")?;
-    let tl = tap_list(taps, m.cfg.blocks.num_blocks)?;
+    let tl = taps.indices(m.cfg.blocks.num_blocks)?;
     let out = m.forward(be, &coords, &x.data, &t.data, &cond.data, &cond.shape, &tl)?;
     let n = coords.len();
     let oc = m.cfg.blocks.out_channels;

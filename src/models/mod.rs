@@ -83,11 +83,35 @@ impl Taps {
     }
 }
 
-fn take<'a>(inputs: &BTreeMap<&str, &'a Named>, name: &str, ctx: &str) -> Result<&'a Named> {
-    inputs
-        .get(name)
-        .copied()
-        .ok_or_else(|| Error::invalid(format!("{ctx}: missing input tensor {name:?}")))
+impl Taps {
+    /// The tapped block indices of a model with `blocks` blocks (an index beyond them is an error).
+    pub fn indices(&self, blocks: usize) -> Result<Vec<usize>> {
+        let v: Vec<usize> = match self {
+            Taps::None => vec![],
+            Taps::All => (0..blocks).collect(),
+            Taps::Blocks(v) => v.clone(),
+        };
+        if let Some(b) = v.iter().find(|&&b| b >= blocks) {
+            return Err(Error::usage(format!(
+                "--taps: block {b} does not exist (the model has {blocks})"
+            )));
+        }
+        Ok(v)
+    }
+}
+
+/// The named input `name`, or an error naming it and the inputs that are there.
+pub(crate) fn take<'a>(
+    inputs: &BTreeMap<&str, &'a Named>,
+    name: &str,
+    ctx: &str,
+) -> Result<&'a Named> {
+    inputs.get(name).copied().ok_or_else(|| {
+        Error::invalid(format!(
+            "{ctx}: input `{name}` is missing (have: {})",
+            inputs.keys().copied().collect::<Vec<_>>().join(", ")
+        ))
+    })
 }
 
 /// Run one checkpoint on named inputs (the `contactgen forward` contract):
@@ -139,11 +163,7 @@ pub fn run_forward<B: Backend>(
             let t = take(&map, "t", "flow forward")?;
             let cond = take(&map, "cond", "flow forward")?;
             let pc = m.prepare_cond(be, &cond.data, &cond.shape)?;
-            let mut tap_list: Vec<usize> = match taps {
-                Taps::None => vec![],
-                Taps::All => (0..cfg.num_blocks).collect(),
-                Taps::Blocks(v) => v.clone(),
-            };
+            let mut tap_list = taps.indices(cfg.num_blocks)?;
             let mut grad_v = None;
             let mut grad_blocks = Vec::new();
             for (name, seed) in &seeds {

@@ -369,9 +369,21 @@ fn kernel(
     kernel_body::<0>(m, pans, n, kc, a, rows, b, c, ldc);
 }
 
-/// [`kernel`] on the AVX2 micro-kernel (no AVX-512 tile), for tests on CPUs that have both.
+/// Which micro-kernel [`gemm_forced`] runs, whatever the CPU would pick.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ForcedKernel {
+    /// The portable 6 × 16 tile (what CPUs without AVX2 + FMA run).
+    Portable,
+    /// The AVX2 6 × 16 tile, also on CPUs with AVX-512.
+    Avx2,
+}
+
+/// `C += A·B` (B row-major) through [`kernel`]'s blocked loops on one chosen micro-kernel, single
+/// threaded, B packed whole; for tests comparing the tiles. `false` (nothing done) when the CPU
+/// cannot run the chosen one.
 #[allow(clippy::too_many_arguments)]
-pub fn gemm_avx2_only(
+pub fn gemm_forced(
+    which: ForcedKernel,
     m: usize,
     n: usize,
     k: usize,
@@ -383,58 +395,14 @@ pub fn gemm_avx2_only(
     ldc: usize,
 ) -> bool {
     #[cfg(target_arch = "x86_64")]
-    {
-        if !vmath::has_avx2_fma() {
-            return false;
-        }
-        if m == 0 || n == 0 || k == 0 {
-            return true;
-        }
-        let stride = k * NR;
-        let mut buf = vec![0f32; n.div_ceil(NR) * stride];
-        pack_b(b, ldb, k, n, &mut buf, stride);
-        let p = Packed {
-            data: &buf,
-            panel_stride: stride,
-        };
-        // SAFETY: the CPU has AVX2 and FMA; the shapes are consistent by construction.
-        unsafe {
-            kernel_avx2(
-                m,
-                0..n.div_ceil(NR),
-                n,
-                k,
-                a,
-                ARows::Strided(lda),
-                p,
-                c,
-                ldc,
-            )
-        };
-        true
-    }
+    let avx2 = vmath::has_avx2_fma();
     #[cfg(not(target_arch = "x86_64"))]
-    {
-        let _ = (m, n, k, a, lda, b, ldb, c, ldc);
-        false
+    let avx2 = false;
+    if which == ForcedKernel::Avx2 && !avx2 {
+        return false;
     }
-}
-
-/// [`kernel`] on the portable micro-kernel whatever the CPU (for tests).
-#[allow(clippy::too_many_arguments)]
-pub fn gemm_portable(
-    m: usize,
-    n: usize,
-    k: usize,
-    a: &[f32],
-    lda: usize,
-    b: &[f32],
-    ldb: usize,
-    c: &mut [f32],
-    ldc: usize,
-) {
     if m == 0 || n == 0 || k == 0 {
-        return;
+        return true;
     }
     let stride = k * NR;
     let mut buf = vec![0f32; n.div_ceil(NR) * stride];
@@ -443,17 +411,17 @@ pub fn gemm_portable(
         data: &buf,
         panel_stride: stride,
     };
-    kernel_body::<0>(
-        m,
-        0..n.div_ceil(NR),
-        n,
-        k,
-        a,
-        ARows::Strided(lda),
-        p,
-        c,
-        ldc,
-    );
+    let (pans, rows) = (0..n.div_ceil(NR), ARows::Strided(lda));
+    match which {
+        ForcedKernel::Portable => kernel_body::<0>(m, pans, n, k, a, rows, p, c, ldc),
+        // SAFETY: the CPU has AVX2 and FMA (checked above); the shapes are consistent by
+        // construction.
+        #[cfg(target_arch = "x86_64")]
+        ForcedKernel::Avx2 => unsafe { kernel_avx2(m, pans, n, k, a, rows, p, c, ldc) },
+        #[cfg(not(target_arch = "x86_64"))]
+        ForcedKernel::Avx2 => unreachable!("no AVX2 off x86_64 (returned above)"),
+    }
+    true
 }
 
 #[cfg(target_arch = "x86_64")]

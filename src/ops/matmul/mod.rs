@@ -137,7 +137,18 @@ pub fn gemm_serial_portable(
     c: &mut [f32],
     ldc: usize,
 ) {
-    gemm::gemm_portable(m, n, k, a, lda, b, ldb, c, ldc);
+    gemm::gemm_forced(
+        gemm::ForcedKernel::Portable,
+        m,
+        n,
+        k,
+        a,
+        lda,
+        b,
+        ldb,
+        c,
+        ldc,
+    );
 }
 
 /// `C += A·B` on the AVX2 micro-kernel even where the CPU has AVX-512 (for tests comparing the
@@ -154,5 +165,5 @@ pub fn gemm_serial_avx2_only(
     c: &mut [f32],
     ldc: usize,
 ) -> bool {
-    gemm::gemm_avx2_only(m, n, k, a, lda, b, ldb, c, ldc)
+    gemm::gemm_forced(gemm::ForcedKernel::Avx2, m, n, k, a, lda, b, ldb, c, ldc)
 }
