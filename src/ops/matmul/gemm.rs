@@ -14,7 +14,8 @@
 //!   registers (two B loads and twelve broadcasts per 24 FMAs); a lone last strip takes a 6 × 32
 //!   tile and the ragged panel edges the AVX2 one. On a 2-core Intel AVX-512 host a 1374 × 1024 ×
 //!   4096 product went from ~70 (6 × 32) to ~96 GFLOP/s on one thread, ~104 to ~157 on two
-//!   (MKL's sgemm there: 111 and 210).
+//!   (MKL's sgemm there: 111 and 210), timed by a one-off scratch program, not a committed
+//!   benchmark; `contactgen profile bench model --backend cpu` shows the models' linears.
 //! - [`gemm`] packs B once and splits C over the thread pool by row blocks, or by column panels
 //!   when C has too few rows to share out.
 
