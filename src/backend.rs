@@ -109,6 +109,16 @@ pub trait Backend {
     fn upload(&self, shape: &[usize], data: &[f32]) -> Result<Self::Tensor>;
     /// Upload a weight tensor, keeping f16 as f16 where the backend can read it.
     fn upload_weight(&self, shape: &[usize], data: HostData<'_>) -> Result<Self::Tensor>;
+    /// [`Backend::upload_weight`] of a tensor the caller gives up: the CPU backend keeps an f32
+    /// vector as it is instead of copying it (so a model built from owned host weights does not
+    /// hold them twice); other backends upload and drop it.
+    fn upload_weight_owned(
+        &self,
+        shape: &[usize],
+        data: crate::weights::HostTensor,
+    ) -> Result<Self::Tensor> {
+        self.upload_weight(shape, data.as_host_data())
+    }
     fn zeros(&self, shape: &[usize]) -> Result<Self::Tensor>;
     /// Read a tensor back as f32 (flushes pending work).
     fn download(&self, t: &Self::Tensor) -> Result<Vec<f32>>;

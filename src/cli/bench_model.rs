@@ -9,9 +9,12 @@ use crate::flow::rng::Rng;
 use crate::flow::SamplerParams;
 use crate::guidance::{GuidanceKind, GuidanceParams};
 use crate::models::dinov2::{Dinov2, Dinov2Config, Dinov2Weights};
-use crate::models::random::{full_flow_json, random_checkpoint, random_checkpoint_with, vae_json};
+use crate::models::random::{
+    full_flow_json, random_checkpoint, random_checkpoint_with, vae_json, write_random_checkpoint,
+};
 use crate::models::{Decoder, FlowModel};
 use crate::pipeline::{ReconstructOptions, Reconstructor};
+use crate::weights::Checkpoint;
 use crate::Result;
 use serde_json::json;
 use std::time::Instant;
@@ -35,6 +38,31 @@ pub fn peak_rss_mib() -> Option<f64> {
     let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
     let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
     Some(kb / 1024.0)
+}
+
+/// Reset the process's peak resident set (`VmHWM`) to the current one (writes 5 to
+/// /proc/self/clear_refs; a no-op where that is refused). The rows call it after writing their
+/// random checkpoint to disk, so that a row's peak is that of loading the file and running the
+/// model, as a user's run with a real checkpoint, not that of generating the random weights.
+pub fn reset_peak_rss() {
+    let _ = std::fs::write("/proc/self/clear_refs", "5");
+}
+
+/// A scratch folder for the rows' random checkpoints, removed when dropped.
+struct ScratchDir(std::path::PathBuf);
+
+impl ScratchDir {
+    fn new() -> Result<Self> {
+        let d = std::env::temp_dir().join(format!("contactgen-bench-{}", std::process::id()));
+        std::fs::create_dir_all(&d).map_err(|e| crate::Error::io(&d, e))?;
+        Ok(ScratchDir(d))
+    }
+}
+
+impl Drop for ScratchDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
 }
 
 /// A result row: what ran, seconds, the backend's peak device memory and the process's peak RSS.
@@ -174,10 +202,17 @@ fn bench_model<B: Backend>(
         if let Some(n) = opts.blocks {
             flow_cfg["args"]["num_blocks"] = json!(n);
         }
-        let ck = random_checkpoint(&flow_cfg, 1, "random_ss_flow_L")?;
+        // written to disk and loaded as a user's checkpoint is (memory-mapped, each tensor's
+        // pages released once on the backend)
+        let scratch = ScratchDir::new()?;
+        let path = scratch.0.join("random_ss_flow_L");
+        write_random_checkpoint(&path, &flow_cfg, 1)?;
         be.reset_peak_memory();
+        reset_peak_rss();
+        let ck = Checkpoint::open(&path)?;
         let m = FlowModel::load(be, &ck)?;
         drop(ck);
+        drop(scratch);
         let n = m.expected_cond_len().unwrap_or(1374);
         let cond = if amodal {
             amodal_random_cond(2)
@@ -223,9 +258,15 @@ fn bench_model<B: Backend>(
         }
     }
     if !skip.iter().any(|s| s == "decoder") {
-        let ck = random_checkpoint(&vae_json(true, &[512, 128, 32]), 4, "random_ss_dec")?;
+        let scratch = ScratchDir::new()?;
+        let path = scratch.0.join("random_ss_dec");
+        write_random_checkpoint(&path, &vae_json(true, &[512, 128, 32]), 4)?;
         be.reset_peak_memory();
+        reset_peak_rss();
+        let ck = Checkpoint::open(&path)?;
         let d = Decoder::load(be, &ck)?;
+        drop(ck);
+        drop(scratch);
         let z = be.upload(&[1, 8, 16, 16, 16], &Rng::new(5).normals(8 * 4096))?;
         be.download(&z)?;
         let t0 = Instant::now();
@@ -240,10 +281,14 @@ fn bench_model<B: Backend>(
         if let Some(n) = opts.blocks {
             cfg.depth = n;
         }
-        let w = Dinov2Weights::random(cfg, 6);
+        let scratch = ScratchDir::new()?;
+        let stem = scratch.0.join("random_dinov2");
+        Dinov2Weights::random(cfg, 6).save_hub(&stem)?;
         be.reset_peak_memory();
-        let m = Dinov2::load(be, &w)?;
-        drop(w);
+        reset_peak_rss();
+        let w = Dinov2Weights::open(&stem.with_extension("safetensors"))?;
+        let m = Dinov2::load_owned(be, w)?;
+        drop(scratch);
         let img = Rng::new(7).normals(3 * 518 * 518);
         let t0 = Instant::now();
         let c = m.condition(be, &img, 518)?;

@@ -324,11 +324,13 @@ pub fn run(argv: &[String]) -> Result<i32> {
     crate::gpu::profiler::set_stage("condition");
     let mut rec = crate::with_backend!(backend.kind, |be| {
         let t_enc = std::time::Instant::now();
-        let (cond, cond_shape) = match &source {
-            Source::Tokens(c, s) => (c.clone(), s.clone()),
+        // the weights are consumed: the CPU backend keeps their f32 vectors without a copy,
+        // and they are freed before the flow model loads
+        let (cond, cond_shape) = match source {
+            Source::Tokens(c, s) => (c, s),
             Source::Image(inputs, w) => {
-                let dino = Dinov2::load(be, w)?;
-                image_condition(be, &dino, inputs)?
+                let dino = Dinov2::load_owned(be, *w)?;
+                image_condition(be, &dino, &inputs)?
             }
         };
         let enc_secs = t_enc.elapsed().as_secs_f64();

@@ -168,6 +168,7 @@ impl Dinov2Weights {
                 for n in st.names() {
                     let v = st.tensor(n)?;
                     tensors.insert(n.to_string(), (v.shape.to_vec(), v.to_host()));
+                    st.release(n);
                 }
             }
             _ => {
@@ -423,6 +424,63 @@ impl Dinov2Weights {
         let (s, h) = &self.tensors[k];
         (s, h.as_host_data())
     }
+
+    /// Move tensor `k` out ([`Dinov2Weights::check`] ran when the weights were made, so it is
+    /// there unless it was taken already).
+    fn take(&mut self, k: &str) -> Result<(Vec<usize>, HostTensor)> {
+        self.tensors.remove(k).ok_or_else(|| {
+            Error::format(
+                &self.source,
+                format!("no tensor {k:?} (or it was taken twice)"),
+            )
+        })
+    }
+}
+
+/// Where [`Dinov2::load_from`] takes its tensors: borrowed weights are copied, owned ones are
+/// moved out one by one.
+enum WeightSource<'a> {
+    Borrowed(&'a Dinov2Weights),
+    Owned(Dinov2Weights),
+}
+
+impl WeightSource<'_> {
+    fn config(&self) -> &Dinov2Config {
+        match self {
+            WeightSource::Borrowed(w) => &w.config,
+            WeightSource::Owned(w) => &w.config,
+        }
+    }
+
+    /// Tensor `k` on the backend (its file shape, or `shape` when given).
+    fn upload<B: Backend>(
+        &mut self,
+        be: &B,
+        k: &str,
+        shape: Option<&[usize]>,
+    ) -> Result<B::Tensor> {
+        match self {
+            WeightSource::Borrowed(w) => {
+                let (s, d) = w.host(k);
+                be.upload_weight(shape.unwrap_or(s), d)
+            }
+            WeightSource::Owned(w) => {
+                let (s, h) = w.take(k)?;
+                be.upload_weight_owned(shape.unwrap_or(&s), h)
+            }
+        }
+    }
+
+    /// Tensor `k` as host f32 (taken out of owned weights).
+    fn host_f32(&mut self, k: &str) -> Result<Vec<f32>> {
+        Ok(match self {
+            WeightSource::Borrowed(w) => w.host(k).1.to_f32(),
+            WeightSource::Owned(w) => match w.take(k)?.1 {
+                HostTensor::F32(v) => v,
+                h => h.as_host_data().to_f32(),
+            },
+        })
+    }
 }
 
 struct Dinov2Block<B: Backend> {
@@ -463,27 +521,36 @@ pub struct Dinov2<B: Backend> {
 }
 
 impl<B: Backend> Dinov2<B> {
+    /// Upload the weights, which stay with the caller.
     pub fn load(be: &B, w: &Dinov2Weights) -> Result<Self> {
-        let up = |k: &str| -> Result<B::Tensor> {
-            let (s, d) = w.host(k);
-            be.upload_weight(s, d)
-        };
-        let c = w.config.embed_dim;
-        let p = w.config.patch_size;
-        let (_, pw) = w.host("patch_embed.proj.weight");
-        let patch_w = be.upload_weight(&[c, 3 * p * p], pw)?;
-        let pos = w.host("pos_embed").1.to_f32();
-        let cls = w.host("cls_token").1.to_f32();
+        Self::load_from(be, &mut WeightSource::Borrowed(w))
+    }
+
+    /// Upload the weights, consuming them: each host tensor is dropped as soon as it is on the
+    /// backend (the CPU backend keeps f32 vectors without a copy), so loading never holds the
+    /// weights twice.
+    pub fn load_owned(be: &B, w: Dinov2Weights) -> Result<Self> {
+        Self::load_from(be, &mut WeightSource::Owned(w))
+    }
+
+    fn load_from(be: &B, w: &mut WeightSource<'_>) -> Result<Self> {
+        let config = w.config().clone();
+        let c = config.embed_dim;
+        let p = config.patch_size;
+        let patch_w = w.upload(be, "patch_embed.proj.weight", Some(&[c, 3 * p * p]))?;
+        let patch_b = w.upload(be, "patch_embed.proj.bias", None)?;
+        let pos = w.host_f32("pos_embed")?;
+        let cls = w.host_f32("cls_token")?;
+        let registers = w.host_f32("register_tokens")?;
+        let mut up = |k: &str| -> Result<B::Tensor> { w.upload(be, k, None) };
         let cls_pos0: Vec<f32> = cls.iter().zip(&pos[..c]).map(|(a, b)| a + b).collect();
-        let g2 = w.config.grid() * w.config.grid();
+        let g2 = config.grid() * config.grid();
         let pos_patches = be.upload(&[g2, c], &pos[c..])?;
         let mut blocks = Vec::new();
-        for i in 0..w.config.depth {
-            let b = |k: &str| up(&format!("blocks.{i}.{k}"));
-            let gamma = |k: &str| -> Result<B::Tensor> {
-                let t = b(k)?;
-                be.reshape(&t, &[1, c])
-            };
+        for i in 0..config.depth {
+            let mut b = |k: &str| up(&format!("blocks.{i}.{k}"));
+            let ls1 = b("ls1.gamma")?;
+            let ls2 = b("ls2.gamma")?;
             blocks.push(Dinov2Block {
                 n1w: b("norm1.weight")?,
                 n1b: b("norm1.bias")?,
@@ -491,22 +558,22 @@ impl<B: Backend> Dinov2<B> {
                 qkv_b: b("attn.qkv.bias")?,
                 proj_w: b("attn.proj.weight")?,
                 proj_b: b("attn.proj.bias")?,
-                ls1: gamma("ls1.gamma")?,
+                ls1: be.reshape(&ls1, &[1, c])?,
                 n2w: b("norm2.weight")?,
                 n2b: b("norm2.bias")?,
                 fc1_w: b("mlp.fc1.weight")?,
                 fc1_b: b("mlp.fc1.bias")?,
                 fc2_w: b("mlp.fc2.weight")?,
                 fc2_b: b("mlp.fc2.bias")?,
-                ls2: gamma("ls2.gamma")?,
+                ls2: be.reshape(&ls2, &[1, c])?,
             });
         }
         Ok(Dinov2 {
-            cfg: w.config.clone(),
+            cfg: config,
             patch_w,
-            patch_b: up("patch_embed.proj.bias")?,
+            patch_b,
             cls_pos0,
-            registers: w.host("register_tokens").1.to_f32(),
+            registers,
             pos_patches,
             blocks,
         })

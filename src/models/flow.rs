@@ -84,7 +84,9 @@ impl<B: Backend> Linear<B> {
 pub(crate) fn load_tensor<B: Backend>(be: &B, ck: &Checkpoint, key: &str) -> Result<B::Tensor> {
     let view = ck.get(key)?;
     let host = view.to_host();
-    be.upload_weight(view.shape, host.as_host_data())
+    let t = be.upload_weight(view.shape, host.as_host_data())?;
+    ck.release(key);
+    Ok(t)
 }
 
 /// A cross-attention (`to_q`, `to_kv`, `to_out`, no q/k norm).

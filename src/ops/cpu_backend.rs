@@ -216,6 +216,28 @@ impl Backend for CpuBackend {
         })
     }
 
+    fn upload_weight_owned(
+        &self,
+        shape: &[usize],
+        data: crate::weights::HostTensor,
+    ) -> Result<CpuTensor> {
+        let crate::weights::HostTensor::F32(v) = data else {
+            return self.upload_weight(shape, data.as_host_data());
+        };
+        let n: usize = shape.iter().product();
+        if n != v.len() {
+            return Err(Error::shape(
+                "upload_weight_owned",
+                format!("shape {shape:?} holds {n} elements, data has {}", v.len()),
+            ));
+        }
+        Ok(CpuTensor {
+            shape: shape.to_vec(),
+            data: Arc::new(v),
+            stored: crate::backend::DType::F32,
+        })
+    }
+
     fn zeros(&self, shape: &[usize]) -> Result<CpuTensor> {
         Ok(tensor(shape.to_vec(), vec![0.0; shape.iter().product()]))
     }

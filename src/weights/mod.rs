@@ -66,6 +66,11 @@ impl Checkpoint {
         self.st.tensor(key)
     }
 
+    /// See [`SafeTensors::release`]: the tensor's mapped pages leave the resident set.
+    pub fn release(&self, key: &str) {
+        self.st.release(key)
+    }
+
     /// Elements over all tensors in the file (learnable parameters plus buffers such as the
     /// flow model's `pos_emb`).
     pub fn param_count(&self) -> usize {

@@ -67,11 +67,27 @@ pub fn read_pth(path: &Path) -> Result<Vec<PthTensor>> {
     // SAFETY: the map is read-only and only lives for this call; a file truncated by another
     // process meanwhile is the usual mmap caveat, as for the safetensors reader.
     let map = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| Error::io(path, e))?;
-    read_pth_bytes(&map).map_err(|m| Error::format(path, m))
+    // After each tensor is copied out, the mapped pages leave the resident set (see
+    // `SafeTensors::release`), so reading peaks at the copies plus about one tensor rather
+    // than at the copies plus the whole file.
+    let mut release = || {
+        // SAFETY: read-only file-backed mapping: DONTNEED only discards clean pages, which are
+        // re-read from the file if touched again.
+        let _ = unsafe { map.unchecked_advise(memmap2::UncheckedAdvice::DontNeed) };
+    };
+    read_pth_bytes_with(&map, &mut release).map_err(|m| Error::format(path, m))
 }
 
 /// [`read_pth`] on the bytes of a file; the error is a message without the file name.
 pub fn read_pth_bytes(bytes: &[u8]) -> std::result::Result<Vec<PthTensor>, String> {
+    read_pth_bytes_with(bytes, &mut || {})
+}
+
+/// [`read_pth_bytes`], calling `after_each` once each tensor has been copied out.
+fn read_pth_bytes_with(
+    bytes: &[u8],
+    after_each: &mut dyn FnMut(),
+) -> std::result::Result<Vec<PthTensor>, String> {
     if bytes.len() >= 2 && bytes[0] == 0x80 && bytes[1] <= 5 {
         return Err(
             "legacy (pre-1.6, non-zip) torch serialization is not supported; re-save it \
@@ -130,6 +146,7 @@ pub fn read_pth_bytes(bytes: &[u8]) -> std::result::Result<Vec<PthTensor>, Strin
             ));
         };
         let data = materialise(&zip, prefix, &name, &t)?;
+        after_each();
         out.push(PthTensor {
             name,
             shape: t.shape.clone(),

@@ -296,6 +296,31 @@ impl SafeTensors {
         })
     }
 
+    /// Drop the mapped pages of tensor `name` from the resident set (`MADV_DONTNEED` on the
+    /// read-only file mapping: the kernel discards them and reads them from the file again if
+    /// they are touched later, so views stay valid). The loaders call it once a tensor has been
+    /// copied into the backend, so that loading peaks at the backend's copy plus about one
+    /// tensor instead of the copy plus the whole mapped file. No-op for owned bytes, an unknown
+    /// name or a system that refuses the advice (it is only a hint).
+    pub fn release(&self, name: &str) {
+        let (Storage::Mmap(m), Some(&i)) = (&self.data, self.index.get(name)) else {
+            return;
+        };
+        let e = &self.entries[i];
+        if e.end > e.begin {
+            // SAFETY: the mapping is a read-only, file-backed (shared) one, for which DONTNEED
+            // only discards clean pages that are re-read from the file on the next access; no
+            // data can be lost and no reference is invalidated.
+            let _ = unsafe {
+                m.unchecked_advise_range(
+                    memmap2::UncheckedAdvice::DontNeed,
+                    e.begin,
+                    e.end - e.begin,
+                )
+            };
+        }
+    }
+
     /// The raw little-endian bytes, dtype spelling and shape of any tensor.
     pub fn raw(&self, name: &str) -> Result<(&str, &[usize], &[u8])> {
         let e = self.entry(name)?;
