@@ -77,6 +77,19 @@ fn linear_large_multithreaded_matches_naive_rows() {
 }
 
 #[test]
+fn linear_threaded_ragged_every_row_matches_naive() {
+    // the threaded path with ragged row strips and panels: on AVX2 hosts C is done in column
+    // chunks of 16 panels whose A rows are read in place (403 columns: 25 panels + 3)
+    let (rows, inp, out) = (301, 300, 403);
+    let x = rand_vec(6, rows * inp);
+    let w = rand_vec(7, out * inp);
+    let b = rand_vec(8, out);
+    let y = matmul::linear(&x, rows, inp, &w, out, Some(&b));
+    let e = max_rel(&y, &naive_linear(&x, rows, inp, &w, out, Some(&b)));
+    assert!(e < 1e-5, "linear {rows}x{inp}x{out}: error {e:e}");
+}
+
+#[test]
 fn linear_backward_matches_finite_differences() {
     let (rows, inp, out) = (7, 13, 5);
     let cpu = CpuBackend;

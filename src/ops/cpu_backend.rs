@@ -451,6 +451,22 @@ impl Backend for CpuBackend {
         Ok(tensor(shape, y))
     }
 
+    fn linear_act(
+        &self,
+        x: &CpuTensor,
+        w: &CpuTensor,
+        b: Option<&CpuTensor>,
+        act: Act,
+    ) -> Result<CpuTensor> {
+        let y = self.linear(x, w, b)?;
+        let _op = OpTimer::start("act");
+        let CpuTensor { shape, data, .. } = y;
+        // the GEMM's fresh output is not shared: activate it in place (no copy)
+        let mut v = Arc::try_unwrap(data).unwrap_or_else(|a| a.to_vec());
+        elementwise::act_inplace(act, &mut v);
+        Ok(tensor(shape, v))
+    }
+
     fn linear_backward(&self, dy: &CpuTensor, w: &CpuTensor) -> Result<CpuTensor> {
         let mut _op = OpTimer::start("linear_backward");
         let (rows, out) = rows_last("linear_backward", "dy", &dy.shape)?;

@@ -17,11 +17,14 @@
 use super::super::matmul::gemm::{gemm_packed_rows, pack_b, Packed, KC, NR};
 use super::super::par_chunks_mut;
 
-/// Output rows per parallel block (a multiple of the GEMM's 6-row tile).
+/// Output rows per parallel block, at most (a multiple of the GEMM's 6-row tile); see
+/// [`block_rows`].
 const ROWS: usize = 480;
-/// Output channels per column group (a multiple of the GEMM panel width): a block's C rows ×
-/// NC stay in L2 while the group's weights stream by.
-const NC: usize = 128;
+/// Output channels per column group (a multiple of the GEMM panel width). Each group repacks
+/// (or re-reads) the block's A rows, so wider groups amortise that better; the C tile of a
+/// micro-kernel call is small against its FLOPs, so C need not stay in L2. 128 → 512 took the
+/// 512 → 512 channel 16³ convolution from ~118 to ~140 GFLOP/s (2-core AMD EPYC).
+const NC: usize = 512;
 const _: () = assert!(NC.is_multiple_of(NR) && ROWS.is_multiple_of(6));
 
 /// The weights of one call as packed GEMM operands: group `g = kd·3 + kh`, K-chunk `q` (rows
@@ -89,6 +92,15 @@ impl PackedWeights {
     }
 }
 
+/// Output rows per parallel block: about [`ROWS`], in a multiple of the thread count of
+/// blocks of equal size (a multiple of 6), so that no worker is left with one block more than
+/// the others (at 16³ = 4096 voxels, 480-row blocks gave 9 blocks to 2 workers).
+fn block_rows(vol: usize) -> usize {
+    let t = super::super::num_threads().max(1);
+    let blocks = vol.div_ceil(ROWS * t).max(1) * t;
+    vol.div_ceil(blocks).div_ceil(6).max(1) * 6
+}
+
 /// `x [Ci, D, H, W]` (one batch item) → `xp [(D+2)(H+2)(W+2), Ci]`, zero border.
 fn pad_channels_last(x: &[f32], ci: usize, d: usize, h: usize, w: usize) -> Vec<f32> {
     let (hp, wp) = (h + 2, w + 2);
@@ -137,12 +149,13 @@ pub fn conv3d_k3p1(
             (z * plane + yy * wp + xx) * ci
         })
         .collect();
+    let rows_per = block_rows(vol);
     let mut y = vec![0f32; bsz * co * vol];
     for bi in 0..bsz {
         let xp = pad_channels_last(&x[bi * ci * vol..(bi + 1) * ci * vol], ci, d, h, w);
         let mut c = vec![0f32; vol * co];
-        par_chunks_mut(&mut c, ROWS * co, vol * co * 54 * ci, |blk, cb| {
-            let r0 = blk * ROWS;
+        par_chunks_mut(&mut c, rows_per * co, vol * co * 54 * ci, |blk, cb| {
+            let r0 = blk * rows_per;
             let rows = cb.len() / co;
             let offs = &offsets[r0..r0 + rows];
             // column groups of NC channels: the weights of one group stream once per block

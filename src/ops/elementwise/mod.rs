@@ -97,7 +97,15 @@ pub fn act_derivative(act: Act, x: f32) -> f32 {
 /// [`act_value`], the exact reference), split over the thread pool.
 pub fn act(act: Act, x: &[f32]) -> Vec<f32> {
     let mut y = x.to_vec();
-    par_chunks_mut(&mut y, PAR_CHUNK, x.len() * 16, |i, c| match act {
+    act_inplace(act, &mut y);
+    y
+}
+
+/// [`act`] in place: `y ← act(y)` (the CPU backend's fused `linear_act` runs it on the GEMM's
+/// output instead of copying it).
+pub fn act_inplace(act: Act, y: &mut [f32]) {
+    let n = y.len();
+    par_chunks_mut(y, PAR_CHUNK, n * 16, |_, c| match act {
         Act::Silu => vmath::map_inplace(c, |v| v * vmath::sigmoid(v)),
         Act::Sigmoid => vmath::map_inplace(c, vmath::sigmoid),
         Act::GeluTanh => vmath::map_inplace(c, |v| {
@@ -105,16 +113,20 @@ pub fn act(act: Act, x: &[f32]) -> Vec<f32> {
             0.5 * v * (1.0 + vmath::tanh(u))
         }),
         Act::GeluErf => {
+            // the far negative tail, Φ(x) < 2e-8, from the exact f64 form: found before the
+            // vectorised map overwrites the inputs (rare, so kept as a short list)
+            let tail: Vec<(usize, f32)> = c
+                .iter()
+                .enumerate()
+                .filter(|(_, &v)| v < vmath::GELU_ERF_TAIL)
+                .map(|(j, &v)| (j, v))
+                .collect();
             vmath::map_inplace(c, vmath::gelu_erf);
-            // the far negative tail, Φ(x) < 2e-8, from the exact f64 form
-            for (y, &v) in c.iter_mut().zip(&x[i * PAR_CHUNK..]) {
-                if v < vmath::GELU_ERF_TAIL {
-                    *y = act_value(Act::GeluErf, v);
-                }
+            for (j, v) in tail {
+                c[j] = act_value(Act::GeluErf, v);
             }
         }
     });
-    y
 }
 
 /// Elements per parallel chunk of the elementwise ops.

@@ -28,6 +28,13 @@ pub const MR: usize = 6;
 pub const NR: usize = 16;
 /// Depth of one packed K-block.
 pub const KC: usize = 256;
+/// On the AVX2 path, calls over at most this many panels read A in place instead of packing
+/// it ([`direct_block`]). Packing costs about 1.7 cycles per element (scalar strided stores),
+/// i.e. about 1.4 panels' worth of FMAs, so with few panels it is not amortised. Measured on a
+/// 2-core AMD EPYC (conv3d K3P1, same binary, interleaved runs): 128 → 128 channels at 32³
+/// (8 panels) ~120 → ~135 GFLOP/s, 32 → 32 at 64³ (2 panels) ~63 → ~82, 512 → 512 at 16³
+/// (32 panels) the same within noise, so packing stays beyond 16 panels.
+const DIRECT_PANELS: usize = 16;
 /// Rows of A per L2 block (a multiple of [`MR`]).
 pub const MC: usize = 120;
 
@@ -308,30 +315,48 @@ pub fn gemm(
         };
     let cp = CPtr(c.as_mut_ptr());
     let clen = c.len();
+    let chunk = column_chunk();
     jobs.into_par_iter().for_each(|(rows, pans)| {
         // SAFETY: this job's elements (rows × columns of its panels) are disjoint from every
         // other job's, within the `clen` elements of C.
         let c = unsafe { std::slice::from_raw_parts_mut(cp.get(), clen) };
-        for q in 0..kblocks {
-            let k0 = q * KC;
-            let kc = KC.min(k - k0);
-            let p = Packed {
-                data: &packed[q * panels * stride..(q + 1) * panels * stride],
-                panel_stride: stride,
-            };
-            kernel(
-                rows.len(),
-                pans.clone(),
-                n,
-                kc,
-                &a[rows.start * lda + k0..],
-                ARows::Strided(lda),
-                p,
-                &mut c[rows.start * ldc..],
-                ldc,
-            );
+        // column chunks outermost: the job's C rows × chunk stay in cache over all K-blocks
+        for p0 in pans.clone().step_by(chunk) {
+            let cols = p0..(p0 + chunk).min(pans.end);
+            for q in 0..kblocks {
+                let k0 = q * KC;
+                let kc = KC.min(k - k0);
+                let p = Packed {
+                    data: &packed[q * panels * stride..(q + 1) * panels * stride],
+                    panel_stride: stride,
+                };
+                kernel(
+                    rows.len(),
+                    cols.clone(),
+                    n,
+                    kc,
+                    &a[rows.start * lda + k0..],
+                    ARows::Strided(lda),
+                    p,
+                    &mut c[rows.start * ldc..],
+                    ldc,
+                );
+            }
         }
     });
+}
+
+/// Panels per column chunk of [`gemm`]'s jobs: on the AVX2 path [`DIRECT_PANELS`], so that a
+/// chunk reads A in place (nothing to pack per chunk) and the job's C band × chunk stays in
+/// cache across K-blocks; the AVX-512 path packs A, so it keeps the whole width per K-block.
+fn column_chunk() -> usize {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if !vmath::has_avx512f() && vmath::has_avx2_fma() {
+            return DIRECT_PANELS;
+        }
+    }
+    usize::MAX
 }
 
 /// `C += A·B` for rows `0..m` and the panels in `pans` (`n` = B's full width, for the last
@@ -503,6 +528,24 @@ fn kernel_blocks<const SIMD: u8>(
     let step = if SIMD == 2 { 2 } else { 1 };
     for i0b in (0..m).step_by(MC) {
         let mc = MC.min(m - i0b);
+        if SIMD == 1 && pans.len() <= DIRECT_PANELS {
+            // AVX2 over few panels: the micro-kernel broadcasts A straight from its rows
+            direct_block(
+                i0b,
+                mc,
+                m,
+                pans.clone(),
+                n,
+                kc,
+                a,
+                arows,
+                b,
+                c,
+                ldc,
+                &mut tmp,
+            );
+            continue;
+        }
         // pack the block's rows: strip s, depth p, row r at (s·kc + p)·MR + r
         for (s, strip) in apack[..mc.div_ceil(MR) * MR * kc]
             .chunks_exact_mut(MR * kc)
@@ -606,6 +649,59 @@ fn kernel_blocks<const SIMD: u8>(
     }
 }
 
+/// One `mc`-row block of [`kernel_blocks`] on the AVX2 path, A read in place: for each panel,
+/// each strip of [`MR`] rows takes [`micro_avx2_rows`] on the rows' own addresses (a ragged last
+/// strip repeats its last row and keeps only its real rows, through `tmp`).
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn direct_block(
+    i0b: usize,
+    mc: usize,
+    m: usize,
+    pans: std::ops::Range<usize>,
+    n: usize,
+    kc: usize,
+    a: &[f32],
+    arows: ARows<'_>,
+    b: Packed<'_>,
+    c: &mut [f32],
+    ldc: usize,
+    tmp: &mut [[f32; NR]; MR],
+) {
+    for pj in pans {
+        let j0 = pj * NR;
+        let nr = NR.min(n - j0);
+        let panel = &b.data[pj * b.panel_stride..pj * b.panel_stride + kc * NR];
+        for i0 in (i0b..i0b + mc).step_by(MR) {
+            let mr = MR.min(m - i0);
+            let mut rows = [std::ptr::null::<f32>(); MR];
+            for (r, p) in rows.iter_mut().enumerate() {
+                // in bounds: `kernel` asserted every row's kc values lie inside `a`
+                *p = a[arows.at((i0 + r).min(m - 1))..].as_ptr();
+            }
+            let cblk = &mut c[i0 * ldc + j0..];
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: only reached on the AVX2 + FMA path (SIMD == 1); each row pointer has kc
+            // values after it and the panel kc·NR (asserted in `kernel`); C's tile is written
+            // directly only when it is whole (MR rows × NR inside C), else through `tmp`.
+            unsafe {
+                if mr == MR && nr == NR {
+                    micro_avx2_rows(kc, rows, panel.as_ptr(), cblk.as_mut_ptr(), ldc);
+                    continue;
+                }
+                *tmp = [[0f32; NR]; MR];
+                micro_avx2_rows(kc, rows, panel.as_ptr(), tmp.as_mut_ptr().cast(), NR);
+            }
+            for r in 0..mr {
+                let crow = &mut cblk[r * ldc..r * ldc + nr];
+                for (x, &t) in crow.iter_mut().zip(&tmp[r][..nr]) {
+                    *x += t;
+                }
+            }
+        }
+    }
+}
+
 /// `acc[r][j] += Σ_p ap[p·MR + r]·panel[p·NR + j]` (portable; `ap` a packed A strip).
 #[inline(always)]
 fn micro_generic(kc: usize, ap: &[f32], panel: &[f32], acc: &mut [[f32; NR]; MR]) {
@@ -636,6 +732,41 @@ unsafe fn micro_avx2(kc: usize, ap: *const f32, panel: *const f32, c: *mut f32, 
         let a0 = ap.add(p * MR);
         for r in 0..MR {
             let a = _mm256_broadcast_ss(&*a0.add(r));
+            acc[2 * r] = _mm256_fmadd_ps(a, b0, acc[2 * r]);
+            acc[2 * r + 1] = _mm256_fmadd_ps(a, b1, acc[2 * r + 1]);
+        }
+    }
+    for r in 0..MR {
+        let cr = c.add(r * ldc);
+        _mm256_storeu_ps(cr, _mm256_add_ps(_mm256_loadu_ps(cr), acc[2 * r]));
+        _mm256_storeu_ps(
+            cr.add(8),
+            _mm256_add_ps(_mm256_loadu_ps(cr.add(8)), acc[2 * r + 1]),
+        );
+    }
+}
+
+/// [`micro_avx2`] with A's six rows read in place (`rows[r]` = row r's first of kc values)
+/// instead of from a packed strip.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn micro_avx2_rows(
+    kc: usize,
+    rows: [*const f32; MR],
+    panel: *const f32,
+    c: *mut f32,
+    ldc: usize,
+) {
+    use std::arch::x86_64::*;
+    let mut acc = [_mm256_setzero_ps(); 12];
+    let mut bp = panel;
+    for p in 0..kc {
+        let b0 = _mm256_loadu_ps(bp);
+        let b1 = _mm256_loadu_ps(bp.add(8));
+        bp = bp.add(NR);
+        for r in 0..MR {
+            let a = _mm256_broadcast_ss(&*rows[r].add(p));
             acc[2 * r] = _mm256_fmadd_ps(a, b0, acc[2 * r]);
             acc[2 * r + 1] = _mm256_fmadd_ps(a, b1, acc[2 * r + 1]);
         }
