@@ -252,3 +252,76 @@ fn conv3d_implicit_gemm_blocks_match_direct_loop() {
         "adjoint: {lhs} vs {rhs}"
     );
 }
+
+/// Max |a − b| over max |b|.
+fn norm_err(a: &[f32], b: &[f32]) -> f32 {
+    let m = b.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-30);
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0f32, f32::max)
+        / m
+}
+
+#[test]
+fn winograd_k3p1_matches_direct_loop_on_ragged_sizes() {
+    // odd and even sizes (tiles past the end), channel counts off the 8-wide blocks and the
+    // 256-deep K chunks, batch 2, with and without bias
+    for (s, co, bias) in [
+        ([2, 5, 5, 3, 6], 7, true),
+        ([1, 70, 4, 5, 3], 19, false),
+        ([1, 9, 1, 2, 1], 3, true),
+        ([1, 300, 3, 2, 4], 11, true),
+    ] {
+        let x = rand_t(11, &s);
+        let w = rand_t(12, &[co, s[1], 3, 3, 3]);
+        let b = rand_t(13, &[co]);
+        let bo = bias.then_some(&b.data[..]);
+        let got = conv3d::winograd::conv3d_k3p1_winograd(
+            &x.data, s[0], s[1], s[2], s[3], s[4], &w.data, co, bo,
+        );
+        let want = naive(Conv3dKind::K3P1, &x.data, s, &w.data, co, bo);
+        let e = norm_err(&got, &want);
+        assert!(e < 2e-6, "winograd {s:?} → {co}: normalised error {e:e}");
+    }
+}
+
+#[test]
+fn winograd_is_what_the_backend_runs_for_wide_convs_and_its_backward_checks() {
+    // 64 → 64 channels: the backend takes the Winograd path (forward and backward w.r.t. x)
+    assert!(
+        conv3d::winograd::applies(64, 64) || std::env::var_os("CONTACTGEN_NO_WINOGRAD").is_some()
+    );
+    let cpu = CpuBackend;
+    let s = [1, 64, 4, 3, 5];
+    let x = rand_t(14, &s);
+    let w = rand_t(15, &[64, 64, 3, 3, 3]);
+    let b = rand_t(16, &[64]);
+    let y = cpu.conv3d(Conv3dKind::K3P1, &x, &w, Some(&b)).unwrap();
+    let want = naive(Conv3dKind::K3P1, &x.data, s, &w.data, 64, Some(&b.data));
+    let e = norm_err(&y.data, &want);
+    assert!(e < 2e-6, "backend 64 → 64: normalised error {e:e}");
+    // dx of Σ y·r is the transposed convolution of r: compare with the direct loop's adjoint
+    let r = rand_t(17, &[1, 64, 4, 3, 5]);
+    let dx = cpu
+        .conv3d_backward(Conv3dKind::K3P1, &r, &w, &[1, 64, 4, 3, 5])
+        .unwrap();
+    // ⟨dx, x⟩ = ⟨r, conv(x) without bias⟩ (adjointness), in f64
+    let y0 = naive(Conv3dKind::K3P1, &x.data, s, &w.data, 64, None);
+    let lhs: f64 = dx
+        .data
+        .iter()
+        .zip(x.data.iter())
+        .map(|(a, b)| *a as f64 * *b as f64)
+        .sum();
+    let rhs: f64 = r
+        .data
+        .iter()
+        .zip(&y0)
+        .map(|(a, b)| *a as f64 * *b as f64)
+        .sum();
+    assert!(
+        (lhs - rhs).abs() <= 1e-5 * rhs.abs().max(1.0),
+        "adjointness: ⟨dx, x⟩ {lhs} vs ⟨r, conv x⟩ {rhs}"
+    );
+}

@@ -7,6 +7,7 @@
 
 pub mod gpu;
 pub mod implicit;
+pub mod winograd;
 
 use super::matmul::{gemm_serial, transpose};
 use super::{par_chunks_mut, par_ranges};
@@ -121,6 +122,9 @@ pub fn conv3d(
     b: Option<&[f32]>,
 ) -> Vec<f32> {
     if kind == Conv3dKind::K3P1 {
+        if winograd::applies(ci, co) {
+            return winograd::conv3d_k3p1_winograd(x, bsz, ci, d, h, w_, w, co, b);
+        }
         return implicit::conv3d_k3p1(x, bsz, ci, d, h, w_, w, co, b);
     }
     let g = Geo::new(kind, ci, d, h, w_);
