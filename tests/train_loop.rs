@@ -249,6 +249,37 @@ fn amodal_flow_step_trains_the_image_encoder() {
 }
 
 #[test]
+fn flow_validation_reports_the_loss_with_and_without_the_condition() {
+    let d = tiny_vae_dir("train_amodal_val");
+    let v = flow_config(true, &d);
+    let cfg = TrainConfig::from_json(Kind::Flow, &v, Path::new("cfg.json")).unwrap();
+    let task = make_task(&cfg).unwrap();
+    let mut data = ShapesDataset {
+        resolution: 8,
+        image_size: 518,
+        amodal: true,
+    };
+    let batch = data.sample(&mut Rng::new(5), 2).unwrap();
+    let params = task.init_params(2).unwrap();
+    let m = task.validate(&CpuBackend, &params, &batch, 9).unwrap();
+    let get = |k: &str| {
+        m.iter()
+            .find(|(n, _)| n == k)
+            .unwrap_or_else(|| panic!("no {k} in {m:?}"))
+            .1
+    };
+    let (with, without) = (get("val_mse"), get("val_mse_uncond"));
+    assert!(with.is_finite() && with > 0.0 && without.is_finite() && without > 0.0);
+    // a random model's cross-attention reads the image tokens, so dropping them moves the loss
+    assert!(
+        with != without,
+        "the condition made no difference: {with} vs {without}"
+    );
+    // fixed noise: the same numbers again
+    assert_eq!(task.validate(&CpuBackend, &params, &batch, 9).unwrap(), m);
+}
+
+#[test]
 fn train_cli_writes_loadable_checkpoints() {
     let d = common::scratch_dir("train_cli");
     let vc = d.join("vae.json");

@@ -514,7 +514,9 @@ impl Task {
     /// - VAE: `val_iou` (decoded logits > 0 against the occupancy, over the whole batch) and
     ///   `val_dice` (`1 −` the soft dice loss) of the posterior mean (no sampling);
     /// - flow: `val_mse` (mean) and `val_mse_t<t>` per time of [`VAL_T_GRID`], with noise from
-    ///   `seed` and every condition kept.
+    ///   `seed` and every condition kept, and `val_mse_uncond`, the mean with the same noise and
+    ///   the condition dropped (zeros, as training's `p_uncond` drops it): the gap between the
+    ///   two is what the image tells the model.
     pub fn validate<B: Backend>(
         &self,
         be: &B,
@@ -568,6 +570,9 @@ impl Task {
                 let cc = flow.cfg.cond_channels;
                 let mut rng = Rng::new(seed);
                 let mut sums = vec![0f64; VAL_T_GRID.len()];
+                // the same noise and times with the condition dropped (zeros, as in training's
+                // p_uncond and the sampler's CFG): how much the image tells the model
+                let mut sums_uncond = 0f64;
                 for c0 in (0..b).step_by(VAL_CHUNK) {
                     let n = VAL_CHUNK.min(b - c0);
                     let x =
@@ -584,6 +589,7 @@ impl Task {
                     }
                     let n_tok = cond.len() / (n * cc);
                     let pc = flow.prepare_cond(be, &cond, &[n, n_tok, cc])?;
+                    let pc0 = flow.prepare_cond(be, &vec![0.0; cond.len()], &[n, n_tok, cc])?;
                     for (k, &t) in VAL_T_GRID.iter().enumerate() {
                         let (mut xt, mut target) = (Vec::new(), Vec::new());
                         for i in 0..n {
@@ -594,8 +600,11 @@ impl Task {
                             target.extend(v);
                         }
                         let ts = vec![(t * 1000.0) as f32; n];
-                        let o = flow.forward(be, &be.upload(&xs, &xt)?, &ts, &pc, &[], false)?;
+                        let xt = be.upload(&xs, &xt)?;
+                        let o = flow.forward(be, &xt, &ts, &pc, &[], false)?;
                         sums[k] += mse(&be.download(&o.v)?, &target).0 * n as f64;
+                        let o = flow.forward(be, &xt, &ts, &pc0, &[], false)?;
+                        sums_uncond += mse(&be.download(&o.v)?, &target).0 * n as f64;
                     }
                 }
                 let mut out: Vec<(String, f64)> = VAL_T_GRID
@@ -605,6 +614,8 @@ impl Task {
                     .collect();
                 let m = sums.iter().sum::<f64>() / (b * VAL_T_GRID.len()) as f64;
                 out.insert(0, ("val_mse".into(), m));
+                let mu = sums_uncond / (b * VAL_T_GRID.len()) as f64;
+                out.push(("val_mse_uncond".into(), mu));
                 Ok(out)
             }
         }
