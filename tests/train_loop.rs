@@ -219,9 +219,10 @@ fn optimiser_steps_reduce_the_flow_loss() {
     assert!(last < 0.9 * first, "flow loss {first} → {last}");
 }
 
-#[test]
-fn amodal_flow_step_trains_the_image_encoder() {
-    let d = tiny_vae_dir("train_amodal_step");
+/// A tiny Amodal3R flow task on a VAE of its own (`name` names the scratch folder) and a batch
+/// of `n` shapes drawn with `seed`.
+fn amodal_task_and_batch(name: &str, seed: u64, n: usize) -> (Task, contactgen::train::Batch) {
+    let d = tiny_vae_dir(name);
     let v = flow_config(true, &d);
     let cfg = TrainConfig::from_json(Kind::Flow, &v, Path::new("cfg.json")).unwrap();
     let task = make_task(&cfg).unwrap();
@@ -230,7 +231,12 @@ fn amodal_flow_step_trains_the_image_encoder() {
         image_size: 518,
         amodal: true,
     };
-    let batch = data.sample(&mut Rng::new(3), 1).unwrap();
+    (task, data.sample(&mut Rng::new(seed), n).unwrap())
+}
+
+#[test]
+fn amodal_flow_step_trains_the_image_encoder() {
+    let (task, batch) = amodal_task_and_batch("train_amodal_step", 3, 1);
     assert_eq!(batch.vis_ratio.len(), 1369);
     assert!(batch.vis_ratio.iter().any(|&r| r > 0.0) && batch.occ_ratio.iter().any(|&r| r > 0.0));
     let params = task.init_params(2).unwrap();
@@ -250,16 +256,7 @@ fn amodal_flow_step_trains_the_image_encoder() {
 
 #[test]
 fn flow_validation_reports_the_loss_with_and_without_the_condition() {
-    let d = tiny_vae_dir("train_amodal_val");
-    let v = flow_config(true, &d);
-    let cfg = TrainConfig::from_json(Kind::Flow, &v, Path::new("cfg.json")).unwrap();
-    let task = make_task(&cfg).unwrap();
-    let mut data = ShapesDataset {
-        resolution: 8,
-        image_size: 518,
-        amodal: true,
-    };
-    let batch = data.sample(&mut Rng::new(5), 2).unwrap();
+    let (task, batch) = amodal_task_and_batch("train_amodal_val", 5, 2);
     let params = task.init_params(2).unwrap();
     let m = task.validate(&CpuBackend, &params, &batch, 9).unwrap();
     let get = |k: &str| {

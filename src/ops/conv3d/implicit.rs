@@ -101,12 +101,19 @@ fn block_rows(vol: usize) -> usize {
     vol.div_ceil(blocks).div_ceil(6).max(1) * 6
 }
 
-/// `x [Ci, D, H, W]` (one batch item) → `xp [(D+2)(H+2)(W+2), Ci]`, zero border.
-fn pad_channels_last(x: &[f32], ci: usize, d: usize, h: usize, w: usize) -> Vec<f32> {
-    let (hp, wp) = (h + 2, w + 2);
-    let mut xp = vec![0f32; (d + 2) * hp * wp * ci];
+/// `x [Ci, D, H, W]` (one batch item) → channels-last `xp [Dp·Hp·Wp, Ci]` with voxel
+/// `(z, y, x)` at padded `(z + 1, y + 1, x + 1)` and zeros elsewhere (`padded = [Dp, Hp, Wp]`,
+/// each at least the size + 2; [`super::winograd`] pads further, to whole tiles).
+pub(super) fn pad_channels_last(
+    x: &[f32],
+    ci: usize,
+    [d, h, w]: [usize; 3],
+    [dp, hp, wp]: [usize; 3],
+) -> Vec<f32> {
+    debug_assert!(dp >= d + 2 && hp >= h + 2 && wp >= w + 2);
     let plane = hp * wp * ci;
-    par_chunks_mut(&mut xp, plane, (d + 2) * plane, |pd, out| {
+    let mut xp = vec![0f32; dp * plane];
+    par_chunks_mut(&mut xp, plane, dp * plane, |pd, out| {
         if pd == 0 || pd > d {
             return;
         }
@@ -152,7 +159,8 @@ pub fn conv3d_k3p1(
     let rows_per = block_rows(vol);
     let mut y = vec![0f32; bsz * co * vol];
     for bi in 0..bsz {
-        let xp = pad_channels_last(&x[bi * ci * vol..(bi + 1) * ci * vol], ci, d, h, w);
+        let xb = &x[bi * ci * vol..(bi + 1) * ci * vol];
+        let xp = pad_channels_last(xb, ci, [d, h, w], [d + 2, h + 2, w + 2]);
         let mut c = vec![0f32; vol * co];
         par_chunks_mut(&mut c, rows_per * co, vol * co * 54 * ci, |blk, cb| {
             let r0 = blk * rows_per;

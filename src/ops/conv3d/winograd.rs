@@ -293,32 +293,6 @@ fn output_tile<const W: usize>(
     }
 }
 
-/// `x [Ci, D, H, W]` → channels-last, zero-padded `[(2·nd + 2)(2·nh + 2)(2·nw + 2), Ci]` with
-/// voxel `(z, y, x)` at padded `(z + 1, y + 1, x + 1)`.
-fn pad_tiles(x: &[f32], ci: usize, dims: [usize; 3], tiles: [usize; 3]) -> Vec<f32> {
-    let [d, h, w] = dims;
-    let (hp, wp) = (2 * tiles[1] + 2, 2 * tiles[2] + 2);
-    let dp = 2 * tiles[0] + 2;
-    let plane = hp * wp * ci;
-    let mut xp = vec![0f32; dp * plane];
-    par_chunks_mut(&mut xp, plane, dp * plane, |pd, out| {
-        if pd == 0 || pd > d {
-            return;
-        }
-        let z = pd - 1;
-        for c in 0..ci {
-            for y in 0..h {
-                let src = &x[((c * d + z) * h + y) * w..][..w];
-                let row = ((y + 1) * wp + 1) * ci + c;
-                for (xx, &v) in src.iter().enumerate() {
-                    out[row + xx * ci] = v;
-                }
-            }
-        }
-    });
-    xp
-}
-
 /// K3P1 convolution by Winograd F(2×2×2, 3×3×3) (see the module doc): `x [B, Ci, D, H, W]`,
 /// `w [Co, Ci, 3, 3, 3]`, `b [Co]` → `y [B, Co, D, H, W]`.
 #[allow(clippy::too_many_arguments)]
@@ -341,7 +315,13 @@ pub fn conv3d_k3p1_winograd(
     let vol = d * h * w;
     let mut y = vec![0f32; bsz * co * vol];
     for bi in 0..bsz {
-        let xp = pad_tiles(&x[bi * ci * vol..(bi + 1) * ci * vol], ci, [d, h, w], tiles);
+        // zero-padded to whole tiles: 2·tiles + 2 per axis
+        let xp = super::implicit::pad_channels_last(
+            &x[bi * ci * vol..(bi + 1) * ci * vol],
+            ci,
+            [d, h, w],
+            [2 * tiles[0] + 2, hp, wp],
+        );
         // the output tiles' values, tile-major: [nt][8][co]
         let mut yt = vec![0f32; nt * 8 * co];
         let slab = slab_tiles(ci, co).min(nt);

@@ -686,11 +686,11 @@ fn direct_block(
             // directly only when it is whole (MR rows × NR inside C), else through `tmp`.
             unsafe {
                 if mr == MR && nr == NR {
-                    micro_avx2_rows(kc, rows, panel.as_ptr(), cblk.as_mut_ptr(), ldc);
+                    micro_avx2_rows::<1>(kc, rows, panel.as_ptr(), cblk.as_mut_ptr(), ldc);
                     continue;
                 }
                 *tmp = [[0f32; NR]; MR];
-                micro_avx2_rows(kc, rows, panel.as_ptr(), tmp.as_mut_ptr().cast(), NR);
+                micro_avx2_rows::<1>(kc, rows, panel.as_ptr(), tmp.as_mut_ptr().cast(), NR);
             }
             for r in 0..mr {
                 let crow = &mut cblk[r * ldc..r * ldc + nr];
@@ -722,36 +722,16 @@ fn micro_generic(kc: usize, ap: &[f32], panel: &[f32], acc: &mut [[f32; NR]; MR]
 #[target_feature(enable = "avx2,fma")]
 #[inline]
 unsafe fn micro_avx2(kc: usize, ap: *const f32, panel: *const f32, c: *mut f32, ldc: usize) {
-    use std::arch::x86_64::*;
-    let mut acc = [_mm256_setzero_ps(); 12];
-    let mut bp = panel;
-    for p in 0..kc {
-        let b0 = _mm256_loadu_ps(bp);
-        let b1 = _mm256_loadu_ps(bp.add(8));
-        bp = bp.add(NR);
-        let a0 = ap.add(p * MR);
-        for r in 0..MR {
-            let a = _mm256_broadcast_ss(&*a0.add(r));
-            acc[2 * r] = _mm256_fmadd_ps(a, b0, acc[2 * r]);
-            acc[2 * r + 1] = _mm256_fmadd_ps(a, b1, acc[2 * r + 1]);
-        }
-    }
-    for r in 0..MR {
-        let cr = c.add(r * ldc);
-        _mm256_storeu_ps(cr, _mm256_add_ps(_mm256_loadu_ps(cr), acc[2 * r]));
-        _mm256_storeu_ps(
-            cr.add(8),
-            _mm256_add_ps(_mm256_loadu_ps(cr.add(8)), acc[2 * r + 1]),
-        );
-    }
+    let rows = [ap, ap.add(1), ap.add(2), ap.add(3), ap.add(4), ap.add(5)];
+    micro_avx2_rows::<MR>(kc, rows, panel, c, ldc);
 }
 
-/// [`micro_avx2`] with A's six rows read in place (`rows[r]` = row r's first of kc values)
-/// instead of from a packed strip.
+/// The 6 × 16 tile over any layout of A: row `r`'s depth `p` at `rows[r] + p·STEP` (`STEP` =
+/// [`MR`] for a packed strip, whose rows interleave, or 1 for A's rows read in place).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[inline]
-unsafe fn micro_avx2_rows(
+unsafe fn micro_avx2_rows<const STEP: usize>(
     kc: usize,
     rows: [*const f32; MR],
     panel: *const f32,
@@ -766,7 +746,7 @@ unsafe fn micro_avx2_rows(
         let b1 = _mm256_loadu_ps(bp.add(8));
         bp = bp.add(NR);
         for r in 0..MR {
-            let a = _mm256_broadcast_ss(&*rows[r].add(p));
+            let a = _mm256_broadcast_ss(&*rows[r].add(p * STEP));
             acc[2 * r] = _mm256_fmadd_ps(a, b0, acc[2 * r]);
             acc[2 * r + 1] = _mm256_fmadd_ps(a, b1, acc[2 * r + 1]);
         }
