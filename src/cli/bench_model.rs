@@ -365,8 +365,9 @@ fn bench_reconstruct<B: Backend>(
     k: usize,
     which: [bool; 2],
 ) -> Result<Vec<serde_json::Value>> {
-    let dir = std::env::temp_dir().join(format!("contactgen-bench-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).map_err(|e| crate::Error::io(&dir, e))?;
+    // removed when the rows are done (it used to be left behind)
+    let scratch = ScratchDir::new()?;
+    let dir = scratch.0.clone();
     let flow = random_checkpoint(&full_flow_json(true), 1, "random_amodal_flow_L")?;
     // the reference shape must have a surface (contacts need drag sources), but a random DiT's
     // latent can drive every logit negative (a +0.5 output bias was not enough: the guided row

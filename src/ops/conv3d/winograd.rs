@@ -26,8 +26,10 @@
 //!
 //! [`applies`] chooses it for `Ci, Co ≥` [`MIN_CHANNELS`]: below that the transforms, which are
 //! memory-bound, cost as much as the FLOPs they save (32 → 32 channels at 64³: ~180 ms either
-//! way). On a 2-core AMD EPYC host the SS decoder's 512 → 512 convolutions at 16³ went from
-//! ~430 to ~205 ms and its 128 → 128 ones at 32³ from ~215 to ~135 ms; `CONTACTGEN_NO_WINOGRAD=1` turns it
+//! way). In a one-off instrumented run (not committed) on a 2-core AMD EPYC host, the SS
+//! decoder's 512 → 512 convolutions at 16³ went from ~430 to ~205 ms and its 128 → 128 ones at
+//! 32³ from ~215 to ~135 ms; the committed measure is `contactgen bench model --backend cpu
+//! --skip flow,dinov2` with and without the switch below; `CONTACTGEN_NO_WINOGRAD=1` turns it
 //! off (for same-binary comparisons). The error against the direct sum is a few f32 ulps of
 //! the inputs' magnitudes (the transforms only add, subtract and halve), checked against an
 //! f64 reference in `tests/ops_cpu_conv3d.rs`.
@@ -63,7 +65,8 @@ const SLAB: usize = 1024;
 /// `ci·co / (ci + co)` tiles keeps `U`'s share of the traffic at most that of `V` and `M`,
 /// while small channel counts get small slabs whose `V` and `M` stay in cache between the
 /// phases (at 32³ × 128 → 128, 1024-tile slabs left the transforms memory-bound: 64 tiles
-/// took that convolution from ~230–290 ms to ~125–150 ms on a 2-core AMD EPYC).
+/// took that convolution from ~230–290 ms to ~125–150 ms on a 2-core AMD EPYC, in a one-off
+/// instrumented run).
 fn slab_tiles(ci: usize, co: usize) -> usize {
     (ci * co / (ci + co)).next_multiple_of(8).clamp(64, SLAB)
 }

@@ -18,6 +18,10 @@
 //!   benchmark; `contactgen profile bench model --backend cpu` shows the models' linears.
 //! - [`gemm`] packs B once and splits C over the thread pool by row blocks, or by column panels
 //!   when C has too few rows to share out.
+//! - On the AVX2 path, a call over at most [`DIRECT_PANELS`] panels does not pack A: the
+//!   micro-kernel broadcasts straight from A's rows ([`direct_block`]). [`gemm`]'s jobs then go
+//!   through C in chunks of that many panels, outermost, so every chunk takes that path and a
+//!   job's C band stays in cache over the K-blocks.
 
 use super::super::{num_threads, vmath};
 use rayon::prelude::*;
@@ -30,8 +34,9 @@ pub const NR: usize = 16;
 pub const KC: usize = 256;
 /// On the AVX2 path, calls over at most this many panels read A in place instead of packing
 /// it ([`direct_block`]). Packing costs about 1.7 cycles per element (scalar strided stores),
-/// i.e. about 1.4 panels' worth of FMAs, so with few panels it is not amortised. Measured on a
-/// 2-core AMD EPYC (conv3d K3P1, same binary, interleaved runs): 128 → 128 channels at 32³
+/// i.e. about 1.4 panels' worth of FMAs, so with few panels it is not amortised. Timed by a
+/// one-off scratch program (not committed) on a 2-core AMD EPYC, conv3d K3P1 before Winograd,
+/// same binary, interleaved runs: 128 → 128 channels at 32³
 /// (8 panels) ~120 → ~135 GFLOP/s, 32 → 32 at 64³ (2 panels) ~63 → ~82, 512 → 512 at 16³
 /// (32 panels) the same within noise, so packing stays beyond 16 panels.
 const DIRECT_PANELS: usize = 16;
@@ -636,12 +641,7 @@ fn kernel_blocks<const SIMD: u8>(
                         micro_generic(kc, ap, panel, &mut tmp);
                     }
                     if !(SIMD > 0 && full) {
-                        for r in 0..mr {
-                            let crow = &mut cblk[r * ldc..r * ldc + nr];
-                            for (x, &t) in crow.iter_mut().zip(&tmp[r][..nr]) {
-                                *x += t;
-                            }
-                        }
+                        add_tile(cblk, ldc, &tmp, mr, nr);
                     }
                 }
             }
@@ -692,12 +692,17 @@ fn direct_block(
                 *tmp = [[0f32; NR]; MR];
                 micro_avx2_rows::<1>(kc, rows, panel.as_ptr(), tmp.as_mut_ptr().cast(), NR);
             }
-            for r in 0..mr {
-                let crow = &mut cblk[r * ldc..r * ldc + nr];
-                for (x, &t) in crow.iter_mut().zip(&tmp[r][..nr]) {
-                    *x += t;
-                }
-            }
+            add_tile(cblk, ldc, tmp, mr, nr);
+        }
+    }
+}
+
+/// `C[r][j] += tmp[r][j]` for the `mr × nr` corner of a ragged tile computed into `tmp`.
+#[inline(always)]
+fn add_tile(cblk: &mut [f32], ldc: usize, tmp: &[[f32; NR]; MR], mr: usize, nr: usize) {
+    for (r, t) in tmp.iter().enumerate().take(mr) {
+        for (x, &v) in cblk[r * ldc..r * ldc + nr].iter_mut().zip(&t[..nr]) {
+            *x += v;
         }
     }
 }
