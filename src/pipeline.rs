@@ -40,6 +40,8 @@ pub struct ModelDir {
     pub sampler: SamplerParams,
     /// `image_cond_model` of pipeline.json, if any.
     pub image_cond_model: Option<String>,
+    /// The frame the model generates in (`"frame"` of pipeline.json's args).
+    pub frame: GeneratorFrame,
     /// Stage 2's checkpoints and settings, or why there are none.
     pub stage2: Stage2Files,
 }
@@ -85,6 +87,7 @@ impl ModelDir {
             .and_then(|v| v.as_str())
             .map(|s| s.to_string());
         let stage2 = Stage2Files::detect(dir, args, &pj)?;
+        let frame = GeneratorFrame::from_args(args, &pj)?;
         Ok(ModelDir {
             dir: dir.to_path_buf(),
             pipeline,
@@ -93,8 +96,74 @@ impl ModelDir {
             encoder,
             sampler,
             image_cond_model,
+            frame,
             stage2,
         })
+    }
+}
+
+/// The frame a model generates in: `"frame"` of pipeline.json's `args` (absent = `object`).
+///
+/// - `object`: the object's unit frame, Z up (TRELLIS `normalize_scene`). The released TRELLIS
+///   and Amodal3R checkpoints generate in it, taking the object's azimuth from what they learned
+///   of Objaverse's canonical orientations.
+/// - `view`: the camera's view frame ([`crate::render::Camera::view_rotation`]: X = image
+///   right, Y = the viewing direction, Z = image up, about the point the camera looks at). The
+///   embedded default model is trained in it: its training objects turn uniformly about Z and lie
+///   on their sides, so their unit-frame azimuth and tilt cannot be read from a picture, while in
+///   the view frame every voxel projects to a fixed pixel (`docs/training.md`). Contacts are given
+///   and results come back in this frame; where the camera's pose in another frame is known
+///   (`bench synthetic` renders from a known TRELLIS view), [`GeneratorFrame::similarity`] maps
+///   between them.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum GeneratorFrame {
+    #[default]
+    Object,
+    View,
+}
+
+impl GeneratorFrame {
+    /// From pipeline.json's `args` (`pj` for messages).
+    pub fn from_args(args: &serde_json::Value, pj: &Path) -> Result<GeneratorFrame> {
+        match args.get("frame") {
+            None => Ok(GeneratorFrame::Object),
+            Some(v) => match v.as_str() {
+                Some(s) => GeneratorFrame::parse(s).map_err(|e| Error::format(pj, e)),
+                None => Err(Error::format(
+                    pj,
+                    format!("args.frame must be \"object\" or \"view\", got {v}"),
+                )),
+            },
+        }
+    }
+    /// `"object"` or `"view"`.
+    pub fn parse(s: &str) -> std::result::Result<GeneratorFrame, String> {
+        match s {
+            "object" => Ok(GeneratorFrame::Object),
+            "view" => Ok(GeneratorFrame::View),
+            o => Err(format!("frame {o:?}: expected \"object\" or \"view\"")),
+        }
+    }
+    pub fn name(self) -> &'static str {
+        match self {
+            GeneratorFrame::Object => "object",
+            GeneratorFrame::View => "view",
+        }
+    }
+    /// Unit frame → generator frame for an image taken by `cam` and then cropped with the 3D
+    /// similarity `crop` (identity without a crop): `crop` itself in the object frame, the
+    /// camera's view rotation after it in the view frame (`R·(s·p + t)`).
+    pub fn similarity(
+        self,
+        cam: &crate::render::Camera,
+        crop: crate::geometry::Similarity,
+    ) -> crate::geometry::Similarity {
+        match self {
+            GeneratorFrame::Object => crop,
+            GeneratorFrame::View => {
+                crop.followed_by(&crate::geometry::Similarity::rotation(cam.view_rotation()))
+            }
+        }
     }
 }
 

@@ -11,6 +11,7 @@ use contactgen::geometry::mc::marching_cubes;
 use contactgen::geometry::metrics::evaluate;
 use contactgen::geometry::rng::Rng;
 use contactgen::geometry::Similarity;
+use contactgen::pipeline::GeneratorFrame;
 use contactgen::render::camera::{trellis_view, TRELLIS_FOV_DEG, TRELLIS_RADIUS};
 use contactgen::render::{Camera, Renderer, SceneObject};
 use contactgen::shapes::{occupancy, random_object, surface_occupancy, ShapeKind, ShapeParams};
@@ -22,9 +23,9 @@ use std::path::Path;
 const RES: usize = 32;
 
 /// The synthetic protocol's visible condition on `gt` (TRELLIS view of `seed`, right-half
-/// occluder, visible-part crop) and the crop's similarity, through the same functions as
-/// `bench synthetic`.
-fn protocol_similarity(gt: &contactgen::geometry::Mesh, seed: u64) -> Similarity {
+/// occluder, visible-part crop): the camera and the crop's similarity, through the same
+/// functions as `bench synthetic`.
+fn protocol_similarity(gt: &contactgen::geometry::Mesh, seed: u64) -> (Camera, Similarity) {
     let (yaw, pitch) = trellis_view(seed);
     let cam = Camera::trellis(yaw, pitch, TRELLIS_RADIUS, TRELLIS_FOV_DEG, 518, 518).unwrap();
     let frame = Renderer::Cpu
@@ -47,7 +48,8 @@ fn protocol_similarity(gt: &contactgen::geometry::Mesh, seed: u64) -> Similarity
         Some(&CropParams::default()),
     )
     .unwrap();
-    visible_crop_similarity(&cam, input.crop.as_ref().expect("a crop was applied"))
+    let s = visible_crop_similarity(&cam, input.crop.as_ref().expect("a crop was applied"));
+    (cam, s)
 }
 
 #[test]
@@ -59,9 +61,22 @@ fn gt_voxelised_in_the_crop_frame_maps_back_onto_the_gt() {
         ..Default::default()
     };
     let mut rng = Rng::new(3);
-    for seed in 0..3u64 {
+    for seed in 0..6u64 {
         let gt = random_object(&mut rng, &params).unwrap().mesh;
-        let s = protocol_similarity(&gt, seed);
+        let (cam, crop) = protocol_similarity(&gt, seed);
+        // even seeds: the object frame (released models), odd: the view frame (the default)
+        let frame = if seed % 2 == 0 {
+            GeneratorFrame::Object
+        } else {
+            GeneratorFrame::View
+        };
+        let s = frame.similarity(&cam, crop);
+        if frame == GeneratorFrame::Object {
+            assert_eq!(s, crop);
+        } else {
+            assert!((s.rotation.angle_between(cam.view_rotation())) < 1e-5);
+            assert_eq!(s.scale, crop.scale);
+        }
         assert!(s.scale > 0.5 && s.scale < 4.0, "crop scale {}", s.scale);
         let occ = surface_occupancy(&gt.map_vertices(|p| s.apply(p)), RES).unwrap();
         let logits: Vec<f32> = occ.iter().map(|&o| 2.0 * o - 1.0).collect();
@@ -73,8 +88,8 @@ fn gt_voxelised_in_the_crop_frame_maps_back_onto_the_gt() {
         // one voxel of the generator's grid, in the GT frame
         let voxel = 1.0 / (RES as f64 * s.scale as f64);
         eprintln!(
-            "seed {seed}: crop scale {:.3}, CD-L1 {:.4} (voxel {voxel:.4}), F@0.05 {:.3}",
-            s.scale, m.cd_l1, m.f_005
+            "seed {seed} ({} frame): crop scale {:.3}, CD-L1 {:.4} (voxel {voxel:.4}), F@0.05 {:.3}",
+            frame.name(), s.scale, m.cd_l1, m.f_005
         );
         // where S(GT) leaves the cube the clipped part is missing: only check fitting crops
         let (lo, hi) = gt.map_vertices(|p| s.apply(p)).bounds().unwrap();
@@ -117,6 +132,26 @@ fn household_samples_are_deterministic_and_in_the_crop_frame() {
         let want =
             surface_occupancy(&surf.mesh.map_vertices(|p| surf.similarity.apply(p)), RES).unwrap();
         assert_eq!(surf.occupancy, want);
+        // the view frame: the same draw (image, crop), the target turned by the camera's view
+        // rotation after the crop's similarity
+        let view = household_sample(
+            &mut Rng::new(seed),
+            &HouseholdConfig {
+                frame: GeneratorFrame::View,
+                ..cfg.clone()
+            },
+            &[],
+            &Renderer::Cpu,
+        )
+        .unwrap();
+        assert_eq!(view.input.image.data, a.input.image.data);
+        assert_eq!(view.similarity.scale, a.similarity.scale);
+        let turned = a.similarity.translation.length() - view.similarity.translation.length();
+        assert!(turned.abs() < 1e-5, "a rotation keeps |t|");
+        assert!(view.similarity.rotation.angle_between(glam::Quat::IDENTITY) > 1e-3);
+        let want = occupancy(&view.mesh.map_vertices(|p| view.similarity.apply(p)), RES).unwrap();
+        assert_eq!(view.occupancy, want);
+        assert_ne!(view.occupancy, a.occupancy);
         match &a.input.crop {
             Some(_) => {
                 cropped += 1;

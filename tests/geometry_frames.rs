@@ -359,3 +359,30 @@ fn cli_mesh_eval_and_contacts() {
         .to_string();
     assert!(e.contains("data_offsets"), "{e}");
 }
+
+/// `a.followed_by(b)` applies `a` then `b`, and composes with its inverse to the identity.
+#[test]
+fn similarity_composition_applies_in_order() {
+    use contactgen::geometry::Similarity;
+    use glam::{Quat, Vec3};
+    let a = Similarity {
+        scale: 1.7,
+        rotation: Quat::from_axis_angle(Vec3::new(1.0, 2.0, -0.5).normalize(), 0.9),
+        translation: Vec3::new(0.1, -0.3, 0.2),
+    };
+    let b = Similarity {
+        scale: 0.6,
+        rotation: Quat::from_axis_angle(Vec3::new(-0.3, 0.2, 1.0).normalize(), -2.1),
+        translation: Vec3::new(-0.4, 0.05, 0.3),
+    };
+    let ab = a.followed_by(&b);
+    let id = ab.followed_by(&ab.inverse());
+    for p in [Vec3::new(0.2, -0.1, 0.4), Vec3::new(-0.5, 0.5, 0.0)] {
+        let want = b.apply(a.apply(p));
+        assert!((ab.apply(p) - want).length() < 1e-5, "{} vs {want}", ab.apply(p));
+        assert!((id.apply(p) - p).length() < 1e-5);
+    }
+    // a rotation by itself
+    let r = Similarity::rotation(a.rotation);
+    assert!((r.apply(Vec3::X) - a.rotation * Vec3::X).length() < 1e-6);
+}

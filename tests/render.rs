@@ -257,3 +257,40 @@ fn bad_scenes_are_errors() {
     )
     .is_err());
 }
+
+/// The view frame ([`Camera::view_rotation`]): a point of the view frame projects to the same
+/// pixel and depth from every TRELLIS view (what makes the view frame learnable from a picture),
+/// the reference view (yaw −90°, pitch 0) is the identity, and image right / depth / image up
+/// are X / Y / Z.
+#[test]
+fn view_frame_points_project_to_the_same_pixel_from_every_view() {
+    use contactgen::geometry::Similarity;
+    use contactgen::render::camera::{trellis_view, TRELLIS_FOV_DEG, TRELLIS_RADIUS};
+    let cam_at = |yaw: f32, pitch: f32| {
+        Camera::trellis(yaw, pitch, TRELLIS_RADIUS, TRELLIS_FOV_DEG, 518, 518).unwrap()
+    };
+    let reference = cam_at(-std::f32::consts::FRAC_PI_2, 0.0);
+    let q = reference.view_rotation();
+    assert!(q.angle_between(glam::Quat::IDENTITY) < 1e-5, "{q:?}");
+    let pts = [
+        Vec3::new(0.3, -0.2, 0.1),
+        Vec3::new(-0.45, 0.4, -0.35),
+        Vec3::new(0.0, 0.0, 0.49),
+    ];
+    for seed in 0..12u64 {
+        let (yaw, pitch) = trellis_view(seed);
+        let cam = cam_at(yaw, pitch);
+        let to_world = Similarity::rotation(cam.view_rotation()).inverse();
+        for p in pts {
+            let a = reference.project(p).unwrap();
+            let b = cam.project(to_world.apply(p)).unwrap();
+            assert!((a - b).abs().max_element() < 1e-3, "seed {seed}: {a} vs {b}");
+        }
+        let (r, u, f) = cam.basis();
+        let v = Similarity::rotation(cam.view_rotation());
+        assert!((v.apply(r) - Vec3::X).length() < 1e-5);
+        assert!((v.apply(f) - Vec3::Y).length() < 1e-5);
+        assert!((v.apply(u) - Vec3::Z).length() < 1e-5);
+        assert!((v.apply(cam.eye) - Vec3::new(0.0, -TRELLIS_RADIUS, 0.0)).length() < 1e-4);
+    }
+}

@@ -352,6 +352,23 @@ fn train_cli_writes_loadable_checkpoints() {
     let md = ModelDir::open(&fo).unwrap();
     assert_eq!(md.image_cond_model.as_deref(), Some("image_encoder"));
     assert!(md.encoder.is_some());
+    // no "data_frame": the object frame, as in the released pipelines; "frame" is read back
+    // and a bad one is refused naming the file
+    assert_eq!(md.frame, contactgen::pipeline::GeneratorFrame::Object);
+    let pj = fo.join("pipeline.json");
+    let orig = std::fs::read_to_string(&pj).unwrap();
+    let mut p: serde_json::Value = serde_json::from_str(&orig).unwrap();
+    p["args"]["frame"] = json!("view");
+    std::fs::write(&pj, p.to_string()).unwrap();
+    assert_eq!(
+        ModelDir::open(&fo).unwrap().frame,
+        contactgen::pipeline::GeneratorFrame::View
+    );
+    p["args"]["frame"] = json!("sideways");
+    std::fs::write(&pj, p.to_string()).unwrap();
+    let e = ModelDir::open(&fo).err().expect("a bad frame is refused").to_string();
+    assert!(e.contains("pipeline.json") && e.contains("sideways"), "{e}");
+    std::fs::write(&pj, orig).unwrap();
     let w = contactgen::models::dinov2::Dinov2Weights::open(&fo.join("image_encoder.safetensors"))
         .unwrap();
     assert_eq!(w.config.embed_dim, 16);

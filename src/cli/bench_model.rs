@@ -391,6 +391,7 @@ fn bench_reconstruct<B: Backend>(
             ..SamplerParams::amodal3r()
         },
         image_cond_model: None,
+        frame: crate::pipeline::GeneratorFrame::Object,
         stage2: crate::stage2::Stage2Files::Absent("bench".to_string()),
     };
     let cond = amodal_random_cond(2);

@@ -37,7 +37,12 @@ contactgen reconstruct [--model DIR] (--image RGB --mask MASK | --cond COND.safe
   --save-inputs          write the 518² image and masks fed to the networks into --out
   --cond FILE            instead of an image: safetensors holding `cond` [1, N, C]
                          (Amodal3R: N = 4112; rows 1374.. hold mask ratios in [0, 1])
-  --contacts FILE        text, one `x y z` per line (unit frame), # comments; none = unguided
+  --contacts FILE        text, one `x y z` per line (the generator's frame), # comments;
+                         none = unguided. The frame is the model's (pipeline.json \"frame\"):
+                         `object` = the unit frame [-0.5, 0.5]³, Z up (released models);
+                         `view` = the camera's view frame (the embedded default): X = image
+                         right, Y = away from the camera, Z = image up. The mesh comes back
+                         in the same frame (report.json \"frame\")
   --contacts-outside error|clamp|drop   contacts outside the generator's frame [-0.5, 0.5]³:
                          refused (default, naming the line), moved onto the box, or left out
                          (clamp / drop print and report.json record how many); non-finite
@@ -156,6 +161,7 @@ pub fn run(argv: &[String]) -> Result<i32> {
 
     // every file is read and checked before any GPU work
     let md = ModelDir::open(&model)?;
+    let md_frame = md.frame;
     let stage2_sampler = match (&md.stage2, stage2) {
         (crate::stage2::Stage2Files::Absent(why), crate::stage2::Stage2Mode::On) => {
             return Err(Error::invalid(format!("--stage2 on: {why}")))
@@ -344,6 +350,7 @@ pub fn run(argv: &[String]) -> Result<i32> {
     crate::gpu::profiler::set_stage("mesh");
     let mut extra = serde_json::Map::new();
     extra.insert("backend".into(), backend.json());
+    extra.insert("frame".into(), json!(md_frame.name()));
     extra.insert(
         "contacts_outside".into(),
         match &framed {

@@ -164,8 +164,10 @@ pub fn run(rest: &[String]) -> Result<i32> {
 
 /// `"data": "household"` (issue 15, [`crate::dataset::household`]): procedural shapes and the
 /// scans of `"data_scans"` (a `manifest.json` folder, relative to the config file; optional),
-/// `"data_scan_prob"` (default 0.6), `"data_crop_prob"` (default 0.85) and `"data_surface"`
-/// (default false: solid occupancy). Returns the training
+/// `"data_scan_prob"` (default 0.6), `"data_crop_prob"` (default 0.85), `"data_surface"`
+/// (default false: solid occupancy) and `"data_frame"` (`"object"`, the default, or `"view"`:
+/// targets in the camera's view frame, and the exported pipeline.json says `"frame": "view"`;
+/// [`crate::pipeline::GeneratorFrame`]). Returns the training
 /// dataset and the fixed validation batch (`"val_samples"`, default 16: half held-out scans, half
 /// procedural shapes from a fixed seed); writes `out/val-meshes/manifest.json` listing the
 /// held-out scans for `bench synthetic`.
@@ -193,11 +195,20 @@ fn household_data(
             .as_bool()
             .ok_or_else(|| Error::format(cfg_path, "\"data_surface\" must be true or false"))?,
     };
+    let frame = match v.get("data_frame") {
+        None => crate::pipeline::GeneratorFrame::Object,
+        Some(f) => f
+            .as_str()
+            .ok_or_else(|| "must be a string".to_string())
+            .and_then(crate::pipeline::GeneratorFrame::parse)
+            .map_err(|e| Error::format(cfg_path, format!("\"data_frame\": {e}")))?,
+    };
     let cfg = HouseholdConfig {
         res,
         scan_prob: num("data_scan_prob", 0.6)?,
         crop_prob: num("data_crop_prob", 0.85)?,
         surface,
+        frame,
         ..Default::default()
     };
     let lib = match v.get("data_scans").and_then(|d| d.as_str()) {

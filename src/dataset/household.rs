@@ -11,6 +11,14 @@
 //! cropped image shows it — clipped to the unit cube, so training and inference agree on the
 //! frame. A sample without a crop (`crop_prob`) targets the mesh itself (`S` = identity).
 //!
+//! **The view frame.** With `frame = View` (the embedded default's `"data_frame": "view"`) the
+//! camera's view rotation follows `S` ([`GeneratorFrame::similarity`]): the target is the object
+//! as the camera sees it (X = image right, Y = depth, Z = image up). The augmentation turns the
+//! objects uniformly about Z and lays them on their sides, so in the unit frame the azimuth and
+//! tilt of the target are independent of the image — no network can read them from the picture
+//! (the default model trained that way learned less than 1 % from its image); in the view frame
+//! every voxel projects to a fixed pixel.
+//!
 //! **Solid or surface.** The target is the solid occupancy by default (`surface = false`):
 //! the default model has no stage 2 and meshes its logits directly, and a barely trained flow
 //! decodes to blobs on solids but to fragmented, sponge-like shells on TRELLIS's surface voxels
@@ -30,6 +38,7 @@
 
 use crate::geometry::rng::Rng;
 use crate::geometry::{read_mesh, Mesh, Similarity};
+use crate::pipeline::GeneratorFrame;
 use crate::render::camera::{trellis_view, TRELLIS_FOV_DEG, TRELLIS_RADIUS};
 use crate::render::{Camera, Renderer, SceneObject};
 use crate::shapes::occluders::{occlude, OccluderParams};
@@ -155,6 +164,9 @@ pub struct HouseholdConfig {
     /// Target occupancy: the voxels the surface passes through (TRELLIS's sparse-structure
     /// data) or the solid (winding number inside the closed mesh).
     pub surface: bool,
+    /// The generator frame of the targets: the unit frame (`Object`, with the crop's
+    /// similarity) or the camera's view frame (`View`: the view rotation after it).
+    pub frame: GeneratorFrame,
 }
 
 impl Default for HouseholdConfig {
@@ -174,6 +186,7 @@ impl Default for HouseholdConfig {
             kernel_size: 3,
             min_visible_pixels: 400,
             surface: false,
+            frame: GeneratorFrame::Object,
         }
     }
 }
@@ -189,7 +202,7 @@ pub struct HouseholdSample {
     pub occupancy: Vec<f32>,
     /// The preprocessed image and patch ratios, as at inference.
     pub input: AmodalInput,
-    /// Unit frame → generator frame (identity without a crop).
+    /// Unit frame → generator frame (identity without a crop in the object frame).
     pub similarity: Similarity,
 }
 
@@ -304,10 +317,11 @@ pub fn household_sample(
                 continue;
             }
         };
-        let similarity = match &input.crop {
+        let crop = match &input.crop {
             Some(ci) => visible_crop_similarity(&cam, ci),
             None => Similarity::IDENTITY,
         };
+        let similarity = cfg.frame.similarity(&cam, crop);
         let framed = mesh.map_vertices(|p| similarity.apply(p));
         let occupancy = if cfg.surface {
             surface_occupancy(&framed, cfg.res)?

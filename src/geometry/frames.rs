@@ -23,6 +23,23 @@ impl Similarity {
     pub fn apply(&self, p: Vec3) -> Vec3 {
         self.scale * (self.rotation * p) + self.translation
     }
+    /// `next ∘ self`: `p ↦ next.apply(self.apply(p))`, i.e. scale `s₂s₁`, rotation `R₂R₁`,
+    /// translation `s₂R₂t₁ + t₂`.
+    pub fn followed_by(&self, next: &Similarity) -> Similarity {
+        Similarity {
+            scale: next.scale * self.scale,
+            rotation: (next.rotation * self.rotation).normalize(),
+            translation: next.scale * (next.rotation * self.translation) + next.translation,
+        }
+    }
+    /// A pure rotation.
+    pub fn rotation(rotation: Quat) -> Similarity {
+        Similarity {
+            scale: 1.0,
+            rotation,
+            translation: Vec3::ZERO,
+        }
+    }
     /// The inverse: `p = rotation⁻¹ · (p' − translation) / scale`.
     pub fn inverse(&self) -> Similarity {
         let r = self.rotation.inverse();

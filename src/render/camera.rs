@@ -125,6 +125,18 @@ impl Camera {
         (r, r.cross(f), f)
     }
 
+    /// The rotation from the world to this camera's **view frame** (the generator frame of
+    /// models trained with `"frame": "view"`, see [`crate::pipeline::GeneratorFrame`]):
+    /// `p' = (p·right, p·forward, p·up)`, i.e. X = image right, Y = the viewing direction (depth),
+    /// Z = image up, about the world origin (the point TRELLIS cameras look at). The TRELLIS
+    /// camera at yaw −90°, pitch 0 (on −Y, looking along +Y, Z up) has the identity; at any view
+    /// the eye maps to `(0, −|eye − target|, 0)` when the camera looks at the origin.
+    pub fn view_rotation(&self) -> glam::Quat {
+        let (r, u, f) = self.basis();
+        // rows r, f, u: p' = M·p
+        glam::Quat::from_mat3(&glam::Mat3::from_cols(r, f, u).transpose()).normalize()
+    }
+
     /// `(tx, ty)`: the half extents of the image plane at view depth 1.
     pub fn tan_half(&self) -> (f32, f32) {
         let t = (0.5 * self.fov).tan();

@@ -18,6 +18,10 @@
 //!      ([`scene::crop_similarity`]); contacts go to the generator frame as `S(c)` and
 //!      predictions come back as `S⁻¹(P)` (TRELLIS models: TRELLIS's own alpha-box crop, mapped
 //!      the same way; they have no oracle condition);
+//!    - a model that generates in the camera's view frame (pipeline.json `"frame": "view"`,
+//!      [`crate::pipeline::GeneratorFrame`]: the embedded default) has the rendering camera's
+//!      view rotation after `S` (`S ← R_view ∘ S`, the oracle's too), so contacts and
+//!      predictions cross between the GT frame and the view frame through the same map;
 //! 5. reconstruct with each guidance kind ([`crate::pipeline::Reconstructor`], noise seed `s_i`);
 //!    the unguided result is the reference pass of a guided run when one ran (same noise, same
 //!    sampler: identical), else its own pass;
@@ -44,7 +48,7 @@ use crate::conditioning::{
 use crate::geometry::{contact_distance, evaluate, marching_cubes, read_mesh, write_mesh, Mesh};
 use crate::guidance::{GuidanceKind, GuidanceParams};
 use crate::models::dinov2::{Dinov2, Dinov2Weights};
-use crate::pipeline::{ModelDir, ReconstructOptions, Reconstructor};
+use crate::pipeline::{GeneratorFrame, ModelDir, ReconstructOptions, Reconstructor};
 use crate::render::{trellis_view, Camera, Renderer, SceneObject};
 use crate::vision::crop::CropParams;
 use crate::vision::image_io::save_png;
@@ -411,6 +415,7 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
             .map(|(_, p)| p.clone())
             .unwrap_or_else(|| GuidanceParams::defaults(k))
     };
+    let gen_frame = net.as_ref().map_or(GeneratorFrame::Object, |(md, _, _)| md.frame);
     let mut loaded = match &net {
         Some((md, w, sampler)) => {
             let dino = Dinov2::load(be, w)?;
@@ -560,7 +565,7 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
                         kernel_size: o.kernel_size,
                     };
                     let (report, sim, cond, cond_shape) =
-                        match condition_inputs(be, dino, &opts, amodal, c, &cam) {
+                        match condition_inputs(be, dino, &opts, amodal, c, &cam, gen_frame) {
                             Ok(v) => v,
                             Err(e) => {
                                 // this object's condition fails (e.g. nothing visible is left after
@@ -589,7 +594,9 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
                             }
                         };
                     let inv = sim.inverse();
-                    cinfo = json!({"similarity": {"scale": sim.scale, "translation": v3(sim.translation)},
+                    cinfo = json!({"similarity": {"scale": sim.scale, "translation": v3(sim.translation),
+                                                  "rotation_xyzw": sim.rotation.to_array(),
+                                                  "frame": gen_frame.name()},
                                "preprocessing": report});
                     let gen_contacts: Vec<[f32; 3]> =
                         contacts.iter().map(|p| sim.apply(*p).to_array()).collect();
@@ -753,8 +760,9 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
     Ok(results)
 }
 
-/// The flow condition of one input condition: preprocessing report, the crop's 3D similarity
-/// (generator frame = `S(GT frame)`), the condition tokens and their shape.
+/// The flow condition of one input condition: preprocessing report, the 3D similarity from the
+/// GT frame to the generator frame (`S(GT frame)`: the crop's, then the camera's view rotation
+/// for a model that generates in the view frame), the condition tokens and their shape.
 fn condition_inputs<B: Backend>(
     be: &B,
     dino: &Dinov2<B>,
@@ -762,9 +770,10 @@ fn condition_inputs<B: Backend>(
     amodal: bool,
     c: Condition,
     cam: &Camera,
+    frame: GeneratorFrame,
 ) -> Result<(Value, crate::geometry::Similarity, Vec<f32>, Vec<usize>)> {
     let inputs = prepare_image_inputs(opts, amodal)?;
-    let sim = match (c, &inputs.amodal) {
+    let crop = match (c, &inputs.amodal) {
         (Condition::Oracle, _) => crate::geometry::Similarity::IDENTITY,
         (Condition::Visible, Some(a)) => match &a.crop {
             Some(ci) => scene::visible_crop_similarity(cam, ci),
@@ -784,6 +793,7 @@ fn condition_inputs<B: Backend>(
             )
         }
     };
+    let sim = frame.similarity(cam, crop);
     let (cond, shape) = image_condition(be, dino, &inputs)?;
     Ok((inputs.report, sim, cond, shape))
 }

@@ -111,6 +111,7 @@ impl TrainConfig {
             "data_scans",
             "data_scan_prob",
             "data_crop_prob",
+            "data_frame",
             "val_every",
             "val_samples",
         ];
@@ -921,6 +922,12 @@ pub fn export(cfg: &TrainConfig, task: &Task, state: &TrainState, out: &Path) ->
                     "image_cond_model": IMAGE_ENCODER
                 }
             });
+            let mut p = p;
+            // the generator frame of the targets (crate::pipeline::GeneratorFrame; absent =
+            // the object frame, as in the released pipelines)
+            if let Some(f) = cfg.raw.get("data_frame").and_then(|f| f.as_str()) {
+                p["args"]["frame"] = json!(f);
+            }
             let text =
                 serde_json::to_string_pretty(&p).map_err(|e| Error::invalid(e.to_string()))?;
             super::store::write_atomic(&out.join("pipeline.json"), text.as_bytes())?;
