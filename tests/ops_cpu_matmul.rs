@@ -87,6 +87,40 @@ fn linear_threaded_ragged_every_row_matches_naive() {
     let y = matmul::linear(&x, rows, inp, &w, out, Some(&b));
     let e = max_rel(&y, &naive_linear(&x, rows, inp, &w, out, Some(&b)));
     assert!(e < 1e-5, "linear {rows}x{inp}x{out}: error {e:e}");
+    // few rows, many panels: the jobs split C by column panels, each setting its own bias
+    // columns (1003 columns: 62 panels + 11)
+    let (rows, inp, out) = (10, 300, 1003);
+    let x = rand_vec(9, rows * inp);
+    let w = rand_vec(10, out * inp);
+    let b = rand_vec(11, out);
+    let y = matmul::linear(&x, rows, inp, &w, out, Some(&b));
+    let e = max_rel(&y, &naive_linear(&x, rows, inp, &w, out, Some(&b)));
+    assert!(e < 1e-5, "linear {rows}x{inp}x{out}: error {e:e}");
+    // accumulate into a strided C on the threaded path: C keeps what it had
+    let (m, k, n, ldc) = (150, 200, 300, 310);
+    let a = rand_vec(12, m * k);
+    let bm = rand_vec(13, k * n);
+    let c0 = rand_vec(14, m * ldc);
+    let mut c = c0.clone();
+    matmul::gemm(m, n, k, &a, k, &bm, n, &mut c, ldc, true);
+    for i in 0..m {
+        for j in [0, 17, n - 1] {
+            let want: f64 = c0[i * ldc + j] as f64
+                + (0..k)
+                    .map(|p| a[i * k + p] as f64 * bm[p * n + j] as f64)
+                    .sum::<f64>();
+            let got = c[i * ldc + j] as f64;
+            assert!(
+                (got - want).abs() < 1e-4 * (1.0 + want.abs()),
+                "C[{i}][{j}] {got} vs {want}"
+            );
+        }
+        // the padding columns between n and ldc are untouched
+        assert_eq!(
+            c[i * ldc + n..i * ldc + ldc],
+            c0[i * ldc + n..i * ldc + ldc]
+        );
+    }
 }
 
 #[test]

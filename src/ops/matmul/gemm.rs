@@ -257,6 +257,41 @@ impl CPtr {
     }
 }
 
+/// What C starts from in [`gemm_init`].
+#[derive(Clone, Copy, Debug)]
+pub enum Init<'a> {
+    /// `C += A·B`.
+    Accumulate,
+    /// `C = A·B`.
+    Zero,
+    /// `C[i][j] = bias[j] + (A·B)[i][j]` (`bias` has at least `n` values).
+    Bias(&'a [f32]),
+}
+
+impl Init<'_> {
+    /// Set rows `rows` × columns `cols` of C (row stride `ldc`) to the start value.
+    fn apply(
+        self,
+        c: &mut [f32],
+        ldc: usize,
+        rows: std::ops::Range<usize>,
+        cols: std::ops::Range<usize>,
+    ) {
+        for i in rows {
+            let row = &mut c[i * ldc + cols.start..i * ldc + cols.end];
+            match self {
+                Init::Accumulate => return,
+                Init::Zero => row.fill(0.0),
+                Init::Bias(b) => row.copy_from_slice(&b[cols.clone()]),
+            }
+        }
+    }
+}
+
+/// The packed B of the last large [`gemm`] call, kept for the next one: a fresh buffer of that
+/// size costs a page fault per 4 KiB on first touch (16 MiB for a 4096 × 1024 weight).
+static BSTORE: std::sync::Mutex<Vec<f32>> = std::sync::Mutex::new(Vec::new());
+
 /// Multithreaded `C (+)= A·B` (see the module doc). Slices must hold `(rows−1)·ld + cols`
 /// elements.
 #[allow(clippy::too_many_arguments)]
@@ -271,28 +306,58 @@ pub fn gemm(
     ldc: usize,
     accumulate: bool,
 ) {
+    let init = if accumulate {
+        Init::Accumulate
+    } else {
+        Init::Zero
+    };
+    gemm_init(m, n, k, a, lda, b, c, ldc, init);
+}
+
+/// [`gemm`] from a chosen start value of C ([`Init`]). On the thread pool each job sets its own
+/// band of C just before it accumulates into it (in parallel, and while the band is in cache),
+/// instead of a serial pass over the whole output first.
+#[allow(clippy::too_many_arguments)]
+pub fn gemm_init(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[f32],
+    lda: usize,
+    b: BSource<'_>,
+    c: &mut [f32],
+    ldc: usize,
+    init: Init<'_>,
+) {
     if m == 0 || n == 0 {
         return;
     }
+    if let Init::Bias(bias) = init {
+        assert!(
+            bias.len() >= n,
+            "gemm bias: {} values for {n} columns",
+            bias.len()
+        );
+    }
     let threads = num_threads();
     let work = m * n * k.max(1);
-    if threads <= 1 || work < 1 << 18 {
-        gemm_serial_src(m, n, k, a, lda, b, c, ldc, accumulate);
+    if threads <= 1 || work < 1 << 18 || k == 0 {
+        init.apply(c, ldc, 0..m, 0..n);
+        gemm_serial_src(m, n, k, a, lda, b, c, ldc, true);
         return;
     }
     let c = &mut c[..(m - 1) * ldc + n];
-    if !accumulate {
-        zero_rows(c, m, n, ldc);
-    }
-    if k == 0 {
-        return;
-    }
     let panels = n.div_ceil(NR);
     let kblocks = k.div_ceil(KC);
     // every K-block packed once, side by side: block q's panels start at q·panels·KC·NR
     let stride = KC.min(k) * NR;
-    // 64-byte aligned, so that every 16-wide panel row is one cache line
-    let mut store = vec![0f32; kblocks * panels * stride + 16];
+    // 64-byte aligned, so that every 16-wide panel row is one cache line; the buffer of the last
+    // call is reused (another call running at the same time finds it taken and allocates)
+    let need = kblocks * panels * stride + 16;
+    let mut store = std::mem::take(&mut *BSTORE.lock().unwrap_or_else(|e| e.into_inner()));
+    if store.len() < need {
+        store = vec![0f32; need];
+    }
     let off = store.as_ptr().align_offset(64).min(16);
     let packed = &mut store[off..off + kblocks * panels * stride];
     packed
@@ -328,6 +393,12 @@ pub fn gemm(
         // column chunks outermost: the job's C rows × chunk stay in cache over all K-blocks
         for p0 in pans.clone().step_by(chunk) {
             let cols = p0..(p0 + chunk).min(pans.end);
+            init.apply(
+                c,
+                ldc,
+                rows.clone(),
+                cols.start * NR..(cols.end * NR).min(n),
+            );
             for q in 0..kblocks {
                 let k0 = q * KC;
                 let kc = KC.min(k - k0);
@@ -349,6 +420,11 @@ pub fn gemm(
             }
         }
     });
+    // keep the larger of this buffer and one a concurrent call may have put back
+    let mut slot = BSTORE.lock().unwrap_or_else(|e| e.into_inner());
+    if slot.len() < store.len() {
+        *slot = store;
+    }
 }
 
 /// Panels per column chunk of [`gemm`]'s jobs: on the AVX2 path [`DIRECT_PANELS`], so that a

@@ -20,13 +20,13 @@ pub fn linear(
     b: Option<&[f32]>,
 ) -> Vec<f32> {
     let mut y = vec![0f32; rows * out];
-    if let Some(b) = b {
-        for row in y.chunks_mut(out.max(1)) {
-            row.copy_from_slice(&b[..out]);
-        }
-    }
+    // the bias rows are written by the GEMM's jobs, each just before it adds into its band
+    let init = match b {
+        Some(b) => gemm::Init::Bias(&b[..out]),
+        None => gemm::Init::Zero,
+    };
     // w [out, inp] is Bᵀ: packed straight from the weight, no transposed copy
-    gemm::gemm(
+    gemm::gemm_init(
         rows,
         out,
         inp,
@@ -35,7 +35,7 @@ pub fn linear(
         BSource::Transposed(w, inp),
         &mut y,
         out,
-        b.is_some(),
+        init,
     );
     y
 }
