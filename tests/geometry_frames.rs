@@ -379,7 +379,11 @@ fn similarity_composition_applies_in_order() {
     let id = ab.followed_by(&ab.inverse());
     for p in [Vec3::new(0.2, -0.1, 0.4), Vec3::new(-0.5, 0.5, 0.0)] {
         let want = b.apply(a.apply(p));
-        assert!((ab.apply(p) - want).length() < 1e-5, "{} vs {want}", ab.apply(p));
+        assert!(
+            (ab.apply(p) - want).length() < 1e-5,
+            "{} vs {want}",
+            ab.apply(p)
+        );
         assert!((id.apply(p) - p).length() < 1e-5);
     }
     // a rotation by itself

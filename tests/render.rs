@@ -284,7 +284,10 @@ fn view_frame_points_project_to_the_same_pixel_from_every_view() {
         for p in pts {
             let a = reference.project(p).unwrap();
             let b = cam.project(to_world.apply(p)).unwrap();
-            assert!((a - b).abs().max_element() < 1e-3, "seed {seed}: {a} vs {b}");
+            assert!(
+                (a - b).abs().max_element() < 1e-3,
+                "seed {seed}: {a} vs {b}"
+            );
         }
         let (r, u, f) = cam.basis();
         let v = Similarity::rotation(cam.view_rotation());

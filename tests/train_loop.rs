@@ -366,7 +366,10 @@ fn train_cli_writes_loadable_checkpoints() {
     );
     p["args"]["frame"] = json!("sideways");
     std::fs::write(&pj, p.to_string()).unwrap();
-    let e = ModelDir::open(&fo).err().expect("a bad frame is refused").to_string();
+    let e = ModelDir::open(&fo)
+        .err()
+        .expect("a bad frame is refused")
+        .to_string();
     assert!(e.contains("pipeline.json") && e.contains("sideways"), "{e}");
     std::fs::write(&pj, orig).unwrap();
     let w = contactgen::models::dinov2::Dinov2Weights::open(&fo.join("image_encoder.safetensors"))
@@ -395,6 +398,86 @@ fn bad_train_configs_are_errors_naming_the_problem() {
     let e =
         TrainConfig::from_json(Kind::Vae, &vae_config(json!({"loss_type": "l2"})), p).unwrap_err();
     assert!(e.to_string().contains("loss_type"), "{e}");
+    let mut v = flow_config(false, Path::new("x"));
+    v["image_pos_init"] = json!("diagonal");
+    let e = TrainConfig::from_json(Kind::Flow, &v, p).unwrap_err();
+    assert!(e.to_string().contains("image_pos_init"), "{e}");
+}
+
+/// `"image_pos_init": "view"`: the encoder's patch position codes start as the flow's own
+/// sinusoidal code of the voxel column each patch sees, so that the code of every voxel column
+/// `(i, k)` of the flow grid is most similar to the patch its centre projects into (the reference
+/// view of the view frame); the class token keeps its random start and every other weight is the
+/// random one. Needs the encoder as wide as the flow.
+#[test]
+fn view_pos_init_points_each_voxel_column_at_its_patch() {
+    use contactgen::render::camera::{Camera, TRELLIS_FOV_DEG, TRELLIS_RADIUS};
+    let d = tiny_vae_dir("train_pos_init");
+    let mut v = flow_config(true, &d);
+    v["image_encoder"]["embed_dim"] = json!(32);
+    v["flow"]["args"]["cond_channels"] = json!(32);
+    let cfg = TrainConfig::from_json(Kind::Flow, &v, Path::new("cfg.json")).unwrap();
+    let random = make_task(&cfg).unwrap().init_params(7).unwrap();
+    v["image_pos_init"] = json!("view");
+    let cfg = TrainConfig::from_json(Kind::Flow, &v, Path::new("cfg.json")).unwrap();
+    let view = make_task(&cfg).unwrap().init_params(7).unwrap();
+    let (c, g, res) = (32usize, 37usize, 4usize);
+    for (k, p) in &view.params {
+        let q = &random.params[k];
+        if k == "image_encoder/pos_embed" {
+            assert_eq!(p.data[..c], q.data[..c], "class token row");
+            assert_ne!(p.data[c..], q.data[c..]);
+        } else {
+            assert_eq!(p.data, q.data, "{k} differs");
+        }
+    }
+    let pe = &view.params["image_encoder/pos_embed"].data;
+    let ape = contactgen::ops::embeddings::abs_pos_embedding(res, c);
+    let cam = Camera::trellis(
+        -std::f32::consts::FRAC_PI_2,
+        0.0,
+        TRELLIS_RADIUS,
+        TRELLIS_FOV_DEG,
+        g,
+        g,
+    )
+    .unwrap();
+    for i in 0..res {
+        for k in 0..res {
+            // voxel (i, 1, k): its centre on the y = 0 plane projects into patch (row, col)
+            let centre = |n: usize| (n as f32 + 0.5) / res as f32 - 0.5;
+            let px = cam
+                .project(glam::Vec3::new(centre(i), 0.0, centre(k)))
+                .unwrap();
+            let (col, row) = (px.x.floor() as usize, px.y.floor() as usize);
+            let q = &ape[(i * res * res + res + k) * c..][..c];
+            let best = (0..g * g)
+                .max_by(|&a, &b| {
+                    let dot = |t: usize| -> f32 {
+                        pe[(1 + t) * c..(2 + t) * c]
+                            .iter()
+                            .zip(q)
+                            .map(|(x, y)| x * y)
+                            .sum()
+                    };
+                    dot(a).total_cmp(&dot(b))
+                })
+                .unwrap();
+            let (br, bc) = (best / g, best % g);
+            assert!(
+                br.abs_diff(row) <= 1 && bc.abs_diff(col) <= 1,
+                "voxel column ({i}, {k}) → patch ({br}, {bc}), projects into ({row}, {col})"
+            );
+        }
+    }
+    // an encoder narrower than the flow is refused, naming the key
+    v["image_encoder"]["embed_dim"] = json!(16);
+    v["flow"]["args"]["cond_channels"] = json!(16);
+    let cfg = TrainConfig::from_json(Kind::Flow, &v, Path::new("cfg.json")).unwrap();
+    let Err(e) = make_task(&cfg).unwrap().init_params(7) else {
+        panic!("an encoder narrower than the flow must be refused")
+    };
+    assert!(e.to_string().contains("image_pos_init"), "{e}");
 }
 
 /// A fresh machine resumes from the committed state files alone: a tiny household-data VAE run

@@ -420,6 +420,27 @@ impl Dinov2Weights {
         Ok(())
     }
 
+    /// Replace tensor `k` by f32 `values` of the same shape, returning the old values as f32
+    /// (error naming the tensor when it is missing or the count differs).
+    pub fn replace_f32(&mut self, k: &str, values: Vec<f32>) -> Result<Vec<f32>> {
+        let (shape, old) = self
+            .tensors
+            .get(k)
+            .ok_or_else(|| Error::invalid(format!("DINOv2 weights: no tensor {k:?}")))?;
+        let n: usize = shape.iter().product();
+        if values.len() != n {
+            return Err(Error::invalid(format!(
+                "DINOv2 weights: {k} {shape:?} holds {n} values, got {}",
+                values.len()
+            )));
+        }
+        let prev = old.as_host_data().to_f32();
+        let shape = shape.clone();
+        self.tensors
+            .insert(k.to_string(), (shape, HostTensor::F32(values)));
+        Ok(prev)
+    }
+
     fn host(&self, k: &str) -> (&[usize], HostData<'_>) {
         let (s, h) = &self.tensors[k];
         (s, h.as_host_data())

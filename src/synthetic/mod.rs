@@ -415,7 +415,9 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
             .map(|(_, p)| p.clone())
             .unwrap_or_else(|| GuidanceParams::defaults(k))
     };
-    let gen_frame = net.as_ref().map_or(GeneratorFrame::Object, |(md, _, _)| md.frame);
+    let gen_frame = net
+        .as_ref()
+        .map_or(GeneratorFrame::Object, |(md, _, _)| md.frame);
     let mut loaded = match &net {
         Some((md, w, sampler)) => {
             let dino = Dinov2::load(be, w)?;

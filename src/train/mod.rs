@@ -1,7 +1,7 @@
 //! Training of the stage-1 models with the hand-written backward passes: a parameter store
 //! ([`store`]), AdamW + clipping + warm-up + EMA and resumable state ([`optim`]), the losses
-//! ([`loss`]), the data source ([`data`]), the loop and export ([`run`]) and the loss curve
-//! ([`plot`]).
+//! ([`loss`]), the data source ([`data`]), the loop and export ([`run`]), the loss curve
+//! ([`plot`]) and the image encoder's view-aligned position-embedding start ([`pos_init`]).
 //!
 //! What upstream TRELLIS does (read from `microsoft/TRELLIS`, `trellis/trainers/` and
 //! `configs/`), and what is followed here:
@@ -31,6 +31,7 @@ pub mod data;
 pub mod loss;
 pub mod optim;
 pub mod plot;
+pub mod pos_init;
 pub mod run;
 pub mod store;
 

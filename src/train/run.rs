@@ -51,6 +51,9 @@ pub struct TrainConfig {
     pub vae_loss: VaeLoss,
     pub lambda_kl: f64,
     pub p_uncond: f64,
+    /// `"image_pos_init": "view"`: the image encoder's `pos_embed` starts view-aligned
+    /// ([`super::pos_init`]); `"random"` (default): DINOv2's random start.
+    pub view_pos_init: bool,
     pub t_mean: f64,
     pub t_std: f64,
     pub sigma_min: f64,
@@ -100,6 +103,7 @@ impl TrainConfig {
             "loss_type",
             "lambda_kl",
             "p_uncond",
+            "image_pos_init",
             "t_schedule",
             "sigma_min",
             "resolution",
@@ -230,6 +234,16 @@ impl TrainConfig {
             vae_loss: loss,
             lambda_kl: get_f(v, "lambda_kl", 1e-3, path)?,
             p_uncond: get_f(v, "p_uncond", 0.1, path)?,
+            view_pos_init: match v.get("image_pos_init").map(|x| x.as_str()) {
+                None | Some(Some("random")) => false,
+                Some(Some("view")) => true,
+                Some(o) => {
+                    return Err(Error::format(
+                        path,
+                        format!("\"image_pos_init\" must be \"random\" or \"view\", got {o:?}"),
+                    ))
+                }
+            },
             t_mean: get_f(&ts, "mean", 1.0, path)?,
             t_std: get_f(&ts, "std", 1.0, path)?,
             sigma_min: get_f(v, "sigma_min", 1e-5, path)?,
@@ -261,6 +275,8 @@ pub enum Task {
         /// The frozen VAE encoder (its posterior mean is x0).
         vae_encoder: Box<Checkpoint>,
         p_uncond: f64,
+        /// The image encoder's `pos_embed` starts view-aligned ([`super::pos_init`]).
+        view_pos_init: bool,
         t_mean: f64,
         t_std: f64,
         sigma_min: f64,
@@ -302,13 +318,35 @@ impl Task {
             Task::Flow {
                 flow_json,
                 image_encoder,
+                view_pos_init,
                 ..
             } => {
                 s.add_checkpoint(FLOW, &random_checkpoint(flow_json, seed, FLOW)?)?;
-                s.add_dinov2(
-                    IMAGE_ENCODER,
-                    &Dinov2Weights::random(image_encoder.clone(), seed + 1),
-                );
+                let mut w = Dinov2Weights::random(image_encoder.clone(), seed + 1);
+                if *view_pos_init {
+                    let fc = match ModelConfig::from_json(Path::new(FLOW), flow_json)? {
+                        ModelConfig::Flow(f) => f,
+                        _ => {
+                            return Err(Error::invalid("train flow: \"flow\" is not a flow model"))
+                        }
+                    };
+                    let c = image_encoder.embed_dim;
+                    if fc.model_channels != c {
+                        return Err(Error::invalid(format!(
+                            "\"image_pos_init\": \"view\" needs the image encoder's embed_dim ({c}) \
+                             equal to the flow's model_channels ({}): the code is the flow's own \
+                             position embedding",
+                            fc.model_channels
+                        )));
+                    }
+                    let g = image_encoder.grid();
+                    // the class token's row keeps its random start
+                    let old = w.replace_f32("pos_embed", vec![0.0; (1 + g * g) * c])?;
+                    let v =
+                        super::pos_init::view_aligned_pos_embed(g, c, fc.resolution, &old[..c])?;
+                    w.replace_f32("pos_embed", v)?;
+                }
+                s.add_dinov2(IMAGE_ENCODER, &w);
             }
         }
         Ok(s)
@@ -375,6 +413,7 @@ impl Task {
                 t_mean,
                 t_std,
                 sigma_min,
+                ..
             } => {
                 let flow = FlowModel::load(be, &params.checkpoint(FLOW, flow_json)?)?;
                 let dino = Dinov2::load(be, &params.dinov2(IMAGE_ENCODER, image_encoder)?)?;
@@ -672,6 +711,7 @@ pub fn make_task(cfg: &TrainConfig) -> Result<Task> {
                     .ok_or_else(|| Error::invalid("no image_encoder config"))?,
                 vae_encoder: Box::new(Checkpoint::open(&vd.join("ckpts").join(ENC))?),
                 p_uncond: cfg.p_uncond,
+                view_pos_init: cfg.view_pos_init,
                 t_mean: cfg.t_mean,
                 t_std: cfg.t_std,
                 sigma_min: cfg.sigma_min,
