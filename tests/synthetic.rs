@@ -13,7 +13,7 @@ use contactgen::models::random::write_tiny_model_dir;
 use contactgen::render::{render_cpu, Camera, SceneObject};
 use contactgen::weights::safetensors::{write, HostTensor, SafeTensors};
 use glam::Vec3;
-use serde_json::Value;
+use serde_json::{json, Value};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -99,6 +99,8 @@ fn synthetic_protocol_on_two_shared_meshes() {
             "cpu",
             "--steps",
             "2",
+            "--cfg",
+            "1.5",
             "--side",
             "64",
             "--samples",
@@ -112,6 +114,9 @@ fn synthetic_protocol_on_two_shared_meshes() {
     assert!(o.status.success(), "{err}");
     assert!(err.contains("[synthetic 1/"), "progress on stderr: {err}");
     let res = json(&out.join("results.json"));
+    // the sampler overrides are what ran
+    assert_eq!(res["protocol"]["steps"], 2);
+    assert_eq!(res["protocol"]["cfg_strength"], 1.5);
     let objects = res["objects"].as_array().unwrap();
     assert_eq!(objects.len(), 2);
     let rows = res["rows"].as_array().unwrap();
@@ -139,6 +144,10 @@ fn synthetic_protocol_on_two_shared_meshes() {
             .as_f64()
             .unwrap();
         assert!(s > 1.0, "{id}: the visible crop should zoom in, scale {s}");
+        // a model without pipeline.json "frame" generates in the object frame: no rotation
+        let sim = &obj["conditions"]["visible"]["similarity"];
+        assert_eq!(sim["frame"], "object");
+        assert_eq!(sim["rotation_xyzw"], json!([0.0, 0.0, 0.0, 1.0]));
         // contacts: on the GT surface, hidden from the camera
         assert!(!obj["normalized"].as_bool().unwrap());
         let gt = read_mesh(obj["mesh"].as_str().unwrap()).unwrap();

@@ -18,6 +18,7 @@ contactgen bench synthetic --model DIR --meshes DIR [--objects N] [--seed S] --o
   --methods LIST         of none,voxel,latent,feature,box (default all)
   --conditions LIST      of oracle,visible (default both)
   --steps N              sampler steps (default: pipeline.json)
+  --cfg W                CFG strength (default: pipeline.json)
   --side N               render side in pixels (default 518)
   --samples N            surface samples per mesh for CD / F-score (default 100000)
   --contacts N           contacts per object (default 10)
@@ -61,6 +62,7 @@ pub fn run(argv: &[String]) -> Result<i32> {
         o.conditions = list(s, Condition::parse)?;
     }
     o.steps = a.parse_opt("steps")?;
+    o.cfg = a.parse_opt("cfg")?;
     o.side = a.parse_or("side", o.side)?;
     o.samples = a.parse_or("samples", o.samples)?;
     o.contacts = a.parse_or("contacts", o.contacts)?;

@@ -129,6 +129,8 @@ pub struct SyntheticOptions {
     pub conditions: Vec<Condition>,
     /// Sampler steps override.
     pub steps: Option<usize>,
+    /// CFG strength override (default: the model's pipeline.json).
+    pub cfg: Option<f64>,
     /// Render side in pixels (default 518).
     pub side: usize,
     /// Surface samples per mesh for the Chamfer / F-score (default 100 000).
@@ -163,6 +165,7 @@ impl Default for SyntheticOptions {
             ],
             conditions: vec![Condition::Oracle, Condition::Visible],
             steps: None,
+            cfg: None,
             side: crate::vision::SIDE,
             samples: 100_000,
             contacts: 10,
@@ -395,6 +398,9 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
         let mut sampler = md.sampler.clone();
         if let Some(s) = o.steps {
             sampler.steps = s;
+        }
+        if let Some(w) = o.cfg {
+            sampler.cfg_strength = w;
         }
         sampler.validate()?;
         net = Some((md, w, sampler));
@@ -735,7 +741,7 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
         format!("{} contacts per object on the surface {} from the camera (depth buffer)", o.contacts, o.contacts_on.name()),
         format!("metrics in the GT unit frame, {} surface samples per mesh; visible condition: crop fraction {}, left offset {}", o.samples, o.crop.fraction, o.crop.left_offset),
         "box: the visible pixels' depths back-projected, the box they span in camera axes, extruded along the view to the median of its three sides (no network; the same under every condition)".to_string(),
-        format!("sampler steps: {}", net.as_ref().map(|n| n.2.steps.to_string()).unwrap_or_else(|| "–".into())),
+        format!("sampler steps: {}, cfg {}", net.as_ref().map(|n| n.2.steps.to_string()).unwrap_or_else(|| "–".into()), net.as_ref().map(|n| n.2.cfg_strength.to_string()).unwrap_or_else(|| "–".into())),
         format!("meshes: {}", if o.largest_only { "the largest connected occupied region of each prediction" } else { "every occupied region" }),
     ];
     let md = table::table_md(&rows, &names, &cond_names, &notes);
@@ -748,6 +754,7 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
             "contacts_on": o.contacts_on.name(), "occluder": o.occluder,
             "methods": names, "conditions": cond_names,
             "steps": net.as_ref().map(|n| n.2.steps),
+            "cfg_strength": net.as_ref().map(|n| n.2.cfg_strength),
             "crop": {"fraction": o.crop.fraction, "left_offset": o.crop.left_offset, "out_size": o.crop.out_size},
             "kernel_size": o.kernel_size, "renderer": renderer.name(),
             "regions": if o.largest_only { "largest" } else { "all" },
