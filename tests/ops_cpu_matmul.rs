@@ -80,22 +80,16 @@ fn linear_large_multithreaded_matches_naive_rows() {
 fn linear_threaded_ragged_every_row_matches_naive() {
     // the threaded path with ragged row strips and panels: on AVX2 hosts C is done in column
     // chunks of 16 panels whose A rows are read in place (403 columns: 25 panels + 3)
-    let (rows, inp, out) = (301, 300, 403);
-    let x = rand_vec(6, rows * inp);
-    let w = rand_vec(7, out * inp);
-    let b = rand_vec(8, out);
-    let y = matmul::linear(&x, rows, inp, &w, out, Some(&b));
-    let e = max_rel(&y, &naive_linear(&x, rows, inp, &w, out, Some(&b)));
-    assert!(e < 1e-5, "linear {rows}x{inp}x{out}: error {e:e}");
-    // few rows, many panels: the jobs split C by column panels, each setting its own bias
-    // columns (1003 columns: 62 panels + 11)
-    let (rows, inp, out) = (10, 300, 1003);
-    let x = rand_vec(9, rows * inp);
-    let w = rand_vec(10, out * inp);
-    let b = rand_vec(11, out);
-    let y = matmul::linear(&x, rows, inp, &w, out, Some(&b));
-    let e = max_rel(&y, &naive_linear(&x, rows, inp, &w, out, Some(&b)));
-    assert!(e < 1e-5, "linear {rows}x{inp}x{out}: error {e:e}");
+    // (301 × 403): row jobs, 403 columns = 25 panels + 3; (10 × 1003): few rows, many panels,
+    // so the jobs split C by column panels, each setting its own bias columns (62 panels + 11)
+    for (seed, (rows, inp, out)) in [(6, (301, 300, 403)), (9, (10, 300, 1003))] {
+        let x = rand_vec(seed, rows * inp);
+        let w = rand_vec(seed + 1, out * inp);
+        let b = rand_vec(seed + 2, out);
+        let y = matmul::linear(&x, rows, inp, &w, out, Some(&b));
+        let e = max_rel(&y, &naive_linear(&x, rows, inp, &w, out, Some(&b)));
+        assert!(e < 1e-5, "linear {rows}x{inp}x{out}: error {e:e}");
+    }
     // accumulate into a strided C on the threaded path: C keeps what it had
     let (m, k, n, ldc) = (150, 200, 300, 310);
     let a = rand_vec(12, m * k);

@@ -277,12 +277,16 @@ impl Init<'_> {
         rows: std::ops::Range<usize>,
         cols: std::ops::Range<usize>,
     ) {
+        let start = match self {
+            Init::Accumulate => return,
+            Init::Zero => None,
+            Init::Bias(b) => Some(&b[cols.clone()]),
+        };
         for i in rows {
             let row = &mut c[i * ldc + cols.start..i * ldc + cols.end];
-            match self {
-                Init::Accumulate => return,
-                Init::Zero => row.fill(0.0),
-                Init::Bias(b) => row.copy_from_slice(&b[cols.clone()]),
+            match start {
+                None => row.fill(0.0),
+                Some(b) => row.copy_from_slice(b),
             }
         }
     }
