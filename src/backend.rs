@@ -370,6 +370,24 @@ pub trait Backend {
         key_bias: Option<&Self::Tensor>,
         scale: f32,
     ) -> Result<Self::Tensor>;
+    /// [`Backend::attention`] of a fused projection `qkv [B, L, 3·H·D]` (q, k, v side by side in
+    /// the last dim, as a `qkv` Linear writes them) → `[B, L, H·D]`, no key bias. Default: the
+    /// three [`slice_last`](Self::slice_last)s and [`Backend::attention`]; the CPU backend
+    /// reads the three straight out of `qkv`.
+    fn attention_qkv(&self, qkv: &Self::Tensor, heads: usize, scale: f32) -> Result<Self::Tensor> {
+        let c3 = *qkv.shape().last().unwrap_or(&0);
+        if !c3.is_multiple_of(3) {
+            return Err(Error::shape(
+                "attention_qkv",
+                format!("qkv {:?}: last dim not a multiple of 3", qkv.shape()),
+            ));
+        }
+        let c = c3 / 3;
+        let q = self.slice_last(qkv, 0, c)?;
+        let k = self.slice_last(qkv, c, c)?;
+        let v = self.slice_last(qkv, 2 * c, c)?;
+        self.attention(&q, &k, &v, heads, None, scale)
+    }
     /// `(dq, dk, dv)` of [`Backend::attention`] (the bias is a constant).
     #[allow(clippy::too_many_arguments)]
     fn attention_backward(

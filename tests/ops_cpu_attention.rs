@@ -145,6 +145,42 @@ fn attention_threaded_long_sequence_matches_naive() {
 }
 
 #[test]
+fn fused_qkv_attention_reads_the_three_in_place() {
+    // two batches, 3 heads of 8, 150 tokens (ragged query and key tiles): the strided read out of
+    // one qkv tensor must give exactly the sliced-apart attention, and the naive one within 1e-5
+    let (b, l, heads, d) = (2, 150, 3, 8);
+    let c = heads * d;
+    let cpu = CpuBackend;
+    let qkv = rand_t(30, &[b, l, 3 * c]);
+    let y = cpu.attention_qkv(&qkv, heads, 0.3).unwrap();
+    assert_eq!(y.shape, vec![b, l, c]);
+    let q = cpu.slice_last(&qkv, 0, c).unwrap();
+    let k = cpu.slice_last(&qkv, c, c).unwrap();
+    let v = cpu.slice_last(&qkv, 2 * c, c).unwrap();
+    let want = cpu.attention(&q, &k, &v, heads, None, 0.3).unwrap();
+    assert_eq!(y.data[..], want.data[..]);
+    let dm = AttnDims {
+        b,
+        lq: l,
+        lk: l,
+        heads,
+        d,
+    };
+    let dense = naive(&q.data, &k.data, &v.data, dm, None, 0.3);
+    let e = y
+        .data
+        .iter()
+        .zip(&dense)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
+    assert!(e < 1e-5, "{e:e}");
+    // a last dim that is not 3·heads·d is refused
+    let bad = rand_t(31, &[1, 4, 3 * c + 1]);
+    let e = cpu.attention_qkv(&bad, heads, 1.0).unwrap_err();
+    assert!(e.to_string().contains("attention_qkv"), "{e}");
+}
+
+#[test]
 fn attention_shape_errors() {
     let cpu = CpuBackend;
     let q = rand_t(20, &[1, 4, 6]);

@@ -254,6 +254,15 @@ fn bad_inputs_give_clear_errors() {
     );
 }
 
+/// `bench model` refuses a bad `--repeats` before it builds any model.
+#[test]
+fn bench_model_refuses_zero_repeats() {
+    let (ok, err) = run(&["bench", "model", "--backend", "cpu", "--repeats", "0"]);
+    assert!(!ok && err.contains("--repeats"), "{err}");
+    let (ok, err) = run(&["bench", "model", "--backend", "cpu", "--repeats", "two"]);
+    assert!(!ok && err.contains("repeats"), "{err}");
+}
+
 /// The README's main job on the embedded default model (CPU backend, as fast as lavapipe for a
 /// model this small): the shipped folder loads, and the result is a closed mesh inside the unit
 /// cube with a report whose guidance settings come from the folder's pipeline.json.

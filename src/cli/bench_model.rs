@@ -71,6 +71,30 @@ fn row<B: Backend>(be: &B, what: String, model: String, seconds: f64) -> serde_j
            "peak_rss_mib": peak_rss_mib()})
 }
 
+/// [`row`] of `times` (one per timed call, `--repeats`): `seconds` is the fastest (as
+/// upstream_bench.py reports its `min`), `all_seconds` every one.
+fn row_of<B: Backend>(be: &B, what: String, model: String, times: &[f64]) -> serde_json::Value {
+    let mut r = row(
+        be,
+        what,
+        model,
+        times.iter().copied().fold(f64::INFINITY, f64::min),
+    );
+    r["all_seconds"] = json!(times);
+    r
+}
+
+/// Run `f` `repeats` times, returning each call's wall time in seconds.
+fn time_calls(repeats: usize, mut f: impl FnMut() -> Result<()>) -> Result<Vec<f64>> {
+    (0..repeats)
+        .map(|_| {
+            let t0 = Instant::now();
+            f()?;
+            Ok(t0.elapsed().as_secs_f64())
+        })
+        .collect()
+}
+
 fn report(rows: &[serde_json::Value], as_json: bool) {
     if as_json {
         println!("{}", serde_json::to_string_pretty(rows).expect("json"));
@@ -89,11 +113,20 @@ fn report(rows: &[serde_json::Value], as_json: bool) {
             mem("peak_mib"),
             mem("peak_rss_mib")
         );
+        if let Some(all) = r["all_seconds"].as_array().filter(|a| a.len() > 1) {
+            let all: Vec<String> = all
+                .iter()
+                .map(|t| format!("{:.3}", t.as_f64().unwrap_or(0.0)))
+                .collect();
+            println!("{:<42} (fastest of {} s)", "", all.join(", "));
+        }
     }
 }
 
 /// `bench model [--backend auto|gpu|cpu|both] [--amodal] [--backward] [--blocks N]
-/// [--skip dinov2,flow,decoder] [--json]` (default auto, [`super::backend_choice`]); `both` runs
+/// [--repeats N] [--skip dinov2,flow,decoder] [--json]` (default auto,
+/// [`super::backend_choice`]); `--repeats N` times each model N times and reports the fastest
+/// (every time is in the row's `all_seconds`; upstream_bench.py's `--repeats`); `both` runs
 /// every model on the GPU adapter and then on the CPU path and adds a row with the CPU / GPU time
 /// ratio per model (issue 4's same-run comparison). `--backward` adds a row for the DiT forward
 /// with a tape + `backward_input` (the guided step: a gradient on v and on the two
@@ -119,6 +152,7 @@ pub fn run_model(argv: &[String]) -> Result<i32> {
         amodal,
         backward: a.flag("backward"),
         blocks: a.parse_opt("blocks")?,
+        repeats: a.parse_or("repeats", 1usize)?,
         stage2: a
             .flag("stage2")
             .then(|| a.parse_or("voxels", 20_000usize))
@@ -126,6 +160,9 @@ pub fn run_model(argv: &[String]) -> Result<i32> {
     };
     if opts.stage2.is_some_and(|v| v == 0 || v > 64 * 64 * 64) {
         return Err(crate::Error::usage("--voxels must be in 1..=262144"));
+    }
+    if opts.repeats == 0 {
+        return Err(crate::Error::usage("--repeats must be at least 1"));
     }
     if opts.blocks == Some(0) {
         return Err(crate::Error::usage("--blocks must be at least 1"));
@@ -181,6 +218,8 @@ struct ModelBench {
     amodal: bool,
     backward: bool,
     blocks: Option<usize>,
+    /// `--repeats N`: timed calls per model (the row keeps the fastest).
+    repeats: usize,
     /// `--stage2 [--voxels N]`: the stage-2 rows at N sites ([`super::bench_stage2`]).
     stage2: Option<usize>,
 }
@@ -222,39 +261,40 @@ fn bench_model<B: Backend>(
         let pc = m.prepare_cond(be, &cond, &[1, n, 1024])?;
         let x = be.upload(&[1, 8, 16, 16, 16], &Rng::new(3).normals(8 * 4096))?;
         be.download(&x)?;
-        let t0 = Instant::now();
-        let v = m.forward(be, &x, &[500.0], &pc, &[], false)?.v;
-        be.download(&v)?;
+        let times = time_calls(opts.repeats, || {
+            let v = m.forward(be, &x, &[500.0], &pc, &[], false)?.v;
+            be.download(&v)?;
+            Ok(())
+        })?;
         let family = if amodal { "Amodal3R" } else { "TRELLIS" };
         let model = format!("DiT forward ({family}, L, 4096 tok, {n} cond{blocks_note})");
-        let secs = t0.elapsed().as_secs_f64();
-        rows.push(row(be, format!("{model} [{name}]"), model, secs));
-        drop(v);
+        rows.push(row_of(be, format!("{model} [{name}]"), model, &times));
         if opts.backward {
             // the guided step: forward with a tape and the feature taps, then the gradient
             // w.r.t. x of a seed on v and on both tapped blocks
             let taps = m.feature_blocks();
             be.reset_peak_memory();
-            let t0 = Instant::now();
-            let out = m.forward(be, &x, &[500.0], &pc, &taps, true)?;
-            let tape = out.tape.as_ref().expect("recorded");
-            let seed = |s: u64, shape: &[usize]| {
-                be.upload(shape, &Rng::new(s).normals(shape.iter().product()))
-            };
-            let gv = seed(11, out.v.shape())?;
-            let mut gb = Vec::new();
-            for (i, h) in out.block_out.iter().enumerate() {
-                if let Some(h) = h {
-                    gb.push((i, seed(12 + i as u64, h.shape())?));
+            let times = time_calls(opts.repeats, || {
+                let out = m.forward(be, &x, &[500.0], &pc, &taps, true)?;
+                let tape = out.tape.as_ref().expect("recorded");
+                let seed = |s: u64, shape: &[usize]| {
+                    be.upload(shape, &Rng::new(s).normals(shape.iter().product()))
+                };
+                let gv = seed(11, out.v.shape())?;
+                let mut gb = Vec::new();
+                for (i, h) in out.block_out.iter().enumerate() {
+                    if let Some(h) = h {
+                        gb.push((i, seed(12 + i as u64, h.shape())?));
+                    }
                 }
-            }
-            let dx = m.backward_input(be, tape, &pc, Some(&gv), &gb)?;
-            be.download(&dx)?;
+                let dx = m.backward_input(be, tape, &pc, Some(&gv), &gb)?;
+                be.download(&dx)?;
+                Ok(())
+            })?;
             let model = format!(
                 "DiT forward + backward_input ({family}, L, 4096 tok, {n} cond{blocks_note})"
             );
-            let secs = t0.elapsed().as_secs_f64();
-            rows.push(row(be, format!("{model} [{name}]"), model, secs));
+            rows.push(row_of(be, format!("{model} [{name}]"), model, &times));
         }
     }
     if !skip.iter().any(|s| s == "decoder") {
@@ -269,12 +309,13 @@ fn bench_model<B: Backend>(
         drop(scratch);
         let z = be.upload(&[1, 8, 16, 16, 16], &Rng::new(5).normals(8 * 4096))?;
         be.download(&z)?;
-        let t0 = Instant::now();
-        let y = d.forward(be, &z)?;
-        be.download(&y)?;
+        let times = time_calls(opts.repeats, || {
+            let y = d.forward(be, &z)?;
+            be.download(&y)?;
+            Ok(())
+        })?;
         let model = "decoder forward 16³×8 → 64³".to_string();
-        let secs = t0.elapsed().as_secs_f64();
-        rows.push(row(be, format!("{model} [{name}]"), model, secs));
+        rows.push(row_of(be, format!("{model} [{name}]"), model, &times));
     }
     if !skip.iter().any(|s| s == "dinov2") {
         let mut cfg = Dinov2Config::vitl14_reg();
@@ -290,12 +331,13 @@ fn bench_model<B: Backend>(
         let m = Dinov2::load_owned(be, w)?;
         drop(scratch);
         let img = Rng::new(7).normals(3 * 518 * 518);
-        let t0 = Instant::now();
-        let c = m.condition(be, &img, 518)?;
-        be.download(&c)?;
+        let times = time_calls(opts.repeats, || {
+            let c = m.condition(be, &img, 518)?;
+            be.download(&c)?;
+            Ok(())
+        })?;
         let model = format!("DINOv2 ViT-L/14-reg forward 518²{blocks_note}");
-        let secs = t0.elapsed().as_secs_f64();
-        rows.push(row(be, format!("{model} [{name}]"), model, secs));
+        rows.push(row_of(be, format!("{model} [{name}]"), model, &times));
     }
     if let Some(voxels) = opts.stage2 {
         rows.extend(super::bench_stage2::rows(

@@ -780,10 +780,7 @@ impl<B: Backend> Dinov2<B> {
             }
             let h = be.layer_norm(&x, Some(&b.n1w), Some(&b.n1b), cfg.ln_eps)?;
             let qkv = be.linear(&h, &b.qkv_w, Some(&b.qkv_b))?;
-            let q = be.slice_last(&qkv, 0, c)?;
-            let k = be.slice_last(&qkv, c, c)?;
-            let v = be.slice_last(&qkv, 2 * c, c)?;
-            let a = be.attention(&q, &k, &v, heads, None, scale)?;
+            let a = be.attention_qkv(&qkv, heads, scale)?;
             let o = be.linear(&a, &b.proj_w, Some(&b.proj_b))?;
             x = be.gated_residual(&x, &b.ls1, &o)?;
             let h = be.layer_norm(&x, Some(&b.n2w), Some(&b.n2b), cfg.ln_eps)?;

@@ -667,6 +667,46 @@ impl Backend for CpuBackend {
         Ok(tensor(q.shape.clone(), y))
     }
 
+    fn attention_qkv(&self, qkv: &CpuTensor, heads: usize, scale: f32) -> Result<CpuTensor> {
+        let mut _op = OpTimer::start("attention");
+        let bad = || {
+            Error::shape(
+                "attention_qkv",
+                format!(
+                    "qkv [B, L, 3·H·D] with {heads} heads expected, got {:?}",
+                    qkv.shape
+                ),
+            )
+        };
+        let [b, l, c3] = qkv.shape[..] else {
+            return Err(bad());
+        };
+        if heads == 0 || !c3.is_multiple_of(3 * heads) {
+            return Err(bad());
+        }
+        let c = c3 / 3;
+        let dims = attention::AttnDims {
+            b,
+            lq: l,
+            lk: l,
+            heads,
+            d: c / heads,
+        };
+        _op.flops(4.0 * (b * l * l * c) as f64);
+        let x = &qkv.data[..];
+        let (y, _) = attention::attention_strided(
+            [
+                (x, c3),
+                (&x[c.min(x.len())..], c3),
+                (&x[(2 * c).min(x.len())..], c3),
+            ],
+            dims,
+            None,
+            scale,
+        );
+        Ok(tensor(vec![b, l, c], y))
+    }
+
     fn attention_backward(
         &self,
         q: &CpuTensor,

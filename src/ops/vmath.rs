@@ -78,12 +78,20 @@ fn fma<const FMA: bool>(a: f32, b: f32, c: f32) -> f32 {
 /// subtraction would lose digits.
 #[inline(always)]
 pub fn tanh(x: f32) -> f32 {
+    tanh_impl::<false>(x)
+}
+
+/// [`tanh`], with fused multiply-adds when `FMA` (see [`fma`]).
+#[inline(always)]
+fn tanh_impl<const FMA: bool>(x: f32) -> f32 {
     let a = x.abs();
-    let e = exp(2.0 * a);
+    let e = exp_impl::<FMA>(2.0 * a);
     let big = 1.0 - 2.0 / (e + 1.0);
     let x2 = a * a;
     // Taylor to x^7 for |x| < 0.0625 (error < 1e-11)
-    let small = a * (1.0 + x2 * (-1.0 / 3.0 + x2 * (2.0 / 15.0 + x2 * (-17.0 / 315.0))));
+    let p = fma::<FMA>(x2, -17.0 / 315.0, 2.0 / 15.0);
+    let p = fma::<FMA>(x2, p, -1.0 / 3.0);
+    let small = a * fma::<FMA>(x2, p, 1.0);
     let t = if a < 0.0625 { small } else { big };
     if x < 0.0 {
         -t
@@ -94,24 +102,24 @@ pub fn tanh(x: f32) -> f32 {
 
 /// `erf(x)/x` on |x| < 1 (`x·P(x²)` form).
 #[inline(always)]
-fn erf_small(a: f32) -> f32 {
+fn erf_small<const FMA: bool>(a: f32) -> f32 {
     let z = a * a;
     let mut p = ERF_SMALL[ERF_SMALL.len() - 1];
     for &c in ERF_SMALL.iter().rev().skip(1) {
-        p = p * z + c;
+        p = fma::<FMA>(p, z, c);
     }
     a * p
 }
 
 /// `erfc(a) = e^(R(a))` for 1 ≤ a < 4 (relative error ~1e-6).
 #[inline(always)]
-fn erfc_mid(a: f32) -> f32 {
+fn erfc_mid<const FMA: bool>(a: f32) -> f32 {
     let t = a - 2.5;
     let mut r = ERF_LARGE[ERF_LARGE.len() - 1];
     for &c in ERF_LARGE.iter().rev().skip(1) {
-        r = r * t + c;
+        r = fma::<FMA>(r, t, c);
     }
-    exp(r)
+    exp_impl::<FMA>(r)
 }
 
 /// `erf(x)` (see the module doc).
@@ -119,9 +127,9 @@ fn erfc_mid(a: f32) -> f32 {
 pub fn erf(x: f32) -> f32 {
     let a = x.abs();
     let v = if a < 1.0 {
-        erf_small(a)
+        erf_small::<false>(a)
     } else if a < 4.0 {
-        1.0 - erfc_mid(a)
+        1.0 - erfc_mid::<false>(a)
     } else {
         1.0
     };
@@ -140,13 +148,20 @@ pub const GELU_ERF_TAIL: f32 = -5.656_854; // −4·√2
 /// keeps its relative accuracy as Φ(x) → 0; NaN (a marker, see [`GELU_ERF_TAIL`]) below the tail.
 #[inline(always)]
 pub fn gelu_erf(x: f32) -> f32 {
+    gelu_erf_impl::<false>(x)
+}
+
+/// [`gelu_erf`], with fused multiply-adds when `FMA` (see [`fma`]).
+#[inline(always)]
+fn gelu_erf_impl<const FMA: bool>(x: f32) -> f32 {
     let z = x * std::f32::consts::FRAC_1_SQRT_2;
     let a = z.abs();
     // 1 + erf(z)
     let one_plus = if a < 1.0 {
-        1.0 + if z < 0.0 { -erf_small(a) } else { erf_small(a) }
+        let e = erf_small::<FMA>(a);
+        1.0 + if z < 0.0 { -e } else { e }
     } else if a < 4.0 {
-        let ec = erfc_mid(a);
+        let ec = erfc_mid::<FMA>(a);
         if z < 0.0 {
             ec
         } else {
@@ -189,6 +204,75 @@ const ERF_LARGE: [f32; 10] = [
 #[inline(always)]
 pub fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + exp(-x))
+}
+
+/// The activations of [`map_act_inplace`], each in its [`fma`] form on the AVX2+FMA path.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum VAct {
+    /// `x·σ(x)`
+    Silu,
+    /// `σ(x)`
+    Sigmoid,
+    /// `0.5·x·(1 + tanh(√(2/π)·(x + 0.044715·x³)))`
+    GeluTanh,
+    /// [`gelu_erf`] (NaN below [`GELU_ERF_TAIL`])
+    GeluErf,
+}
+
+/// `√(2/π)` of the tanh-form GELU.
+pub const SQRT_2_OVER_PI: f32 = 0.797_884_6;
+/// The cubic coefficient of the tanh-form GELU.
+pub const GELU_C: f32 = 0.044715;
+
+#[inline(always)]
+fn vact<const FMA: bool>(act: VAct, v: f32) -> f32 {
+    match act {
+        VAct::Silu => v / (1.0 + exp_impl::<FMA>(-v)),
+        VAct::Sigmoid => 1.0 / (1.0 + exp_impl::<FMA>(-v)),
+        VAct::GeluTanh => {
+            let u = SQRT_2_OVER_PI * fma::<FMA>(GELU_C * v, v * v, v);
+            0.5 * v * (1.0 + tanh_impl::<FMA>(u))
+        }
+        VAct::GeluErf => gelu_erf_impl::<FMA>(v),
+    }
+}
+
+#[inline(always)]
+fn map_act_body<const FMA: bool>(act: VAct, x: &mut [f32]) {
+    // one loop per activation, so that each vectorises on its own
+    match act {
+        VAct::Silu => x.iter_mut().for_each(|v| *v = vact::<FMA>(VAct::Silu, *v)),
+        VAct::Sigmoid => x
+            .iter_mut()
+            .for_each(|v| *v = vact::<FMA>(VAct::Sigmoid, *v)),
+        VAct::GeluTanh => x
+            .iter_mut()
+            .for_each(|v| *v = vact::<FMA>(VAct::GeluTanh, *v)),
+        VAct::GeluErf => x
+            .iter_mut()
+            .for_each(|v| *v = vact::<FMA>(VAct::GeluErf, *v)),
+    }
+}
+
+/// `x ← act(x)` elementwise: on the AVX2+FMA path (where the CPU has it) the polynomials and
+/// [`exp`] use fused multiply-adds (about half the instructions of the separate multiply and add
+/// LLVM must otherwise keep); elsewhere the plain forms ([`gelu_erf`], [`tanh`], [`sigmoid`]).
+pub fn map_act_inplace(act: VAct, x: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if has_avx2_fma() {
+            // SAFETY: the CPU supports the features the function is compiled for.
+            unsafe { map_act_avx2(act, x) };
+            return;
+        }
+    }
+    map_act_body::<false>(act, x)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn map_act_avx2(act: VAct, x: &mut [f32]) {
+    map_act_body::<true>(act, x)
 }
 
 /// Apply `f` to every element of `x` in place, on the AVX2+FMA code path where the CPU has it.
@@ -294,6 +378,24 @@ pub fn sum(x: &[f32]) -> f32 {
         }
     }
     rest.iter().sum::<f32>() + acc.iter().sum::<f32>()
+}
+
+/// The smallest element (+∞ for an empty slice; NaNs are skipped).
+#[inline]
+pub fn min(x: &[f32]) -> f32 {
+    let mut acc = [f32::INFINITY; 8];
+    let chunks = x.chunks_exact(8);
+    let rest = chunks.remainder();
+    for c in chunks {
+        for l in 0..8 {
+            acc[l] = if c[l] < acc[l] { c[l] } else { acc[l] };
+        }
+    }
+    let mut m = f32::INFINITY;
+    for &v in rest.iter().chain(acc.iter()) {
+        m = if v < m { v } else { m };
+    }
+    m
 }
 
 /// The largest element (−∞ for an empty slice; NaN-free input assumed).

@@ -65,9 +65,11 @@ fn key_block(p: &[f32], l: usize, d: usize, k0: usize, transposed: bool) -> Pack
     }
 }
 
-/// [`pack_head`] for every (batch, head) of `x [b, l, heads·d]`: `[b·heads][packed]`.
+/// [`pack_head`] for every (batch, head) of `x [b, l, heads·d]` (rows `ld ≥ heads·d` apart):
+/// `[b·heads][packed]`.
 fn pack_heads(
     x: &[f32],
+    ld: usize,
     b: usize,
     l: usize,
     heads: usize,
@@ -75,12 +77,11 @@ fn pack_heads(
     transposed: bool,
 ) -> Vec<Vec<f32>> {
     use rayon::prelude::*;
-    let c = heads * d;
     (0..b * heads)
         .into_par_iter()
         .map(|bh| {
             let (bi, h) = (bh / heads, bh % heads);
-            pack_head(&x[bi * l * c + h * d..], c, l, d, transposed)
+            pack_head(&x[bi * l * ld + h * d..], ld, l, d, transposed)
         })
         .collect()
 }
@@ -190,6 +191,20 @@ pub fn attention_lse(
     bias: Option<&[f32]>,
     scale: f32,
 ) -> (Vec<f32>, Vec<f32>) {
+    let c = dims.heads * dims.d;
+    attention_strided([(q, c), (k, c), (v, c)], dims, bias, scale)
+}
+
+/// [`attention_lse`] with q, k and v given as `(slice, row stride)`: token `t` of q at
+/// `q[t·ldq..][..heads·d]` (likewise k, v), so that they can be read straight out of one fused
+/// `qkv [b, l, 3·heads·d]` (`(&qkv[0..], 3c)`, `(&qkv[c..], 3c)`, `(&qkv[2c..], 3c)`) without
+/// copying them apart.
+pub fn attention_strided(
+    [(q, ldq), (k, ldk), (v, ldv)]: [(&[f32], usize); 3],
+    dims: AttnDims,
+    bias: Option<&[f32]>,
+    scale: f32,
+) -> (Vec<f32>, Vec<f32>) {
     let AttnDims {
         b,
         lq,
@@ -198,9 +213,18 @@ pub fn attention_lse(
         d,
     } = dims;
     let c = heads * d;
+    assert!(
+        ldq >= c && ldk >= c && ldv >= c,
+        "attention: row strides below {c}"
+    );
+    let last = |l: usize, ld: usize| if b * l == 0 { 0 } else { (b * l - 1) * ld + c };
+    assert!(
+        q.len() >= last(lq, ldq) && k.len() >= last(lk, ldk) && v.len() >= last(lk, ldv),
+        "attention: q, k or v shorter than its rows"
+    );
     let nqb = lq.div_ceil(BQ);
-    let kp = pack_heads(k, b, lk, heads, d, true);
-    let vp = pack_heads(v, b, lk, heads, d, false);
+    let kp = pack_heads(k, ldk, b, lk, heads, d, true);
+    let vp = pack_heads(v, ldv, b, lk, heads, d, false);
     // one chunk per (batch, head, query block): [o (BQ·d) | lse (BQ)], padded to BQ rows
     let per = BQ * (d + 1);
     let mut parts = vec![0f32; b * heads * nqb * per];
@@ -211,7 +235,7 @@ pub fn attention_lse(
         let nq = BQ.min(lq - q0);
         let mut qs = vec![0f32; nq * d];
         for i in 0..nq {
-            let src = &q[(bi * lq + q0 + i) * c + h * d..][..d];
+            let src = &q[(bi * lq + q0 + i) * ldq + h * d..][..d];
             for (x, &y) in qs[i * d..(i + 1) * d].iter_mut().zip(src) {
                 *x = y * scale;
             }
@@ -421,9 +445,9 @@ pub fn attention_backward_q(
     } = dims;
     let c = heads * d;
     let (o, lse) = forward_stats(q, k, v, dims, bias, scale, saved);
-    let ktp = pack_heads(k, b, lk, heads, d, true);
-    let kp = pack_heads(k, b, lk, heads, d, false);
-    let vtp = pack_heads(v, b, lk, heads, d, true);
+    let ktp = pack_heads(k, c, b, lk, heads, d, true);
+    let kp = pack_heads(k, c, b, lk, heads, d, false);
+    let vtp = pack_heads(v, c, b, lk, heads, d, true);
     let nqb = lq.div_ceil(BQ);
     let mut parts = vec![0f32; b * heads * nqb * BQ * d];
     par_chunks_mut(&mut parts, BQ * d, b * heads * lq * lk * d * 6, |u, dq| {

@@ -37,8 +37,7 @@ pub fn scale(x: &[f32], s: f32) -> Vec<f32> {
     x.iter().map(|v| v * s).collect()
 }
 
-const SQRT_2_OVER_PI: f32 = 0.797_884_6;
-const GELU_C: f32 = 0.044715;
+use vmath::{GELU_C, SQRT_2_OVER_PI};
 
 /// `σ(x) = 1/(1+e^(−x))`, computed without overflow for large |x|.
 pub fn sigmoid(x: f32) -> f32 {
@@ -105,29 +104,38 @@ pub fn act(act: Act, x: &[f32]) -> Vec<f32> {
 /// output instead of copying it).
 pub fn act_inplace(act: Act, y: &mut [f32]) {
     let n = y.len();
-    par_chunks_mut(y, PAR_CHUNK, n * 16, |_, c| match act {
-        Act::Silu => vmath::map_inplace(c, |v| v * vmath::sigmoid(v)),
-        Act::Sigmoid => vmath::map_inplace(c, vmath::sigmoid),
-        Act::GeluTanh => vmath::map_inplace(c, |v| {
-            let u = SQRT_2_OVER_PI * (v + GELU_C * v * v * v);
-            0.5 * v * (1.0 + vmath::tanh(u))
-        }),
-        Act::GeluErf => {
-            // the far negative tail, Φ(x) < 2e-8, from the exact f64 form: found before the
-            // vectorised map overwrites the inputs (rare, so kept as a short list)
-            let tail: Vec<(usize, f32)> = c
-                .iter()
-                .enumerate()
-                .filter(|(_, &v)| v < vmath::GELU_ERF_TAIL)
-                .map(|(j, &v)| (j, v))
-                .collect();
-            vmath::map_inplace(c, vmath::gelu_erf);
-            for (j, v) in tail {
-                c[j] = act_value(Act::GeluErf, v);
+    let va = match act {
+        Act::Silu => vmath::VAct::Silu,
+        Act::Sigmoid => vmath::VAct::Sigmoid,
+        Act::GeluTanh => vmath::VAct::GeluTanh,
+        Act::GeluErf => vmath::VAct::GeluErf,
+    };
+    par_chunks_mut(y, PAR_CHUNK, n * 16, |_, c| {
+        if act != Act::GeluErf {
+            vmath::map_act_inplace(va, c);
+            return;
+        }
+        // the far negative tail, Φ(x) < 2e-8, from the exact f64 form: blocks holding such a
+        // value (rare) keep their inputs before the vectorised map overwrites them
+        for blk in c.chunks_mut(TAIL_BLOCK) {
+            if vmath::min(blk) >= vmath::GELU_ERF_TAIL {
+                vmath::map_act_inplace(va, blk);
+                continue;
+            }
+            let mut keep = [0f32; TAIL_BLOCK];
+            keep[..blk.len()].copy_from_slice(blk);
+            vmath::map_act_inplace(va, blk);
+            for (y, &v) in blk.iter_mut().zip(&keep) {
+                if v < vmath::GELU_ERF_TAIL {
+                    *y = act_value(Act::GeluErf, v);
+                }
             }
         }
     });
 }
+
+/// Elements per block of the GELU tail check in [`act_inplace`].
+const TAIL_BLOCK: usize = 256;
 
 /// Elements per parallel chunk of the elementwise ops.
 const PAR_CHUNK: usize = 1 << 15;

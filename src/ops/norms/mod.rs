@@ -12,18 +12,48 @@ fn rows_per_chunk(rows: usize) -> usize {
     rows.div_ceil(super::num_threads() * 4).max(1)
 }
 
-/// Mean and `1/√(var + eps)` (biased variance) of one row.
+/// `Σ f(x_i)` in f64 over eight partial sums (independent chains, so that it vectorises).
+#[inline(always)]
+fn lanes_sum(x: &[f32], f: impl Fn(f32) -> f64) -> f64 {
+    let mut acc = [0f64; 8];
+    let chunks = x.chunks_exact(8);
+    let rest = chunks.remainder();
+    for c in chunks {
+        for l in 0..8 {
+            acc[l] += f(c[l]);
+        }
+    }
+    rest.iter().map(|&v| f(v)).sum::<f64>() + acc.iter().sum::<f64>()
+}
+
+/// `Σ f(a_i, b_i)` like [`lanes_sum`] (`a`, `b` of one length).
+#[inline(always)]
+fn lanes_sum2(a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f64) -> f64 {
+    assert_eq!(a.len(), b.len());
+    let mut acc = [0f64; 8];
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let rest: f64 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(&x, &y)| f(x, y))
+        .sum();
+    for (x, y) in ca.zip(cb) {
+        for l in 0..8 {
+            acc[l] += f(x[l], y[l]);
+        }
+    }
+    rest + acc.iter().sum::<f64>()
+}
+
+/// Mean and `1/√(var + eps)` (biased variance, two passes) of one row.
 fn stats(x: &[f32], eps: f32) -> (f32, f32) {
     let n = x.len().max(1) as f64;
-    let mean = x.iter().map(|&v| v as f64).sum::<f64>() / n;
-    let var = x
-        .iter()
-        .map(|&v| {
-            let d = v as f64 - mean;
-            d * d
-        })
-        .sum::<f64>()
-        / n;
+    let mean = lanes_sum(x, |v| v as f64) / n;
+    let var = lanes_sum(x, |v| {
+        let d = v as f64 - mean;
+        d * d
+    }) / n;
     (mean as f32, (1.0 / (var + eps as f64).sqrt()) as f32)
 }
 
@@ -44,15 +74,29 @@ pub fn layer_norm(
             let r = ci * per + ri;
             let xr = &x[r * c..(r + 1) * c];
             let (mean, rstd) = stats(xr, eps);
-            for j in 0..c {
-                let mut v = (xr[j] - mean) * rstd;
-                if let Some(w) = w {
-                    v *= w[j];
+            let xh = xr.iter().map(|&v| (v - mean) * rstd);
+            // one loop per affine case, so that each vectorises
+            match (w, b) {
+                (Some(w), Some(b)) => {
+                    for ((y, v), (&w, &b)) in yr.iter_mut().zip(xh).zip(w.iter().zip(b)) {
+                        *y = v * w + b;
+                    }
                 }
-                if let Some(b) = b {
-                    v += b[j];
+                (Some(w), None) => {
+                    for ((y, v), &w) in yr.iter_mut().zip(xh).zip(w) {
+                        *y = v * w;
+                    }
                 }
-                yr[j] = v;
+                (None, Some(b)) => {
+                    for ((y, v), &b) in yr.iter_mut().zip(xh).zip(b) {
+                        *y = v + b;
+                    }
+                }
+                (None, None) => {
+                    for (y, v) in yr.iter_mut().zip(xh) {
+                        *y = v;
+                    }
+                }
             }
         }
     });
@@ -78,12 +122,16 @@ pub fn layer_norm_backward(
             let xr = &x[r * c..(r + 1) * c];
             let dyr = &dy[r * c..(r + 1) * c];
             let (mean, rstd) = stats(xr, eps);
-            let (mut sg, mut sgx) = (0f64, 0f64);
-            for j in 0..c {
-                g[j] = dyr[j] * w.map_or(1.0, |w| w[j]);
-                sg += g[j] as f64;
-                sgx += (g[j] * (xr[j] - mean) * rstd) as f64;
+            match w {
+                Some(w) => {
+                    for ((g, &d), &w) in g.iter_mut().zip(dyr).zip(w) {
+                        *g = d * w;
+                    }
+                }
+                None => g.copy_from_slice(dyr),
             }
+            let sg = lanes_sum(&g, |v| v as f64);
+            let sgx = lanes_sum2(&g, xr, |g, x| (g * (x - mean) * rstd) as f64);
             let mg = (sg / c as f64) as f32;
             let mgx = (sgx / c as f64) as f32;
             for j in 0..c {
