@@ -308,7 +308,8 @@ pub fn zip_into(out: &mut [f32], a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f
     }
 }
 
-/// `x[i] = e^(x[i] − m)` for every element, returning their sum (a softmax row).
+/// `x[i] = e^(x[i] − m)` for every element, returning their sum (a softmax row; `m` must be at
+/// least every `x[i]`, e.g. the row's maximum: see [`exp_nonpos`]).
 #[inline]
 pub fn exp_sub_sum(x: &mut [f32], m: f32) -> f32 {
     #[cfg(target_arch = "x86_64")]
@@ -323,10 +324,48 @@ pub fn exp_sub_sum(x: &mut [f32], m: f32) -> f32 {
 
 #[inline(always)]
 fn exp_sub_sum_body<const FMA: bool>(x: &mut [f32], m: f32) -> f32 {
-    for v in x.iter_mut() {
-        *v = exp_impl::<FMA>(*v - m);
+    // the sum in eight lanes of the same pass (the values are still in registers)
+    let mut acc = [0f32; 8];
+    let mut chunks = x.chunks_exact_mut(8);
+    for c in &mut chunks {
+        for l in 0..8 {
+            let e = exp_nonpos::<FMA>(c[l] - m);
+            c[l] = e;
+            acc[l] += e;
+        }
     }
-    sum(x)
+    let mut rest = 0f32;
+    for v in chunks.into_remainder() {
+        *v = exp_nonpos::<FMA>(*v - m);
+        rest += *v;
+    }
+    rest + acc.iter().sum::<f32>()
+}
+
+/// [`exp`] for `x ≤ 0` (a softmax row less its maximum), the same reduction and polynomial
+/// (so the same ≤ 2 ulp) without the overflow side: `2^n` for n in [−126, 0] is one normal f32,
+/// so one scale factor instead of two. Positive `x` is outside its contract (it is not clamped).
+#[inline(always)]
+fn exp_nonpos<const FMA: bool>(x: f32) -> f32 {
+    let xc = if x < EXP_LO { EXP_LO } else { x };
+    let t = fma::<FMA>(xc, LOG2E, ROUND);
+    let n = t - ROUND;
+    let ni = t.to_bits() as i32 - ROUND.to_bits() as i32;
+    let r = fma::<FMA>(-n, LN2_LO, fma::<FMA>(-n, LN2_HI, xc));
+    let r2 = r * r;
+    let mut p = 1.987_569_1e-4_f32;
+    p = fma::<FMA>(p, r, 1.398_199_9e-3);
+    p = fma::<FMA>(p, r, 8.333_452e-3);
+    p = fma::<FMA>(p, r, 4.166_579_6e-2);
+    p = fma::<FMA>(p, r, 1.666_666_5e-1);
+    p = fma::<FMA>(p, r, 0.5);
+    let y = fma::<FMA>(p, r2, r) + 1.0;
+    let v = y * f32::from_bits(((ni + 127) as u32) << 23);
+    if x < EXP_LO {
+        0.0
+    } else {
+        v
+    }
 }
 
 /// `x[j] = e^(x[j]·scale + bias[j] − sub)` (no bias: 0), vectorised like [`exp_sub_sum`]: the
