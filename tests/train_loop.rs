@@ -402,6 +402,38 @@ fn bad_train_configs_are_errors_naming_the_problem() {
     v["image_pos_init"] = json!("diagonal");
     let e = TrainConfig::from_json(Kind::Flow, &v, p).unwrap_err();
     assert!(e.to_string().contains("image_pos_init"), "{e}");
+    for bad in [
+        json!({"start": 10, "end": 10}),
+        json!({"start": 10}),
+        json!({"start": 0, "end": 5, "final": 2.0}),
+        json!(3),
+    ] {
+        let e = TrainConfig::from_json(Kind::Vae, &vae_config(json!({"lr_decay": bad})), p)
+            .unwrap_err();
+        assert!(e.to_string().contains("lr_decay"), "{bad}: {e}");
+    }
+}
+
+/// `"lr_decay"`: the rate is the warmed-up one up to `start`, falls linearly to `final` × it at
+/// `end` and stays there.
+#[test]
+fn lr_decay_is_linear_between_its_steps() {
+    let p = Path::new("cfg.json");
+    let cfg = vae_config(json!({"lr": 0.01, "warmup_steps": 4,
+        "lr_decay": {"start": 100, "end": 300, "final": 0.1}}));
+    let opt = TrainConfig::from_json(Kind::Vae, &cfg, p).unwrap().opt;
+    let close = |a: f64, b: f64| (a - b).abs() < 1e-12;
+    assert!(close(opt.lr_at(0), 0.0025), "warm-up still applies");
+    assert!(close(opt.lr_at(50), 0.01));
+    assert!(close(opt.lr_at(100), 0.01));
+    assert!(close(opt.lr_at(200), 0.01 * 0.55));
+    assert!(close(opt.lr_at(300), 0.001));
+    assert!(close(opt.lr_at(5000), 0.001));
+    // without the key: constant after warm-up
+    let opt = TrainConfig::from_json(Kind::Vae, &vae_config(json!({"lr": 0.01})), p)
+        .unwrap()
+        .opt;
+    assert!(close(opt.lr_at(100_000), 0.01));
 }
 
 /// `"image_pos_init": "view"`: the encoder's patch position codes start as the flow's own

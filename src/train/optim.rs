@@ -27,6 +27,8 @@ pub struct AdamWConfig {
     pub eps: f64,
     pub weight_decay: f64,
     pub warmup_steps: u64,
+    /// A linear decay of the learning rate (`"lr_decay"` in a run's config).
+    pub decay: Option<LrDecay>,
     /// Global-norm clip threshold (`None` = no clipping).
     pub grad_clip: Option<f64>,
     pub ema_rate: f64,
@@ -41,20 +43,44 @@ impl Default for AdamWConfig {
             eps: 1e-8,
             weight_decay: 0.0,
             warmup_steps: 0,
+            decay: None,
             grad_clip: Some(1.0),
             ema_rate: 0.999,
         }
     }
 }
 
-impl AdamWConfig {
-    /// η_t for step t (0-based).
-    pub fn lr_at(&self, step: u64) -> f64 {
-        if self.warmup_steps == 0 {
-            self.lr
-        } else {
-            self.lr * ((step + 1) as f64 / self.warmup_steps as f64).min(1.0)
+/// The learning rate's linear decay: factor 1 up to step `start`, `final_factor` from step `end`
+/// on, linear in between (`start < end`). A "warmup-stable-decay" schedule: a constant-rate run
+/// can be branched at any step and decayed on a copy of its state for a release, while the
+/// constant-rate state goes on.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct LrDecay {
+    pub start: u64,
+    pub end: u64,
+    pub final_factor: f64,
+}
+
+impl LrDecay {
+    /// The factor at step t.
+    pub fn factor(&self, step: u64) -> f64 {
+        if step <= self.start {
+            return 1.0;
         }
+        let f = ((step - self.start) as f64 / (self.end - self.start) as f64).min(1.0);
+        1.0 - (1.0 - self.final_factor) * f
+    }
+}
+
+impl AdamWConfig {
+    /// η_t for step t (0-based): the warmup ramp, times the decay's factor.
+    pub fn lr_at(&self, step: u64) -> f64 {
+        let warm = if self.warmup_steps == 0 {
+            1.0
+        } else {
+            ((step + 1) as f64 / self.warmup_steps as f64).min(1.0)
+        };
+        self.lr * warm * self.decay.map_or(1.0, |d| d.factor(step))
     }
 }
 

@@ -81,6 +81,35 @@ fn get_u(v: &Value, k: &str, d: u64, p: &Path) -> Result<u64> {
     }
 }
 
+/// `"lr_decay": {"start": S, "end": E, "final": F}` (F defaults to 0): the learning rate goes
+/// linearly from its value at step S to F times it at step E ([`super::optim::LrDecay`]).
+fn lr_decay(v: &Value, p: &Path) -> Result<Option<super::optim::LrDecay>> {
+    let Some(d) = v.get("lr_decay").filter(|d| !d.is_null()) else {
+        return Ok(None);
+    };
+    let bad = |why: &str| Error::format(p, format!("\"lr_decay\": {why} (got {d})"));
+    if !d.is_object() {
+        return Err(bad("expected {\"start\": S, \"end\": E, \"final\": F}"));
+    }
+    let start = get_u(d, "start", 0, p)?;
+    let end = d
+        .get("end")
+        .and_then(|x| x.as_u64())
+        .ok_or_else(|| bad("\"end\" (a step) is required"))?;
+    let final_factor = get_f(d, "final", 0.0, p)?;
+    if end <= start {
+        return Err(bad("\"end\" must be after \"start\""));
+    }
+    if !(0.0..=1.0).contains(&final_factor) {
+        return Err(bad("\"final\" must be in [0, 1]"));
+    }
+    Ok(Some(super::optim::LrDecay {
+        start,
+        end,
+        final_factor,
+    }))
+}
+
 impl TrainConfig {
     /// Parse a config (`path` for messages; relative `vae_dir` is resolved against its folder).
     pub fn from_json(kind: Kind, v: &Value, path: &Path) -> Result<TrainConfig> {
@@ -98,6 +127,7 @@ impl TrainConfig {
             "lr",
             "weight_decay",
             "warmup_steps",
+            "lr_decay",
             "grad_clip",
             "ema_rate",
             "loss_type",
@@ -227,6 +257,7 @@ impl TrainConfig {
                 lr: get_f(v, "lr", 1e-4, path)?,
                 weight_decay: get_f(v, "weight_decay", 0.0, path)?,
                 warmup_steps: get_u(v, "warmup_steps", 0, path)?,
+                decay: lr_decay(v, path)?,
                 grad_clip: (clip > 0.0).then_some(clip),
                 ema_rate: get_f(v, "ema_rate", 0.999, path)?,
                 ..AdamWConfig::default()
