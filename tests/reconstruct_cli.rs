@@ -265,7 +265,7 @@ fn bench_model_refuses_zero_repeats() {
 
 /// The README's main job on the embedded default model (CPU backend, as fast as lavapipe for a
 /// model this small): the shipped folder loads, and the result is a closed mesh inside the unit
-/// cube with a report whose guidance settings come from the folder's pipeline.json.
+/// cube with a report whose guidance settings and frame come from the folder's pipeline.json.
 #[test]
 fn main_job_on_the_embedded_default_model() {
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
@@ -302,6 +302,8 @@ fn main_job_on_the_embedded_default_model() {
         serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
     assert_eq!(r["guidance"]["fine_radius"], 5, "{}", r["guidance"]);
     assert_eq!(r["guidance"]["lambda"][0], 1000.0, "{}", r["guidance"]);
+    // the default is trained in the camera's view frame: contacts and mesh are in that frame
+    assert_eq!(r["frame"], "view", "{}", r["frame"]);
 }
 
 /// Contacts outside the generator's frame [-0.5, 0.5]³: refused by default (file, line, point and
