@@ -36,19 +36,7 @@ fn exp_impl<const FMA: bool>(x: f32) -> f32 {
     // selects rather than clamp / saturating casts, so that loops over it vectorise
     let lo = if x < EXP_LO { EXP_LO } else { x };
     let xc = if lo > EXP_HI { EXP_HI } else { lo };
-    // t's low mantissa bits hold n = round(xc·log2 e) as an integer offset from ROUND's bits
-    let t = fma::<FMA>(xc, LOG2E, ROUND);
-    let n = t - ROUND;
-    let ni = t.to_bits() as i32 - ROUND.to_bits() as i32;
-    let r = fma::<FMA>(-n, LN2_LO, fma::<FMA>(-n, LN2_HI, xc));
-    let r2 = r * r;
-    let mut p = 1.987_569_1e-4_f32;
-    p = fma::<FMA>(p, r, 1.398_199_9e-3);
-    p = fma::<FMA>(p, r, 8.333_452e-3);
-    p = fma::<FMA>(p, r, 4.166_579_6e-2);
-    p = fma::<FMA>(p, r, 1.666_666_5e-1);
-    p = fma::<FMA>(p, r, 0.5);
-    let y = fma::<FMA>(p, r2, r) + 1.0;
+    let (y, ni) = exp_reduced::<FMA>(xc);
     // 2^n for n in [−126, 128] as 2^h·2^(n−h), h = ⌊n/2⌋: both factors are normal f32
     let h = ni >> 1;
     let s1 = f32::from_bits(((h + 127) as u32) << 23);
@@ -61,6 +49,26 @@ fn exp_impl<const FMA: bool>(x: f32) -> f32 {
     } else {
         v
     }
+}
+
+/// The core of [`exp`] for `xc` in [EXP_LO, EXP_HI]: `(e^r, n)` with `xc = n·ln 2 + r`,
+/// |r| ≤ ln2/2 (Cody–Waite, ln 2 in two parts) and `e^r` from the degree-6 polynomial, so that
+/// `e^xc = e^r·2^n`.
+#[inline(always)]
+fn exp_reduced<const FMA: bool>(xc: f32) -> (f32, i32) {
+    // t's low mantissa bits hold n = round(xc·log2 e) as an integer offset from ROUND's bits
+    let t = fma::<FMA>(xc, LOG2E, ROUND);
+    let n = t - ROUND;
+    let ni = t.to_bits() as i32 - ROUND.to_bits() as i32;
+    let r = fma::<FMA>(-n, LN2_LO, fma::<FMA>(-n, LN2_HI, xc));
+    let r2 = r * r;
+    let mut p = 1.987_569_1e-4_f32;
+    p = fma::<FMA>(p, r, 1.398_199_9e-3);
+    p = fma::<FMA>(p, r, 8.333_452e-3);
+    p = fma::<FMA>(p, r, 4.166_579_6e-2);
+    p = fma::<FMA>(p, r, 1.666_666_5e-1);
+    p = fma::<FMA>(p, r, 0.5);
+    (fma::<FMA>(p, r2, r) + 1.0, ni)
 }
 
 /// `a·b + c`: fused (`mul_add`) when `FMA` — only in code compiled for FMA (the AVX2+FMA loops
@@ -348,18 +356,7 @@ fn exp_sub_sum_body<const FMA: bool>(x: &mut [f32], m: f32) -> f32 {
 #[inline(always)]
 fn exp_nonpos<const FMA: bool>(x: f32) -> f32 {
     let xc = if x < EXP_LO { EXP_LO } else { x };
-    let t = fma::<FMA>(xc, LOG2E, ROUND);
-    let n = t - ROUND;
-    let ni = t.to_bits() as i32 - ROUND.to_bits() as i32;
-    let r = fma::<FMA>(-n, LN2_LO, fma::<FMA>(-n, LN2_HI, xc));
-    let r2 = r * r;
-    let mut p = 1.987_569_1e-4_f32;
-    p = fma::<FMA>(p, r, 1.398_199_9e-3);
-    p = fma::<FMA>(p, r, 8.333_452e-3);
-    p = fma::<FMA>(p, r, 4.166_579_6e-2);
-    p = fma::<FMA>(p, r, 1.666_666_5e-1);
-    p = fma::<FMA>(p, r, 0.5);
-    let y = fma::<FMA>(p, r2, r) + 1.0;
+    let (y, ni) = exp_reduced::<FMA>(xc);
     let v = y * f32::from_bits(((ni + 127) as u32) << 23);
     if x < EXP_LO {
         0.0
