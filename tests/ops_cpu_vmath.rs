@@ -59,6 +59,41 @@ fn exp_is_within_two_ulp_and_saturates() {
 }
 
 #[test]
+fn exp_affine_is_within_two_ulp_with_and_without_bias() {
+    // `e^(x·scale + bias − sub)` in place (the backward's probabilities from the log-sum-exp):
+    // ragged lengths (the 8-lane body and the scalar tail), saturation on both sides, −∞ → 0;
+    // scale 1 and sub 0 keep the argument exact in f32, so f64's exp of it is the reference
+    for len in [1usize, 13, 37, 1000] {
+        let mut x: Vec<f32> = rand_vec(7, len).iter().map(|v| v * 60.0).collect();
+        let bias: Vec<f32> = rand_vec(8, len).iter().map(|v| v * 60.0).collect();
+        if len > 3 {
+            x[0] = f32::NEG_INFINITY;
+            x[1] = 200.0;
+            x[2] = -200.0;
+        }
+        for b in [None, Some(&bias[..])] {
+            let mut y = x.clone();
+            vmath::exp_affine(&mut y, 1.0, b, 0.0);
+            for (j, (&xi, &yi)) in x.iter().zip(&y).enumerate() {
+                let arg = xi + b.map_or(0.0, |b| b[j]);
+                let want = if arg < -87.336_54 {
+                    0.0
+                } else if arg > 88.722_83 {
+                    f32::INFINITY
+                } else {
+                    (arg as f64).exp() as f32
+                };
+                assert!(
+                    yi == want || ulps(yi, want) <= 2,
+                    "exp_affine len {len} bias {} at {j}: e^{arg} = {yi}, want {want}",
+                    b.is_some()
+                );
+            }
+        }
+    }
+}
+
+#[test]
 fn tanh_and_erf_absolute_error() {
     let (mut et, mut ee) = (0f64, 0f64);
     for i in 0..=100_000 {

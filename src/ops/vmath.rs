@@ -12,6 +12,10 @@
 //! exponent bits. `erf` uses two polynomials fitted for this module (least squares on Chebyshev
 //! nodes in f64): `x·P(x²)` for |x| < 1 and `1 − exp(−x²)·Q(|x|)`-style `1 − exp(R(|x|))` for
 //! 1 ≤ |x| < 4; erf is ±1 in f32 beyond.
+//!
+//! Where LLVM leaves a loop scalar anyway (the softmax's fused exp and sum, [`exp_sub_sum`]), the
+//! AVX2 path spells it in intrinsics (module `avx2`), the same operations per lane as the scalar
+//! form, so that the results agree bit for bit.
 
 /// ln 2 split so that `n·LN2_HI` is exact for |n| < 2^9.
 const LN2_HI: f32 = 0.693_359_4;
@@ -51,6 +55,16 @@ fn exp_impl<const FMA: bool>(x: f32) -> f32 {
     }
 }
 
+/// The polynomial of [`exp_reduced`], highest degree first: `e^r ≈ 1 + r + r²·P(r)`.
+const EXP_POLY: [f32; 6] = [
+    1.987_569_1e-4,
+    1.398_199_9e-3,
+    8.333_452e-3,
+    4.166_579_6e-2,
+    1.666_666_5e-1,
+    0.5,
+];
+
 /// The core of [`exp`] for `xc` in [EXP_LO, EXP_HI]: `(e^r, n)` with `xc = n·ln 2 + r`,
 /// |r| ≤ ln2/2 (Cody–Waite, ln 2 in two parts) and `e^r` from the degree-6 polynomial, so that
 /// `e^xc = e^r·2^n`.
@@ -62,12 +76,10 @@ fn exp_reduced<const FMA: bool>(xc: f32) -> (f32, i32) {
     let ni = t.to_bits() as i32 - ROUND.to_bits() as i32;
     let r = fma::<FMA>(-n, LN2_LO, fma::<FMA>(-n, LN2_HI, xc));
     let r2 = r * r;
-    let mut p = 1.987_569_1e-4_f32;
-    p = fma::<FMA>(p, r, 1.398_199_9e-3);
-    p = fma::<FMA>(p, r, 8.333_452e-3);
-    p = fma::<FMA>(p, r, 4.166_579_6e-2);
-    p = fma::<FMA>(p, r, 1.666_666_5e-1);
-    p = fma::<FMA>(p, r, 0.5);
+    let mut p = EXP_POLY[0];
+    for &c in &EXP_POLY[1..] {
+        p = fma::<FMA>(p, r, c);
+    }
     (fma::<FMA>(p, r2, r) + 1.0, ni)
 }
 
@@ -399,6 +411,7 @@ fn exp_affine_body<const FMA: bool>(x: &mut [f32], scale: f32, bias: Option<&[f3
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn exp_affine_avx2(x: &mut [f32], scale: f32, bias: Option<&[f32]>, sub: f32) {
+    // LLVM vectorises this one as it is (its range checks stay selects)
     exp_affine_body::<true>(x, scale, bias, sub)
 }
 
@@ -468,10 +481,84 @@ unsafe fn zip_avx2(out: &mut [f32], a: &[f32], b: &[f32], f: impl Fn(f32, f32) -
     }
 }
 
+/// [`exp_sub_sum_body`]`::<true>` with explicit 8-lane intrinsics, bit for bit (the same
+/// operations per lane, the same order of the final sum). LLVM kept the generic body scalar (its
+/// selects became branches): 3.2 ns per element against 0.6–0.8 here on a 2-core AMD EPYC host,
+/// in a one-off timing loop over 256-wide rows (not committed). It is the softmax of every
+/// attention forward tile.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn exp_sub_sum_avx2(x: &mut [f32], m: f32) -> f32 {
-    exp_sub_sum_body::<true>(x, m)
+    use std::arch::x86_64::*;
+    let mv = _mm256_set1_ps(m);
+    let mut acc = _mm256_setzero_ps();
+    let mut chunks = x.chunks_exact_mut(8);
+    for c in &mut chunks {
+        let p = c.as_mut_ptr();
+        let e = avx2::exp_nonpos(_mm256_sub_ps(_mm256_loadu_ps(p), mv));
+        _mm256_storeu_ps(p, e);
+        acc = _mm256_add_ps(acc, e);
+    }
+    let mut rest = 0f32;
+    for v in chunks.into_remainder() {
+        *v = exp_nonpos::<true>(*v - m);
+        rest += *v;
+    }
+    let mut lanes = [0f32; 8];
+    _mm256_storeu_ps(lanes.as_mut_ptr(), acc);
+    rest + lanes.iter().sum::<f32>()
+}
+
+/// Eight-lane forms of this module's `exp` pieces (AVX2 + FMA), each the same operations per
+/// lane as its scalar twin with `FMA = true`, so that the two agree bit for bit.
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use super::{EXP_LO, EXP_POLY, LN2_HI, LN2_LO, LOG2E, ROUND};
+    use std::arch::x86_64::*;
+
+    /// [`super::exp_reduced`]: `(e^r, n)` with `xc = n·ln 2 + r`.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    pub unsafe fn exp_reduced(xc: __m256) -> (__m256, __m256i) {
+        let round = _mm256_set1_ps(ROUND);
+        let t = _mm256_fmadd_ps(xc, _mm256_set1_ps(LOG2E), round);
+        let n = _mm256_sub_ps(t, round);
+        let ni = _mm256_sub_epi32(
+            _mm256_castps_si256(t),
+            _mm256_set1_epi32(ROUND.to_bits() as i32),
+        );
+        // fma(−n, c, x) = x − n·c exactly: fnmadd
+        let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(LN2_HI), xc);
+        let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(LN2_LO), r);
+        let r2 = _mm256_mul_ps(r, r);
+        let mut p = _mm256_set1_ps(EXP_POLY[0]);
+        for &c in &EXP_POLY[1..] {
+            p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(c));
+        }
+        let y = _mm256_add_ps(_mm256_fmadd_ps(p, r2, r), _mm256_set1_ps(1.0));
+        (y, ni)
+    }
+
+    /// `2^e` for integer lanes `e` in [−126, 127]: the exponent bits.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn pow2(e: __m256i) -> __m256 {
+        _mm256_castsi256_ps(_mm256_slli_epi32::<23>(_mm256_add_epi32(
+            e,
+            _mm256_set1_epi32(127),
+        )))
+    }
+
+    /// [`super::exp_nonpos`] (`x ≤ 0`; 0 below `EXP_LO`).
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    pub unsafe fn exp_nonpos(x: __m256) -> __m256 {
+        let lo = _mm256_set1_ps(EXP_LO);
+        let under = _mm256_cmp_ps::<_CMP_LT_OQ>(x, lo);
+        let (y, ni) = exp_reduced(_mm256_blendv_ps(x, lo, under));
+        let v = _mm256_mul_ps(y, pow2(ni));
+        _mm256_blendv_ps(v, _mm256_setzero_ps(), under)
+    }
 }
 
 /// Whether the CPU has AVX-512F (cached by std's feature detection; `CONTACTGEN_NO_AVX512=1`
