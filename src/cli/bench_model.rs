@@ -460,6 +460,9 @@ fn bench_reconstruct<B: Backend>(
             continue;
         }
         be.reset_peak_memory();
+        // the row's peak RSS is that of loading and sampling, as in a user's run: not that of
+        // generating the random checkpoints above, nor the previous row's
+        reset_peak_rss();
         let opts = ReconstructOptions {
             guidance: GuidanceParams::defaults(kind),
             ..Default::default()
