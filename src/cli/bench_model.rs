@@ -44,8 +44,15 @@ pub fn peak_rss_mib() -> Option<f64> {
 /// /proc/self/clear_refs; a no-op where that is refused). The rows call it after writing their
 /// random checkpoint to disk, so that a row's peak is that of loading the file and running the
 /// model, as a user's run with a real checkpoint, not that of generating the random weights.
-pub fn reset_peak_rss() {
+fn reset_peak_rss() {
     let _ = std::fs::write("/proc/self/clear_refs", "5");
+}
+
+/// Reset both peaks a row reports, the backend's device memory and the process's RSS
+/// ([`reset_peak_rss`]): called between writing a row's random checkpoint and loading it.
+pub fn reset_peaks<B: Backend>(be: &B) {
+    be.reset_peak_memory();
+    reset_peak_rss();
 }
 
 /// A scratch folder for the rows' random checkpoints, removed when dropped.
@@ -246,8 +253,7 @@ fn bench_model<B: Backend>(
         let scratch = ScratchDir::new()?;
         let path = scratch.0.join("random_ss_flow_L");
         write_random_checkpoint(&path, &flow_cfg, 1)?;
-        be.reset_peak_memory();
-        reset_peak_rss();
+        reset_peaks(be);
         let ck = Checkpoint::open(&path)?;
         let m = FlowModel::load(be, &ck)?;
         drop(ck);
@@ -301,8 +307,7 @@ fn bench_model<B: Backend>(
         let scratch = ScratchDir::new()?;
         let path = scratch.0.join("random_ss_dec");
         write_random_checkpoint(&path, &vae_json(true, &[512, 128, 32]), 4)?;
-        be.reset_peak_memory();
-        reset_peak_rss();
+        reset_peaks(be);
         let ck = Checkpoint::open(&path)?;
         let d = Decoder::load(be, &ck)?;
         drop(ck);
@@ -325,8 +330,7 @@ fn bench_model<B: Backend>(
         let scratch = ScratchDir::new()?;
         let stem = scratch.0.join("random_dinov2");
         Dinov2Weights::random(cfg, 6).save_hub(&stem)?;
-        be.reset_peak_memory();
-        reset_peak_rss();
+        reset_peaks(be);
         let w = Dinov2Weights::open(&stem.with_extension("safetensors"))?;
         let m = Dinov2::load_owned(be, w)?;
         drop(scratch);
@@ -459,10 +463,9 @@ fn bench_reconstruct<B: Backend>(
         if !run {
             continue;
         }
-        be.reset_peak_memory();
-        // the row's peak RSS is that of loading and sampling, as in a user's run: not that of
+        // the row's peaks are those of loading and sampling, as in a user's run: not those of
         // generating the random checkpoints above, nor the previous row's
-        reset_peak_rss();
+        reset_peaks(be);
         let opts = ReconstructOptions {
             guidance: GuidanceParams::defaults(kind),
             ..Default::default()

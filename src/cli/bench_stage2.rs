@@ -56,8 +56,7 @@ pub fn rows<B: Backend>(
     {
         let ck = dir.join("slat_flow");
         write_random_stage2_checkpoint(&ck, &full_slat_flow_json(amodal), 21)?;
-        be.reset_peak_memory();
-        super::bench_model::reset_peak_rss();
+        super::bench_model::reset_peaks(be);
         let m = SLatFlowModel::open(be, &ck)?;
         std::fs::remove_dir_all(&dir).ok();
         let l = if amodal { 4112 } else { 1374 };
@@ -82,8 +81,7 @@ pub fn rows<B: Backend>(
     {
         let ck = dir.join("slat_dec_mesh");
         write_random_stage2_checkpoint(&ck, &full_mesh_decoder_json(), 24)?;
-        be.reset_peak_memory();
-        super::bench_model::reset_peak_rss();
+        super::bench_model::reset_peaks(be);
         let d = SLatMeshDecoder::open(be, &ck)?;
         std::fs::remove_dir_all(&dir).ok();
         let z = Rng::new(25).normals(n * 8);
@@ -138,9 +136,8 @@ pub fn sample_row<B: Backend>(
     if let Some(n) = steps {
         params.steps = n;
     }
-    be.reset_peak_memory();
-    // the row's peak RSS is that of loading and running, not of writing the random checkpoints
-    super::bench_model::reset_peak_rss();
+    // the row's peaks are those of loading and running, not of writing the random checkpoints
+    super::bench_model::reset_peaks(be);
     let s2 = Stage2::load(be, &d, Some(params.clone()))?;
     std::fs::remove_dir_all(&dir).ok();
     let mut logits = vec![-1f32; 64 * 64 * 64];

@@ -482,10 +482,10 @@ unsafe fn zip_avx2(out: &mut [f32], a: &[f32], b: &[f32], f: impl Fn(f32, f32) -
 }
 
 /// [`exp_sub_sum_body`]`::<true>` with explicit 8-lane intrinsics, bit for bit (the same
-/// operations per lane, the same order of the final sum). LLVM kept the generic body scalar (its
-/// selects became branches): 3.2 ns per element against 0.6–0.8 here on a 2-core AMD EPYC host,
-/// in a one-off timing loop over 256-wide rows (not committed). It is the softmax of every
-/// attention forward tile.
+/// operations per lane, the same order of the final sum; tested in this module). LLVM kept the
+/// generic body scalar (its selects became branches). It is the softmax of every attention
+/// forward tile: DINOv2's attention went from 2.56 to 1.67 s per forward with it (`contactgen
+/// profile bench model --backend cpu --skip flow,decoder`, 2-core AMD EPYC host).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn exp_sub_sum_avx2(x: &mut [f32], m: f32) -> f32 {
@@ -576,4 +576,34 @@ pub fn has_avx512f() -> bool {
 #[inline(always)]
 pub fn has_avx2_fma() -> bool {
     std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+}
+
+#[cfg(test)]
+mod tests {
+    /// The AVX2 intrinsics form of the softmax's exp and sum is its scalar FMA form bit for bit
+    /// (written values and returned sum): ragged lengths for the 8-lane body and the scalar
+    /// tail, arguments across the whole non-positive range, below `EXP_LO` and −∞.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn exp_sub_sum_avx2_is_the_scalar_fma_form_bit_for_bit() {
+        if !super::has_avx2_fma() {
+            eprintln!("no AVX2+FMA on this CPU: nothing to compare");
+            return;
+        }
+        for len in [1usize, 7, 8, 13, 64, 1001] {
+            let mut row: Vec<f32> = (0..len)
+                .map(|i| -110.0 * ((i * 7919) % len) as f32 / len as f32 + 3.0)
+                .collect();
+            row[0] = f32::NEG_INFINITY;
+            let m = 3.0;
+            let (mut a, mut b) = (row.clone(), row.clone());
+            // SAFETY: AVX2 and FMA were detected above.
+            let sa = unsafe { super::exp_sub_sum_avx2(&mut a, m) };
+            let sb = super::exp_sub_sum_body::<true>(&mut b, m);
+            assert_eq!(sa.to_bits(), sb.to_bits(), "len {len}: sum {sa} vs {sb}");
+            for (j, (x, y)) in a.iter().zip(&b).enumerate() {
+                assert_eq!(x.to_bits(), y.to_bits(), "len {len} at {j}: {x} vs {y}");
+            }
+        }
+    }
 }
