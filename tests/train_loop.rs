@@ -512,6 +512,137 @@ fn view_pos_init_points_each_voxel_column_at_its_patch() {
     assert!(e.to_string().contains("image_pos_init"), "{e}");
 }
 
+/// `"cross_attn_init": "view"`: head 0 of every block's image cross-attention starts with
+/// `to_q` and the key rows of `to_kv` selecting the x and z position channels (scaled by
+/// `CROSS_ATTN_INIT_SCALE`), so that its logits between a voxel's position code and the patches'
+/// view-aligned codes (both layer-normed, as the block and the encoder's final norm see them)
+/// peak at the patch the voxel's column projects into; nothing else differs from the
+/// `"image_pos_init": "view"` start. Without the view-aligned position codes it is refused.
+#[test]
+fn view_cross_attn_init_makes_head_0_read_each_voxel_column() {
+    use contactgen::render::camera::{Camera, TRELLIS_FOV_DEG, TRELLIS_RADIUS};
+    use contactgen::train::pos_init::CROSS_ATTN_INIT_SCALE;
+    let d = tiny_vae_dir("train_cross_init");
+    let mut v = flow_config(true, &d);
+    v["image_encoder"]["embed_dim"] = json!(32);
+    v["flow"]["args"]["cond_channels"] = json!(32);
+    v["image_pos_init"] = json!("view");
+    let cfg = TrainConfig::from_json(Kind::Flow, &v, Path::new("cfg.json")).unwrap();
+    let base = make_task(&cfg).unwrap().init_params(7).unwrap();
+    v["cross_attn_init"] = json!("view");
+    let cfg = TrainConfig::from_json(Kind::Flow, &v, Path::new("cfg.json")).unwrap();
+    let init = make_task(&cfg).unwrap().init_params(7).unwrap();
+    // model_channels 32, 2 heads: head dim 16, rows 0..16 of to_q and of to_kv (its keys)
+    let (c, hd, g, res) = (32usize, 16usize, 37usize, 4usize);
+    let mut changed = 0;
+    for (k, p) in &init.params {
+        let q = &base.params[k];
+        let xattn = k.contains(".cross_attn.to_q.") || k.contains(".cross_attn.to_kv.");
+        if !xattn {
+            assert_eq!(p.data, q.data, "{k} differs");
+            continue;
+        }
+        let width = if k.ends_with("weight") { c } else { 1 };
+        assert_eq!(
+            p.data[hd * width..],
+            q.data[hd * width..],
+            "{k}: rows past head 0"
+        );
+        changed += 1;
+    }
+    assert_eq!(
+        changed,
+        2 * 2 * 2,
+        "2 blocks × (to_q, to_kv) × (weight, bias)"
+    );
+    let layer_norm = |x: &[f32]| -> Vec<f32> {
+        let n = x.len() as f32;
+        let m = x.iter().sum::<f32>() / n;
+        let var = x.iter().map(|a| (a - m) * (a - m)).sum::<f32>() / n;
+        x.iter().map(|a| (a - m) / (var + 1e-6).sqrt()).collect()
+    };
+    let proj = |w: &[f32], b: &[f32], x: &[f32]| -> Vec<f32> {
+        (0..hd)
+            .map(|o| b[o] + (0..c).map(|i| w[o * c + i] * x[i]).sum::<f32>())
+            .collect()
+    };
+    let pe = &init.params["image_encoder/pos_embed"].data;
+    let ape = contactgen::ops::embeddings::abs_pos_embedding(res, c);
+    let cam = Camera::trellis(
+        -std::f32::consts::FRAC_PI_2,
+        0.0,
+        TRELLIS_RADIUS,
+        TRELLIS_FOV_DEG,
+        g,
+        g,
+    )
+    .unwrap();
+    for blk in 0..2 {
+        let get = |n: &str| &init.params[&format!("ss_flow/blocks.{blk}.cross_attn.{n}")].data;
+        let keys: Vec<Vec<f32>> = (0..g * g)
+            .map(|t| {
+                let e = layer_norm(&pe[(1 + t) * c..(2 + t) * c]);
+                proj(get("to_kv.weight"), get("to_kv.bias"), &e)
+            })
+            .collect();
+        for i in 0..res {
+            for k in 0..res {
+                let centre = |n: usize| (n as f32 + 0.5) / res as f32 - 0.5;
+                let px = cam
+                    .project(glam::Vec3::new(centre(i), 0.0, centre(k)))
+                    .unwrap();
+                let (col, row) = (px.x.floor() as usize, px.y.floor() as usize);
+                let h = layer_norm(&ape[(i * res * res + res + k) * c..][..c]);
+                let q = proj(get("to_q.weight"), get("to_q.bias"), &h);
+                let logit = |t: usize| -> f32 { keys[t].iter().zip(&q).map(|(a, b)| a * b).sum() };
+                let best = (0..g * g)
+                    .max_by(|&a, &b| logit(a).total_cmp(&logit(b)))
+                    .unwrap();
+                let (br, bc) = (best / g, best % g);
+                // the best patch's centre lies in this column's cell: nearer to its projected
+                // centre than to any other column's (LayerNorm's per-token mean and scale move
+                // the peak by up to half a voxel, so ±1 patch as for the raw codes is too tight)
+                let at = |i: usize, k: usize| {
+                    cam.project(glam::Vec3::new(centre(i), 0.0, centre(k)))
+                        .unwrap()
+                };
+                let d2 = |i: usize, k: usize| {
+                    let p = at(i, k);
+                    (p.x - bc as f32 - 0.5).powi(2) + (p.y - br as f32 - 0.5).powi(2)
+                };
+                let nearest = (0..res * res)
+                    .min_by(|&a, &b| d2(a / res, a % res).total_cmp(&d2(b / res, b % res)))
+                    .unwrap();
+                assert_eq!(
+                    (nearest / res, nearest % res),
+                    (i, k),
+                    "block {blk}: voxel column ({i}, {k}) → patch ({br}, {bc}); it projects \
+                     into ({row}, {col})"
+                );
+                // sharp: the best patch's logit (÷ √head dim, as attention scales it) stands
+                // well above a patch of the opposite corner
+                let far =
+                    (if br < g / 2 { g - 1 } else { 0 }) * g + if bc < g / 2 { g - 1 } else { 0 };
+                let gap = (logit(best) - logit(far)) / (hd as f32).sqrt();
+                assert!(
+                    gap > 4.0 * CROSS_ATTN_INIT_SCALE,
+                    "block {blk}, column ({i}, {k}): logit gap {gap}"
+                );
+            }
+        }
+    }
+    // without the view-aligned position codes, and a bad value: errors naming the key
+    v["image_pos_init"] = json!("random");
+    let cfg = TrainConfig::from_json(Kind::Flow, &v, Path::new("cfg.json")).unwrap();
+    let Err(e) = make_task(&cfg).unwrap().init_params(7) else {
+        panic!("cross_attn_init without image_pos_init view must be refused")
+    };
+    assert!(e.to_string().contains("image_pos_init"), "{e}");
+    v["cross_attn_init"] = json!("diagonal");
+    let e = TrainConfig::from_json(Kind::Flow, &v, Path::new("cfg.json")).unwrap_err();
+    assert!(e.to_string().contains("cross_attn_init"), "{e}");
+}
+
 /// A fresh machine resumes from the committed state files alone: a tiny household-data VAE run
 /// stopped after 2 steps, its `train_state.*`, `log.jsonl` and `val.jsonl` copied into an
 /// empty folder and resumed there to 4 steps through the CLI, ends with the weights, moments,

@@ -67,3 +67,69 @@ pub fn view_aligned_pos_embed(
     }
     Ok(out)
 }
+
+/// Scale `β` of [`view_aligned_cross_attn`]: the first head's logits are `β²/√d · Σ` over its
+/// selected channels of `LN(h)·LN(e)`. With position codes alone (content ignored), `β = 5` puts
+/// 98 % of a central voxel's attention on the patches its column projects into (79 % near a
+/// corner), where `β = 3` spreads it to 79 % (48 %): worked out for the 8³, width-64 default
+/// with a one-off script, not a committed benchmark.
+pub const CROSS_ATTN_INIT_SCALE: f32 = 5.0;
+
+/// The flow's cross-attention started **position-matching** (`"cross_attn_init": "view"`, with
+/// `"image_pos_init": "view"`): in every block, head 0 of `cross_attn` gets
+/// `to_q.weight[o, s(o)] = β` and `to_kv.weight[o, s(o)] = β` (its key rows, the first `C` of
+/// `[k|v]`) for `o < d` (head dim `d`), zero elsewhere in those rows and their biases, where
+/// `s` picks the `d/4` highest frequencies of the x and z axes, sin and cos, of the sinusoidal
+/// code ([`view_aligned_pos_embed`]'s layout: axis `a` at `a·2·fd`, sin then cos). So at
+/// the start `q·k` of a voxel and a patch is `β²·Σ_j cos(f_j·Δx) + cos(f_j·Δz)` of their position
+/// codes (after the LayerNorms): each voxel reads the patches of its own column, as the
+/// visibility bias allows. With random projections it has to find that map from the denoising
+/// loss alone. Only starting values: the layout and the loaders do not change. The other heads,
+/// the values, `to_out` and the occlusion attention keep their random start.
+pub fn view_aligned_cross_attn(
+    store: &mut super::store::ParamStore,
+    model: &str,
+    cfg: &crate::weights::config::FlowConfig,
+    beta: f32,
+) -> Result<()> {
+    let c = cfg.model_channels;
+    let cc = cfg.cond_channels;
+    let d = cfg.head_dim();
+    let fd = c / 3 / 2;
+    if cc != c || d == 0 || !d.is_multiple_of(4) || d / 4 > fd {
+        return Err(Error::invalid(format!(
+            "\"cross_attn_init\": \"view\" needs cond_channels = model_channels (got {cc}, {c}) \
+             and a head dim divisible by 4 with head_dim/4 ≤ {fd} frequencies (got {d})"
+        )));
+    }
+    let n = d / 4;
+    let sel: Vec<usize> = [0usize, 2]
+        .iter()
+        .flat_map(|&axis| {
+            let base = axis * 2 * fd;
+            (0..n)
+                .map(move |j| base + j)
+                .chain((0..n).map(move |j| base + fd + j))
+        })
+        .collect();
+    for b in 0..cfg.num_blocks {
+        for (name, cols) in [("to_q", c), ("to_kv", cc)] {
+            let pre = format!("{model}/blocks.{b}.cross_attn.{name}");
+            for (suffix, width) in [("weight", cols), ("bias", 1)] {
+                let key = format!("{pre}.{suffix}");
+                let p = store
+                    .params
+                    .get_mut(&key)
+                    .ok_or_else(|| Error::invalid(format!("cross_attn_init: no tensor {key}")))?;
+                for (o, &s) in sel.iter().enumerate() {
+                    let row = &mut p.data[o * width..(o + 1) * width];
+                    row.fill(0.0);
+                    if suffix == "weight" {
+                        row[s] = beta;
+                    }
+                }
+            }
+        }
+    }
+    Ok(())
+}

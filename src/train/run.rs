@@ -54,6 +54,10 @@ pub struct TrainConfig {
     /// `"image_pos_init": "view"`: the image encoder's `pos_embed` starts view-aligned
     /// ([`super::pos_init`]); `"random"` (default): DINOv2's random start.
     pub view_pos_init: bool,
+    /// `"cross_attn_init": "view"`: head 0 of every block's image cross-attention starts
+    /// position-matching ([`super::pos_init::view_aligned_cross_attn`]); `"random"` (default).
+    /// Needs `"image_pos_init": "view"`.
+    pub view_cross_init: bool,
     pub t_mean: f64,
     pub t_std: f64,
     pub sigma_min: f64,
@@ -134,6 +138,7 @@ impl TrainConfig {
             "lambda_kl",
             "p_uncond",
             "image_pos_init",
+            "cross_attn_init",
             "t_schedule",
             "sigma_min",
             "resolution",
@@ -275,6 +280,16 @@ impl TrainConfig {
                     ))
                 }
             },
+            view_cross_init: match v.get("cross_attn_init").map(|x| x.as_str()) {
+                None | Some(Some("random")) => false,
+                Some(Some("view")) => true,
+                Some(o) => {
+                    return Err(Error::format(
+                        path,
+                        format!("\"cross_attn_init\" must be \"random\" or \"view\", got {o:?}"),
+                    ))
+                }
+            },
             t_mean: get_f(&ts, "mean", 1.0, path)?,
             t_std: get_f(&ts, "std", 1.0, path)?,
             sigma_min: get_f(v, "sigma_min", 1e-5, path)?,
@@ -308,6 +323,9 @@ pub enum Task {
         p_uncond: f64,
         /// The image encoder's `pos_embed` starts view-aligned ([`super::pos_init`]).
         view_pos_init: bool,
+        /// Head 0 of the image cross-attention starts position-matching
+        /// ([`super::pos_init::view_aligned_cross_attn`]).
+        view_cross_init: bool,
         t_mean: f64,
         t_std: f64,
         sigma_min: f64,
@@ -350,6 +368,7 @@ impl Task {
                 flow_json,
                 image_encoder,
                 view_pos_init,
+                view_cross_init,
                 ..
             } => {
                 s.add_checkpoint(FLOW, &random_checkpoint(flow_json, seed, FLOW)?)?;
@@ -378,6 +397,26 @@ impl Task {
                     w.replace_f32("pos_embed", v)?;
                 }
                 s.add_dinov2(IMAGE_ENCODER, &w);
+                if *view_cross_init {
+                    if !*view_pos_init {
+                        return Err(Error::invalid(
+                            "\"cross_attn_init\": \"view\" needs \"image_pos_init\": \"view\" \
+                             (the keys' position codes it matches)",
+                        ));
+                    }
+                    let fc = match ModelConfig::from_json(Path::new(FLOW), flow_json)? {
+                        ModelConfig::Flow(f) => f,
+                        _ => {
+                            return Err(Error::invalid("train flow: \"flow\" is not a flow model"))
+                        }
+                    };
+                    super::pos_init::view_aligned_cross_attn(
+                        &mut s,
+                        FLOW,
+                        &fc,
+                        super::pos_init::CROSS_ATTN_INIT_SCALE,
+                    )?;
+                }
             }
         }
         Ok(s)
@@ -743,6 +782,7 @@ pub fn make_task(cfg: &TrainConfig) -> Result<Task> {
                 vae_encoder: Box::new(Checkpoint::open(&vd.join("ckpts").join(ENC))?),
                 p_uncond: cfg.p_uncond,
                 view_pos_init: cfg.view_pos_init,
+                view_cross_init: cfg.view_cross_init,
                 t_mean: cfg.t_mean,
                 t_std: cfg.t_std,
                 sigma_min: cfg.sigma_min,
