@@ -1,6 +1,6 @@
 //! Writes household training samples (issue 15) for eyeballing, as one montage:
 //!
-//! `cargo run --release --example household_gallery -- OUT.png [N=8] [SEED=0] [SCANS_DIR]`
+//! `cargo run --release --example household_gallery -- OUT.png [N=8] [SEED=0] [SCANS_DIR] [view]`
 //!
 //! One row per sample: the preprocessed 518² model input (visible-part crop or not, occluder and
 //! background black), then the target occupancy (`similarity(mesh)`'s surface voxels) projected
@@ -26,7 +26,15 @@ fn main() {
         }
         None => Vec::new(),
     };
-    let cfg = HouseholdConfig::default();
+    // FRAME (5th argument): "view" for the camera's view frame (the default model's), else the
+    // unit frame
+    let cfg = HouseholdConfig {
+        frame: match args.get(4).map(String::as_str) {
+            Some("view") => contactgen::pipeline::GeneratorFrame::View,
+            _ => contactgen::pipeline::GeneratorFrame::Object,
+        },
+        ..HouseholdConfig::default()
+    };
     let (t, r) = (259usize, cfg.res);
     let mut img = Image8::filled(4 * t, n * t, 3, 255);
     let mut rng = Rng::new(seed);

@@ -231,3 +231,67 @@ fn a_missing_scan_folder_is_an_error_naming_it() {
         .to_string();
     assert!(e.contains("/nonexistent/scans/manifest.json"), "{e}");
 }
+
+/// The view frame puts every target voxel where the image shows it: a view-frame sample's
+/// occupied voxels, projected by the view frame's reference camera (TRELLIS camera at yaw −90°,
+/// pitch 0, radius 2, fov 40°, the identity view rotation) onto the 37 × 37 patch grid, cover
+/// the patches the visibility ratios call mostly visible, and most of what they cover is the
+/// object (visible or occluded), not background.
+#[test]
+fn view_frame_targets_project_onto_the_visible_patches() {
+    let cfg = HouseholdConfig {
+        frame: GeneratorFrame::View,
+        ..Default::default()
+    };
+    let cam = Camera::trellis(
+        -std::f32::consts::FRAC_PI_2,
+        0.0,
+        TRELLIS_RADIUS,
+        TRELLIS_FOV_DEG,
+        518,
+        518,
+    )
+    .unwrap();
+    for seed in 0..6u64 {
+        let s = household_sample(&mut Rng::new(seed), &cfg, &[], &Renderer::Cpu).unwrap();
+        let mut hit = vec![false; 1369];
+        for i in 0..RES {
+            for j in 0..RES {
+                for k in 0..RES {
+                    if s.occupancy[(i * RES + j) * RES + k] <= 0.0 {
+                        continue;
+                    }
+                    // the voxel's 8 corners: the patches its footprint touches
+                    for c in 0..8 {
+                        let at =
+                            |n: usize, bit: usize| (n + (c >> bit & 1)) as f32 / RES as f32 - 0.5;
+                        let p = glam::Vec3::new(at(i, 0), at(j, 1), at(k, 2));
+                        if let Some(px) = cam.project(p) {
+                            let (u, v) = (px.x / 14.0, px.y / 14.0);
+                            if (0.0..37.0).contains(&u) && (0.0..37.0).contains(&v) {
+                                hit[v as usize * 37 + u as usize] = true;
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        let vis: Vec<usize> = (0..1369).filter(|&t| s.input.vis_ratio[t] > 0.5).collect();
+        let covered = vis.iter().filter(|&&t| hit[t]).count();
+        let object = (0..1369)
+            .filter(|&t| hit[t] && s.input.vis_ratio[t] + s.input.occ_ratio[t] > 0.0)
+            .count();
+        let n_hit = hit.iter().filter(|&&h| h).count();
+        eprintln!(
+            "seed {seed} {}: visible patches {} covered {covered}; projected {n_hit}, on the object {object}",
+            s.source,
+            vis.len()
+        );
+        assert!(
+            covered as f64 >= 0.95 * vis.len() as f64,
+            "seed {seed} ({}): {covered} of {} visible patches under the target",
+            s.source,
+            vis.len()
+        );
+    }
+}

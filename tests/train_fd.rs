@@ -329,3 +329,90 @@ fn flow_parameter_gradients_of_a_batch_sum_the_samples() {
         common::assert_close(&format!("batched {k}"), v, &sum, 1e-4);
     }
 }
+
+/// A training batch is its items side by side: the Amodal3R flow's forward on a batch of two
+/// (different latents, times, image tokens and visibility / occlusion ratios) gives each item's
+/// velocity as a batch of one does, and its parameter backward gives each item's condition
+/// gradient and the sum of the items' parameter gradients. The finite-difference checks above
+/// run batches of one, so an item reading another item's condition (keys, values, key bias)
+/// would pass them.
+#[test]
+fn amodal_flow_batch_of_two_is_its_items_side_by_side() {
+    let be = CpuBackend;
+    let fj = flow_json(true, 4, 24, 8, 2, 2);
+    let ck = random_checkpoint(&fj, 5, "batch_flow").unwrap();
+    let m = FlowModel::load(&be, &ck).unwrap();
+    let n_cond = 4112;
+    let conds: Vec<Vec<f32>> = (0..2u64)
+        .map(|s| {
+            let mut c = Rng::new(20 + s).normals(n_cond * 8);
+            let mut r = Rng::new(30 + s);
+            for row in 1374..n_cond {
+                c[row * 8..(row + 1) * 8].fill(r.uniform() as f32);
+            }
+            c
+        })
+        .collect();
+    let xs: Vec<Vec<f32>> = (0..2u64)
+        .map(|s| Rng::new(40 + s).normals(8 * 64))
+        .collect();
+    let ts = [700.0f32, 250.0];
+    let gvs: Vec<Vec<f32>> = (0..2u64)
+        .map(|s| Rng::new(60 + s).normals(8 * 64))
+        .collect();
+    let run = |idx: &[usize]| {
+        let b = idx.len();
+        let cond: Vec<f32> = idx.iter().flat_map(|&i| conds[i].clone()).collect();
+        let x: Vec<f32> = idx.iter().flat_map(|&i| xs[i].clone()).collect();
+        let t: Vec<f32> = idx.iter().map(|&i| ts[i]).collect();
+        let gv: Vec<f32> = idx.iter().flat_map(|&i| gvs[i].clone()).collect();
+        let pc = m.prepare_cond(&be, &cond, &[b, n_cond, 8]).unwrap();
+        let shape = [b, 8, 4, 4, 4];
+        let o = m
+            .forward(&be, &be.upload(&shape, &x).unwrap(), &t, &pc, &[], true)
+            .unwrap();
+        let v = be.download(&o.v).unwrap();
+        let fg = m
+            .backward_params(
+                &be,
+                o.tape.as_ref().unwrap(),
+                &pc,
+                &be.upload(&shape, &gv).unwrap(),
+            )
+            .unwrap();
+        let dc = be.download(&fg.cond).unwrap();
+        (v, dc, host(&be, fg.params))
+    };
+    let (v2, dc2, g2) = run(&[0, 1]);
+    let per_v = 8 * 64;
+    let per_c = dc2.len() / 2;
+    let close = |a: &[f32], b: &[f32], what: &str| {
+        let scale = b.iter().fold(0f32, |m, x| m.max(x.abs())).max(1e-6);
+        let err = a.iter().zip(b).fold(0f32, |m, (x, y)| m.max((x - y).abs()));
+        assert!(
+            err <= 1e-4 * scale,
+            "{what}: max error {err} (scale {scale})"
+        );
+    };
+    let mut sum: BTreeMap<String, Vec<f32>> = BTreeMap::new();
+    for i in 0..2 {
+        let (v1, dc1, g1) = run(&[i]);
+        close(
+            &v2[i * per_v..(i + 1) * per_v],
+            &v1,
+            &format!("item {i} velocity"),
+        );
+        close(
+            &dc2[i * per_c..(i + 1) * per_c],
+            &dc1,
+            &format!("item {i} dcond"),
+        );
+        for (k, g) in g1 {
+            let e = sum.entry(k).or_insert_with(|| vec![0.0; g.len()]);
+            e.iter_mut().zip(&g).for_each(|(a, b)| *a += b);
+        }
+    }
+    for (k, g) in &g2 {
+        close(g, &sum[k], &format!("parameter gradient {k}"));
+    }
+}

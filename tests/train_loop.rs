@@ -643,6 +643,59 @@ fn view_cross_attn_init_makes_head_0_read_each_voxel_column() {
     assert!(e.to_string().contains("cross_attn_init"), "{e}");
 }
 
+/// `train rescale-vae --scale S`: the rewritten VAE files encode every grid to the old
+/// posterior scaled by `1/S` (mean / S, logvar − 2 ln S) and decode `z / S` to the old logits of
+/// `z`; with S = 4 (a power of two) exactly as far as fp16 storage goes. A missing input is an
+/// error naming the file, a bad scale one naming the scale.
+#[test]
+fn rescaled_vae_is_the_same_vae_with_its_latent_scaled() {
+    use contactgen::backend::Backend;
+    use contactgen::cli::train_tools::rescale_vae_dir;
+    use contactgen::models::{Decoder, Encoder};
+    let d = tiny_vae_dir("train_rescale_vae");
+    let be = CpuBackend;
+    let x: Vec<f32> = (0..2 * 512)
+        .map(|i| ((i * 7 + i / 13) % 3 == 0) as u8 as f32)
+        .collect();
+    let z = Rng::new(3).normals(2 * 8 * 64);
+    // the posterior of x and the logits of z / s
+    let run = |dir: &Path, s: f32| {
+        let enc =
+            Encoder::load(&be, &Checkpoint::open(&dir.join("ckpts/ss_enc")).unwrap()).unwrap();
+        let dec =
+            Decoder::load(&be, &Checkpoint::open(&dir.join("ckpts/ss_dec")).unwrap()).unwrap();
+        let (m, lv) = enc
+            .forward(&be, &be.upload(&[2, 1, 8, 8, 8], &x).unwrap())
+            .unwrap();
+        let zs: Vec<f32> = z.iter().map(|a| a / s).collect();
+        let zt = be.upload(&[2, 8, 4, 4, 4], &zs).unwrap();
+        let logits = be.download(&dec.forward(&be, &zt).unwrap()).unwrap();
+        (be.download(&m).unwrap(), be.download(&lv).unwrap(), logits)
+    };
+    let (m0, lv0, want) = run(&d, 1.0);
+    for s in [4.0f32, 3.0] {
+        let out = d.join(format!("rescaled-{s}"));
+        rescale_vae_dir(&d, s, &out).unwrap();
+        let (m1, lv1, got) = run(&out, s);
+        // fp16 weights: a scale of 4 is exact, 3 rounds each weight once (2⁻¹¹ relative)
+        let tol = if s == 4.0 { 1e-6 } else { 2e-3 };
+        let close = |a: f32, b: f32| (a - b).abs() <= tol * (1.0 + b.abs());
+        for (a, b) in m1.iter().zip(&m0) {
+            assert!(close(*a, b / s), "scale {s}: mean {a} vs {}", b / s);
+        }
+        for (a, b) in lv1.iter().zip(&lv0) {
+            assert!(close(*a, b - 2.0 * s.ln()), "scale {s}: logvar {a} vs {b}");
+        }
+        for (a, b) in got.iter().zip(&want) {
+            assert!(close(*a, *b), "scale {s}: logit {a} vs {b}");
+        }
+    }
+    let e = rescale_vae_dir(&d.join("nowhere"), 4.0, &d.join("x")).unwrap_err();
+    assert!(e.to_string().contains("nowhere"), "{e}");
+    let e = rescale_vae_dir(&d, -1.0, &d.join("x")).unwrap_err();
+    assert!(e.to_string().contains("scale"), "{e}");
+}
+
 /// A fresh machine resumes from the committed state files alone: a tiny household-data VAE run
 /// stopped after 2 steps, its `train_state.*`, `log.jsonl` and `val.jsonl` copied into an
 /// empty folder and resumed there to 4 steps through the CLI, ends with the weights, moments,

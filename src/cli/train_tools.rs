@@ -6,7 +6,10 @@
 //!   `recon_cd.png`, `recon_f.png`; see [`plot`]);
 //! - `train ship --vae DIR --flow DIR --out DIR`: copy the flow run's model folder (which holds
 //!   the VAE it was trained on) to a model folder, keeping the `contact_guidance` block of the
-//!   folder's existing `pipeline.json`.
+//!   folder's existing `pipeline.json`;
+//! - `train rescale-vae --vae DIR --scale S --out DIR`: write the VAE of `DIR/ckpts` with its
+//!   latent scaled by `1/S` (an exact reparametrisation, [`crate::train::rescale`]) to
+//!   `OUT/ckpts`, for a flow run's `"vae_dir"`.
 
 use super::args::Args;
 use crate::train::plot::{chart, moving_average};
@@ -18,6 +21,7 @@ pub const HELP: &str = "\
 usage: contactgen train recon-summary --results FILE --step N
        contactgen train plot --vae DIR --flow DIR --out DIR
        contactgen train ship --vae DIR --flow DIR --out DIR
+       contactgen train rescale-vae --vae DIR --scale S --out DIR
 ";
 
 /// Run one helper; `name` is the positional after `train`.
@@ -42,9 +46,46 @@ pub fn run(name: &str, rest: &[String]) -> Result<i32> {
             a.finish()?;
             ship(&vae, &flow, &out)?;
         }
+        "rescale-vae" => {
+            let vae = PathBuf::from(a.require("vae")?);
+            let out = PathBuf::from(a.require("out")?);
+            let scale: f32 = a
+                .parse_opt("scale")?
+                .ok_or_else(|| Error::usage("rescale-vae needs --scale S"))?;
+            a.finish()?;
+            rescale_vae_dir(&vae, scale, &out)?;
+        }
         _ => return Err(Error::usage(HELP)),
     }
     Ok(0)
+}
+
+/// `train rescale-vae`: `vae/ckpts/ss_{enc,dec}` → `out/ckpts/ss_{enc,dec}` with the latent
+/// scaled by `1/scale` (see [`crate::train::rescale`]); the JSON configs are copied as they are.
+pub fn rescale_vae_dir(vae: &Path, scale: f32, out: &Path) -> Result<()> {
+    use crate::train::ParamStore;
+    use crate::weights::Checkpoint;
+    let mut store = ParamStore::default();
+    let mut configs = Vec::new();
+    for m in ["ss_enc", "ss_dec"] {
+        let stem = vae.join("ckpts").join(m);
+        let ck = Checkpoint::open(&stem)?;
+        store.add_checkpoint(m, &ck)?;
+        configs.push((m, stem.clone(), read_json(&stem.with_extension("json"))?));
+    }
+    let latent = configs[0].2["args"]["latent_channels"]
+        .as_u64()
+        .ok_or_else(|| {
+            Error::format(
+                configs[0].1.with_extension("json"),
+                "rescale-vae: no integer args.latent_channels",
+            )
+        })? as usize;
+    crate::train::rescale::rescale_vae(&mut store, "ss_enc", "ss_dec", latent, scale)?;
+    for (m, _, cfg) in &configs {
+        store.write_checkpoint(m, &out.join("ckpts").join(m), cfg)?;
+    }
+    Ok(())
 }
 
 fn dirs(a: &Args) -> Result<(PathBuf, PathBuf, PathBuf)> {

@@ -1,7 +1,8 @@
 //! Training of the stage-1 models with the hand-written backward passes: a parameter store
 //! ([`store`]), AdamW + clipping + warm-up + EMA and resumable state ([`optim`]), the losses
 //! ([`loss`]), the data source ([`data`]), the loop and export ([`run`]), the loss curve
-//! ([`plot`]) and the image encoder's view-aligned position-embedding start ([`pos_init`]).
+//! ([`plot`]) the image encoder's view-aligned position-embedding start ([`pos_init`]) and the VAE's
+//! latent rescaling ([`rescale`]).
 //!
 //! What upstream TRELLIS does (read from `microsoft/TRELLIS`, `trellis/trainers/` and
 //! `configs/`), and what is followed here:
@@ -32,6 +33,7 @@ pub mod loss;
 pub mod optim;
 pub mod plot;
 pub mod pos_init;
+pub mod rescale;
 pub mod run;
 pub mod store;
 
