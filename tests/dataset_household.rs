@@ -235,8 +235,8 @@ fn a_missing_scan_folder_is_an_error_naming_it() {
 /// The view frame puts every target voxel where the image shows it: a view-frame sample's
 /// occupied voxels, projected by the view frame's reference camera (TRELLIS camera at yaw −90°,
 /// pitch 0, radius 2, fov 40°, the identity view rotation) onto the 37 × 37 patch grid, cover
-/// the patches the visibility ratios call mostly visible, and most of what they cover is the
-/// object (visible or occluded), not background.
+/// the patches the visibility ratios call mostly visible, and at least 90 % of what they cover is
+/// visible or occluded, not background.
 #[test]
 fn view_frame_targets_project_onto_the_visible_patches() {
     let cfg = HouseholdConfig {
@@ -282,16 +282,18 @@ fn view_frame_targets_project_onto_the_visible_patches() {
             .filter(|&t| hit[t] && s.input.vis_ratio[t] + s.input.occ_ratio[t] > 0.0)
             .count();
         let n_hit = hit.iter().filter(|&&h| h).count();
-        eprintln!(
-            "seed {seed} {}: visible patches {} covered {covered}; projected {n_hit}, on the object {object}",
-            s.source,
-            vis.len()
-        );
         assert!(
             covered as f64 >= 0.95 * vis.len() as f64,
             "seed {seed} ({}): {covered} of {} visible patches under the target",
             s.source,
             vis.len()
+        );
+        // (the occlusion ratio counts the occluder's whole area, so this only bounds the
+        // background: 96–98 % on the first six seeds)
+        assert!(
+            object as f64 >= 0.9 * n_hit as f64,
+            "seed {seed} ({}): only {object} of the {n_hit} patches under the target show the object",
+            s.source
         );
     }
 }
