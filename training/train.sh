@@ -12,6 +12,9 @@
 #                                          training/state/flow/recon.jsonl
 #   training/train.sh ship                 copy the trained model into assets/default-model
 #
+# FLOW_CONFIG / FLOW_STATE pick another flow run (default training/flow.json and
+# training/state/flow), e.g. FLOW_CONFIG=training/flow-s4.json FLOW_STATE=training/state/flow-s4.
+#
 # Everything resumes from the files in training/state alone (weights, Adam moments, EMA, step,
 # seed, config), so a session on a fresh machine goes on where the last one stopped.
 set -euo pipefail
@@ -27,14 +30,15 @@ vae)
 flow)
   total=${2:?STEPS}
   chunk=${3:-500}
-  st=training/state/flow
+  st=${FLOW_STATE:-training/state/flow}
+  fcfg=${FLOW_CONFIG:-training/flow.json}
   while :; do
     done_steps=0
     [ -f "$st/train_state.json" ] && done_steps=$(grep -o '"step": *[0-9]*' "$st/train_state.json" | head -1 | grep -o '[0-9]*$')
     [ "$done_steps" -ge "$total" ] && break
     next=$(( (done_steps / chunk + 1) * chunk ))
     [ "$next" -gt "$total" ] && next=$total
-    "$bin" train flow --config training/flow.json --out "$st" --resume --steps "$next"
+    "$bin" train flow --config "$fcfg" --out "$st" --resume --steps "$next"
     # at the shipped model's cfg 2 (the state's pipeline.json keeps the released 7.5; since
     # 2026-12-22, step 3500 of the view-frame run: the lines before sampled at 7.5)
     "$bin" bench synthetic --model "$st" --meshes "$st/val-meshes" --conditions visible \
