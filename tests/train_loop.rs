@@ -436,6 +436,21 @@ fn lr_decay_is_linear_between_its_steps() {
     assert!(close(opt.lr_at(100_000), 0.01));
 }
 
+/// The view frame's reference camera (TRELLIS camera at yaw −90°, pitch 0, radius 2, fov 40°:
+/// the identity view rotation) on a `side × side` grid.
+fn reference_camera(side: usize) -> contactgen::render::camera::Camera {
+    use contactgen::render::camera::{Camera, TRELLIS_FOV_DEG, TRELLIS_RADIUS};
+    Camera::trellis(
+        -std::f32::consts::FRAC_PI_2,
+        0.0,
+        TRELLIS_RADIUS,
+        TRELLIS_FOV_DEG,
+        side,
+        side,
+    )
+    .unwrap()
+}
+
 /// `"image_pos_init": "view"`: the encoder's patch position codes start as the flow's own
 /// sinusoidal code of the voxel column each patch sees, so that the code of every voxel column
 /// `(i, k)` of the flow grid is most similar to the patch its centre projects into (the reference
@@ -443,7 +458,6 @@ fn lr_decay_is_linear_between_its_steps() {
 /// random one. Needs the encoder as wide as the flow.
 #[test]
 fn view_pos_init_points_each_voxel_column_at_its_patch() {
-    use contactgen::render::camera::{Camera, TRELLIS_FOV_DEG, TRELLIS_RADIUS};
     let d = tiny_vae_dir("train_pos_init");
     let mut v = flow_config(true, &d);
     v["image_encoder"]["embed_dim"] = json!(32);
@@ -465,15 +479,7 @@ fn view_pos_init_points_each_voxel_column_at_its_patch() {
     }
     let pe = &view.params["image_encoder/pos_embed"].data;
     let ape = contactgen::ops::embeddings::abs_pos_embedding(res, c);
-    let cam = Camera::trellis(
-        -std::f32::consts::FRAC_PI_2,
-        0.0,
-        TRELLIS_RADIUS,
-        TRELLIS_FOV_DEG,
-        g,
-        g,
-    )
-    .unwrap();
+    let cam = reference_camera(g);
     for i in 0..res {
         for k in 0..res {
             // voxel (i, 1, k): its centre on the y = 0 plane projects into patch (row, col)
@@ -520,7 +526,6 @@ fn view_pos_init_points_each_voxel_column_at_its_patch() {
 /// `"image_pos_init": "view"` start. Without the view-aligned position codes it is refused.
 #[test]
 fn view_cross_attn_init_makes_head_0_read_each_voxel_column() {
-    use contactgen::render::camera::{Camera, TRELLIS_FOV_DEG, TRELLIS_RADIUS};
     use contactgen::train::pos_init::CROSS_ATTN_INIT_SCALE;
     let d = tiny_vae_dir("train_cross_init");
     let mut v = flow_config(true, &d);
@@ -568,15 +573,7 @@ fn view_cross_attn_init_makes_head_0_read_each_voxel_column() {
     };
     let pe = &init.params["image_encoder/pos_embed"].data;
     let ape = contactgen::ops::embeddings::abs_pos_embedding(res, c);
-    let cam = Camera::trellis(
-        -std::f32::consts::FRAC_PI_2,
-        0.0,
-        TRELLIS_RADIUS,
-        TRELLIS_FOV_DEG,
-        g,
-        g,
-    )
-    .unwrap();
+    let cam = reference_camera(g);
     for blk in 0..2 {
         let get = |n: &str| &init.params[&format!("ss_flow/blocks.{blk}.cross_attn.{n}")].data;
         let keys: Vec<Vec<f32>> = (0..g * g)
