@@ -5,7 +5,7 @@
 //! latent: at `x_t = (1 − t)·x0 + t·ε`, a coarse structure spread over `N` latent values stays
 //! visible down to a per-value signal-to-noise `((1 − t)/t · σ₀)²` of about `1/N`. With the
 //! embedded VAE's latent (std σ₀ ≈ 1.5 per value over household data, `examples/latent_stats`),
-//! the coarse shape of an 8³×8 latent shows through the noise from about t ≈ 0.97 down, so the
+//! the coarse shape of an 8³×8 latent shows through the noise from about t ≈ 0.96–0.99 down, so the
 //! flow needs the image only above it, a sliver of TRELLIS's logit-normal training times. Dividing
 //! the latent by `s` lengthens that range without touching the sampler, the layouts or any code
 //! path: the same released VAE classes, with

@@ -270,26 +270,8 @@ impl TrainConfig {
             vae_loss: loss,
             lambda_kl: get_f(v, "lambda_kl", 1e-3, path)?,
             p_uncond: get_f(v, "p_uncond", 0.1, path)?,
-            view_pos_init: match v.get("image_pos_init").map(|x| x.as_str()) {
-                None | Some(Some("random")) => false,
-                Some(Some("view")) => true,
-                Some(o) => {
-                    return Err(Error::format(
-                        path,
-                        format!("\"image_pos_init\" must be \"random\" or \"view\", got {o:?}"),
-                    ))
-                }
-            },
-            view_cross_init: match v.get("cross_attn_init").map(|x| x.as_str()) {
-                None | Some(Some("random")) => false,
-                Some(Some("view")) => true,
-                Some(o) => {
-                    return Err(Error::format(
-                        path,
-                        format!("\"cross_attn_init\" must be \"random\" or \"view\", got {o:?}"),
-                    ))
-                }
-            },
+            view_pos_init: random_or_view(v, "image_pos_init", path)?,
+            view_cross_init: random_or_view(v, "cross_attn_init", path)?,
             t_mean: get_f(&ts, "mean", 1.0, path)?,
             t_std: get_f(&ts, "std", 1.0, path)?,
             sigma_min: get_f(v, "sigma_min", 1e-5, path)?,
@@ -297,6 +279,18 @@ impl TrainConfig {
             raw: v.clone(),
         };
         Ok(cfg)
+    }
+}
+
+/// A `"random"` (default, false) or `"view"` (true) start option `key` of a config.
+fn random_or_view(v: &Value, key: &str, path: &Path) -> Result<bool> {
+    match v.get(key).map(|x| x.as_str()) {
+        None | Some(Some("random")) => Ok(false),
+        Some(Some("view")) => Ok(true),
+        Some(o) => Err(Error::format(
+            path,
+            format!("\"{key}\" must be \"random\" or \"view\", got {o:?}"),
+        )),
     }
 }
 
@@ -373,13 +367,11 @@ impl Task {
             } => {
                 s.add_checkpoint(FLOW, &random_checkpoint(flow_json, seed, FLOW)?)?;
                 let mut w = Dinov2Weights::random(image_encoder.clone(), seed + 1);
+                let fc = match ModelConfig::from_json(Path::new(FLOW), flow_json)? {
+                    ModelConfig::Flow(f) => f,
+                    _ => return Err(Error::invalid("train flow: \"flow\" is not a flow model")),
+                };
                 if *view_pos_init {
-                    let fc = match ModelConfig::from_json(Path::new(FLOW), flow_json)? {
-                        ModelConfig::Flow(f) => f,
-                        _ => {
-                            return Err(Error::invalid("train flow: \"flow\" is not a flow model"))
-                        }
-                    };
                     let c = image_encoder.embed_dim;
                     if fc.model_channels != c {
                         return Err(Error::invalid(format!(
@@ -404,12 +396,6 @@ impl Task {
                              (the keys' position codes it matches)",
                         ));
                     }
-                    let fc = match ModelConfig::from_json(Path::new(FLOW), flow_json)? {
-                        ModelConfig::Flow(f) => f,
-                        _ => {
-                            return Err(Error::invalid("train flow: \"flow\" is not a flow model"))
-                        }
-                    };
                     super::pos_init::view_aligned_cross_attn(
                         &mut s,
                         FLOW,
