@@ -762,3 +762,85 @@ fn household_run_resumes_from_its_state_files_alone() {
     assert_eq!(va.len(), 2, "validation after steps 2 and 4");
     assert_eq!(va, vc);
 }
+
+/// `train ship`: the flow run's folder (weights, image encoder, its pipeline.json) replaces the
+/// shipped one, but what was tuned for the shipped folder stays: its `contact_guidance` block
+/// and its sampler's `params` (a training run writes the released cfg 7.5). A VAE that is not
+/// the one the flow was trained on is refused, naming both files, before anything is copied.
+#[test]
+fn ship_keeps_the_tuned_sampler_and_guidance_settings() {
+    use contactgen::cli::train_tools::ship;
+    let d = common::scratch_dir("train_ship");
+    let (vae, flow, out) = (d.join("vae"), d.join("flow"), d.join("out"));
+    for dir in [&vae, &flow, &out] {
+        std::fs::create_dir_all(dir.join("ckpts")).unwrap();
+    }
+    let put = |p: std::path::PathBuf, text: &str| std::fs::write(p, text).unwrap();
+    for m in ["ss_flow", "ss_enc", "ss_dec"] {
+        for e in ["json", "safetensors"] {
+            put(flow.join(format!("ckpts/{m}.{e}")), &format!("new {m}.{e}"));
+            put(out.join(format!("ckpts/{m}.{e}")), &format!("old {m}.{e}"));
+        }
+    }
+    for e in ["json", "safetensors"] {
+        put(flow.join(format!("image_encoder.{e}")), "new encoder");
+    }
+    put(
+        vae.join("ckpts/ss_enc.safetensors"),
+        "new ss_enc.safetensors",
+    );
+    let pipeline = |cfg: f64, frame: &str, extra: Value| {
+        let mut p = json!({"name": "Amodal3RImageTo3DPipeline", "args": {
+            "frame": frame,
+            "sparse_structure_sampler": {"name": "FlowEulerGuidanceIntervalSampler",
+                "args": {"sigma_min": 1e-5},
+                "params": {"steps": 12, "cfg_strength": cfg, "cfg_interval": [0.5, 1.0],
+                           "rescale_t": 3.0}}}});
+        if let Value::Object(m) = extra {
+            for (k, v) in m {
+                p["args"][k] = v;
+            }
+        }
+        p.to_string()
+    };
+    put(
+        flow.join("pipeline.json"),
+        &pipeline(7.5, "view", json!({})),
+    );
+    let guidance = json!({"fine_radius": 5, "lambda": {"feature": [300.0, 300.0, 300.0]}});
+    put(
+        out.join("pipeline.json"),
+        &pipeline(1.0, "unit", json!({"contact_guidance": guidance})),
+    );
+    // a VAE the flow was not trained on: refused, nothing copied
+    put(vae.join("ckpts/ss_enc.safetensors"), "other encoder");
+    let e = ship(&vae, &flow, &out).unwrap_err().to_string();
+    let names = |p: std::path::PathBuf| e.contains(&p.display().to_string());
+    assert!(
+        names(vae.join("ckpts/ss_enc.safetensors")) && names(flow.join("ckpts/ss_enc.safetensors")),
+        "{e}"
+    );
+    let read = |p: std::path::PathBuf| std::fs::read_to_string(p).unwrap();
+    assert_eq!(
+        read(out.join("ckpts/ss_flow.safetensors")),
+        "old ss_flow.safetensors"
+    );
+    put(
+        vae.join("ckpts/ss_enc.safetensors"),
+        "new ss_enc.safetensors",
+    );
+    ship(&vae, &flow, &out).unwrap();
+    for m in ["ss_flow", "ss_enc", "ss_dec"] {
+        assert_eq!(
+            read(out.join(format!("ckpts/{m}.json"))),
+            format!("new {m}.json")
+        );
+    }
+    assert_eq!(read(out.join("image_encoder.safetensors")), "new encoder");
+    let p: Value = serde_json::from_str(&read(out.join("pipeline.json"))).unwrap();
+    let params = &p["args"]["sparse_structure_sampler"]["params"];
+    assert_eq!(params["cfg_strength"], 1.0, "{p}");
+    assert_eq!(p["args"]["contact_guidance"], guidance, "{p}");
+    // everything else is the flow run's: its frame
+    assert_eq!(p["args"]["frame"], "view", "{p}");
+}

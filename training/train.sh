@@ -11,6 +11,7 @@
 #                                          and the mean CD-L1 / F@0.05 go to
 #                                          training/state/flow/recon.jsonl
 #   training/train.sh ship                 copy the trained model into assets/default-model
+#                                          (keeping its tuned sampler and guidance settings)
 #
 # FLOW_CONFIG / FLOW_STATE pick another flow run (default training/flow.json and
 # training/state/flow), e.g. FLOW_CONFIG=training/flow-s4.json FLOW_STATE=training/state/flow-s4.
@@ -48,7 +49,12 @@ flow)
   done
   ;;
 ship)
-  "$bin" train ship --vae training/state/vae --flow training/state/flow --out assets/default-model
+  # the flow run of FLOW_STATE / FLOW_CONFIG, with the VAE its config names ("vae_dir",
+  # relative to the config's folder)
+  st=${FLOW_STATE:-training/state/flow}
+  fcfg=${FLOW_CONFIG:-training/flow.json}
+  vae=$(grep -o '"vae_dir": *"[^"]*"' "$fcfg" | sed 's/.*: *"//; s/"$//')
+  "$bin" train ship --vae "$(dirname "$fcfg")/${vae:?no vae_dir in $fcfg}" --flow "$st" --out assets/default-model
   ;;
 *)
   echo "unknown: $kind (vae, flow or ship)" >&2

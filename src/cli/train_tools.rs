@@ -5,8 +5,9 @@
 //! - `train plot --vae DIR --flow DIR --out DIR`: the curves as PNGs (`vae.png`, `flow.png`,
 //!   `recon_cd.png`, `recon_f.png`; see [`plot`]);
 //! - `train ship --vae DIR --flow DIR --out DIR`: copy the flow run's model folder (which holds
-//!   the VAE it was trained on) to a model folder, keeping the `contact_guidance` block of the
-//!   folder's existing `pipeline.json`;
+//!   the VAE it was trained on) to a model folder, keeping what was tuned for the folder's
+//!   existing `pipeline.json`: its `contact_guidance` block and its sampler's `params` (CFG
+//!   strength and interval, steps, `rescale_t`; a training run writes the released ones);
 //! - `train rescale-vae --vae DIR --scale S --out DIR`: write the VAE of `DIR/ckpts` with its
 //!   latent scaled by `1/S` (an exact reparametrisation, [`crate::train::rescale`]) to
 //!   `OUT/ckpts`, for a flow run's `"vae_dir"`.
@@ -212,8 +213,17 @@ pub fn ship(vae: &Path, flow: &Path, out: &Path) -> Result<()> {
     }
     let old = out.join("pipeline.json");
     if old.is_file() {
-        if let Some(g) = read_json(&old)?["args"].get("contact_guidance") {
+        let o = read_json(&old)?;
+        if let Some(g) = o["args"].get("contact_guidance") {
             p["args"]["contact_guidance"] = g.clone();
+            println!("kept contact_guidance of {}", old.display());
+        }
+        let key = "sparse_structure_sampler";
+        if let Some(sp) = o["args"][key].get("params") {
+            if p["args"][key].is_object() {
+                p["args"][key]["params"] = sp.clone();
+                println!("kept {key}.params of {}: {sp}", old.display());
+            }
         }
     }
     std::fs::create_dir_all(out.join("ckpts")).map_err(|e| Error::io(out, e))?;
