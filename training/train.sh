@@ -7,7 +7,8 @@
 #                                          (default 500); after each chunk the exported EMA
 #                                          model reconstructs the held-out validation scans
 #                                          (bench synthetic, visible condition, unguided, seed 0,
-#                                          cfg 2 as shipped)
+#                                          cfg 2, kept so that recon.jsonl stays comparable;
+#                                          the shipped model runs cfg 1)
 #                                          and the mean CD-L1 / F@0.05 go to
 #                                          training/state/flow/recon.jsonl
 #   training/train.sh ship                 copy the trained model into assets/default-model
