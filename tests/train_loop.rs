@@ -785,10 +785,6 @@ fn ship_keeps_the_tuned_sampler_and_guidance_settings() {
     for e in ["json", "safetensors"] {
         put(flow.join(format!("image_encoder.{e}")), "new encoder");
     }
-    put(
-        vae.join("ckpts/ss_enc.safetensors"),
-        "new ss_enc.safetensors",
-    );
     let pipeline = |cfg: f64, frame: &str, extra: Value| {
         let mut p = json!({"name": "Amodal3RImageTo3DPipeline", "args": {
             "frame": frame,

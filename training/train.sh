@@ -25,6 +25,8 @@ cd "$(dirname "$0")/.."
 bin=${CONTACTGEN_BIN:-target/release/contactgen}
 [ -x "$bin" ] || cargo build --release
 kind=${1:?vae, flow or ship}
+st=${FLOW_STATE:-training/state/flow}
+fcfg=${FLOW_CONFIG:-training/flow.json}
 case "$kind" in
 vae)
   "$bin" train vae --config training/vae.json --out training/state/vae --resume --steps "${2:?STEPS}"
@@ -32,8 +34,6 @@ vae)
 flow)
   total=${2:?STEPS}
   chunk=${3:-500}
-  st=${FLOW_STATE:-training/state/flow}
-  fcfg=${FLOW_CONFIG:-training/flow.json}
   while :; do
     done_steps=0
     [ -f "$st/train_state.json" ] && done_steps=$(grep -o '"step": *[0-9]*' "$st/train_state.json" | head -1 | grep -o '[0-9]*$')
@@ -52,8 +52,6 @@ flow)
 ship)
   # the flow run of FLOW_STATE / FLOW_CONFIG, with the VAE its config names ("vae_dir",
   # relative to the config's folder)
-  st=${FLOW_STATE:-training/state/flow}
-  fcfg=${FLOW_CONFIG:-training/flow.json}
   vae=$(grep -o '"vae_dir": *"[^"]*"' "$fcfg" | sed 's/.*: *"//; s/"$//')
   "$bin" train ship --vae "$(dirname "$fcfg")/${vae:?no vae_dir in $fcfg}" --flow "$st" --out assets/default-model
   ;;
