@@ -272,6 +272,23 @@ fn flow_validation_reports_the_loss_with_and_without_the_condition() {
         with != without,
         "the condition made no difference: {with} vs {without}"
     );
+    // per time of the grid, each mean is the mean of its per-t values
+    for (mean, prefix) in [(with, "val_mse_t"), (without, "val_mse_uncond_t")] {
+        let per: Vec<f64> = m
+            .iter()
+            .filter(|(n, _)| {
+                n.strip_prefix(prefix)
+                    .is_some_and(|t| t.parse::<f64>().is_ok())
+            })
+            .map(|(_, v)| *v)
+            .collect();
+        assert_eq!(per.len(), 5, "{prefix}: {m:?}");
+        let avg = per.iter().sum::<f64>() / per.len() as f64;
+        assert!(
+            (avg - mean).abs() <= 1e-9 * mean,
+            "{prefix}: {avg} vs {mean}"
+        );
+    }
     // fixed noise: the same numbers again
     assert_eq!(task.validate(&CpuBackend, &params, &batch, 9).unwrap(), m);
 }
@@ -839,4 +856,32 @@ fn ship_keeps_the_tuned_sampler_and_guidance_settings() {
     assert_eq!(p["args"]["contact_guidance"], guidance, "{p}");
     // everything else is the flow run's: its frame
     assert_eq!(p["args"]["frame"], "view", "{p}");
+}
+
+#[test]
+fn recon_summary_averages_the_unguided_rows_and_names_the_cfg() {
+    let d = common::scratch_dir("recon_summary");
+    let p = d.join("results.json");
+    let row = |method: &str, cd: Value| {
+        json!({"method": method, "condition": "visible", "cd_l1": cd, "f_005": 0.5,
+               "contact_mean": 0.1})
+    };
+    let results = json!({
+        "protocol": {"cfg_strength": 0.0},
+        "rows": [row("none", json!(0.1)), row("none", json!(0.3)), row("feature", json!(9.0)),
+                 row("none", Value::Null)],
+    });
+    std::fs::write(&p, results.to_string()).unwrap();
+    let s = contactgen::cli::train_tools::recon_summary(&p, 750).unwrap();
+    assert_eq!(s["step"], 750);
+    assert_eq!(s["cfg"], 0.0);
+    assert!((s["cd_l1"].as_f64().unwrap() - 0.2).abs() < 1e-12, "{s}");
+    assert_eq!(
+        (s["scored"].as_u64(), s["failed"].as_u64()),
+        (Some(2), Some(1))
+    );
+    // results that do not say their CFG strength give null, not a made-up number
+    std::fs::write(&p, json!({"rows": []}).to_string()).unwrap();
+    let s = contactgen::cli::train_tools::recon_summary(&p, 1).unwrap();
+    assert!(s["cfg"].is_null() && s["cd_l1"].is_null(), "{s}");
 }

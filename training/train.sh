@@ -8,7 +8,7 @@
 #                                          model reconstructs the held-out validation scans
 #                                          (bench synthetic, visible condition, unguided, seed 0,
 #                                          cfg 2, kept so that recon.jsonl stays comparable;
-#                                          the shipped model runs cfg 1)
+#                                          the shipped model runs cfg 1; RECON_CFG overrides)
 #                                          and the mean CD-L1 / F@0.05 go to
 #                                          training/state/flow/recon.jsonl
 #   training/train.sh ship                 copy the trained model into assets/default-model
@@ -44,7 +44,7 @@ flow)
     # at the shipped model's cfg 2 (the state's pipeline.json keeps the released 7.5; since
     # 2026-12-22, step 3500 of the view-frame run: the lines before sampled at 7.5)
     "$bin" bench synthetic --model "$st" --meshes "$st/val-meshes" --conditions visible \
-      --methods none --seed 0 --cfg 2 --quiet --out "runs/val-recon" > /dev/null
+      --methods none --seed 0 --cfg "${RECON_CFG:-2}" --quiet --out "runs/val-recon" > /dev/null
     "$bin" train recon-summary --results runs/val-recon/results.json --step "$next" >> "$st/recon.jsonl"
     tail -1 "$st/recon.jsonl"
   done

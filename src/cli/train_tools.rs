@@ -1,7 +1,8 @@
 //! The helpers of `training/train.sh` around a training run:
 //! - `train recon-summary --results FILE --step N`: one JSON line with the means of a
 //!   `bench synthetic` run's unguided visible-condition rows (`cd_l1`, `f_005`, `contact_mean`,
-//!   the number of scored rows and of failed ones), tagged with the training step;
+//!   the number of scored rows and of failed ones), tagged with the training step and the run's
+//!   CFG strength (`protocol.cfg_strength`, null when the results do not say);
 //! - `train plot --vae DIR --flow DIR --out DIR`: the curves as PNGs (`vae.png`, `flow.png`,
 //!   `recon_cd.png`, `recon_f.png`; see [`plot`]);
 //! - `train ship --vae DIR --flow DIR --out DIR`: copy the flow run's model folder (which holds
@@ -134,8 +135,8 @@ pub fn recon_summary(path: &Path, step: u64) -> Result<Value> {
         }
     };
     Ok(
-        json!({"step": step, "cd_l1": mean(&cd), "f_005": mean(&f), "contact_mean": mean(&c),
-              "scored": cd.len(), "failed": failed}),
+        json!({"step": step, "cfg": v["protocol"]["cfg_strength"], "cd_l1": mean(&cd),
+              "f_005": mean(&f), "contact_mean": mean(&c), "scored": cd.len(), "failed": failed}),
     )
 }
 

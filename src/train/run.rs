@@ -611,8 +611,9 @@ impl Task {
     ///   `val_dice` (`1 −` the soft dice loss) of the posterior mean (no sampling);
     /// - flow: `val_mse` (mean) and `val_mse_t<t>` per time of [`VAL_T_GRID`], with noise from
     ///   `seed` and every condition kept, and `val_mse_uncond`, the mean with the same noise and
-    ///   the condition dropped (zeros, as training's `p_uncond` drops it): the gap between the
-    ///   two is what the image tells the model.
+    ///   the condition dropped (zeros, as training's `p_uncond` drops it), and
+    ///   `val_mse_uncond_t<t>` per time: the gap between the two is what the image tells the
+    ///   model, and where on the t grid it tells it.
     pub fn validate<B: Backend>(
         &self,
         be: &B,
@@ -668,7 +669,7 @@ impl Task {
                 let mut sums = vec![0f64; VAL_T_GRID.len()];
                 // the same noise and times with the condition dropped (zeros, as in training's
                 // p_uncond and the sampler's CFG): how much the image tells the model
-                let mut sums_uncond = 0f64;
+                let mut sums_uncond = vec![0f64; VAL_T_GRID.len()];
                 for c0 in (0..b).step_by(VAL_CHUNK) {
                     let n = VAL_CHUNK.min(b - c0);
                     let x =
@@ -700,7 +701,7 @@ impl Task {
                         let o = flow.forward(be, &xt, &ts, &pc, &[], false)?;
                         sums[k] += mse(&be.download(&o.v)?, &target).0 * n as f64;
                         let o = flow.forward(be, &xt, &ts, &pc0, &[], false)?;
-                        sums_uncond += mse(&be.download(&o.v)?, &target).0 * n as f64;
+                        sums_uncond[k] += mse(&be.download(&o.v)?, &target).0 * n as f64;
                     }
                 }
                 let mut out: Vec<(String, f64)> = VAL_T_GRID
@@ -710,8 +711,14 @@ impl Task {
                     .collect();
                 let m = sums.iter().sum::<f64>() / (b * VAL_T_GRID.len()) as f64;
                 out.insert(0, ("val_mse".into(), m));
-                let mu = sums_uncond / (b * VAL_T_GRID.len()) as f64;
+                let mu = sums_uncond.iter().sum::<f64>() / (b * VAL_T_GRID.len()) as f64;
                 out.push(("val_mse_uncond".into(), mu));
+                out.extend(
+                    VAL_T_GRID
+                        .iter()
+                        .zip(&sums_uncond)
+                        .map(|(t, s)| (format!("val_mse_uncond_t{t}"), s / b as f64)),
+                );
                 Ok(out)
             }
         }
