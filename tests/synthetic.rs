@@ -281,6 +281,7 @@ fn synthetic_bad_options_are_usage_errors() {
         (vec!["--conditions", "oracle,x"], "unknown condition"),
         (vec!["--occluder", "left"], "--occluder"),
         (vec!["--side", "4"], "--side"),
+        (vec!["--methods", "gt-voxels"], "needs a network method"),
     ] {
         let mut a = vec![
             "bench",
@@ -301,6 +302,82 @@ fn synthetic_bad_options_are_usage_errors() {
             .unwrap();
         let err = String::from_utf8_lossy(&o.stderr);
         assert!(!o.status.success() && err.contains(want), "{a:?}: {err}");
+    }
+}
+
+/// `gt-voxels` scores the GT's own occupancy in the generator frame at the model's resolution:
+/// under the oracle condition (the identity map, every GT inside the cube) it lands on the GT
+/// within one voxel of the tiny model's 16³ grid; under the visible crop it is still far better
+/// than the random network, and its mesh is written beside the predictions.
+#[test]
+fn gt_voxels_is_the_frame_ceiling() {
+    let model = model_dir("synthetic_gtvox_model");
+    let out = scratch_dir("synthetic_gtvox_out");
+    let meshes = shared_dir().join("data/meshes");
+    let o = Command::new(env!("CARGO_BIN_EXE_contactgen"))
+        .args([
+            "bench",
+            "synthetic",
+            "--model",
+            model.to_str().unwrap(),
+            "--meshes",
+            meshes.to_str().unwrap(),
+            "--objects",
+            "2",
+            "--out",
+            out.to_str().unwrap(),
+            "--backend",
+            "cpu",
+            "--steps",
+            "1",
+            "--side",
+            "64",
+            "--samples",
+            "4000",
+            "--methods",
+            "none,gt-voxels",
+            "--quiet",
+        ])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let res = json(&out.join("results.json"));
+    let rows = res["rows"].as_array().unwrap();
+    // 2 objects × 2 conditions × 2 methods
+    assert_eq!(rows.len(), 8, "{rows:#?}");
+    for r in rows.iter().filter(|r| r["method"] == "gt-voxels") {
+        // the tiny model decodes to 16³
+        assert_eq!(r["resolution"], 16, "{r}");
+        let cd = r["cd_l1"].as_f64().unwrap();
+        let net = rows
+            .iter()
+            .find(|q| {
+                q["method"] == "none"
+                    && q["object"] == r["object"]
+                    && q["condition"] == r["condition"]
+            })
+            .unwrap()["cd_l1"]
+            .as_f64()
+            .unwrap();
+        assert!(
+            cd < 0.5 * net,
+            "gt-voxels {cd} against the random network's {net}: {r}"
+        );
+        if r["condition"] == "oracle" {
+            assert!(
+                cd < 1.0 / 32.0,
+                "oracle gt-voxels CD-L1 {cd} ≥ one voxel: {r}"
+            );
+        }
+        let (id, c) = (
+            r["object"].as_str().unwrap(),
+            r["condition"].as_str().unwrap(),
+        );
+        let ply = out
+            .join("objects")
+            .join(id)
+            .join(format!("{c}_gt-voxels.ply"));
+        assert!(ply.is_file(), "{}", ply.display());
     }
 }
 

@@ -15,7 +15,9 @@ contactgen bench synthetic --model DIR --meshes DIR [--objects N] [--seed S] --o
   --objects N            the first N objects (default all)    --seed S   (default 0)
   --out DIR              results.json, table.md, objects/<id>/{input,mask,panel_*}.png, meshes
   --occluder right|halfplane   the right half (default) or a seeded half-plane through the centre
-  --methods LIST         of none,voxel,latent,feature,box (default all)
+  --methods LIST         of none,voxel,latent,feature,box (default all), and gt-voxels: the GT's
+                         own occupancy in the generator frame at the model's resolution, mapped
+                         back (the frame's ceiling; needs a network method beside it)
   --conditions LIST      of oracle,visible (default both)
   --steps N              sampler steps (default: pipeline.json)
   --cfg W                CFG strength (default: pipeline.json)

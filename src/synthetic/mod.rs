@@ -26,6 +26,10 @@
 //!    the unguided result is the reference pass of a guided run when one ran (same noise, same
 //!    sampler: identical), else its own pass;
 //! 6. the `box` baseline ([`baseline::box_baseline`]; no network, the same for every condition);
+//!    `gt-voxels`: the GT's own solid occupancy in the generator frame `S(G)` at the model's
+//!    occupancy resolution (clipped to the unit cube, as a training target is), meshed and mapped
+//!    back as a prediction is: the best any generator of that resolution can score under the
+//!    condition's frame (it needs a network method beside it, for the frame and resolution);
 //! 7. metrics in the GT unit frame against `G`: CD-L1, CD-L2, F@0.01/0.02/0.05
 //!    ([`crate::geometry::evaluate`], `samples` points per surface, seed = the run's seed) and the
 //!    contact distance (mean, max, signed mean) of the 10 contacts.
@@ -66,15 +70,19 @@ pub enum Method {
     Net(GuidanceKind),
     /// The box baseline.
     Box,
+    /// The GT's own occupancy in the generator frame: the frame's and resolution's ceiling.
+    GtVoxels,
 }
 
 impl Method {
     pub fn parse(s: &str) -> Result<Method> {
         match s {
             "box" => Ok(Method::Box),
+            "gt-voxels" => Ok(Method::GtVoxels),
             o => GuidanceKind::parse(o).map(Method::Net).map_err(|_| {
                 Error::usage(format!(
-                    "--methods: unknown method {o:?}; expected none, voxel, latent, feature or box"
+                    "--methods: unknown method {o:?}; expected none, voxel, latent, feature, box \
+                     or gt-voxels"
                 ))
             }),
         }
@@ -83,6 +91,7 @@ impl Method {
         match self {
             Method::Net(k) => k.name(),
             Method::Box => "box",
+            Method::GtVoxels => "gt-voxels",
         }
     }
 }
@@ -333,9 +342,16 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
         .iter()
         .filter_map(|m| match m {
             Method::Net(k) => Some(*k),
-            Method::Box => None,
+            Method::Box | Method::GtVoxels => None,
         })
         .collect();
+    let gt_voxels = o.methods.contains(&Method::GtVoxels);
+    if gt_voxels && kinds.is_empty() {
+        return Err(Error::usage(
+            "synthetic: --methods gt-voxels needs a network method beside it (none, voxel, latent \
+             or feature): it takes the model's frame and occupancy resolution",
+        ));
+    }
     let mut list = list_meshes(&o.meshes)?;
     if let Some(n) = o.objects {
         if n == 0 {
@@ -450,7 +466,8 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
         }
         None => None,
     };
-    let per_obj = o.conditions.len() * kinds.len() + usize::from(o.methods.contains(&Method::Box));
+    let per_obj = o.conditions.len() * (kinds.len() + usize::from(gt_voxels))
+        + usize::from(o.methods.contains(&Method::Box));
     let mut prog = Progress {
         t0: Instant::now(),
         done: 0,
@@ -624,6 +641,8 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
                         order.push(GuidanceKind::None);
                     }
                     let mut reference: Option<(Vec<f32>, f64)> = None;
+                    // the occupancy resolution of the predictions (for gt-voxels)
+                    let mut out_res: Option<usize> = None;
                     for k in order {
                         let t = Instant::now();
                         rec.options.guidance = params_of(k);
@@ -645,6 +664,7 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
                         let mut v = match logits {
                             Ok(l) => {
                                 let res = (l.len() as f64).cbrt().round() as usize;
+                                out_res = Some(res);
                                 let mut l = l;
                                 if o.largest_only {
                                     crate::geometry::keep_largest_component(&mut l, res, 0.0);
@@ -670,6 +690,31 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
                             i + 1,
                             c.name(),
                             k.name()
+                        ));
+                    }
+                    if gt_voxels {
+                        let t = Instant::now();
+                        let mut v = match out_res {
+                            Some(r) => {
+                                let m = gt_voxels_mesh(gt, &sim, r, o.largest_only)?;
+                                if !m.faces.is_empty() {
+                                    write_mesh(
+                                        dir.join(format!("{}_gt-voxels.ply", c.name())),
+                                        &m,
+                                    )?;
+                                }
+                                let mut v = score(&m, gt, &contacts, o.samples, o.seed);
+                                v["resolution"] = json!(r);
+                                v
+                            }
+                            None => json!({"error": "no network prediction gave the resolution"}),
+                        };
+                        v["seconds"] = json!(t.elapsed().as_secs_f64());
+                        rows.push(row(id, i, Method::GtVoxels.name(), c.name(), v));
+                        prog.step(&format!(
+                            "object {}/{n_obj} {id} · {} · gt-voxels",
+                            i + 1,
+                            c.name()
                         ));
                     }
                 }
@@ -741,6 +786,7 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
         format!("{} contacts per object on the surface {} from the camera (depth buffer)", o.contacts, o.contacts_on.name()),
         format!("metrics in the GT unit frame, {} surface samples per mesh; visible condition: crop fraction {}, left offset {}", o.samples, o.crop.fraction, o.crop.left_offset),
         "box: the visible pixels' depths back-projected, the box they span in camera axes, extruded along the view to the median of its three sides (no network; the same under every condition)".to_string(),
+        "gt-voxels (when run): the GT's own solid occupancy in the generator frame at the model's resolution, clipped to the unit cube and mapped back as predictions are (the best a generator can score in that frame)".to_string(),
         format!("sampler steps: {}, cfg {}", net.as_ref().map(|n| n.2.steps.to_string()).unwrap_or_else(|| "–".into()), net.as_ref().map(|n| n.2.cfg_strength.to_string()).unwrap_or_else(|| "–".into())),
         format!("meshes: {}", if o.largest_only { "the largest connected occupied region of each prediction" } else { "every occupied region" }),
     ];
@@ -805,6 +851,24 @@ fn condition_inputs<B: Backend>(
     let sim = frame.similarity(cam, crop);
     let (cond, shape) = image_condition(be, dino, &inputs)?;
     Ok((inputs.report, sim, cond, shape))
+}
+
+/// The `gt-voxels` prediction: `gt`'s solid occupancy in the generator frame `sim(gt)` at `res`³
+/// (the unit cube's grid, so whatever leaves the cube is clipped, as in a training target), as
+/// ±1 logits, its largest region when `largest_only`, meshed at 0 and mapped back by `sim⁻¹`.
+pub fn gt_voxels_mesh(
+    gt: &Mesh,
+    sim: &crate::geometry::Similarity,
+    res: usize,
+    largest_only: bool,
+) -> Result<Mesh> {
+    let occ = crate::shapes::occupancy::occupancy(&gt.map_vertices(|p| sim.apply(p)), res)?;
+    let mut logits: Vec<f32> = occ.iter().map(|&o| 2.0 * o - 1.0).collect();
+    if largest_only {
+        crate::geometry::keep_largest_component(&mut logits, res, 0.0);
+    }
+    let inv = sim.inverse();
+    Ok(marching_cubes(&logits, res, 0.0)?.map_vertices(|p| inv.apply(p)))
 }
 
 fn row(object: &str, index: usize, method: &str, condition: &str, v: Value) -> Value {
