@@ -47,6 +47,26 @@ fn model_dir(name: &str) -> PathBuf {
     d
 }
 
+/// `contactgen bench synthetic --model MODEL --meshes <shared meshes> --out OUT` plus `extra`.
+fn bench_synthetic(model: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
+    let meshes = shared_dir().join("data/meshes");
+    let mut args = vec![
+        "bench",
+        "synthetic",
+        "--model",
+        model.to_str().unwrap(),
+        "--meshes",
+        meshes.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    Command::new(env!("CARGO_BIN_EXE_contactgen"))
+        .args(&args)
+        .output()
+        .unwrap()
+}
+
 fn json(p: &Path) -> Value {
     serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
 }
@@ -80,21 +100,14 @@ fn section(md: &str, heading: &str) -> Vec<Vec<String>> {
 fn synthetic_protocol_on_two_shared_meshes() {
     let model = model_dir("synthetic_model");
     let out = scratch_dir("synthetic_out");
-    let meshes = shared_dir().join("data/meshes");
-    let o = Command::new(env!("CARGO_BIN_EXE_contactgen"))
-        .args([
-            "bench",
-            "synthetic",
-            "--model",
-            model.to_str().unwrap(),
-            "--meshes",
-            meshes.to_str().unwrap(),
+    let o = bench_synthetic(
+        &model,
+        &out,
+        &[
             "--objects",
             "2",
             "--seed",
             "3",
-            "--out",
-            out.to_str().unwrap(),
             "--backend",
             "cpu",
             "--steps",
@@ -107,9 +120,8 @@ fn synthetic_protocol_on_two_shared_meshes() {
             "2000",
             "--methods",
             "none,voxel,latent,feature,box",
-        ])
-        .output()
-        .unwrap();
+        ],
+    );
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(o.status.success(), "{err}");
     assert!(err.contains("[synthetic 1/"), "progress on stderr: {err}");
@@ -307,25 +319,18 @@ fn synthetic_bad_options_are_usage_errors() {
 
 /// `gt-voxels` scores the GT's own occupancy in the generator frame at the model's resolution:
 /// under the oracle condition (the identity map, every GT inside the cube) it lands on the GT
-/// within one voxel of the tiny model's 16³ grid; under the visible crop it is still far better
+/// within half a voxel of the tiny model's 16³ grid; under the visible crop it is still far better
 /// than the random network, and its mesh is written beside the predictions.
 #[test]
 fn gt_voxels_is_the_frame_ceiling() {
     let model = model_dir("synthetic_gtvox_model");
     let out = scratch_dir("synthetic_gtvox_out");
-    let meshes = shared_dir().join("data/meshes");
-    let o = Command::new(env!("CARGO_BIN_EXE_contactgen"))
-        .args([
-            "bench",
-            "synthetic",
-            "--model",
-            model.to_str().unwrap(),
-            "--meshes",
-            meshes.to_str().unwrap(),
+    let o = bench_synthetic(
+        &model,
+        &out,
+        &[
             "--objects",
             "2",
-            "--out",
-            out.to_str().unwrap(),
             "--backend",
             "cpu",
             "--steps",
@@ -337,9 +342,8 @@ fn gt_voxels_is_the_frame_ceiling() {
             "--methods",
             "none,gt-voxels",
             "--quiet",
-        ])
-        .output()
-        .unwrap();
+        ],
+    );
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let res = json(&out.join("results.json"));
     let rows = res["rows"].as_array().unwrap();
@@ -348,6 +352,7 @@ fn gt_voxels_is_the_frame_ceiling() {
     for r in rows.iter().filter(|r| r["method"] == "gt-voxels") {
         // the tiny model decodes to 16³
         assert_eq!(r["resolution"], 16, "{r}");
+        let voxel = 1.0 / r["resolution"].as_f64().unwrap();
         let cd = r["cd_l1"].as_f64().unwrap();
         let net = rows
             .iter()
@@ -365,8 +370,8 @@ fn gt_voxels_is_the_frame_ceiling() {
         );
         if r["condition"] == "oracle" {
             assert!(
-                cd < 1.0 / 32.0,
-                "oracle gt-voxels CD-L1 {cd} ≥ one voxel: {r}"
+                cd < 0.5 * voxel,
+                "oracle gt-voxels CD-L1 {cd} ≥ half a voxel ({voxel}): {r}"
             );
         }
         let (id, c) = (
@@ -428,19 +433,12 @@ fn crop_similarity_matches_the_image_map_on_the_focal_plane() {
 fn synthetic_protocol_on_the_gpu() {
     let model = model_dir("synthetic_model_gpu");
     let out = scratch_dir("synthetic_out_gpu");
-    let meshes = shared_dir().join("data/meshes");
-    let o = Command::new(env!("CARGO_BIN_EXE_contactgen"))
-        .args([
-            "bench",
-            "synthetic",
-            "--model",
-            model.to_str().unwrap(),
-            "--meshes",
-            meshes.to_str().unwrap(),
+    let o = bench_synthetic(
+        &model,
+        &out,
+        &[
             "--objects",
             "1",
-            "--out",
-            out.to_str().unwrap(),
             "--backend",
             "gpu",
             "--steps",
@@ -456,9 +454,8 @@ fn synthetic_protocol_on_the_gpu() {
             "--occluder",
             "halfplane",
             "--quiet",
-        ])
-        .output()
-        .unwrap();
+        ],
+    );
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let res = json(&out.join("results.json"));
     assert_eq!(res["protocol"]["renderer"], "gpu");

@@ -618,7 +618,6 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
                                 break 'net;
                             }
                         };
-                    let inv = sim.inverse();
                     cinfo = json!({"similarity": {"scale": sim.scale, "translation": v3(sim.translation),
                                                   "rotation_xyzw": sim.rotation.to_array(),
                                                   "frame": gen_frame.name()},
@@ -665,12 +664,7 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
                             Ok(l) => {
                                 let res = (l.len() as f64).cbrt().round() as usize;
                                 out_res = Some(res);
-                                let mut l = l;
-                                if o.largest_only {
-                                    crate::geometry::keep_largest_component(&mut l, res, 0.0);
-                                }
-                                let m =
-                                    marching_cubes(&l, res, 0.0)?.map_vertices(|p| inv.apply(p));
+                                let m = mesh_back(l, res, o.largest_only, &sim)?;
                                 if !m.faces.is_empty() {
                                     write_mesh(
                                         dir.join(format!("{}_{}.ply", c.name(), k.name())),
@@ -855,7 +849,7 @@ fn condition_inputs<B: Backend>(
 
 /// The `gt-voxels` prediction: `gt`'s solid occupancy in the generator frame `sim(gt)` at `res`³
 /// (the unit cube's grid, so whatever leaves the cube is clipped, as in a training target), as
-/// ±1 logits, its largest region when `largest_only`, meshed at 0 and mapped back by `sim⁻¹`.
+/// ±1 logits, through [`mesh_back`] as a prediction goes.
 pub fn gt_voxels_mesh(
     gt: &Mesh,
     sim: &crate::geometry::Similarity,
@@ -863,7 +857,18 @@ pub fn gt_voxels_mesh(
     largest_only: bool,
 ) -> Result<Mesh> {
     let occ = crate::shapes::occupancy::occupancy(&gt.map_vertices(|p| sim.apply(p)), res)?;
-    let mut logits: Vec<f32> = occ.iter().map(|&o| 2.0 * o - 1.0).collect();
+    let logits: Vec<f32> = occ.iter().map(|&o| 2.0 * o - 1.0).collect();
+    mesh_back(logits, res, largest_only, sim)
+}
+
+/// A prediction's mesh in the GT frame: `logits` (`res`³ in the generator frame), their largest
+/// occupied region when `largest_only`, meshed at 0 and mapped back by `sim⁻¹`.
+fn mesh_back(
+    mut logits: Vec<f32>,
+    res: usize,
+    largest_only: bool,
+    sim: &crate::geometry::Similarity,
+) -> Result<Mesh> {
     if largest_only {
         crate::geometry::keep_largest_component(&mut logits, res, 0.0);
     }
