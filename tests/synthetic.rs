@@ -286,7 +286,6 @@ fn synthetic_protocol_on_two_shared_meshes() {
 
 #[test]
 fn synthetic_bad_options_are_usage_errors() {
-    let meshes = shared_dir().join("data/meshes");
     let out = scratch_dir("synthetic_bad");
     for (args, want) in [
         (vec!["--methods", "none,bogus"], "unknown method"),
@@ -295,23 +294,9 @@ fn synthetic_bad_options_are_usage_errors() {
         (vec!["--side", "4"], "--side"),
         (vec!["--methods", "gt-voxels"], "needs a network method"),
     ] {
-        let mut a = vec![
-            "bench",
-            "synthetic",
-            "--model",
-            "/nonexistent",
-            "--meshes",
-            meshes.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-            "--backend",
-            "cpu",
-        ];
+        let mut a = vec!["--backend", "cpu"];
         a.extend(args);
-        let o = Command::new(env!("CARGO_BIN_EXE_contactgen"))
-            .args(&a)
-            .output()
-            .unwrap();
+        let o = bench_synthetic(Path::new("/nonexistent"), &out, &a);
         let err = String::from_utf8_lossy(&o.stderr);
         assert!(!o.status.success() && err.contains(want), "{a:?}: {err}");
     }
