@@ -1,8 +1,8 @@
 //! Training of the stage-1 models with the hand-written backward passes: a parameter store
 //! ([`store`]), AdamW + clipping + warm-up + EMA and resumable state ([`optim`]), the losses
 //! ([`loss`]), the data source ([`data`]), the loop and export ([`run`]), the loss curve
-//! ([`plot`]) the image encoder's view-aligned position-embedding start ([`pos_init`]) and the VAE's
-//! latent rescaling ([`rescale`]).
+//! ([`plot`]) the image encoder's view-aligned position-embedding start ([`pos_init`]), the VAE's
+//! latent rescaling ([`rescale`]) and the training-only patch-geometry head ([`aux_head`]).
 //!
 //! What upstream TRELLIS does (read from `microsoft/TRELLIS`, `trellis/trainers/` and
 //! `configs/`), and what is followed here:
@@ -28,6 +28,7 @@
 //! percentile clipper); training is f32 throughout (no fp16 master/loss scaling); the flow
 //! model's `pos_emb` is a fixed buffer (not trained), as upstream.
 
+pub mod aux_head;
 pub mod data;
 pub mod loss;
 pub mod optim;

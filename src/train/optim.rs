@@ -135,6 +135,25 @@ impl TrainState {
         }
     }
 
+    /// Add the parameters of `fresh` this state lacks, with zero moments and EMA = their
+    /// value (as [`TrainState::new`] starts them); returns their keys. Existing ones are kept.
+    pub fn add_missing(&mut self, fresh: &ParamStore) -> Vec<String> {
+        let mut added = Vec::new();
+        for (k, p) in &fresh.params {
+            if self.params.params.contains_key(k) {
+                continue;
+            }
+            if p.trainable {
+                self.m.insert(k.clone(), vec![0.0; p.data.len()]);
+                self.v.insert(k.clone(), vec![0.0; p.data.len()]);
+                self.ema.insert(k.clone(), p.data.clone());
+            }
+            self.params.params.insert(k.clone(), p.clone());
+            added.push(k.clone());
+        }
+        added
+    }
+
     /// One optimiser step with `grads` (keys as in the store; a trainable parameter without an
     /// entry has zero gradient). Returns the global gradient norm before clipping.
     pub fn apply(

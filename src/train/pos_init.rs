@@ -20,6 +20,19 @@
 use crate::render::camera::{Camera, TRELLIS_FOV_DEG, TRELLIS_RADIUS};
 use crate::{Error, Result};
 
+/// The view frame's reference camera (TRELLIS camera at yaw −90°, pitch 0, radius 2, fov 40°:
+/// identity view rotation) over a `grid × grid` image, one pixel per patch.
+pub fn reference_camera(grid: usize) -> Result<Camera> {
+    Camera::trellis(
+        -std::f32::consts::FRAC_PI_2,
+        0.0,
+        TRELLIS_RADIUS,
+        TRELLIS_FOV_DEG,
+        grid,
+        grid,
+    )
+}
+
 /// `pos_embed [1, 1 + g², channels]` as described in the module doc, the class token's row
 /// taken from `cls_row` (`channels` values).
 pub fn view_aligned_pos_embed(
@@ -35,14 +48,7 @@ pub fn view_aligned_pos_embed(
             cls_row.len()
         )));
     }
-    let cam = Camera::trellis(
-        -std::f32::consts::FRAC_PI_2,
-        0.0,
-        TRELLIS_RADIUS,
-        TRELLIS_FOV_DEG,
-        grid,
-        grid,
-    )?;
+    let cam = reference_camera(grid)?;
     let fd = channels / 3 / 2;
     let freqs: Vec<f32> = (0..fd)
         .map(|j| 1.0 / 10000f32.powf(j as f32 / fd as f32))

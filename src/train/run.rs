@@ -2,6 +2,7 @@
 //! ([`Task::Vae`], [`Task::Flow`]) that turn a batch into a loss and named gradients, and
 //! [`train`], which runs steps with logging, resumable checkpoints and the final EMA export.
 
+use super::aux_head::{AUX_HEAD, AUX_OUT};
 use super::data::{Batch, Dataset};
 use super::loss::{flow_pair, kl_loss, logit_normal, mse, recon_loss, VaeLoss};
 use super::optim::{step_seed, AdamWConfig, TrainState};
@@ -61,6 +62,9 @@ pub struct TrainConfig {
     pub t_mean: f64,
     pub t_std: f64,
     pub sigma_min: f64,
+    /// `"aux_head": {"weight": w}`: weight of the training-only patch-geometry head's loss
+    /// ([`super::aux_head`]); 0 (default, key absent) trains without it.
+    pub aux_weight: f64,
     /// Occupancy grid side for VAE training (flow: implied by the VAE and the flow resolution).
     pub resolution: usize,
     /// The raw JSON (stored in the training state).
@@ -141,6 +145,7 @@ impl TrainConfig {
             "cross_attn_init",
             "t_schedule",
             "sigma_min",
+            "aux_head",
             "resolution",
             "comment",
             // data source (read by the CLI: crate::dataset)
@@ -242,6 +247,27 @@ impl TrainConfig {
         let ts = v.get("t_schedule").cloned().unwrap_or(json!({}));
         let ts = ts.get("args").cloned().unwrap_or(ts);
         let clip = get_f(v, "grad_clip", 1.0, path)?;
+        let aux_weight = match v.get("aux_head") {
+            None => 0.0,
+            Some(a) => {
+                let w = a
+                    .get("weight")
+                    .and_then(|x| x.as_f64())
+                    .filter(|w| *w > 0.0);
+                let extra = a
+                    .as_object()
+                    .and_then(|o| o.keys().find(|k| k.as_str() != "weight"));
+                match (w, extra) {
+                    (Some(w), None) => w,
+                    _ => {
+                        return Err(Error::format(
+                            path,
+                            "\"aux_head\" must be {\"weight\": w} with w > 0",
+                        ))
+                    }
+                }
+            }
+        };
         let base = path.parent().unwrap_or(Path::new("."));
         let cfg = TrainConfig {
             kind,
@@ -275,6 +301,7 @@ impl TrainConfig {
             t_mean: get_f(&ts, "mean", 1.0, path)?,
             t_std: get_f(&ts, "std", 1.0, path)?,
             sigma_min: get_f(v, "sigma_min", 1e-5, path)?,
+            aux_weight,
             resolution: get_u(v, "resolution", 64, path)? as usize,
             raw: v.clone(),
         };
@@ -323,6 +350,8 @@ pub enum Task {
         t_mean: f64,
         t_std: f64,
         sigma_min: f64,
+        /// Weight of the patch-geometry head's loss ([`super::aux_head`]); 0: no head.
+        aux_weight: f64,
     },
 }
 
@@ -363,8 +392,12 @@ impl Task {
                 image_encoder,
                 view_pos_init,
                 view_cross_init,
+                aux_weight,
                 ..
             } => {
+                if *aux_weight > 0.0 {
+                    super::aux_head::add_params(&mut s, image_encoder.embed_dim, seed + 2);
+                }
                 s.add_checkpoint(FLOW, &random_checkpoint(flow_json, seed, FLOW)?)?;
                 let mut w = Dinov2Weights::random(image_encoder.clone(), seed + 1);
                 let fc = match ModelConfig::from_json(Path::new(FLOW), flow_json)? {
@@ -469,9 +502,15 @@ impl Task {
                 t_mean,
                 t_std,
                 sigma_min,
+                aux_weight,
                 ..
             } => {
                 let flow = FlowModel::load(be, &params.checkpoint(FLOW, flow_json)?)?;
+                let aux = if *aux_weight > 0.0 {
+                    Some(aux_params(params)?)
+                } else {
+                    None
+                };
                 let dino = Dinov2::load(be, &params.dinov2(IMAGE_ENCODER, image_encoder)?)?;
                 let venc = Encoder::load(be, vae_encoder)?;
                 let (b, r) = (batch.batch, batch.resolution);
@@ -515,6 +554,12 @@ impl Task {
                 }
                 let mut cond = Vec::with_capacity(b * n_tok * cc);
                 let mut tapes = Vec::with_capacity(b);
+                let patch0 = 1 + image_encoder.num_register_tokens;
+                let grid = image_encoder.grid();
+                // per kept item: dL_aux/d(patch tokens) [g², C], already scaled by w/B
+                let mut aux_dtok: Vec<Option<Vec<f32>>> = vec![None; b];
+                let (mut aux_loss, mut aux_dw, mut aux_db) =
+                    (0f64, vec![0f32; AUX_OUT * cc], vec![0f32; AUX_OUT]);
                 let (mut xt, mut target, mut ts) = (Vec::new(), Vec::new(), Vec::new());
                 for i in 0..b {
                     let drop = rng.uniform() < *p_uncond;
@@ -524,13 +569,29 @@ impl Task {
                     } else {
                         let img = &batch.images[i * 3 * s * s..(i + 1) * 3 * s * s];
                         let (c, tape) = dino.condition_with_tape(be, img, s)?;
-                        cond.extend(sample_condition(
-                            batch,
-                            i,
-                            be.download(&c)?,
-                            flow.cfg.amodal,
-                            cc,
-                        )?);
+                        let tokens = be.download(&c)?;
+                        if let Some((w, bias)) = &aux {
+                            let vox = r * r * r;
+                            let y = super::aux_head::patch_targets(
+                                &batch.occupancy[i * vox..(i + 1) * vox],
+                                r,
+                                grid,
+                            )?;
+                            let x = &tokens[patch0 * cc..(patch0 + grid * grid) * cc];
+                            let (l, g) = super::aux_head::loss_and_grads(x, w, bias, &y)?;
+                            let k = (*aux_weight / b as f64) as f32;
+                            aux_loss += l / b as f64;
+                            aux_dw
+                                .iter_mut()
+                                .zip(&g.weight)
+                                .for_each(|(a, d)| *a += k * d);
+                            aux_db
+                                .iter_mut()
+                                .zip(&g.bias)
+                                .for_each(|(a, d)| *a += k * d);
+                            aux_dtok[i] = Some(g.tokens.iter().map(|d| k * d).collect());
+                        }
+                        cond.extend(sample_condition(batch, i, tokens, flow.cfg.amodal, cc)?);
                         tapes.push(Some(tape));
                     }
                     let t = logit_normal(rng, *t_mean, *t_std);
@@ -550,25 +611,49 @@ impl Task {
                 let fg = flow.backward_params(be, &tape, &pc, &be.upload(&xs, &dv)?)?;
                 let mut grads = BTreeMap::new();
                 download_grads(be, FLOW, fg.params, &mut grads)?;
-                let dcond = be.download(&fg.cond)?;
+                let mut dcond = be.download(&fg.cond)?;
                 for (i, tp) in tapes.iter().enumerate() {
                     if let Some(tp) = tp {
-                        let gi = be.upload(
-                            &[1, m_tok, cc],
-                            &dcond[i * m_tok * cc..(i + 1) * m_tok * cc],
-                        )?;
+                        let di = &mut dcond[i * m_tok * cc..(i + 1) * m_tok * cc];
+                        if let Some(d) = &aux_dtok[i] {
+                            di[patch0 * cc..(patch0 + grid * grid) * cc]
+                                .iter_mut()
+                                .zip(d)
+                                .for_each(|(a, x)| *a += x);
+                        }
+                        let gi = be.upload(&[1, m_tok, cc], di)?;
                         let g = dino.condition_backward_params(be, tp, &gi)?;
                         download_grads(be, IMAGE_ENCODER, g, &mut grads)?;
                     }
                 }
-                Ok(StepOut {
-                    loss: l,
-                    terms: vec![("mse".into(), l)],
-                    grads,
-                })
+                let mut terms = vec![("mse".into(), l)];
+                let mut loss = l;
+                if aux.is_some() {
+                    grads.insert(format!("{AUX_HEAD}/weight"), aux_dw);
+                    grads.insert(format!("{AUX_HEAD}/bias"), aux_db);
+                    terms.push(("aux".into(), aux_loss));
+                    loss += *aux_weight * aux_loss;
+                }
+                Ok(StepOut { loss, terms, grads })
             }
         }
     }
+}
+
+/// The patch-geometry head's `(weight [3, C], bias [3])` from the store.
+fn aux_params(params: &ParamStore) -> Result<(Vec<f32>, Vec<f32>)> {
+    let get = |k: &str| {
+        params
+            .params
+            .get(&format!("{AUX_HEAD}/{k}"))
+            .map(|p| p.data.clone())
+            .ok_or_else(|| {
+                Error::invalid(format!(
+                    "\"aux_head\" is set but the parameters have no {AUX_HEAD}/{k}"
+                ))
+            })
+    };
+    Ok((get("weight")?, get("bias")?))
 }
 
 /// Batch item `i`'s flow condition from its image tokens: the tokens themselves (TRELLIS), or
@@ -658,11 +743,19 @@ impl Task {
                 image_encoder,
                 vae_encoder,
                 sigma_min,
+                aux_weight,
                 ..
             } => {
                 let flow = FlowModel::load(be, &params.checkpoint(FLOW, flow_json)?)?;
                 let dino = Dinov2::load(be, &params.dinov2(IMAGE_ENCODER, image_encoder)?)?;
                 let venc = Encoder::load(be, vae_encoder)?;
+                let aux = if *aux_weight > 0.0 {
+                    Some(aux_params(params)?)
+                } else {
+                    None
+                };
+                let (patch0, grid) = (1 + image_encoder.num_register_tokens, image_encoder.grid());
+                let mut aux_sum = 0f64;
                 let s = image_encoder.img_size;
                 let cc = flow.cfg.cond_channels;
                 let mut rng = Rng::new(seed);
@@ -682,6 +775,15 @@ impl Task {
                     for i in c0..c0 + n {
                         let img = &batch.images[i * 3 * s * s..(i + 1) * 3 * s * s];
                         let tokens = be.download(&dino.condition(be, img, s)?)?;
+                        if let Some((w, bias)) = &aux {
+                            let y = super::aux_head::patch_targets(
+                                &batch.occupancy[i * vox..(i + 1) * vox],
+                                r,
+                                grid,
+                            )?;
+                            let x = &tokens[patch0 * cc..(patch0 + grid * grid) * cc];
+                            aux_sum += super::aux_head::loss_and_grads(x, w, bias, &y)?.0;
+                        }
                         cond.extend(sample_condition(batch, i, tokens, flow.cfg.amodal, cc)?);
                     }
                     let n_tok = cond.len() / (n * cc);
@@ -719,6 +821,9 @@ impl Task {
                         .zip(&sums_uncond)
                         .map(|(t, s)| (format!("val_mse_uncond_t{t}"), s / b as f64)),
                 );
+                if aux.is_some() {
+                    out.push(("val_aux".into(), aux_sum / b as f64));
+                }
                 Ok(out)
             }
         }
@@ -779,6 +884,7 @@ pub fn make_task(cfg: &TrainConfig) -> Result<Task> {
                 t_mean: cfg.t_mean,
                 t_std: cfg.t_std,
                 sigma_min: cfg.sigma_min,
+                aux_weight: cfg.aux_weight,
             }
         }
     })
@@ -847,9 +953,20 @@ pub fn train_validated<B: Backend>(
     let stem = state_stem(out);
     let log_path = out.join("log.jsonl");
     let mut state = if resume && stem.with_extension("json").exists() {
-        let s = TrainState::load(&stem)?;
+        let mut s = TrainState::load(&stem)?;
         if s.config != cfg.raw {
             eprintln!("warning: resuming {} with a changed config", out.display());
+        }
+        // parameters the config adds (e.g. "aux_head") start fresh; nothing is dropped
+        let added = s.add_missing(&task.init_params(cfg.seed)?);
+        if !added.is_empty() {
+            eprintln!(
+                "resuming {} at step {}: {} new parameter tensor(s) start fresh: {}",
+                out.display(),
+                s.step,
+                added.len(),
+                added.join(", ")
+            );
         }
         s
     } else {
