@@ -10,7 +10,7 @@ use crate::flow::SamplerParams;
 use crate::guidance::{GuidanceKind, GuidanceParams};
 use crate::models::dinov2::{Dinov2, Dinov2Config, Dinov2Weights};
 use crate::models::random::{
-    full_flow_json, random_checkpoint, random_checkpoint_with, vae_json, write_random_checkpoint,
+    full_flow_json, vae_json, write_random_checkpoint, write_random_checkpoint_with,
 };
 use crate::models::{Decoder, FlowModel};
 use crate::pipeline::{ReconstructOptions, Reconstructor};
@@ -414,18 +414,25 @@ fn bench_reconstruct<B: Backend>(
     // removed when the rows are done (it used to be left behind)
     let scratch = ScratchDir::new()?;
     let dir = scratch.0.clone();
-    let flow = random_checkpoint(&full_flow_json(true), 1, "random_amodal_flow_L")?;
+    // written to files and opened as a user's model folder is (memory-mapped, each tensor's
+    // pages released once loaded): held in memory instead, the fp16 bytes of the DiT stayed
+    // resident for the whole run and counted in every row's peak RSS
+    let flow_stem = dir.join("random_amodal_flow_L");
+    write_random_checkpoint(&flow_stem, &full_flow_json(true), 1)?;
+    let flow = Checkpoint::open(&flow_stem)?;
     // the reference shape must have a surface (contacts need drag sources), but a random DiT's
     // latent can drive every logit negative (a +0.5 output bias was not enough: the guided row
     // failed on an empty reference). A zero output conv with bias +1 makes every logit +1 for any
     // latent: the reference fills the grid and its surface is the grid border. The decoder still
     // runs every convolution, so time and memory are those of the real one.
-    let dec = random_checkpoint_with(
+    let dec_stem = dir.join("random_ss_dec");
+    write_random_checkpoint_with(
+        &dec_stem,
         &vae_json(true, &[512, 128, 32]),
         4,
-        "random_ss_dec",
         &[("out_layer.2.weight", 0.0), ("out_layer.2.bias", 1.0)],
     )?;
+    let dec = Checkpoint::open(&dec_stem)?;
     let md = crate::pipeline::ModelDir {
         dir: dir.clone(),
         pipeline: json!({}),

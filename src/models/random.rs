@@ -109,8 +109,19 @@ pub fn random_checkpoint_with(
 
 /// Write `<ckpt>.json` + `<ckpt>.safetensors` with random weights.
 pub fn write_random_checkpoint(ckpt: &Path, config_json: &Value, seed: u64) -> Result<()> {
+    write_random_checkpoint_with(ckpt, config_json, seed, &[])
+}
+
+/// [`write_random_checkpoint`] with some tensors set to constants (as
+/// [`random_checkpoint_with`]).
+pub fn write_random_checkpoint_with(
+    ckpt: &Path,
+    config_json: &Value,
+    seed: u64,
+    constants: &[(&str, f32)],
+) -> Result<()> {
     let config = ModelConfig::from_json(ckpt, config_json)?;
-    let t = random_tensors(&config, seed, &[]);
+    let t = random_tensors(&config, seed, constants);
     if let Some(d) = ckpt.parent() {
         std::fs::create_dir_all(d).map_err(|e| Error::io(d, e))?;
     }
