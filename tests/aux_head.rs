@@ -47,12 +47,20 @@ fn aux_head_gradients_match_finite_differences() {
             targets[i * AUX_OUT + 2] = rng.uniform() as f32;
         }
     }
-    let (l, g) = loss_and_grads(&tokens, &weight, &bias, &targets).unwrap();
+    let pbias: Vec<f32> = rng.normals(p * AUX_OUT).iter().map(|x| 0.1 * x).collect();
+    let (l, g) = loss_and_grads(&tokens, &weight, &bias, Some(&pbias), &targets).unwrap();
     assert!(l > 0.0);
+    // without the per-patch bias: the same formula with d = 0
+    let zero = vec![0f32; p * AUX_OUT];
+    let (l0, g0) = loss_and_grads(&tokens, &weight, &bias, None, &targets).unwrap();
+    let (lz, gz) = loss_and_grads(&tokens, &weight, &bias, Some(&zero), &targets).unwrap();
+    assert_eq!(l0, lz);
+    assert_eq!((&g0.tokens, &g0.weight), (&gz.tokens, &gz.weight));
+    assert!(g0.patch_bias.is_empty());
     // the loss by hand at one point: zero error gives zero loss
     let exact = |t: &[f32]| -> f64 {
         let w = vec![0.0; AUX_OUT * c];
-        loss_and_grads(t, &w, &[0.0; 3], &vec![0.0; p * AUX_OUT])
+        loss_and_grads(t, &w, &[0.0; 3], None, &vec![0.0; p * AUX_OUT])
             .unwrap()
             .0
     };
@@ -62,10 +70,15 @@ fn aux_head_gradients_match_finite_differences() {
         let ut = r.normals(tokens.len());
         let uw = r.normals(weight.len());
         let ub = r.normals(3);
+        let ud = r.normals(pbias.len());
         let h = 1e-2;
         check_dir(
             "tokens",
-            |x| loss_and_grads(x, &weight, &bias, &targets).unwrap().0,
+            |x| {
+                loss_and_grads(x, &weight, &bias, Some(&pbias), &targets)
+                    .unwrap()
+                    .0
+            },
             &tokens,
             &ut,
             dot(&g.tokens, &ut),
@@ -73,7 +86,11 @@ fn aux_head_gradients_match_finite_differences() {
         );
         check_dir(
             "weight",
-            |w| loss_and_grads(&tokens, w, &bias, &targets).unwrap().0,
+            |w| {
+                loss_and_grads(&tokens, w, &bias, Some(&pbias), &targets)
+                    .unwrap()
+                    .0
+            },
             &weight,
             &uw,
             dot(&g.weight, &uw),
@@ -81,16 +98,33 @@ fn aux_head_gradients_match_finite_differences() {
         );
         check_dir(
             "bias",
-            |b| loss_and_grads(&tokens, &weight, b, &targets).unwrap().0,
+            |b| {
+                loss_and_grads(&tokens, &weight, b, Some(&pbias), &targets)
+                    .unwrap()
+                    .0
+            },
             &bias,
             &ub,
             dot(&g.bias, &ub),
             h,
         );
+        check_dir(
+            "patch bias",
+            |d| {
+                loss_and_grads(&tokens, &weight, &bias, Some(d), &targets)
+                    .unwrap()
+                    .0
+            },
+            &pbias,
+            &ud,
+            dot(&g.patch_bias, &ud),
+            h,
+        );
     }
     // shapes that do not fit are errors, not panics
-    assert!(loss_and_grads(&tokens[1..], &weight, &bias, &targets).is_err());
-    assert!(loss_and_grads(&tokens, &weight, &bias[1..], &targets).is_err());
+    assert!(loss_and_grads(&tokens[1..], &weight, &bias, None, &targets).is_err());
+    assert!(loss_and_grads(&tokens, &weight, &bias[1..], None, &targets).is_err());
+    assert!(loss_and_grads(&tokens, &weight, &bias, Some(&pbias[1..]), &targets).is_err());
 }
 
 #[test]
@@ -150,7 +184,7 @@ fn aux_targets_of_a_box_are_its_silhouette_and_depths() {
     assert!(patch_targets(&occ[1..], res, g).is_err());
 }
 
-/// A tiny Amodal3R flow config with the head on a VAE of its own.
+/// A tiny Amodal3R flow config with the head (and its per-patch bias) on a VAE of its own.
 fn aux_config(name: &str, weight: Option<f64>) -> serde_json::Value {
     let d = common::scratch_dir(name);
     let enc = json!({"name": "SparseStructureEncoder", "args": {"in_channels": 1, "latent_channels": 8,
@@ -166,7 +200,7 @@ fn aux_config(name: &str, weight: Option<f64>) -> serde_json::Value {
         "vae_dir": d.to_str().unwrap(), "batch_size": 1, "p_uncond": 0.0
     });
     if let Some(w) = weight {
-        v["aux_head"] = json!({ "weight": w });
+        v["aux_head"] = json!({ "weight": w, "patch_bias": true });
     }
     v
 }
@@ -199,6 +233,7 @@ fn flow_step_with_the_aux_head_follows_its_gradient() {
     for key in [
         "aux_head/weight",
         "aux_head/bias",
+        "aux_head/patch_bias",
         "image_encoder/blocks.0.mlp.fc2.weight",
     ] {
         let x = params.params[key].data.clone();
@@ -233,7 +268,14 @@ fn flow_step_with_the_aux_head_follows_its_gradient() {
     // a state trained without the head gains it fresh on resume; nothing else changes
     let mut state = TrainState::new(p0.clone(), 2, json!({}));
     let added = state.add_missing(&params);
-    assert_eq!(added, vec!["aux_head/bias", "aux_head/weight"]);
+    assert_eq!(
+        added,
+        vec!["aux_head/bias", "aux_head/patch_bias", "aux_head/weight"]
+    );
+    assert_eq!(
+        params.params["aux_head/patch_bias"].shape,
+        vec![1369, AUX_OUT]
+    );
     assert_eq!(state.params, params);
     assert!(state.m["aux_head/weight"].iter().all(|&m| m == 0.0));
     assert_eq!(
@@ -252,6 +294,7 @@ fn bad_aux_head_configs_are_errors_naming_the_key() {
     for bad in [
         json!({"weight": 0.0}),
         json!({"weight": 1.0, "w": 2}),
+        json!({"weight": 1.0, "patch_bias": 1}),
         json!(1.0),
     ] {
         let mut v = aux_config("aux_bad", None);

@@ -18,7 +18,9 @@
 //!   normalised `(z − (2 − √3/2)) / √3` to `[0, 1]` (0 where no ray hits).
 //!
 //! **Loss** of one image with patch tokens `x_p ∈ R^C` (rows `1 + registers ..` of the
-//! condition, after its LayerNorm), head `W [3, C]`, `c [3]`, `ŷ_p = W·x_p + c`:
+//! condition, after its LayerNorm), head `W [3, C]`, `c [3]` and, with `"patch_bias": true`, a
+//! per-patch bias `d [P, 3]` (it holds the position prior — objects sit in the middle of the
+//! crop — which a head shared by all patches cannot read from the tokens), `ŷ_p = W·x_p + c + d_p`:
 //! `L = (1/P)·Σ_p (ŷ_p0 − a_p)² + Σ_p a_p·((ŷ_p1 − f_p)² + (ŷ_p2 − b_p)²) / max(Σ_p a_p, 1)`.
 //! The batch loss adds `w/B·Σ_i L_i` over the items whose condition was kept. Backward by hand
 //! ([`loss_and_grads`]), checked against finite differences in `tests/train_fd.rs`.
@@ -104,16 +106,63 @@ pub struct AuxGrads {
     pub weight: Vec<f32>,
     /// `dL/dc` `[3]`.
     pub bias: Vec<f32>,
+    /// `dL/dd` `[P, 3]` (empty without a per-patch bias).
+    pub patch_bias: Vec<f32>,
+}
+
+/// The head's parameters: `weight [3, C]`, `bias [3]`, optional `patch_bias [P, 3]`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct AuxHead {
+    pub weight: Vec<f32>,
+    pub bias: Vec<f32>,
+    pub patch_bias: Option<Vec<f32>>,
+}
+
+impl AuxHead {
+    /// The head from a parameter store (`aux_head/weight`, `/bias`, and `/patch_bias` if the store
+    /// has it).
+    pub fn from_store(store: &super::store::ParamStore) -> Result<AuxHead> {
+        let get = |k: &str| {
+            store
+                .params
+                .get(&format!("{AUX_HEAD}/{k}"))
+                .map(|p| p.data.clone())
+        };
+        let need = |k: &str| {
+            get(k).ok_or_else(|| {
+                Error::invalid(format!(
+                    "\"aux_head\" is set but the parameters have no {AUX_HEAD}/{k}"
+                ))
+            })
+        };
+        Ok(AuxHead {
+            weight: need("weight")?,
+            bias: need("bias")?,
+            patch_bias: get("patch_bias"),
+        })
+    }
+
+    /// [`loss_and_grads`] with this head.
+    pub fn loss_and_grads(&self, tokens: &[f32], targets: &[f32]) -> Result<(f64, AuxGrads)> {
+        loss_and_grads(
+            tokens,
+            &self.weight,
+            &self.bias,
+            self.patch_bias.as_deref(),
+            targets,
+        )
+    }
 }
 
 /// `L` of the module doc and its gradients for patch tokens `tokens [P, C]`, head
-/// `weight [3, C]`, `bias [3]` and `targets [P, 3]`:
+/// `weight [3, C]`, `bias [3]`, optional `patch_bias [P, 3]` and `targets [P, 3]`:
 /// `dL/dŷ_p0 = 2(ŷ_p0 − a_p)/P`, `dL/dŷ_p1 = 2·a_p·(ŷ_p1 − f_p)/max(Σa, 1)` (and so for
-/// `ŷ_p2`), then `dW = Σ_p dŷ_p·x_pᵀ`, `dc = Σ_p dŷ_p`, `dx_p = Wᵀ·dŷ_p`.
+/// `ŷ_p2`), then `dW = Σ_p dŷ_p·x_pᵀ`, `dc = Σ_p dŷ_p`, `dd_p = dŷ_p`, `dx_p = Wᵀ·dŷ_p`.
 pub fn loss_and_grads(
     tokens: &[f32],
     weight: &[f32],
     bias: &[f32],
+    patch_bias: Option<&[f32]>,
     targets: &[f32],
 ) -> Result<(f64, AuxGrads)> {
     let c = weight.len() / AUX_OUT;
@@ -123,12 +172,15 @@ pub fn loss_and_grads(
         || bias.len() != AUX_OUT
         || targets.len() != p * AUX_OUT
         || tokens.len() != p * c
+        || patch_bias.is_some_and(|d| d.len() != targets.len())
     {
         return Err(Error::invalid(format!(
-            "aux head: tokens {} values, weight {}, bias {}, targets {}: expected [P, C], [3, C], [3], [P, 3]",
+            "aux head: tokens {} values, weight {}, bias {}, patch bias {:?}, targets {}: expected \
+             [P, C], [3, C], [3], [P, 3], [P, 3]",
             tokens.len(),
             weight.len(),
             bias.len(),
+            patch_bias.map(|d| d.len()),
             targets.len()
         )));
     }
@@ -139,6 +191,11 @@ pub fn loss_and_grads(
         tokens: vec![0.0; p * c],
         weight: vec![0.0; AUX_OUT * c],
         bias: vec![0.0; AUX_OUT],
+        patch_bias: if patch_bias.is_some() {
+            vec![0.0; p * AUX_OUT]
+        } else {
+            Vec::new()
+        },
     };
     for i in 0..p {
         let x = &tokens[i * c..(i + 1) * c];
@@ -148,6 +205,7 @@ pub fn loss_and_grads(
         for k in 0..AUX_OUT {
             let w = &weight[k * c..(k + 1) * c];
             let pred = bias[k] as f64
+                + patch_bias.map_or(0.0, |d| d[i * AUX_OUT + k] as f64)
                 + w.iter()
                     .zip(x)
                     .map(|(&wi, &xi)| wi as f64 * xi as f64)
@@ -173,28 +231,41 @@ pub fn loss_and_grads(
                 dw[j] += (dy[k] * x[j] as f64) as f32;
             }
             g.bias[k] += dy[k] as f32;
+            if let Some(d) = g.patch_bias.get_mut(i * AUX_OUT + k) {
+                *d = dy[k] as f32;
+            }
         }
     }
     Ok((loss, g))
 }
 
-/// Add the head's parameters (`weight` N(0, 0.02²) from `seed`, `bias` zero, F32, trainable,
-/// weight decayed as a matrix) for a `channels`-wide condition.
-pub fn add_params(store: &mut super::store::ParamStore, channels: usize, seed: u64) {
+/// Add the head's parameters (`weight` N(0, 0.02²) from `seed`, `bias` zero and, for
+/// `patches = Some(P)`, `patch_bias [P, 3]` zero; F32, trainable, weight decay on `weight` only)
+/// for a `channels`-wide condition.
+pub fn add_params(
+    store: &mut super::store::ParamStore,
+    channels: usize,
+    patches: Option<usize>,
+    seed: u64,
+) {
     let mut rng = crate::flow::rng::Rng::new(seed ^ 0xA0C5_4EAD);
     let w: Vec<f32> = rng
         .normals(AUX_OUT * channels)
         .into_iter()
         .map(|x| 0.02 * x)
         .collect();
-    for (k, shape, data) in [
+    let mut tensors = vec![
         ("weight", vec![AUX_OUT, channels], w),
         ("bias", vec![AUX_OUT], vec![0.0; AUX_OUT]),
-    ] {
+    ];
+    if let Some(p) = patches {
+        tensors.push(("patch_bias", vec![p, AUX_OUT], vec![0.0; p * AUX_OUT]));
+    }
+    for (k, shape, data) in tensors {
         store.params.insert(
             format!("{AUX_HEAD}/{k}"),
             super::store::Param {
-                decay: shape.len() >= 2,
+                decay: k == "weight",
                 shape,
                 data,
                 dtype: crate::weights::FileDType::F32,

@@ -2,7 +2,7 @@
 //! ([`Task::Vae`], [`Task::Flow`]) that turn a batch into a loss and named gradients, and
 //! [`train`], which runs steps with logging, resumable checkpoints and the final EMA export.
 
-use super::aux_head::{AUX_HEAD, AUX_OUT};
+use super::aux_head::{AuxHead, AUX_HEAD, AUX_OUT};
 use super::data::{Batch, Dataset};
 use super::loss::{flow_pair, kl_loss, logit_normal, mse, recon_loss, VaeLoss};
 use super::optim::{step_seed, AdamWConfig, TrainState};
@@ -65,6 +65,8 @@ pub struct TrainConfig {
     /// `"aux_head": {"weight": w}`: weight of the training-only patch-geometry head's loss
     /// ([`super::aux_head`]); 0 (default, key absent) trains without it.
     pub aux_weight: f64,
+    /// `"aux_head": {"patch_bias": true}`: the head also has a per-patch bias.
+    pub aux_patch_bias: bool,
     /// Occupancy grid side for VAE training (flow: implied by the VAE and the flow resolution).
     pub resolution: usize,
     /// The raw JSON (stored in the training state).
@@ -247,22 +249,28 @@ impl TrainConfig {
         let ts = v.get("t_schedule").cloned().unwrap_or(json!({}));
         let ts = ts.get("args").cloned().unwrap_or(ts);
         let clip = get_f(v, "grad_clip", 1.0, path)?;
-        let aux_weight = match v.get("aux_head") {
-            None => 0.0,
+        let (aux_weight, aux_patch_bias) = match v.get("aux_head") {
+            None => (0.0, false),
             Some(a) => {
                 let w = a
                     .get("weight")
                     .and_then(|x| x.as_f64())
                     .filter(|w| *w > 0.0);
-                let extra = a
-                    .as_object()
-                    .and_then(|o| o.keys().find(|k| k.as_str() != "weight"));
-                match (w, extra) {
-                    (Some(w), None) => w,
+                let pb = match a.get("patch_bias") {
+                    None => Some(false),
+                    Some(b) => b.as_bool(),
+                };
+                let extra = a.as_object().and_then(|o| {
+                    o.keys()
+                        .find(|k| !["weight", "patch_bias"].contains(&k.as_str()))
+                });
+                match (w, pb, extra) {
+                    (Some(w), Some(pb), None) => (w, pb),
                     _ => {
                         return Err(Error::format(
                             path,
-                            "\"aux_head\" must be {\"weight\": w} with w > 0",
+                            "\"aux_head\" must be {\"weight\": w, \"patch_bias\": true|false} \
+                             with w > 0 (patch_bias optional)",
                         ))
                     }
                 }
@@ -302,6 +310,7 @@ impl TrainConfig {
             t_std: get_f(&ts, "std", 1.0, path)?,
             sigma_min: get_f(v, "sigma_min", 1e-5, path)?,
             aux_weight,
+            aux_patch_bias,
             resolution: get_u(v, "resolution", 64, path)? as usize,
             raw: v.clone(),
         };
@@ -352,6 +361,8 @@ pub enum Task {
         sigma_min: f64,
         /// Weight of the patch-geometry head's loss ([`super::aux_head`]); 0: no head.
         aux_weight: f64,
+        /// The head has a per-patch bias.
+        aux_patch_bias: bool,
     },
 }
 
@@ -393,10 +404,13 @@ impl Task {
                 view_pos_init,
                 view_cross_init,
                 aux_weight,
+                aux_patch_bias,
                 ..
             } => {
                 if *aux_weight > 0.0 {
-                    super::aux_head::add_params(&mut s, image_encoder.embed_dim, seed + 2);
+                    let g = image_encoder.grid();
+                    let patches = aux_patch_bias.then_some(g * g);
+                    super::aux_head::add_params(&mut s, image_encoder.embed_dim, patches, seed + 2);
                 }
                 s.add_checkpoint(FLOW, &random_checkpoint(flow_json, seed, FLOW)?)?;
                 let mut w = Dinov2Weights::random(image_encoder.clone(), seed + 1);
@@ -507,7 +521,7 @@ impl Task {
             } => {
                 let flow = FlowModel::load(be, &params.checkpoint(FLOW, flow_json)?)?;
                 let aux = if *aux_weight > 0.0 {
-                    Some(aux_params(params)?)
+                    Some(AuxHead::from_store(params)?)
                 } else {
                     None
                 };
@@ -560,6 +574,7 @@ impl Task {
                 let mut aux_dtok: Vec<Option<Vec<f32>>> = vec![None; b];
                 let (mut aux_loss, mut aux_dw, mut aux_db) =
                     (0f64, vec![0f32; AUX_OUT * cc], vec![0f32; AUX_OUT]);
+                let mut aux_dpb = vec![0f32; grid * grid * AUX_OUT];
                 let (mut xt, mut target, mut ts) = (Vec::new(), Vec::new(), Vec::new());
                 for i in 0..b {
                     let drop = rng.uniform() < *p_uncond;
@@ -570,7 +585,7 @@ impl Task {
                         let img = &batch.images[i * 3 * s * s..(i + 1) * 3 * s * s];
                         let (c, tape) = dino.condition_with_tape(be, img, s)?;
                         let tokens = be.download(&c)?;
-                        if let Some((w, bias)) = &aux {
+                        if let Some(head) = &aux {
                             let vox = r * r * r;
                             let y = super::aux_head::patch_targets(
                                 &batch.occupancy[i * vox..(i + 1) * vox],
@@ -578,7 +593,7 @@ impl Task {
                                 grid,
                             )?;
                             let x = &tokens[patch0 * cc..(patch0 + grid * grid) * cc];
-                            let (l, g) = super::aux_head::loss_and_grads(x, w, bias, &y)?;
+                            let (l, g) = head.loss_and_grads(x, &y)?;
                             let k = (*aux_weight / b as f64) as f32;
                             aux_loss += l / b as f64;
                             aux_dw
@@ -588,6 +603,10 @@ impl Task {
                             aux_db
                                 .iter_mut()
                                 .zip(&g.bias)
+                                .for_each(|(a, d)| *a += k * d);
+                            aux_dpb
+                                .iter_mut()
+                                .zip(&g.patch_bias)
                                 .for_each(|(a, d)| *a += k * d);
                             aux_dtok[i] = Some(g.tokens.iter().map(|d| k * d).collect());
                         }
@@ -628,9 +647,12 @@ impl Task {
                 }
                 let mut terms = vec![("mse".into(), l)];
                 let mut loss = l;
-                if aux.is_some() {
+                if let Some(head) = &aux {
                     grads.insert(format!("{AUX_HEAD}/weight"), aux_dw);
                     grads.insert(format!("{AUX_HEAD}/bias"), aux_db);
+                    if head.patch_bias.is_some() {
+                        grads.insert(format!("{AUX_HEAD}/patch_bias"), aux_dpb);
+                    }
                     terms.push(("aux".into(), aux_loss));
                     loss += *aux_weight * aux_loss;
                 }
@@ -638,22 +660,6 @@ impl Task {
             }
         }
     }
-}
-
-/// The patch-geometry head's `(weight [3, C], bias [3])` from the store.
-fn aux_params(params: &ParamStore) -> Result<(Vec<f32>, Vec<f32>)> {
-    let get = |k: &str| {
-        params
-            .params
-            .get(&format!("{AUX_HEAD}/{k}"))
-            .map(|p| p.data.clone())
-            .ok_or_else(|| {
-                Error::invalid(format!(
-                    "\"aux_head\" is set but the parameters have no {AUX_HEAD}/{k}"
-                ))
-            })
-    };
-    Ok((get("weight")?, get("bias")?))
 }
 
 /// Batch item `i`'s flow condition from its image tokens: the tokens themselves (TRELLIS), or
@@ -750,7 +756,7 @@ impl Task {
                 let dino = Dinov2::load(be, &params.dinov2(IMAGE_ENCODER, image_encoder)?)?;
                 let venc = Encoder::load(be, vae_encoder)?;
                 let aux = if *aux_weight > 0.0 {
-                    Some(aux_params(params)?)
+                    Some(AuxHead::from_store(params)?)
                 } else {
                     None
                 };
@@ -775,14 +781,14 @@ impl Task {
                     for i in c0..c0 + n {
                         let img = &batch.images[i * 3 * s * s..(i + 1) * 3 * s * s];
                         let tokens = be.download(&dino.condition(be, img, s)?)?;
-                        if let Some((w, bias)) = &aux {
+                        if let Some(head) = &aux {
                             let y = super::aux_head::patch_targets(
                                 &batch.occupancy[i * vox..(i + 1) * vox],
                                 r,
                                 grid,
                             )?;
                             let x = &tokens[patch0 * cc..(patch0 + grid * grid) * cc];
-                            aux_sum += super::aux_head::loss_and_grads(x, w, bias, &y)?.0;
+                            aux_sum += head.loss_and_grads(x, &y)?.0;
                         }
                         cond.extend(sample_condition(batch, i, tokens, flow.cfg.amodal, cc)?);
                     }
@@ -885,6 +891,7 @@ pub fn make_task(cfg: &TrainConfig) -> Result<Task> {
                 t_std: cfg.t_std,
                 sigma_min: cfg.sigma_min,
                 aux_weight: cfg.aux_weight,
+                aux_patch_bias: cfg.aux_patch_bias,
             }
         }
     })
