@@ -6,7 +6,8 @@
 //!   fitted on the samples it is scored on);
 //! - `visible`: coverage 1 where the patch shows any of the object (visibility ratio > 0), else
 //!   as `constant`, depths as `constant` (what the visibility mask alone gives);
-//! - `head`: the run's EMA image encoder and head (a state with `"aux_head"`).
+//! - `head`: the run's EMA image encoder and head (a state with `"aux_head"`; its per-patch bias
+//!   too, where it has one).
 //!
 //! `cargo run --release --example aux_stats -- STATE_DIR SCANS_DIR [N=32] [SEED=1]`
 
@@ -15,7 +16,7 @@ use contactgen::dataset::household::{HouseholdConfig, HouseholdDataset, ScanLibr
 use contactgen::models::dinov2::Dinov2;
 use contactgen::ops::CpuBackend;
 use contactgen::pipeline::GeneratorFrame;
-use contactgen::train::aux_head::{patch_targets, AUX_OUT};
+use contactgen::train::aux_head::{patch_targets, AuxHead, AUX_OUT};
 use contactgen::train::optim::TrainState;
 use contactgen::train::run::{Kind, TrainConfig};
 use std::path::Path;
@@ -46,7 +47,7 @@ fn main() {
     let ema = state.ema_store();
     let be = CpuBackend;
     let dino = Dinov2::load(&be, &ema.dinov2("image_encoder", &ie).unwrap()).unwrap();
-    let head = ["weight", "bias"].map(|k| ema.params.get(&format!("aux_head/{k}")).cloned());
+    let head = AuxHead::from_store(&ema).ok();
     let ds = HouseholdDataset {
         cfg: HouseholdConfig {
             frame: GeneratorFrame::View,
@@ -94,13 +95,14 @@ fn main() {
         let (lc, ld) = terms(&pv, y);
         sums[1][0] += lc;
         sums[1][1] += ld;
-        if let [Some(w), Some(bias)] = &head {
+        if let Some(h) = &head {
             let mut ph = vec![0f32; np * AUX_OUT];
             for t in 0..np {
                 for k in 0..AUX_OUT {
-                    ph[t * AUX_OUT + k] = bias.data[k]
+                    ph[t * AUX_OUT + k] = h.bias[k]
+                        + h.patch_bias.as_ref().map_or(0.0, |d| d[t * AUX_OUT + k])
                         + (0..c)
-                            .map(|j| w.data[k * c + j] * tok[t * c + j])
+                            .map(|j| h.weight[k * c + j] * tok[t * c + j])
                             .sum::<f32>();
                 }
             }
@@ -178,7 +180,7 @@ fn main() {
     let m = items.len() as f64;
     println!("{} samples, state step {}", items.len(), state.step);
     for (name, s) in ["constant", "visible", "head"].iter().zip(sums) {
-        if *name == "head" && head[0].is_none() {
+        if *name == "head" && head.is_none() {
             continue;
         }
         println!(
