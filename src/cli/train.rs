@@ -8,9 +8,9 @@
 //! `batch_size` 4, `steps` 1000, `lr` 1e-4, `weight_decay` 0, `warmup_steps` 0, `grad_clip` 1
 //! (0 = off), `ema_rate` 0.999, `log_every` 1, `checkpoint_every` 100, `seed` 0, `loss_type`
 //! dice|bce, `lambda_kl` 1e-3, `p_uncond` 0.1, `t_schedule {mean 1, std 1}`, `sigma_min` 1e-5,
-//! `resolution` 64 (vae grid side), `aux_head {weight}` (flow: the training-only patch-geometry
-//! head, [`crate::train::aux_head`]; absent = none). A resumed state gains the parameters its
-//! config adds (the head), started fresh.
+//! `resolution` 64 (vae grid side), `aux_head {weight, patch_bias false}` (flow: the
+//! training-only patch-geometry head, [`crate::train::aux_head`]; absent = none). A resumed state
+//! gains the parameters its config adds (the head), started fresh.
 
 use super::args::Args;
 use super::backend_choice::{BackendChoice, BackendRequest};
