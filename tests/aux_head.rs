@@ -57,14 +57,18 @@ fn aux_head_gradients_match_finite_differences() {
     assert_eq!(l0, lz);
     assert_eq!((&g0.tokens, &g0.weight), (&gz.tokens, &gz.weight));
     assert!(g0.patch_bias.is_empty());
-    // the loss by hand at one point: zero error gives zero loss
-    let exact = |t: &[f32]| -> f64 {
-        let w = vec![0.0; AUX_OUT * c];
-        loss_and_grads(t, &w, &[0.0; 3], None, &vec![0.0; p * AUX_OUT])
+    // the loss by hand at one point: two patches, one channel, ŷ = (x, 0.5, 0.25) + d; patch 0
+    // covered (a = 1, f = b = 0.5), patch 1 not: coverage (0² + 2²)/2 = 2, depth
+    // 1·(0² + 0.25²)/1 = 0.0625; the per-patch bias adds 0.1 to patch 1's coverage
+    let exact = |d: Option<&[f32]>| -> f64 {
+        let y = [1.0, 0.5, 0.5, 0.0, 0.0, 0.0];
+        loss_and_grads(&[1.0, 2.0], &[1.0, 0.0, 0.0], &[0.0, 0.5, 0.25], d, &y)
             .unwrap()
             .0
     };
-    assert_eq!(exact(&tokens), 0.0);
+    assert!((exact(None) - 2.0625).abs() < 1e-12, "{}", exact(None));
+    let d = [0.0, 0.0, 0.0, 0.1, 0.0, 0.0];
+    assert!((exact(Some(&d)) - (2.1f64.powi(2) / 2.0 + 0.0625)).abs() < 1e-6);
     for seed in 0..3u64 {
         let mut r = Rng::new(10 + seed);
         let ut = r.normals(tokens.len());

@@ -23,12 +23,13 @@
 //! crop — which a head shared by all patches cannot read from the tokens), `ŷ_p = W·x_p + c + d_p`:
 //! `L = (1/P)·Σ_p (ŷ_p0 − a_p)² + Σ_p a_p·((ŷ_p1 − f_p)² + (ŷ_p2 − b_p)²) / max(Σ_p a_p, 1)`.
 //! The batch loss adds `w/B·Σ_i L_i` over the items whose condition was kept. Backward by hand
-//! ([`loss_and_grads`]), checked against finite differences in `tests/train_fd.rs`.
+//! ([`loss_and_grads`]), checked against finite differences in `tests/aux_head.rs`.
 
 use crate::render::camera::TRELLIS_RADIUS;
 use crate::{Error, Result};
 
-/// Model name of the head in the parameter store (`aux_head/weight`, `aux_head/bias`).
+/// Model name of the head in the parameter store (`aux_head/weight`, `aux_head/bias`,
+/// `aux_head/patch_bias`).
 pub const AUX_HEAD: &str = "aux_head";
 /// Outputs per patch: coverage, front depth, back depth.
 pub const AUX_OUT: usize = 3;
@@ -110,6 +111,43 @@ pub struct AuxGrads {
     pub patch_bias: Vec<f32>,
 }
 
+impl AuxGrads {
+    /// Add `k ·` the parameter gradients (weight, bias, patch bias) of `other` to these (for a
+    /// batch sum; `tokens` is per item and left alone).
+    pub fn add_params_scaled(&mut self, other: &AuxGrads, k: f32) {
+        for (a, b) in [
+            (&mut self.weight, &other.weight),
+            (&mut self.bias, &other.bias),
+            (&mut self.patch_bias, &other.patch_bias),
+        ] {
+            a.iter_mut().zip(b).for_each(|(a, d)| *a += k * d);
+        }
+    }
+
+    /// Zero parameter gradients of the same sizes (no `tokens`): the start of a batch sum.
+    pub fn params_zeroed(&self) -> AuxGrads {
+        AuxGrads {
+            tokens: Vec::new(),
+            weight: vec![0.0; self.weight.len()],
+            bias: vec![0.0; self.bias.len()],
+            patch_bias: vec![0.0; self.patch_bias.len()],
+        }
+    }
+
+    /// The parameter gradients under their store keys (`aux_head/…`; the patch bias only
+    /// when the head has one).
+    pub fn into_params(self) -> Vec<(String, Vec<f32>)> {
+        let mut v = vec![
+            (format!("{AUX_HEAD}/weight"), self.weight),
+            (format!("{AUX_HEAD}/bias"), self.bias),
+        ];
+        if !self.patch_bias.is_empty() {
+            v.push((format!("{AUX_HEAD}/patch_bias"), self.patch_bias));
+        }
+        v
+    }
+}
+
 /// The head's parameters: `weight [3, C]`, `bias [3]`, optional `patch_bias [P, 3]`.
 #[derive(Clone, Debug, PartialEq)]
 pub struct AuxHead {
@@ -151,6 +189,30 @@ impl AuxHead {
             self.patch_bias.as_deref(),
             targets,
         )
+    }
+
+    /// The head's loss and gradients for one image: `condition` is its whole condition
+    /// `[T, C]`, whose `grid²` patch tokens start at row `patch0` (`tokens` of the gradients are
+    /// those rows'), against the [`patch_targets`] of its occupancy `[res³]`.
+    pub fn image_loss(
+        &self,
+        condition: &[f32],
+        patch0: usize,
+        grid: usize,
+        occupancy: &[f32],
+        res: usize,
+    ) -> Result<(f64, AuxGrads)> {
+        let c = self.weight.len() / AUX_OUT;
+        let rows = patch0 * c..(patch0 + grid * grid) * c;
+        let x = condition.get(rows).ok_or_else(|| {
+            Error::invalid(format!(
+                "aux head: a condition of {} values has no {} patch tokens of {c} channels from \
+                 row {patch0}",
+                condition.len(),
+                grid * grid
+            ))
+        })?;
+        self.loss_and_grads(x, &patch_targets(occupancy, res, grid)?)
     }
 }
 

@@ -2,7 +2,7 @@
 //! ([`Task::Vae`], [`Task::Flow`]) that turn a batch into a loss and named gradients, and
 //! [`train`], which runs steps with logging, resumable checkpoints and the final EMA export.
 
-use super::aux_head::{AuxHead, AUX_HEAD, AUX_OUT};
+use super::aux_head::{AuxGrads, AuxHead};
 use super::data::{Batch, Dataset};
 use super::loss::{flow_pair, kl_loss, logit_normal, mse, recon_loss, VaeLoss};
 use super::optim::{step_seed, AdamWConfig, TrainState};
@@ -570,11 +570,11 @@ impl Task {
                 let mut tapes = Vec::with_capacity(b);
                 let patch0 = 1 + image_encoder.num_register_tokens;
                 let grid = image_encoder.grid();
-                // per kept item: dL_aux/d(patch tokens) [g², C], already scaled by w/B
+                // per kept item: dL_aux/d(patch tokens) [g², C], already scaled by w/B; the
+                // head's parameter gradients summed over the batch
                 let mut aux_dtok: Vec<Option<Vec<f32>>> = vec![None; b];
-                let (mut aux_loss, mut aux_dw, mut aux_db) =
-                    (0f64, vec![0f32; AUX_OUT * cc], vec![0f32; AUX_OUT]);
-                let mut aux_dpb = vec![0f32; grid * grid * AUX_OUT];
+                let mut aux_loss = 0f64;
+                let mut aux_grads: Option<AuxGrads> = None;
                 let (mut xt, mut target, mut ts) = (Vec::new(), Vec::new(), Vec::new());
                 for i in 0..b {
                     let drop = rng.uniform() < *p_uncond;
@@ -587,28 +587,14 @@ impl Task {
                         let tokens = be.download(&c)?;
                         if let Some(head) = &aux {
                             let vox = r * r * r;
-                            let y = super::aux_head::patch_targets(
-                                &batch.occupancy[i * vox..(i + 1) * vox],
-                                r,
-                                grid,
-                            )?;
-                            let x = &tokens[patch0 * cc..(patch0 + grid * grid) * cc];
-                            let (l, g) = head.loss_and_grads(x, &y)?;
+                            let occ = &batch.occupancy[i * vox..(i + 1) * vox];
+                            let (l, g) = head.image_loss(&tokens, patch0, grid, occ, r)?;
                             let k = (*aux_weight / b as f64) as f32;
                             aux_loss += l / b as f64;
-                            aux_dw
-                                .iter_mut()
-                                .zip(&g.weight)
-                                .for_each(|(a, d)| *a += k * d);
-                            aux_db
-                                .iter_mut()
-                                .zip(&g.bias)
-                                .for_each(|(a, d)| *a += k * d);
-                            aux_dpb
-                                .iter_mut()
-                                .zip(&g.patch_bias)
-                                .for_each(|(a, d)| *a += k * d);
                             aux_dtok[i] = Some(g.tokens.iter().map(|d| k * d).collect());
+                            aux_grads
+                                .get_or_insert_with(|| g.params_zeroed())
+                                .add_params_scaled(&g, k);
                         }
                         cond.extend(sample_condition(batch, i, tokens, flow.cfg.amodal, cc)?);
                         tapes.push(Some(tape));
@@ -647,12 +633,9 @@ impl Task {
                 }
                 let mut terms = vec![("mse".into(), l)];
                 let mut loss = l;
-                if let Some(head) = &aux {
-                    grads.insert(format!("{AUX_HEAD}/weight"), aux_dw);
-                    grads.insert(format!("{AUX_HEAD}/bias"), aux_db);
-                    if head.patch_bias.is_some() {
-                        grads.insert(format!("{AUX_HEAD}/patch_bias"), aux_dpb);
-                    }
+                if aux.is_some() {
+                    // every condition dropped: the head has no gradient this step
+                    grads.extend(aux_grads.map(AuxGrads::into_params).unwrap_or_default());
                     terms.push(("aux".into(), aux_loss));
                     loss += *aux_weight * aux_loss;
                 }
@@ -782,13 +765,8 @@ impl Task {
                         let img = &batch.images[i * 3 * s * s..(i + 1) * 3 * s * s];
                         let tokens = be.download(&dino.condition(be, img, s)?)?;
                         if let Some(head) = &aux {
-                            let y = super::aux_head::patch_targets(
-                                &batch.occupancy[i * vox..(i + 1) * vox],
-                                r,
-                                grid,
-                            )?;
-                            let x = &tokens[patch0 * cc..(patch0 + grid * grid) * cc];
-                            aux_sum += head.loss_and_grads(x, &y)?.0;
+                            let occ = &batch.occupancy[i * vox..(i + 1) * vox];
+                            aux_sum += head.image_loss(&tokens, patch0, grid, occ, r)?.0;
                         }
                         cond.extend(sample_condition(batch, i, tokens, flow.cfg.amodal, cc)?);
                     }
