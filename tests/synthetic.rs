@@ -114,6 +114,8 @@ fn synthetic_protocol_on_two_shared_meshes() {
             "2",
             "--cfg",
             "1.5",
+            "--rescale-t",
+            "2",
             "--side",
             "64",
             "--samples",
@@ -129,6 +131,7 @@ fn synthetic_protocol_on_two_shared_meshes() {
     // the sampler overrides are what ran
     assert_eq!(res["protocol"]["steps"], 2);
     assert_eq!(res["protocol"]["cfg_strength"], 1.5);
+    assert_eq!(res["protocol"]["rescale_t"], 2.0);
     let objects = res["objects"].as_array().unwrap();
     assert_eq!(objects.len(), 2);
     let rows = res["rows"].as_array().unwrap();
@@ -292,6 +295,7 @@ fn synthetic_bad_options_are_usage_errors() {
         (vec!["--conditions", "oracle,x"], "unknown condition"),
         (vec!["--occluder", "left"], "--occluder"),
         (vec!["--side", "4"], "--side"),
+        (vec!["--rescale-t", "0"], "--rescale-t must be > 0"),
         (vec!["--methods", "gt-voxels"], "needs a network method"),
     ] {
         let mut a = vec!["--backend", "cpu"];

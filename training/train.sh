@@ -43,9 +43,11 @@ flow)
     "$bin" train flow --config "$fcfg" --out "$st" --resume --steps "$next"
     # at the shipped model's cfg 2 (the state's pipeline.json keeps the released 7.5; since
     # 2026-12-22, step 3500 of the view-frame run: the lines before sampled at 7.5)
+    # each run's own scratch folder, so that two runs at once do not read each other's results
+    rv="runs/val-recon/$(basename "$st")"
     "$bin" bench synthetic --model "$st" --meshes "$st/val-meshes" --conditions visible \
-      --methods none --seed 0 --cfg "${RECON_CFG:-2}" --quiet --out "runs/val-recon" > /dev/null
-    "$bin" train recon-summary --results runs/val-recon/results.json --step "$next" >> "$st/recon.jsonl"
+      --methods none --seed 0 --cfg "${RECON_CFG:-2}" --quiet --out "$rv" > /dev/null
+    "$bin" train recon-summary --results "$rv/results.json" --step "$next" >> "$st/recon.jsonl"
     tail -1 "$st/recon.jsonl"
   done
   ;;

@@ -21,6 +21,7 @@ contactgen bench synthetic --model DIR --meshes DIR [--objects N] [--seed S] --o
   --conditions LIST      of oracle,visible (default both)
   --steps N              sampler steps (default: pipeline.json)
   --cfg W                CFG strength (default: pipeline.json)
+  --rescale-t R          the sampler's time warp (default: pipeline.json)
   --side N               render side in pixels (default 518)
   --samples N            surface samples per mesh for CD / F-score (default 100000)
   --contacts N           contacts per object (default 10)
@@ -65,6 +66,12 @@ pub fn run(argv: &[String]) -> Result<i32> {
     }
     o.steps = a.parse_opt("steps")?;
     o.cfg = a.parse_opt("cfg")?;
+    o.rescale_t = a.parse_opt("rescale-t")?;
+    if let Some(r) = o.rescale_t {
+        if r.is_nan() || r <= 0.0 {
+            return Err(Error::usage(format!("--rescale-t must be > 0, got {r}")));
+        }
+    }
     o.side = a.parse_or("side", o.side)?;
     o.samples = a.parse_or("samples", o.samples)?;
     o.contacts = a.parse_or("contacts", o.contacts)?;

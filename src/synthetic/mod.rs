@@ -140,6 +140,8 @@ pub struct SyntheticOptions {
     pub steps: Option<usize>,
     /// CFG strength override (default: the model's pipeline.json).
     pub cfg: Option<f64>,
+    /// Time-warp override (`rescale_t`; default: the model's pipeline.json).
+    pub rescale_t: Option<f64>,
     /// Render side in pixels (default 518).
     pub side: usize,
     /// Surface samples per mesh for the Chamfer / F-score (default 100 000).
@@ -175,6 +177,7 @@ impl Default for SyntheticOptions {
             conditions: vec![Condition::Oracle, Condition::Visible],
             steps: None,
             cfg: None,
+            rescale_t: None,
             side: crate::vision::SIDE,
             samples: 100_000,
             contacts: 10,
@@ -417,6 +420,9 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
         }
         if let Some(w) = o.cfg {
             sampler.cfg_strength = w;
+        }
+        if let Some(r) = o.rescale_t {
+            sampler.rescale_t = r;
         }
         sampler.validate()?;
         net = Some((md, w, sampler));
@@ -781,7 +787,7 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
         format!("metrics in the GT unit frame, {} surface samples per mesh; visible condition: crop fraction {}, left offset {}", o.samples, o.crop.fraction, o.crop.left_offset),
         "box: the visible pixels' depths back-projected, the box they span in camera axes, extruded along the view to the median of its three sides (no network; the same under every condition)".to_string(),
         "gt-voxels (when run): the GT's own solid occupancy in the generator frame at the model's resolution, clipped to the unit cube and mapped back as predictions are (the best a generator can score in that frame)".to_string(),
-        format!("sampler steps: {}, cfg {}", net.as_ref().map(|n| n.2.steps.to_string()).unwrap_or_else(|| "–".into()), net.as_ref().map(|n| n.2.cfg_strength.to_string()).unwrap_or_else(|| "–".into())),
+        format!("sampler steps: {}, cfg {}, rescale_t {}", net.as_ref().map(|n| n.2.steps.to_string()).unwrap_or_else(|| "–".into()), net.as_ref().map(|n| n.2.cfg_strength.to_string()).unwrap_or_else(|| "–".into()), net.as_ref().map(|n| n.2.rescale_t.to_string()).unwrap_or_else(|| "–".into())),
         format!("meshes: {}", if o.largest_only { "the largest connected occupied region of each prediction" } else { "every occupied region" }),
     ];
     let md = table::table_md(&rows, &names, &cond_names, &notes);
@@ -795,6 +801,7 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
             "methods": names, "conditions": cond_names,
             "steps": net.as_ref().map(|n| n.2.steps),
             "cfg_strength": net.as_ref().map(|n| n.2.cfg_strength),
+            "rescale_t": net.as_ref().map(|n| n.2.rescale_t),
             "crop": {"fraction": o.crop.fraction, "left_offset": o.crop.left_offset, "out_size": o.crop.out_size},
             "kernel_size": o.kernel_size, "renderer": renderer.name(),
             "regions": if o.largest_only { "largest" } else { "all" },
