@@ -53,7 +53,8 @@ fn main() {
                     std::mem::take(&mut x)
                 } else {
                     x.chunks(x.len() / m)
-                        .flat_map(|r| r[..k].to_vec())
+                        .flat_map(|r| &r[..k])
+                        .copied()
                         .collect()
                 };
                 let t = Instant::now();

@@ -295,7 +295,6 @@ fn synthetic_bad_options_are_usage_errors() {
         (vec!["--conditions", "oracle,x"], "unknown condition"),
         (vec!["--occluder", "left"], "--occluder"),
         (vec!["--side", "4"], "--side"),
-        (vec!["--rescale-t", "0"], "--rescale-t must be > 0"),
         (vec!["--methods", "gt-voxels"], "needs a network method"),
     ] {
         let mut a = vec!["--backend", "cpu"];
@@ -304,6 +303,20 @@ fn synthetic_bad_options_are_usage_errors() {
         let err = String::from_utf8_lossy(&o.stderr);
         assert!(!o.status.success() && err.contains(want), "{a:?}: {err}");
     }
+    // a sampler override out of range is refused with the model's own sampler settings, before
+    // anything is sampled
+    let model = model_dir("synthetic_bad_model");
+    let o = bench_synthetic(
+        &model,
+        &out,
+        &["--backend", "cpu", "--methods", "none", "--rescale-t", "0"],
+    );
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("rescale_t must be > 0"),
+        "{err}"
+    );
+    assert!(!err.contains("[synthetic 1/"), "nothing sampled: {err}");
 }
 
 /// `gt-voxels` scores the GT's own occupancy in the generator frame at the model's resolution:

@@ -66,12 +66,8 @@ pub fn run(argv: &[String]) -> Result<i32> {
     }
     o.steps = a.parse_opt("steps")?;
     o.cfg = a.parse_opt("cfg")?;
+    // checked with the other sampler settings (`SamplerParams::validate`)
     o.rescale_t = a.parse_opt("rescale-t")?;
-    if let Some(r) = o.rescale_t {
-        if r.is_nan() || r <= 0.0 {
-            return Err(Error::usage(format!("--rescale-t must be > 0, got {r}")));
-        }
-    }
     o.side = a.parse_or("side", o.side)?;
     o.samples = a.parse_or("samples", o.samples)?;
     o.contacts = a.parse_or("contacts", o.contacts)?;

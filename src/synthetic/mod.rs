@@ -787,7 +787,10 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
         format!("metrics in the GT unit frame, {} surface samples per mesh; visible condition: crop fraction {}, left offset {}", o.samples, o.crop.fraction, o.crop.left_offset),
         "box: the visible pixels' depths back-projected, the box they span in camera axes, extruded along the view to the median of its three sides (no network; the same under every condition)".to_string(),
         "gt-voxels (when run): the GT's own solid occupancy in the generator frame at the model's resolution, clipped to the unit cube and mapped back as predictions are (the best a generator can score in that frame)".to_string(),
-        format!("sampler steps: {}, cfg {}, rescale_t {}", net.as_ref().map(|n| n.2.steps.to_string()).unwrap_or_else(|| "–".into()), net.as_ref().map(|n| n.2.cfg_strength.to_string()).unwrap_or_else(|| "–".into()), net.as_ref().map(|n| n.2.rescale_t.to_string()).unwrap_or_else(|| "–".into())),
+        match &net {
+            Some((_, _, sp)) => format!("sampler steps: {}, cfg {}, rescale_t {}", sp.steps, sp.cfg_strength, sp.rescale_t),
+            None => "sampler steps: –, cfg –, rescale_t –".to_string(),
+        },
         format!("meshes: {}", if o.largest_only { "the largest connected occupied region of each prediction" } else { "every occupied region" }),
     ];
     let md = table::table_md(&rows, &names, &cond_names, &notes);
