@@ -233,6 +233,21 @@ pub trait Backend {
         let y = self.linear(x, w, b)?;
         self.act(act, &y)
     }
+    /// `x + gate ⊙ (h·Wᵀ + b)`: a linear's output added to the residual stream through a gate
+    /// (`x [B, L, out]`, `gate [B, out]`, `h [B, L, in]`, `w [out, in]`), forward only; the same
+    /// as [`Backend::gated_residual`] of [`Backend::linear`]. Backends that can apply the residual
+    /// in the matmul's epilogue override this to save the pass and the linear's own output.
+    fn linear_gated_residual(
+        &self,
+        x: &Self::Tensor,
+        gate: &Self::Tensor,
+        h: &Self::Tensor,
+        w: &Self::Tensor,
+        b: Option<&Self::Tensor>,
+    ) -> Result<Self::Tensor> {
+        let o = self.linear(h, w, b)?;
+        self.gated_residual(x, gate, &o)
+    }
     /// `dX = dY·W`.
     fn linear_backward(&self, dy: &Self::Tensor, w: &Self::Tensor) -> Result<Self::Tensor>;
     /// `(dW = dYᵀ·X, db = Σ_rows dY)`, both f32.

@@ -117,6 +117,73 @@ fn linear_threaded_ragged_every_row_matches_naive() {
     }
 }
 
+/// The CPU backend's fused `linear_act` and `linear_gated_residual` (the elementwise map in the
+/// GEMM's epilogue, piece by piece) give bit for bit what the separate ops give, on the serial
+/// path (small), the threaded row-job path with column chunks (301 × 300 × 403) and the
+/// column-panel path (10 × 1003), with a batch of two whose gates differ (so a row's batch is
+/// read right), and refuse a residual whose shape is not the linear's output.
+#[test]
+fn fused_linear_epilogues_match_separate_ops_bit_for_bit() {
+    use contactgen::backend::Act;
+    let be = CpuBackend;
+    for (seed, (bsz, l, inp, out)) in [
+        (20, (1, 5, 7, 9)),
+        (23, (2, 150, 300, 403)),
+        (26, (1, 301, 300, 403)),
+        (29, (2, 5, 300, 1003)),
+    ] {
+        let x = rand_t(seed, &[bsz, l, inp]);
+        let w = rand_t(seed + 1, &[out, inp]);
+        let b = rand_t(seed + 2, &[out]);
+        let y = be.linear(&x, &w, Some(&b)).unwrap();
+        for act in [Act::GeluErf, Act::GeluTanh, Act::Silu, Act::Sigmoid] {
+            // scaled so that GELU's far negative tail (its exact f64 branch) is reached too
+            let xs = be.scale(&x, 8.0).unwrap();
+            let ys = be.linear(&xs, &w, Some(&b)).unwrap();
+            let want = be.download(&be.act(act, &ys).unwrap()).unwrap();
+            let got = be
+                .download(&be.linear_act(&xs, &w, Some(&b), act).unwrap())
+                .unwrap();
+            assert_eq!(got, want, "linear_act {act:?} {bsz}x{l}x{inp}x{out}");
+        }
+        let res = rand_t(seed + 3, &[bsz, l, out]);
+        let gate = rand_t(seed + 4, &[bsz, out]);
+        let want = be
+            .download(&be.gated_residual(&res, &gate, &y).unwrap())
+            .unwrap();
+        let got = be
+            .download(
+                &be.linear_gated_residual(&res, &gate, &x, &w, Some(&b))
+                    .unwrap(),
+            )
+            .unwrap();
+        assert_eq!(got, want, "linear_gated_residual {bsz}x{l}x{inp}x{out}");
+        // without a bias too
+        let y0 = be.linear(&x, &w, None).unwrap();
+        let want = be
+            .download(&be.gated_residual(&res, &gate, &y0).unwrap())
+            .unwrap();
+        let got = be
+            .download(&be.linear_gated_residual(&res, &gate, &x, &w, None).unwrap())
+            .unwrap();
+        assert_eq!(got, want, "linear_gated_residual, no bias");
+    }
+    // a residual of the wrong width, and one of the wrong token count, are refused by name
+    let x = rand_t(1, &[1, 4, 6]);
+    let w = rand_t(2, &[5, 6]);
+    for (res, gate) in [
+        (rand_t(3, &[1, 4, 6]), rand_t(4, &[1, 6])),
+        (rand_t(3, &[1, 3, 5]), rand_t(4, &[1, 5])),
+        (rand_t(3, &[1, 4, 5]), rand_t(4, &[1, 4])),
+    ] {
+        let e = be
+            .linear_gated_residual(&res, &gate, &x, &w, None)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("linear_gated_residual"), "{e}");
+    }
+}
+
 #[test]
 fn linear_backward_matches_finite_differences() {
     let (rows, inp, out) = (7, 13, 5);

@@ -781,12 +781,10 @@ impl<B: Backend> Dinov2<B> {
             let h = be.layer_norm(&x, Some(&b.n1w), Some(&b.n1b), cfg.ln_eps)?;
             let qkv = be.linear(&h, &b.qkv_w, Some(&b.qkv_b))?;
             let a = be.attention_qkv(&qkv, heads, scale)?;
-            let o = be.linear(&a, &b.proj_w, Some(&b.proj_b))?;
-            x = be.gated_residual(&x, &b.ls1, &o)?;
+            x = be.linear_gated_residual(&x, &b.ls1, &a, &b.proj_w, Some(&b.proj_b))?;
             let h = be.layer_norm(&x, Some(&b.n2w), Some(&b.n2b), cfg.ln_eps)?;
             let f = be.linear_act(&h, &b.fc1_w, Some(&b.fc1_b), Act::GeluErf)?;
-            let o = be.linear(&f, &b.fc2_w, Some(&b.fc2_b))?;
-            x = be.gated_residual(&x, &b.ls2, &o)?;
+            x = be.linear_gated_residual(&x, &b.ls2, &f, &b.fc2_w, Some(&b.fc2_b))?;
         }
         let tape = keep.then(|| Dinov2Tape {
             cols,

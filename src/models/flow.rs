@@ -66,6 +66,16 @@ impl<B: Backend> Linear<B> {
     fn fwd_act(&self, be: &B, x: &B::Tensor, act: Act) -> Result<B::Tensor> {
         be.linear_act(x, &self.w, self.b.as_ref(), act)
     }
+    /// `x + gate ⊙ (h·Wᵀ + b)`, forward only ([`Backend::linear_gated_residual`]).
+    fn fwd_gated(
+        &self,
+        be: &B,
+        x: &B::Tensor,
+        gate: &B::Tensor,
+        h: &B::Tensor,
+    ) -> Result<B::Tensor> {
+        be.linear_gated_residual(x, gate, h, &self.w, self.b.as_ref())
+    }
     fn bwd(&self, be: &B, dy: &B::Tensor) -> Result<B::Tensor> {
         be.linear_backward(dy, &self.w)
     }
@@ -575,9 +585,7 @@ impl<B: Backend> FlowModel<B> {
         )?;
         let g = blk.mlp0.fwd_act(be, &m4, Act::GeluTanh)?;
         drop(m4);
-        let f2 = blk.mlp2.fwd(be, &g)?;
-        drop(g);
-        be.gated_residual(x3, &m.gate_mlp, &f2)
+        blk.mlp2.fwd_gated(be, x3, &m.gate_mlp, &g)
     }
 
     /// The cross-attentions of the zero condition: `x + to_out(v(0))` (+ the occlusion one).

@@ -108,6 +108,38 @@ fn blc_with_bc(
     Ok((b, l, c))
 }
 
+/// `(rows, in, out, output shape)` of `x [.., in]·w [out, in]ᵀ (+ b [out])`, or an error naming
+/// the op and the three shapes.
+fn linear_dims(
+    op: &str,
+    x: &CpuTensor,
+    w: &CpuTensor,
+    b: Option<&CpuTensor>,
+) -> Result<(usize, usize, usize, Vec<usize>)> {
+    let (rows, inp) = rows_last(op, "x", &x.shape)?;
+    let bad = || {
+        Error::shape(
+            op,
+            format!(
+                "x {:?} needs w [out, {inp}], got w {:?}{}",
+                x.shape,
+                w.shape,
+                b.map_or(String::new(), |b| format!(", b {:?}", b.shape))
+            ),
+        )
+    };
+    if w.shape.len() != 2 || w.shape[1] != inp {
+        return Err(bad());
+    }
+    let out = w.shape[0];
+    if b.is_some_and(|b| b.shape != [out]) {
+        return Err(bad());
+    }
+    let mut shape = x.shape.clone();
+    *shape.last_mut().unwrap() = out;
+    Ok((rows, inp, out, shape))
+}
+
 /// `[B, C, D, H, W]` dims of a volume.
 fn vol5(op: &str, what: &str, s: &[usize]) -> Result<[usize; 5]> {
     <[usize; 5]>::try_from(s)
@@ -423,34 +455,14 @@ impl Backend for CpuBackend {
     // ---- matmul ----
     fn linear(&self, x: &CpuTensor, w: &CpuTensor, b: Option<&CpuTensor>) -> Result<CpuTensor> {
         let mut _op = OpTimer::start("linear");
-        let (rows, inp) = rows_last("linear", "x", &x.shape)?;
-        let bad = || {
-            Error::shape(
-                "linear",
-                format!(
-                    "x {:?} needs w [out, {inp}], got w {:?}{}",
-                    x.shape,
-                    w.shape,
-                    b.map_or(String::new(), |b| format!(", b {:?}", b.shape))
-                ),
-            )
-        };
-        if w.shape.len() != 2 || w.shape[1] != inp {
-            return Err(bad());
-        }
-        let out = w.shape[0];
-        if let Some(b) = b {
-            if b.shape != [out] {
-                return Err(bad());
-            }
-        }
-        let mut shape = x.shape.clone();
-        *shape.last_mut().unwrap() = out;
+        let (rows, inp, out, shape) = linear_dims("linear", x, w, b)?;
         _op.flops(2.0 * (rows * inp * out) as f64);
         let y = matmul::linear(&x.data, rows, inp, &w.data, out, b.map(|b| &b.data[..]));
         Ok(tensor(shape, y))
     }
 
+    /// The activation runs as the GEMM's epilogue, on each finished piece of the output while
+    /// it is in cache: the same values as `act(linear(..))`, without the second pass.
     fn linear_act(
         &self,
         x: &CpuTensor,
@@ -458,13 +470,64 @@ impl Backend for CpuBackend {
         b: Option<&CpuTensor>,
         act: Act,
     ) -> Result<CpuTensor> {
-        let y = self.linear(x, w, b)?;
-        let _op = OpTimer::start("act");
-        let CpuTensor { shape, data, .. } = y;
-        // the GEMM's fresh output is not shared: activate it in place (no copy)
-        let mut v = Arc::try_unwrap(data).unwrap_or_else(|a| a.to_vec());
-        elementwise::act_inplace(act, &mut v);
-        Ok(tensor(shape, v))
+        let mut _op = OpTimer::start("linear_act");
+        let (rows, inp, out, shape) = linear_dims("linear_act", x, w, b)?;
+        _op.flops(2.0 * (rows * inp * out) as f64);
+        let epi = |_: usize, _: usize, seg: &mut [f32]| elementwise::act_serial(act, seg);
+        let y = matmul::linear_then(
+            &x.data,
+            rows,
+            inp,
+            &w.data,
+            out,
+            b.map(|b| &b.data[..]),
+            Some(&epi),
+        );
+        Ok(tensor(shape, y))
+    }
+
+    /// The residual runs as the GEMM's epilogue (`y = x + gate ⊙ y` on each finished piece):
+    /// the same values as `gated_residual(x, gate, linear(h, ..))`, without the second pass or
+    /// the linear's separate output.
+    fn linear_gated_residual(
+        &self,
+        x: &CpuTensor,
+        gate: &CpuTensor,
+        h: &CpuTensor,
+        w: &CpuTensor,
+        b: Option<&CpuTensor>,
+    ) -> Result<CpuTensor> {
+        let mut _op = OpTimer::start("linear_gated_residual");
+        let (rows, inp, out, shape) = linear_dims("linear_gated_residual", h, w, b)?;
+        let (bsz, l, c) = blc_with_bc("linear_gated_residual", x, &[("gate", gate)])?;
+        if shape != x.shape || bsz * l != rows || c != out {
+            return Err(Error::shape(
+                "linear_gated_residual",
+                format!(
+                    "the linear's output {shape:?} (h {:?}, w {:?}) must have x's shape {:?}",
+                    h.shape, w.shape, x.shape
+                ),
+            ));
+        }
+        _op.flops(2.0 * (rows * inp * out) as f64);
+        let (xr, g) = (&x.data[..], &gate.data[..]);
+        let epi = |r: usize, o0: usize, seg: &mut [f32]| {
+            let xs = &xr[r * out + o0..][..seg.len()];
+            let gs = &g[(r / l) * out + o0..][..seg.len()];
+            for ((y, &xv), &gv) in seg.iter_mut().zip(xs).zip(gs) {
+                *y = xv + gv * *y;
+            }
+        };
+        let y = matmul::linear_then(
+            &h.data,
+            rows,
+            inp,
+            &w.data,
+            out,
+            b.map(|b| &b.data[..]),
+            Some(&epi),
+        );
+        Ok(tensor(shape, y))
     }
 
     fn linear_backward(&self, dy: &CpuTensor, w: &CpuTensor) -> Result<CpuTensor> {

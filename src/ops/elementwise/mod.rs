@@ -100,38 +100,41 @@ pub fn act(act: Act, x: &[f32]) -> Vec<f32> {
     y
 }
 
-/// [`act`] in place: `y ← act(y)` (the CPU backend's fused `linear_act` runs it on the GEMM's
-/// output instead of copying it).
+/// [`act`] in place: `y ← act(y)`, split over the thread pool.
 pub fn act_inplace(act: Act, y: &mut [f32]) {
     let n = y.len();
+    par_chunks_mut(y, PAR_CHUNK, n * 16, |_, c| act_serial(act, c));
+}
+
+/// [`act_inplace`] on the calling thread alone (the CPU backend's `linear_act` runs it as the
+/// GEMM's epilogue, on each piece of the output as soon as it is finished): the same values.
+pub fn act_serial(act: Act, c: &mut [f32]) {
     let va = match act {
         Act::Silu => vmath::VAct::Silu,
         Act::Sigmoid => vmath::VAct::Sigmoid,
         Act::GeluTanh => vmath::VAct::GeluTanh,
         Act::GeluErf => vmath::VAct::GeluErf,
     };
-    par_chunks_mut(y, PAR_CHUNK, n * 16, |_, c| {
-        if act != Act::GeluErf {
-            vmath::map_act_inplace(va, c);
-            return;
-        }
-        // the far negative tail, Φ(x) < 2e-8, from the exact f64 form: blocks holding such a
-        // value (rare) keep their inputs before the vectorised map overwrites them
-        for blk in c.chunks_mut(TAIL_BLOCK) {
-            if vmath::min(blk) >= vmath::GELU_ERF_TAIL {
-                vmath::map_act_inplace(va, blk);
-                continue;
-            }
-            let mut keep = [0f32; TAIL_BLOCK];
-            keep[..blk.len()].copy_from_slice(blk);
+    if act != Act::GeluErf {
+        vmath::map_act_inplace(va, c);
+        return;
+    }
+    // the far negative tail, Φ(x) < 2e-8, from the exact f64 form: blocks holding such a
+    // value (rare) keep their inputs before the vectorised map overwrites them
+    for blk in c.chunks_mut(TAIL_BLOCK) {
+        if vmath::min(blk) >= vmath::GELU_ERF_TAIL {
             vmath::map_act_inplace(va, blk);
-            for (y, &v) in blk.iter_mut().zip(&keep) {
-                if v < vmath::GELU_ERF_TAIL {
-                    *y = act_value(Act::GeluErf, v);
-                }
+            continue;
+        }
+        let mut keep = [0f32; TAIL_BLOCK];
+        keep[..blk.len()].copy_from_slice(blk);
+        vmath::map_act_inplace(va, blk);
+        for (y, &v) in blk.iter_mut().zip(&keep) {
+            if v < vmath::GELU_ERF_TAIL {
+                *y = act_value(Act::GeluErf, v);
             }
         }
-    });
+    }
 }
 
 /// Elements per block of the GELU tail check in [`act_inplace`].

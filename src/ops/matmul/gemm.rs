@@ -333,9 +333,45 @@ pub fn gemm_init(
     ldc: usize,
     init: Init<'_>,
 ) {
+    gemm_init_then(m, n, k, a, lda, b, c, ldc, init, None);
+}
+
+/// What [`gemm_init_then`] runs on each finished piece of C: `epi(i, j0, seg)` gets row `i`'s
+/// columns `j0..j0 + seg.len()` once every K-block has been added into them, so that an
+/// elementwise map (an activation, a gated residual) runs while the piece is still in cache
+/// instead of in a second pass over the whole output. Every element of C is handed over exactly
+/// once.
+pub type Epilogue<'a> = &'a (dyn Fn(usize, usize, &mut [f32]) + Sync);
+
+/// [`gemm_init`], then `epi` ([`Epilogue`]) over C's rows `0..m`, columns `0..n`, piece by
+/// piece as each job finishes it.
+#[allow(clippy::too_many_arguments)]
+pub fn gemm_init_then(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[f32],
+    lda: usize,
+    b: BSource<'_>,
+    c: &mut [f32],
+    ldc: usize,
+    init: Init<'_>,
+    epi: Option<Epilogue<'_>>,
+) {
     if m == 0 || n == 0 {
         return;
     }
+    let finish = |c: &mut [f32], rows: std::ops::Range<usize>, cols: std::ops::Range<usize>| {
+        if let Some(epi) = epi {
+            for i in rows {
+                epi(
+                    i,
+                    cols.start,
+                    &mut c[i * ldc + cols.start..i * ldc + cols.end],
+                );
+            }
+        }
+    };
     if let Init::Bias(bias) = init {
         assert!(
             bias.len() >= n,
@@ -348,6 +384,7 @@ pub fn gemm_init(
     if threads <= 1 || work < 1 << 18 || k == 0 {
         init.apply(c, ldc, 0..m, 0..n);
         gemm_serial_src(m, n, k, a, lda, b, c, ldc, true);
+        finish(c, 0..m, 0..n);
         return;
     }
     let c = &mut c[..(m - 1) * ldc + n];
@@ -422,6 +459,7 @@ pub fn gemm_init(
                     ldc,
                 );
             }
+            finish(c, rows.clone(), cols.start * NR..(cols.end * NR).min(n));
         }
     });
     // keep the larger of this buffer and one a concurrent call may have put back

@@ -19,6 +19,20 @@ pub fn linear(
     out: usize,
     b: Option<&[f32]>,
 ) -> Vec<f32> {
+    linear_then(x, rows, inp, w, out, b, None)
+}
+
+/// [`linear`] with an elementwise map fused into the GEMM ([`gemm::Epilogue`]: `epi(r, o0,
+/// seg)` gets row `r`'s finished outputs `o0..o0 + seg.len()` once, while they are in cache).
+pub fn linear_then(
+    x: &[f32],
+    rows: usize,
+    inp: usize,
+    w: &[f32],
+    out: usize,
+    b: Option<&[f32]>,
+    epi: Option<gemm::Epilogue<'_>>,
+) -> Vec<f32> {
     let mut y = vec![0f32; rows * out];
     // the bias rows are written by the GEMM's jobs, each just before it adds into its band
     let init = match b {
@@ -26,7 +40,7 @@ pub fn linear(
         None => gemm::Init::Zero,
     };
     // w [out, inp] is Bᵀ: packed straight from the weight, no transposed copy
-    gemm::gemm_init(
+    gemm::gemm_init_then(
         rows,
         out,
         inp,
@@ -36,6 +50,7 @@ pub fn linear(
         &mut y,
         out,
         init,
+        epi,
     );
     y
 }
