@@ -105,6 +105,12 @@ fn main() {
         }
         be.download(&x).unwrap()
     };
+    let model = std::env::var("MODEL").is_ok().then(|| {
+        use contactgen::models::dinov2::{Dinov2, Dinov2Config, Dinov2Weights};
+        let w = Dinov2Weights::random(Dinov2Config::vitl14_reg(), 6);
+        Dinov2::load_owned(&be, w).unwrap()
+    });
+    let img = rnd(9, 3 * 518 * 518, 3.0);
     let (mut bf, mut bs) = (f64::MAX, f64::MAX);
     let mut last = (Vec::new(), Vec::new());
     for r in 0..rounds {
@@ -123,6 +129,11 @@ fn main() {
                 bs = bs.min(s);
                 last.1 = y
             }
+        }
+        if let Some(m) = &model {
+            let t0 = Instant::now();
+            be.download(&m.condition(&be, &img, 518).unwrap()).unwrap();
+            println!("round {r} model   : {:.3} s", t0.elapsed().as_secs_f64());
         }
     }
     let same = last.0 == last.1;

@@ -289,6 +289,20 @@ pub trait Backend {
         b: &Self::Tensor,
         eps: f32,
     ) -> Result<Self::Tensor>;
+    /// `act(channel_layer_norm(x))`, forward only (a backward needs the norm's output). Backends
+    /// that can apply the activation while the normalised values are in cache override this to
+    /// save the second pass over the volume.
+    fn channel_layer_norm_act(
+        &self,
+        x: &Self::Tensor,
+        w: &Self::Tensor,
+        b: &Self::Tensor,
+        eps: f32,
+        act: Act,
+    ) -> Result<Self::Tensor> {
+        let y = self.channel_layer_norm(x, w, b, eps)?;
+        self.act(act, &y)
+    }
     fn channel_layer_norm_backward(
         &self,
         x: &Self::Tensor,

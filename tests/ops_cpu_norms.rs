@@ -129,6 +129,40 @@ fn channel_layer_norm_values_and_backward() {
     );
 }
 
+/// The CPU backend's `channel_layer_norm_act` (the activation on each channel right after it is
+/// normalised) gives bit for bit what `act(channel_layer_norm(..))` gives, threaded (16 × 8³ per
+/// batch item, two items) and inline (a small volume), and names itself in a shape error.
+#[test]
+fn channel_layer_norm_act_matches_separate_ops_bit_for_bit() {
+    use contactgen::backend::Act;
+    let cpu = CpuBackend;
+    for (seed, shape) in [(40, [2usize, 16, 8, 8, 8]), (43, [1, 3, 2, 3, 2])] {
+        let c = shape[1];
+        let x = cpu.scale(&rand_t(seed, &shape), 3.0).unwrap();
+        let w = rand_t(seed + 1, &[c]);
+        let b = rand_t(seed + 2, &[c]);
+        for act in [Act::Silu, Act::GeluErf] {
+            let y = cpu.channel_layer_norm(&x, &w, &b, 1e-6).unwrap();
+            let want = cpu.download(&cpu.act(act, &y).unwrap()).unwrap();
+            let got = cpu
+                .download(&cpu.channel_layer_norm_act(&x, &w, &b, 1e-6, act).unwrap())
+                .unwrap();
+            assert_eq!(got, want, "{act:?} {shape:?}");
+        }
+    }
+    let e = cpu
+        .channel_layer_norm_act(
+            &rand_t(1, &[1, 4, 2, 2, 2]),
+            &rand_t(2, &[3]),
+            &rand_t(3, &[4]),
+            1e-6,
+            Act::Silu,
+        )
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("channel_layer_norm_act"), "{e}");
+}
+
 #[test]
 fn head_l2_norm_values_and_backward() {
     let cpu = CpuBackend;

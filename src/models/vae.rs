@@ -81,6 +81,11 @@ impl<B: Backend> Norm<B> {
         )
     }
 
+    /// `SiLU(norm(x))`, forward only ([`Backend::channel_layer_norm_act`]).
+    fn silu(&self, be: &B, x: &B::Tensor) -> Result<B::Tensor> {
+        be.channel_layer_norm_act(x, &self.w, &self.b, CLN_EPS, Act::Silu)
+    }
+
     fn load(be: &B, ck: &Checkpoint, prefix: &str) -> Result<Self> {
         Ok(Norm {
             name: prefix.to_string(),
@@ -109,6 +114,16 @@ impl<B: Backend> ResBlock<B> {
 
     /// Forward; returns `(y, [a1, c1, a2])` when `keep` (a = CLN output, c = conv1 output).
     fn fwd(&self, be: &B, x: &B::Tensor, keep: bool) -> Result<(B::Tensor, Vec<B::Tensor>)> {
+        if !keep {
+            // forward only: SiLU fused into each norm (no normalised volume kept)
+            let s1 = self.norm1.silu(be, x)?;
+            let c1 = be.conv3d(Conv3dKind::K3P1, &s1, &self.conv1.w, Some(&self.conv1.b))?;
+            drop(s1);
+            let s2 = self.norm2.silu(be, &c1)?;
+            drop(c1);
+            let c2 = be.conv3d(Conv3dKind::K3P1, &s2, &self.conv2.w, Some(&self.conv2.b))?;
+            return Ok((be.add(&c2, x)?, vec![]));
+        }
         let a1 = be.channel_layer_norm(x, &self.norm1.w, &self.norm1.b, CLN_EPS)?;
         let c1 = be.conv3d(
             Conv3dKind::K3P1,
@@ -124,7 +139,7 @@ impl<B: Backend> ResBlock<B> {
             Some(&self.conv2.b),
         )?;
         let y = be.add(&c2, x)?;
-        Ok((y, if keep { vec![a1, c1, a2] } else { vec![] }))
+        Ok((y, vec![a1, c1, a2]))
     }
 
     fn bwd(
@@ -225,16 +240,20 @@ impl<B: Backend> ConvNet<B> {
         if keep {
             kept.push(h.clone());
         }
-        let a = be.channel_layer_norm(&h, &self.out_norm.w, &self.out_norm.b, CLN_EPS)?;
-        let y = be.conv3d(
-            Conv3dKind::K3P1,
-            &be.act(Act::Silu, &a)?,
-            &self.out_conv.w,
-            Some(&self.out_conv.b),
-        )?;
-        if keep {
-            kept.push(a);
+        let conv = |s: &B::Tensor| {
+            be.conv3d(
+                Conv3dKind::K3P1,
+                s,
+                &self.out_conv.w,
+                Some(&self.out_conv.b),
+            )
+        };
+        if !keep {
+            return Ok((conv(&self.out_norm.silu(be, &h)?)?, kept));
         }
+        let a = be.channel_layer_norm(&h, &self.out_norm.w, &self.out_norm.b, CLN_EPS)?;
+        let y = conv(&be.act(Act::Silu, &a)?)?;
+        kept.push(a);
         Ok((y, kept))
     }
 

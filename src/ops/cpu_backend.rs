@@ -649,6 +649,28 @@ impl Backend for CpuBackend {
         ))
     }
 
+    /// The activation runs on each channel's outputs right after they are normalised: the same
+    /// values as `act(channel_layer_norm(..))`, without the second pass.
+    fn channel_layer_norm_act(
+        &self,
+        x: &CpuTensor,
+        w: &CpuTensor,
+        b: &CpuTensor,
+        eps: f32,
+        act: Act,
+    ) -> Result<CpuTensor> {
+        let _op = OpTimer::start("channel_layer_norm_act");
+        let s = vol5("channel_layer_norm_act", "x", &x.shape)?;
+        want_shape("channel_layer_norm_act", "w", w, &[s[1]])?;
+        want_shape("channel_layer_norm_act", "b", b, &[s[1]])?;
+        let n = s[2] * s[3] * s[4];
+        let then = |y: &mut [f32]| elementwise::act_serial(act, y);
+        Ok(tensor(
+            x.shape.clone(),
+            norms::channel_layer_norm_then(&x.data, s[0], s[1], n, &w.data, &b.data, eps, then),
+        ))
+    }
+
     fn channel_layer_norm_backward(
         &self,
         x: &CpuTensor,

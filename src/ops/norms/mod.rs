@@ -217,6 +217,22 @@ pub fn channel_layer_norm(
     b: &[f32],
     eps: f32,
 ) -> Vec<f32> {
+    channel_layer_norm_then(x, bsz, c, n, w, b, eps, |_| {})
+}
+
+/// [`channel_layer_norm`], then `then` on each channel's `n` outputs as soon as they are
+/// written (while in cache; the CPU backend's `channel_layer_norm_act` passes the activation).
+#[allow(clippy::too_many_arguments)]
+pub fn channel_layer_norm_then(
+    x: &[f32],
+    bsz: usize,
+    c: usize,
+    n: usize,
+    w: &[f32],
+    b: &[f32],
+    eps: f32,
+    then: impl Fn(&mut [f32]) + Sync,
+) -> Vec<f32> {
     let mut y = vec![0f32; bsz * c * n];
     for bi in 0..bsz {
         let xb = &x[bi * c * n..(bi + 1) * c * n];
@@ -227,6 +243,7 @@ pub fn channel_layer_norm(
             for p in 0..n {
                 yc[p] = (xc[p] - mean[p]) * rstd[p] * w[ch] + b[ch];
             }
+            then(yc);
         });
     }
     y
