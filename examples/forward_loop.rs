@@ -3,7 +3,8 @@
 //! `ours SECONDS` after each: the Rust side of `benches/interleaved/run.sh`, which alternates it
 //! forward by forward with the upstream PyTorch class so that the host's drift hits both alike.
 //!
-//! `cargo run --release --example forward_loop -- dinov2|decoder`; prints `ready` once loaded.
+//! `cargo run --release --example forward_loop -- dinov2|decoder [BLOCKS]` (BLOCKS: DINOv2's
+//! depth, 24 by default); prints `ready` once loaded.
 use contactgen::flow::rng::Rng;
 use contactgen::models::dinov2::{Dinov2, Dinov2Config, Dinov2Weights};
 use contactgen::models::random::{vae_json, write_random_checkpoint};
@@ -19,7 +20,11 @@ fn main() -> contactgen::Result<()> {
     let be = CpuBackend;
     let forward: Box<dyn Fn() -> contactgen::Result<()>> = match which.as_str() {
         "dinov2" => {
-            let m = Dinov2::load_owned(&be, Dinov2Weights::random(Dinov2Config::vitl14_reg(), 6))?;
+            let mut cfg = Dinov2Config::vitl14_reg();
+            if let Some(n) = std::env::args().nth(2).and_then(|s| s.parse().ok()) {
+                cfg.depth = n;
+            }
+            let m = Dinov2::load_owned(&be, Dinov2Weights::random(cfg, 6))?;
             let img = Rng::new(7).normals(3 * 518 * 518);
             Box::new(move || be.download(&m.condition(&be, &img, 518)?).map(drop))
         }
@@ -43,9 +48,11 @@ fn main() -> contactgen::Result<()> {
     writeln!(out, "ready").ok();
     out.flush().ok();
     for line in std::io::stdin().lock().lines() {
-        if line.map_or(true, |l| l.trim() == "quit") {
+        let l = line.unwrap_or_default();
+        if l.trim() == "quit" {
             break;
         }
+
         let t = Instant::now();
         forward()?;
         writeln!(out, "ours {:.3}", t.elapsed().as_secs_f64()).ok();
