@@ -108,6 +108,30 @@ fn blc_with_bc(
     Ok((b, l, c))
 }
 
+/// `x·Wᵀ + b` on the CPU backend, timed as `op`, with `epi` fused into the GEMM
+/// ([`matmul::linear_then`]): the body of `linear`, `linear_act` and `linear_gated_residual`.
+fn fused_linear(
+    op: &'static str,
+    x: &CpuTensor,
+    w: &CpuTensor,
+    b: Option<&CpuTensor>,
+    epi: Option<super::matmul::gemm::Epilogue<'_>>,
+) -> Result<CpuTensor> {
+    let mut _op = OpTimer::start(op);
+    let (rows, inp, out, shape) = linear_dims(op, x, w, b)?;
+    _op.flops(2.0 * (rows * inp * out) as f64);
+    let y = matmul::linear_then(
+        &x.data,
+        rows,
+        inp,
+        &w.data,
+        out,
+        b.map(|b| &b.data[..]),
+        epi,
+    );
+    Ok(tensor(shape, y))
+}
+
 /// `(rows, in, out, output shape)` of `x [.., in]·w [out, in]ᵀ (+ b [out])`, or an error naming
 /// the op and the three shapes.
 fn linear_dims(
@@ -454,11 +478,7 @@ impl Backend for CpuBackend {
 
     // ---- matmul ----
     fn linear(&self, x: &CpuTensor, w: &CpuTensor, b: Option<&CpuTensor>) -> Result<CpuTensor> {
-        let mut _op = OpTimer::start("linear");
-        let (rows, inp, out, shape) = linear_dims("linear", x, w, b)?;
-        _op.flops(2.0 * (rows * inp * out) as f64);
-        let y = matmul::linear(&x.data, rows, inp, &w.data, out, b.map(|b| &b.data[..]));
-        Ok(tensor(shape, y))
+        fused_linear("linear", x, w, b, None)
     }
 
     /// The activation runs as the GEMM's epilogue, on each finished piece of the output while
@@ -470,20 +490,8 @@ impl Backend for CpuBackend {
         b: Option<&CpuTensor>,
         act: Act,
     ) -> Result<CpuTensor> {
-        let mut _op = OpTimer::start("linear_act");
-        let (rows, inp, out, shape) = linear_dims("linear_act", x, w, b)?;
-        _op.flops(2.0 * (rows * inp * out) as f64);
         let epi = |_: usize, _: usize, seg: &mut [f32]| elementwise::act_serial(act, seg);
-        let y = matmul::linear_then(
-            &x.data,
-            rows,
-            inp,
-            &w.data,
-            out,
-            b.map(|b| &b.data[..]),
-            Some(&epi),
-        );
-        Ok(tensor(shape, y))
+        fused_linear("linear_act", x, w, b, Some(&epi))
     }
 
     /// The residual runs as the GEMM's epilogue (`y = x + gate ⊙ y` on each finished piece):
@@ -497,19 +505,18 @@ impl Backend for CpuBackend {
         w: &CpuTensor,
         b: Option<&CpuTensor>,
     ) -> Result<CpuTensor> {
-        let mut _op = OpTimer::start("linear_gated_residual");
-        let (rows, inp, out, shape) = linear_dims("linear_gated_residual", h, w, b)?;
-        let (bsz, l, c) = blc_with_bc("linear_gated_residual", x, &[("gate", gate)])?;
+        let op = "linear_gated_residual";
+        let (rows, _, out, shape) = linear_dims(op, h, w, b)?;
+        let (bsz, l, c) = blc_with_bc(op, x, &[("gate", gate)])?;
         if shape != x.shape || bsz * l != rows || c != out {
             return Err(Error::shape(
-                "linear_gated_residual",
+                op,
                 format!(
                     "the linear's output {shape:?} (h {:?}, w {:?}) must have x's shape {:?}",
                     h.shape, w.shape, x.shape
                 ),
             ));
         }
-        _op.flops(2.0 * (rows * inp * out) as f64);
         let (xr, g) = (&x.data[..], &gate.data[..]);
         let epi = |r: usize, o0: usize, seg: &mut [f32]| {
             let xs = &xr[r * out + o0..][..seg.len()];
@@ -518,16 +525,7 @@ impl Backend for CpuBackend {
                 *y = xv + gv * *y;
             }
         };
-        let y = matmul::linear_then(
-            &h.data,
-            rows,
-            inp,
-            &w.data,
-            out,
-            b.map(|b| &b.data[..]),
-            Some(&epi),
-        );
-        Ok(tensor(shape, y))
+        fused_linear(op, h, w, b, Some(&epi))
     }
 
     fn linear_backward(&self, dy: &CpuTensor, w: &CpuTensor) -> Result<CpuTensor> {
