@@ -3,7 +3,7 @@
 //! does), counting `4·L²·d` FLOP per head (the two products).
 //!
 //! `cargo run --release --example attention_rate [-- REPEATS]` prints the fastest of REPEATS
-//! calls (default 10). A scratch measure for tuning the attention (`docs/cpu-backend.md`);
+//! calls (default 10). `L`, `HEADS`, `D` override the shape (e.g. the small trained models'). A scratch measure for tuning the attention (`docs/cpu-backend.md`);
 //! torch's sdpa on the same shape is timed by the snippet in that file.
 use contactgen::ops::attention::{attention_strided, AttnDims};
 use std::time::Instant;
@@ -14,7 +14,8 @@ fn main() {
         .and_then(|s| s.parse().ok())
         .unwrap_or(10)
         .max(1);
-    let (l, heads, d) = (1374, 16, 64);
+    let env = |k: &str, v: usize| std::env::var(k).ok().and_then(|s| s.parse().ok()).unwrap_or(v);
+    let (l, heads, d) = (env("L", 1374), env("HEADS", 16), env("D", 64));
     let c = heads * d;
     let qkv: Vec<f32> = (0..l * 3 * c)
         .map(|i| ((i * 7 % 13) as f32 - 6.0) * 0.05)
