@@ -14,7 +14,12 @@ fn main() {
         .and_then(|s| s.parse().ok())
         .unwrap_or(10)
         .max(1);
-    let env = |k: &str, v: usize| std::env::var(k).ok().and_then(|s| s.parse().ok()).unwrap_or(v);
+    let env = |k: &str, v: usize| {
+        std::env::var(k)
+            .ok()
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(v)
+    };
     let (l, heads, d) = (env("L", 1374), env("HEADS", 16), env("D", 64));
     let c = heads * d;
     let qkv: Vec<f32> = (0..l * 3 * c)

@@ -184,6 +184,29 @@ fn fused_linear_epilogues_match_separate_ops_bit_for_bit() {
     }
 }
 
+/// `matmul::transpose` element by element, on the threaded path (blocks of 32 output rows over
+/// the pool, ragged in both dimensions) and inline (small), and empty shapes.
+#[test]
+fn transpose_every_element_threaded_and_ragged() {
+    for (r, c) in [
+        (301usize, 403usize),
+        (5496, 70),
+        (3, 5),
+        (1, 33),
+        (0, 4),
+        (4, 0),
+    ] {
+        let a = rand_vec(50, r * c);
+        let t = matmul::transpose(&a, r, c);
+        assert_eq!(t.len(), r * c);
+        for i in 0..r {
+            for j in 0..c {
+                assert_eq!(t[j * r + i], a[i * c + j], "{r}x{c} at ({i}, {j})");
+            }
+        }
+    }
+}
+
 #[test]
 fn linear_backward_matches_finite_differences() {
     let (rows, inp, out) = (7, 13, 5);

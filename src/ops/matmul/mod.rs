@@ -86,19 +86,26 @@ pub fn linear_backward_weight(
     (dw, db)
 }
 
-/// `a [r, c]` → `aᵀ [c, r]` (blocked copy).
+/// `a [r, c]` → `aᵀ [c, r]` (blocked copy), split over the CPU backend's thread pool by blocks
+/// of output rows (a's columns).
 pub fn transpose(a: &[f32], r: usize, c: usize) -> Vec<f32> {
     let mut t = vec![0f32; r * c];
     const BS: usize = 32;
-    for i0 in (0..r).step_by(BS) {
-        for j0 in (0..c).step_by(BS) {
+    if r == 0 || c == 0 {
+        return t;
+    }
+    super::par_chunks_mut(&mut t, BS * r, r * c * 2, |jb, tb| {
+        let j0 = jb * BS;
+        let nj = tb.len() / r;
+        for i0 in (0..r).step_by(BS) {
             for i in i0..(i0 + BS).min(r) {
-                for j in j0..(j0 + BS).min(c) {
-                    t[j * r + i] = a[i * c + j];
+                let row = &a[i * c + j0..i * c + j0 + nj];
+                for (j, &v) in row.iter().enumerate() {
+                    tb[j * r + i] = v;
                 }
             }
         }
-    }
+    });
     t
 }
 
