@@ -207,6 +207,23 @@ fn transpose_every_element_threaded_and_ragged() {
     }
 }
 
+/// The column chunks a GEMM job walks: whole chunks then a ragged one, and with the AVX-512 /
+/// portable paths' unbounded chunk (`usize::MAX`) one range however far along the job's panels
+/// start. (That case once computed `p0 + usize::MAX`, which wraps in release builds to an empty
+/// range, so a column-split job that did not start at panel 0 left its part of C unwritten on
+/// every CPU without AVX2-only dispatch; this host's AVX2 path never took it.)
+#[test]
+fn gemm_column_chunks_cover_each_jobs_panels_once() {
+    use matmul::gemm::column_chunks;
+    let got: Vec<_> = column_chunks(8..45, 16).collect();
+    assert_eq!(got, vec![8..24, 24..40, 40..45]);
+    for start in [0, 1, 8, 62] {
+        let got: Vec<_> = column_chunks(start..63, usize::MAX).collect();
+        assert_eq!(got, vec![start..63], "from panel {start}");
+    }
+    assert_eq!(column_chunks(5..5, 16).count(), 0);
+}
+
 #[test]
 fn linear_backward_matches_finite_differences() {
     let (rows, inp, out) = (7, 13, 5);

@@ -432,8 +432,7 @@ pub fn gemm_init_then(
         // other job's, within the `clen` elements of C.
         let c = unsafe { std::slice::from_raw_parts_mut(cp.get(), clen) };
         // column chunks outermost: the job's C rows × chunk stay in cache over all K-blocks
-        for p0 in pans.clone().step_by(chunk) {
-            let cols = p0..(p0 + chunk).min(pans.end);
+        for cols in column_chunks(pans.clone(), chunk) {
             init.apply(
                 c,
                 ldc,
@@ -467,6 +466,18 @@ pub fn gemm_init_then(
     if slot.len() < store.len() {
         *slot = store;
     }
+}
+
+/// `pans` cut into consecutive ranges of at most `chunk` panels (`chunk` = `usize::MAX`: the
+/// whole range at once, wherever it starts). [`gemm`]'s jobs walk their panels in these.
+pub fn column_chunks(
+    pans: std::ops::Range<usize>,
+    chunk: usize,
+) -> impl Iterator<Item = std::ops::Range<usize>> {
+    let chunk = chunk.max(1);
+    let end = pans.end;
+    pans.step_by(chunk)
+        .map(move |p0| p0..p0.saturating_add(chunk).min(end))
 }
 
 /// Panels per column chunk of [`gemm`]'s jobs: on the AVX2 path [`DIRECT_PANELS`], so that a
