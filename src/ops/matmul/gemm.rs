@@ -468,6 +468,20 @@ pub fn gemm_init_then(
     }
 }
 
+static FORCE_PORTABLE: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// For tests: from now on every GEMM of this process takes the portable micro-kernel and the
+/// job layout of a CPU without AVX2 + FMA (whole-width column chunks, A packed), as an aarch64
+/// robot's CPU backend does, whatever this CPU has. Process-wide, so a test binary that sets
+/// it should hold only such tests.
+pub fn force_portable(on: bool) {
+    FORCE_PORTABLE.store(on, std::sync::atomic::Ordering::Relaxed);
+}
+
+fn portable_forced() -> bool {
+    FORCE_PORTABLE.load(std::sync::atomic::Ordering::Relaxed)
+}
+
 /// `pans` cut into consecutive ranges of at most `chunk` panels (`chunk` = `usize::MAX`: the
 /// whole range at once, wherever it starts). [`gemm`]'s jobs walk their panels in these.
 pub fn column_chunks(
@@ -486,7 +500,7 @@ pub fn column_chunks(
 fn column_chunk() -> usize {
     #[cfg(target_arch = "x86_64")]
     {
-        if !vmath::has_avx512f() && vmath::has_avx2_fma() {
+        if !portable_forced() && !vmath::has_avx512f() && vmath::has_avx2_fma() {
             return DIRECT_PANELS;
         }
     }
@@ -514,7 +528,7 @@ fn kernel(
     assert!(pans.end == 0 || b.data.len() >= (pans.end - 1) * b.panel_stride + kc * NR);
     assert!(m == 0 || c.len() >= (m - 1) * ldc + n.min(pans.end * NR));
     #[cfg(target_arch = "x86_64")]
-    {
+    if !portable_forced() {
         if vmath::has_avx512f() && vmath::has_avx2_fma() {
             // SAFETY: the CPU has AVX-512F, AVX2 and FMA; the bounds are asserted above.
             unsafe { kernel_avx512(m, pans, n, kc, a, rows, b, c, ldc) };
