@@ -1,9 +1,10 @@
 //! The CPU backend's GEMM as a CPU without AVX2 + FMA runs it (an aarch64 robot's; forced with
 //! `gemm::force_portable`, process-wide, so this binary holds only these tests): the threaded
 //! job layouts (row jobs, and column-split jobs that start past panel 0), the fused epilogues
-//! and the attention's packed products against direct f64 forms. x86 CI otherwise never runs
-//! the portable kernel through the thread pool.
+//! and the attention's packed products against direct f64 forms, and whole models against the
+//! upstream fixtures. x86 CI otherwise never runs the portable kernel through the thread pool.
 
+mod common;
 mod ops_cpu_support;
 
 use contactgen::backend::Act;
@@ -99,4 +100,54 @@ fn portable_gemm_paths_and_fusions_match_direct_forms() {
     }
     let e = max_err(&got, &want);
     assert!(e < 1e-5, "attention: error {e:e}");
+}
+
+fn read(path: &std::path::Path) -> Vec<contactgen::models::Named> {
+    use contactgen::weights::safetensors::SafeTensors;
+    let st = SafeTensors::open(path).unwrap();
+    let names: Vec<String> = st.names().map(|s| s.to_string()).collect();
+    names
+        .into_iter()
+        .map(|n| contactgen::models::Named {
+            shape: st.tensor(&n).unwrap().shape.to_vec(),
+            data: st.tensor(&n).unwrap().to_f32(),
+            name: n,
+        })
+        .collect()
+}
+
+/// The tiny Amodal3R flow (its velocity and the gradient w.r.t. x) and the tiny decoder
+/// against the upstream PyTorch fixtures, on the portable path, at models_upstream.rs's
+/// tolerances (1e-4 normalised for values, 1e-3 for gradients).
+#[test]
+fn portable_path_matches_upstream_models() {
+    use contactgen::models::{run_forward, Taps};
+    use contactgen::weights::Checkpoint;
+    gemm::force_portable(true);
+    for (model, case) in [
+        ("tiny_amodal_flow", "tiny_amodal_flow_v"),
+        ("tiny_dec", "tiny_dec"),
+    ] {
+        let ck = Checkpoint::open(&common::fixture(model)).unwrap();
+        let inputs = read(&common::fixture(&format!("{case}.in.safetensors")));
+        let expected = read(&common::fixture(&format!("{case}.expected.safetensors")));
+        let out = run_forward(&CpuBackend, &ck, &inputs, &Taps::None).unwrap();
+        let mut checked = 0;
+        for e in expected.iter().filter(|e| !e.name.starts_with("info.")) {
+            let got = out.iter().find(|o| o.name == e.name).unwrap();
+            let tol = if e.name.starts_with("grad.") {
+                1e-3
+            } else {
+                1e-4
+            };
+            common::assert_close(
+                &format!("{case} portable {}", e.name),
+                &got.data,
+                &e.data,
+                tol,
+            );
+            checked += 1;
+        }
+        assert!(checked >= 2, "{case}: compared only {checked} tensors");
+    }
 }
