@@ -5,56 +5,9 @@
 
 mod common;
 
-use common::{assert_close, fixture};
-use contactgen::models::{run_forward, Named, Taps};
+use common::{assert_close, check_case, fixture, read};
+use contactgen::models::Taps;
 use contactgen::ops::CpuBackend;
-use contactgen::weights::safetensors::SafeTensors;
-use contactgen::weights::Checkpoint;
-use contactgen::Backend;
-
-fn read(path: &std::path::Path) -> Vec<Named> {
-    let st = SafeTensors::open(path).unwrap();
-    let names: Vec<String> = st.names().map(|s| s.to_string()).collect();
-    names
-        .into_iter()
-        .map(|n| {
-            let v = st.tensor(&n).unwrap();
-            Named {
-                shape: v.shape.to_vec(),
-                data: v.to_f32(),
-                name: n,
-            }
-        })
-        .collect()
-}
-
-fn check_case<B: Backend>(be: &B, model: &str, case: &str, taps: Taps, tol: f32, gtol: f32) {
-    let ck = Checkpoint::open(&fixture(model)).unwrap();
-    let inputs = read(&fixture(&format!("{case}.in.safetensors")));
-    let expected = read(&fixture(&format!("{case}.expected.safetensors")));
-    let out = run_forward(be, &ck, &inputs, &taps).unwrap();
-    let mut checked = 0;
-    for e in expected.iter().filter(|e| !e.name.starts_with("info.")) {
-        let got = out
-            .iter()
-            .find(|o| o.name == e.name)
-            .unwrap_or_else(|| panic!("{case}: output {} missing", e.name));
-        assert_eq!(got.shape, e.shape, "{case}: {} shape", e.name);
-        let t = if e.name.starts_with("grad.") {
-            gtol
-        } else {
-            tol
-        };
-        assert_close(
-            &format!("{case} [{}] {}", be.name(), e.name),
-            &got.data,
-            &e.data,
-            t,
-        );
-        checked += 1;
-    }
-    assert!(checked >= 2, "{case}: compared only {checked} tensors");
-}
 
 #[test]
 fn cpu_tiny_flow_taps_and_grad() {

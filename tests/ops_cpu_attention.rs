@@ -11,56 +11,6 @@ use contactgen::{Backend, Error};
 use ops_cpu_support::*;
 
 /// Dense f64 attention for reference.
-fn naive(
-    q: &[f32],
-    k: &[f32],
-    v: &[f32],
-    dm: AttnDims,
-    bias: Option<&[f32]>,
-    scale: f32,
-) -> Vec<f32> {
-    let AttnDims {
-        b,
-        lq,
-        lk,
-        heads,
-        d,
-    } = dm;
-    let c = heads * d;
-    let mut y = vec![0f32; b * lq * c];
-    for bi in 0..b {
-        for h in 0..heads {
-            for i in 0..lq {
-                let mut s: Vec<f64> = (0..lk)
-                    .map(|j| {
-                        let mut t = 0f64;
-                        for e in 0..d {
-                            t += q[(bi * lq + i) * c + h * d + e] as f64
-                                * k[(bi * lk + j) * c + h * d + e] as f64;
-                        }
-                        t * scale as f64 + bias.map_or(0.0, |bs| bs[bi * lk + j] as f64)
-                    })
-                    .collect();
-                let m = s.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
-                let z: f64 = s
-                    .iter_mut()
-                    .map(|x| {
-                        *x = (*x - m).exp();
-                        *x
-                    })
-                    .sum();
-                for e in 0..d {
-                    let o: f64 = (0..lk)
-                        .map(|j| s[j] / z * v[(bi * lk + j) * c + h * d + e] as f64)
-                        .sum();
-                    y[(bi * lq + i) * c + h * d + e] = o as f32;
-                }
-            }
-        }
-    }
-    y
-}
-
 #[test]
 fn attention_matches_naive_and_backward_matches_fd() {
     let cpu = CpuBackend;
@@ -80,7 +30,7 @@ fn attention_matches_naive_and_backward_matches_fd() {
     let bias = up(&[2, 11], &bias_v);
     for bopt in [None, Some(&bias)] {
         let y = cpu.attention(&q, &k, &v, 5, bopt, scale).unwrap();
-        let want = naive(
+        let want = naive_attention(
             &q.data,
             &k.data,
             &v.data,
@@ -135,7 +85,7 @@ fn attention_threaded_long_sequence_matches_naive() {
     let k = rand_vec(11, 300 * 32);
     let v = rand_vec(12, 300 * 32);
     let y = attention::attention(&q, &k, &v, dm, None, 0.25);
-    let want = naive(&q, &k, &v, dm, None, 0.25);
+    let want = naive_attention(&q, &k, &v, dm, None, 0.25);
     let e = y
         .iter()
         .zip(&want)
@@ -166,7 +116,7 @@ fn fused_qkv_attention_reads_the_three_in_place() {
         heads,
         d,
     };
-    let dense = naive(&q.data, &k.data, &v.data, dm, None, 0.3);
+    let dense = naive_attention(&q.data, &k.data, &v.data, dm, None, 0.3);
     let e = y
         .data
         .iter()
@@ -285,7 +235,7 @@ fn flash_tiles_across_block_edges_match_dense() {
     }
     for bopt in [None, Some(&bias[..])] {
         let y = attention::attention(&q, &k, &v, dm, bopt, 0.3);
-        let want = naive(&q, &k, &v, dm, bopt, 0.3);
+        let want = naive_attention(&q, &k, &v, dm, bopt, 0.3);
         let e = y
             .iter()
             .zip(&want)

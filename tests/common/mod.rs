@@ -70,3 +70,58 @@ pub fn write_tiny_dinov2(dir: &std::path::Path, seed: u64) {
         .save_hub(&dir.join("dinov2_vitl14_reg"))
         .unwrap();
 }
+
+/// Every tensor of a safetensors file as a [`contactgen::models::Named`] (f32).
+pub fn read(path: &std::path::Path) -> Vec<contactgen::models::Named> {
+    let st = contactgen::weights::safetensors::SafeTensors::open(path).unwrap();
+    let names: Vec<String> = st.names().map(|s| s.to_string()).collect();
+    names
+        .into_iter()
+        .map(|n| {
+            let v = st.tensor(&n).unwrap();
+            contactgen::models::Named {
+                shape: v.shape.to_vec(),
+                data: v.to_f32(),
+                name: n,
+            }
+        })
+        .collect()
+}
+
+/// Upstream parity of one fixture case: `run_forward` of the checkpoint `model` on
+/// `<case>.in.safetensors` against every tensor of `<case>.expected.safetensors` (but `info.*`),
+/// within normalised error `tol` (`gtol` for `grad.*`); at least two tensors compared.
+pub fn check_case<B: contactgen::Backend>(
+    be: &B,
+    model: &str,
+    case: &str,
+    taps: contactgen::models::Taps,
+    tol: f32,
+    gtol: f32,
+) {
+    let ck = contactgen::weights::Checkpoint::open(&fixture(model)).unwrap();
+    let inputs = read(&fixture(&format!("{case}.in.safetensors")));
+    let expected = read(&fixture(&format!("{case}.expected.safetensors")));
+    let out = contactgen::models::run_forward(be, &ck, &inputs, &taps).unwrap();
+    let mut checked = 0;
+    for e in expected.iter().filter(|e| !e.name.starts_with("info.")) {
+        let got = out
+            .iter()
+            .find(|o| o.name == e.name)
+            .unwrap_or_else(|| panic!("{case}: output {} missing", e.name));
+        assert_eq!(got.shape, e.shape, "{case}: {} shape", e.name);
+        let t = if e.name.starts_with("grad.") {
+            gtol
+        } else {
+            tol
+        };
+        assert_close(
+            &format!("{case} [{}] {}", be.name(), e.name),
+            &got.data,
+            &e.data,
+            t,
+        );
+        checked += 1;
+    }
+    assert!(checked >= 2, "{case}: compared only {checked} tensors");
+}

@@ -1,6 +1,7 @@
 //! Helpers for the `ops_cpu_*` tests: a seeded RNG and central finite-difference checks.
 #![allow(dead_code)]
 
+use contactgen::ops::attention::AttnDims;
 use contactgen::ops::{CpuBackend, CpuTensor};
 use contactgen::Backend;
 
@@ -90,4 +91,88 @@ pub fn check_grad(
         at.2
     );
     worst
+}
+
+/// `x·Wᵀ + b` in f64 (`x [rows, inp]`, `w [out, inp]`).
+pub fn naive_linear(
+    x: &[f32],
+    rows: usize,
+    inp: usize,
+    w: &[f32],
+    out: usize,
+    b: Option<&[f32]>,
+) -> Vec<f32> {
+    let mut y = vec![0f32; rows * out];
+    for r in 0..rows {
+        for o in 0..out {
+            let mut s = b.map_or(0.0, |b| b[o] as f64);
+            for i in 0..inp {
+                s += x[r * inp + i] as f64 * w[o * inp + i] as f64;
+            }
+            y[r * out + o] = s as f32;
+        }
+    }
+    y
+}
+
+/// Largest absolute difference over the largest magnitude of `b`.
+pub fn max_rel(a: &[f32], b: &[f32]) -> f32 {
+    let scale = b.iter().fold(1e-30f32, |m, v| m.max(v.abs()));
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
+        / scale
+}
+
+/// Softmax attention in f64, the direct form: `q [b, lq, heads·d]`, `k`, `v [b, lk, heads·d]`,
+/// `bias [b, lk]` → `[b, lq, heads·d]`.
+pub fn naive_attention(
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    dm: AttnDims,
+    bias: Option<&[f32]>,
+    scale: f32,
+) -> Vec<f32> {
+    let AttnDims {
+        b,
+        lq,
+        lk,
+        heads,
+        d,
+    } = dm;
+    let c = heads * d;
+    let mut y = vec![0f32; b * lq * c];
+    for bi in 0..b {
+        for h in 0..heads {
+            for i in 0..lq {
+                let mut s: Vec<f64> = (0..lk)
+                    .map(|j| {
+                        let mut t = 0f64;
+                        for e in 0..d {
+                            t += q[(bi * lq + i) * c + h * d + e] as f64
+                                * k[(bi * lk + j) * c + h * d + e] as f64;
+                        }
+                        t * scale as f64 + bias.map_or(0.0, |bs| bs[bi * lk + j] as f64)
+                    })
+                    .collect();
+                let m = s.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                let z: f64 = s
+                    .iter_mut()
+                    .map(|x| {
+                        *x = (*x - m).exp();
+                        *x
+                    })
+                    .sum();
+                for e in 0..d {
+                    let o: f64 = (0..lk)
+                        .map(|j| s[j] / z * v[(bi * lk + j) * c + h * d + e] as f64)
+                        .sum();
+                    y[(bi * lq + i) * c + h * d + e] = o as f32;
+                }
+            }
+        }
+    }
+    y
 }
