@@ -9,36 +9,6 @@ use contactgen::ops::{matmul, CpuBackend};
 use contactgen::{Backend, Error, HostData};
 use ops_cpu_support::*;
 
-fn naive_linear(
-    x: &[f32],
-    rows: usize,
-    inp: usize,
-    w: &[f32],
-    out: usize,
-    b: Option<&[f32]>,
-) -> Vec<f32> {
-    let mut y = vec![0f32; rows * out];
-    for r in 0..rows {
-        for o in 0..out {
-            let mut s = b.map_or(0.0, |b| b[o] as f64);
-            for i in 0..inp {
-                s += x[r * inp + i] as f64 * w[o * inp + i] as f64;
-            }
-            y[r * out + o] = s as f32;
-        }
-    }
-    y
-}
-
-fn max_rel(a: &[f32], b: &[f32]) -> f32 {
-    let scale = b.iter().fold(1e-30f32, |m, v| m.max(v.abs()));
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f32::max)
-        / scale
-}
-
 #[test]
 fn linear_matches_naive_on_awkward_sizes() {
     // sizes straddling the 4×16 register tile and the 256-deep K block
@@ -209,9 +179,9 @@ fn transpose_every_element_threaded_and_ragged() {
 
 /// The column chunks a GEMM job walks: whole chunks then a ragged one, and with the AVX-512 /
 /// portable paths' unbounded chunk (`usize::MAX`) one range however far along the job's panels
-/// start. (That case once computed `p0 + usize::MAX`, which wraps in release builds to an empty
-/// range, so a column-split job that did not start at panel 0 left its part of C unwritten on
-/// every CPU without AVX2-only dispatch; this host's AVX2 path never took it.)
+/// start. (That case once computed `p0 + usize::MAX`, which wraps in release builds to a
+/// reversed range: a column-split job that did not start at panel 0 panicked, or skipped its
+/// columns when accumulating, on every CPU but the AVX2-only ones, whose chunks are 16 panels.)
 #[test]
 fn gemm_column_chunks_cover_each_jobs_panels_once() {
     use matmul::gemm::column_chunks;

@@ -506,9 +506,9 @@ impl Backend for CpuBackend {
         b: Option<&CpuTensor>,
     ) -> Result<CpuTensor> {
         let op = "linear_gated_residual";
-        let (rows, _, out, shape) = linear_dims(op, h, w, b)?;
-        let (bsz, l, c) = blc_with_bc(op, x, &[("gate", gate)])?;
-        if shape != x.shape || bsz * l != rows || c != out {
+        let (_, _, out, shape) = linear_dims(op, h, w, b)?;
+        let (_, l, _) = blc_with_bc(op, x, &[("gate", gate)])?;
+        if shape != x.shape {
             return Err(Error::shape(
                 op,
                 format!(

@@ -137,7 +137,7 @@ pub fn act_serial(act: Act, c: &mut [f32]) {
     }
 }
 
-/// Elements per block of the GELU tail check in [`act_inplace`].
+/// Elements per block of the GELU tail check in [`act_serial`].
 const TAIL_BLOCK: usize = 256;
 
 /// Elements per parallel chunk of the elementwise ops.

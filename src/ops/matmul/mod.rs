@@ -94,15 +94,13 @@ pub fn transpose(a: &[f32], r: usize, c: usize) -> Vec<f32> {
     if r == 0 || c == 0 {
         return t;
     }
+    // a job writes BS whole rows of t: a's BS columns j0.., read row by row
     super::par_chunks_mut(&mut t, BS * r, r * c * 2, |jb, tb| {
         let j0 = jb * BS;
         let nj = tb.len() / r;
-        for i0 in (0..r).step_by(BS) {
-            for i in i0..(i0 + BS).min(r) {
-                let row = &a[i * c + j0..i * c + j0 + nj];
-                for (j, &v) in row.iter().enumerate() {
-                    tb[j * r + i] = v;
-                }
+        for i in 0..r {
+            for (j, &v) in a[i * c + j0..i * c + j0 + nj].iter().enumerate() {
+                tb[j * r + i] = v;
             }
         }
     });
