@@ -5,6 +5,14 @@
 //!
 //! `cargo run --release --example forward_loop -- dinov2|decoder [BLOCKS]` (BLOCKS: DINOv2's
 //! depth, 24 by default); prints `ready` once loaded.
+//!
+//! Two op-level modes take DINOv2 ViT-L's forward apart, one "forward" being 24 blocks' worth,
+//! each block with its own tensors (so that every call finds its operands out of cache, as in
+//! the model):
+//! - `dinov2-linears`: the four linears as the model calls them, with their fused epilogues
+//!   (qkv `linear`; proj and fc2 `linear_gated_residual` with a layer scale; fc1 `linear_act`
+//!   GELU-erf) on 1374 tokens;
+//! - `dinov2-attention`: `attention_qkv` over a fused `[1374, 3072]` qkv, 16 heads of 64.
 use contactgen::flow::rng::Rng;
 use contactgen::models::dinov2::{Dinov2, Dinov2Config, Dinov2Weights};
 use contactgen::models::random::{vae_json, write_random_checkpoint};
@@ -28,6 +36,71 @@ fn main() -> contactgen::Result<()> {
             let img = Rng::new(7).normals(3 * 518 * 518);
             Box::new(move || be.download(&m.condition(&be, &img, 518)?).map(drop))
         }
+        "dinov2-linears" => {
+            let (m, d, h) = (1374usize, 1024usize, 4096usize);
+            let mut rng = Rng::new(11);
+            let mut w = |o: usize, i: usize| -> contactgen::Result<_> {
+                let s = 1.0 / (i as f32).sqrt();
+                let v: Vec<f32> = rng.normals(o * i).iter().map(|x| x * s).collect();
+                be.upload(&[o, i], &v)
+            };
+            let mut blocks = Vec::new();
+            for _ in 0..24 {
+                blocks.push((
+                    [w(3 * d, d)?, w(d, d)?, w(h, d)?, w(d, h)?],
+                    [
+                        be.upload(&[3 * d], &vec![0.01; 3 * d])?,
+                        be.upload(&[d], &vec![0.01; d])?,
+                        be.upload(&[h], &vec![0.01; h])?,
+                    ],
+                ));
+            }
+            let ls = be.upload(&[1, d], &vec![0.1; d])?;
+            let x = be.upload(&[1, m, d], &Rng::new(7).normals(m * d))?;
+            // ONLY=qkv|proj|fc1|fc2: that linear alone, plain (no epilogue), 24 times
+            if let Ok(only) = std::env::var("ONLY") {
+                let s = ["qkv", "proj", "fc1", "fc2"]
+                    .iter()
+                    .position(|&n| n == only)
+                    .expect("ONLY: qkv, proj, fc1 or fc2");
+                let input = if s == 3 {
+                    be.upload(&[1, m, h], &Rng::new(8).normals(m * h))?
+                } else {
+                    x
+                };
+                return run_loop(Box::new(move || {
+                    for (ws, bs) in &blocks {
+                        // the CPU backend runs eagerly: nothing to download
+                        drop(be.linear(&input, &ws[s], Some(&bs[[0, 1, 2, 1][s]]))?);
+                    }
+                    Ok(())
+                }));
+            }
+            Box::new(move || {
+                let mut x = be.linear(&x, &blocks[0].0[1], None)?;
+                for ([qkv, proj, fc1, fc2], [bq, bd, bh]) in &blocks {
+                    let q = be.linear(&x, qkv, Some(bq))?;
+                    drop(q);
+                    // the attention's output stands in as x itself
+                    x = be.linear_gated_residual(&x, &ls, &x, proj, Some(bd))?;
+                    let f = be.linear_act(&x, fc1, Some(bh), contactgen::backend::Act::GeluErf)?;
+                    x = be.linear_gated_residual(&x, &ls, &f, fc2, Some(bd))?;
+                }
+                be.download(&x).map(drop)
+            })
+        }
+        "dinov2-attention" => {
+            let n = 1374usize;
+            let qkvs = (0..24)
+                .map(|b| be.upload(&[1, n, 3072], &Rng::new(100 + b).normals(n * 3072)))
+                .collect::<contactgen::Result<Vec<_>>>()?;
+            Box::new(move || {
+                for qkv in &qkvs {
+                    be.download(&be.attention_qkv(qkv, 16, 0.125)?)?;
+                }
+                Ok(())
+            })
+        }
         "decoder" => {
             let path =
                 std::env::temp_dir().join(format!("forward_loop_dec_{}", std::process::id()));
@@ -40,10 +113,15 @@ fn main() -> contactgen::Result<()> {
             Box::new(move || be.download(&d.forward(&be, &z)?).map(drop))
         }
         _ => {
-            eprintln!("usage: forward_loop dinov2|decoder");
+            eprintln!("usage: forward_loop dinov2|decoder|dinov2-linears|dinov2-attention");
             std::process::exit(2);
         }
     };
+    run_loop(forward)
+}
+
+/// `ready`, then one timed `forward` per stdin line until `quit`, printing `ours SECONDS`.
+fn run_loop(forward: Box<dyn Fn() -> contactgen::Result<()>>) -> contactgen::Result<()> {
     let mut out = std::io::stdout();
     writeln!(out, "ready").ok();
     out.flush().ok();

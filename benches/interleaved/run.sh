@@ -5,13 +5,13 @@
 # which moves single calls by 10-20 % within minutes, hits both sides alike. Prints every pair
 # and their ratio, then the median ratio and the ratio of the two sides' fastest calls.
 #
-#   benches/interleaved/run.sh dinov2|decoder [ROUNDS]
+#   benches/interleaved/run.sh dinov2|decoder|dinov2-linears|dinov2-attention [ROUNDS]
 #
 # UPSTREAM_BENCH_DIR: the folder of a set-up ../shared/tools/upstream-bench (its venv/); run
 # with nothing else on the machine.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
-which=${1:?dinov2 or decoder}
+which=${1:?dinov2, decoder, dinov2-linears or dinov2-attention}
 rounds=${2:-8}
 ub=${UPSTREAM_BENCH_DIR:?the upstream-bench folder, with its venv}
 cargo build --release --example forward_loop >&2
