@@ -41,6 +41,9 @@ pub struct ImageOptions {
     pub crop: Option<CropParams>,
     /// Dilation kernel of the occluded mask (Amodal3R's `erode_kernel_size`, default 3).
     pub kernel_size: usize,
+    /// The model's `"occluder_fill"` ([`AmodalParams::occluder_fill`]; `None` for every released
+    /// model).
+    pub occluder_fill: Option<[u8; 3]>,
 }
 
 /// Host-side preprocessed inputs, ready for DINOv2.
@@ -130,6 +133,7 @@ pub fn prepare_image_inputs(o: &ImageOptions, amodal: bool) -> Result<ImageInput
     if amodal {
         let params = AmodalParams {
             kernel_size: o.kernel_size,
+            occluder_fill: o.occluder_fill,
         };
         let input = amodal::preprocess(&rgb, &gray, &params, o.crop.as_ref())?;
         if input.vis_ratio.iter().all(|&v| v == 0.0) {
@@ -148,6 +152,7 @@ pub fn prepare_image_inputs(o: &ImageOptions, amodal: bool) -> Result<ImageInput
             "image": o.image.display().to_string(),
             "input_size": [rgb.width, rgb.height],
             "kernel_size": o.kernel_size,
+            "occluder_fill": o.occluder_fill,
             "crop": crop,
             "visible_patches": input.vis_ratio.iter().filter(|&&v| v > 0.0).count(),
             "occluded_patches": input.occ_ratio.iter().filter(|&&v| v > 0.0).count(),

@@ -42,6 +42,10 @@ pub struct ModelDir {
     pub image_cond_model: Option<String>,
     /// The frame the model generates in (`"frame"` of pipeline.json's args).
     pub frame: GeneratorFrame,
+    /// `"occluder_fill"` of pipeline.json's args: the colour the Amodal3R preprocessing paints
+    /// occluded pixels (`None`, absent: black, as upstream;
+    /// [`crate::vision::amodal::AmodalParams::occluder_fill`]).
+    pub occluder_fill: Option<[u8; 3]>,
     /// Stage 2's checkpoints and settings, or why there are none.
     pub stage2: Stage2Files,
 }
@@ -88,6 +92,10 @@ impl ModelDir {
             .map(|s| s.to_string());
         let stage2 = Stage2Files::detect(dir, args, &pj)?;
         let frame = GeneratorFrame::from_args(args, &pj)?;
+        let occluder_fill = crate::vision::amodal::parse_occluder_fill(
+            args.get("occluder_fill"),
+            &format!("{}: \"occluder_fill\"", pj.display()),
+        )?;
         Ok(ModelDir {
             dir: dir.to_path_buf(),
             pipeline,
@@ -97,6 +105,7 @@ impl ModelDir {
             sampler,
             image_cond_model,
             frame,
+            occluder_fill,
             stage2,
         })
     }

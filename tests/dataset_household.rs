@@ -44,7 +44,10 @@ fn protocol_similarity(gt: &contactgen::geometry::Mesh, seed: u64) -> (Camera, S
     let input = preprocess(
         &rgb,
         &gray,
-        &AmodalParams { kernel_size: 3 },
+        &AmodalParams {
+            kernel_size: 3,
+            occluder_fill: None,
+        },
         Some(&CropParams::default()),
     )
     .unwrap();
@@ -296,4 +299,38 @@ fn view_frame_targets_project_onto_the_visible_patches() {
             s.source
         );
     }
+}
+
+/// `"data_occluder_fill"`: the same draw, with the occluded pixels of the network's picture
+/// painted the colour instead of black. Target, masks and ratios are unchanged; every fully
+/// occluded patch is the colour in the filled picture and black in the plain one.
+#[test]
+fn occluder_fill_changes_only_the_occluded_pixels_of_the_picture() {
+    let grey = [128u8, 128, 128];
+    let plain = HouseholdConfig::default();
+    let filled = HouseholdConfig {
+        occluder_fill: Some(grey),
+        ..plain.clone()
+    };
+    let mut full_patches = 0;
+    for seed in 0..3u64 {
+        let a = household_sample(&mut Rng::new(seed), &plain, &[], &Renderer::Cpu).unwrap();
+        let b = household_sample(&mut Rng::new(seed), &filled, &[], &Renderer::Cpu).unwrap();
+        assert_eq!(a.occupancy, b.occupancy);
+        assert_eq!(a.input.vis_ratio, b.input.vis_ratio);
+        assert_eq!(a.input.occ_ratio, b.input.occ_ratio);
+        let (ia, ib) = (&a.input.image, &b.input.image);
+        for (p, &r) in b.input.occ_ratio.iter().enumerate() {
+            if r < 1.0 {
+                continue;
+            }
+            full_patches += 1;
+            // the patch's centre pixel in the 518² picture
+            let (y, x) = ((p / 37) * 14 + 7, (p % 37) * 14 + 7);
+            let i = (y * ia.width + x) * 3;
+            assert_eq!(&ia.data[i..i + 3], &[0, 0, 0], "seed {seed} patch {p}");
+            assert_eq!(&ib.data[i..i + 3], &grey, "seed {seed} patch {p}");
+        }
+    }
+    assert!(full_patches > 0, "no fully occluded patch in the draws");
 }

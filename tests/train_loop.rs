@@ -388,6 +388,23 @@ fn train_cli_writes_loadable_checkpoints() {
         .expect("a bad frame is refused")
         .to_string();
     assert!(e.contains("pipeline.json") && e.contains("sideways"), "{e}");
+    // no "data_occluder_fill": occluded pixels black, as upstream; "occluder_fill" is read
+    // back and a bad one is refused naming the file
+    assert_eq!(md.occluder_fill, None);
+    p["args"]["frame"] = json!("view");
+    p["args"]["occluder_fill"] = json!([128, 128, 128]);
+    std::fs::write(&pj, p.to_string()).unwrap();
+    assert_eq!(ModelDir::open(&fo).unwrap().occluder_fill, Some([128; 3]));
+    p["args"]["occluder_fill"] = json!([128, 300, 128]);
+    std::fs::write(&pj, p.to_string()).unwrap();
+    let e = ModelDir::open(&fo)
+        .err()
+        .expect("a bad occluder_fill is refused")
+        .to_string();
+    assert!(
+        e.contains("pipeline.json") && e.contains("occluder_fill") && e.contains("300"),
+        "{e}"
+    );
     std::fs::write(&pj, orig).unwrap();
     let w = contactgen::models::dinov2::Dinov2Weights::open(&fo.join("image_encoder.safetensors"))
         .unwrap();
@@ -818,7 +835,7 @@ fn ship_keeps_the_tuned_sampler_and_guidance_settings() {
     };
     put(
         flow.join("pipeline.json"),
-        &pipeline(7.5, "view", json!({})),
+        &pipeline(7.5, "view", json!({"occluder_fill": [128, 128, 128]})),
     );
     let guidance = json!({"fine_radius": 5, "lambda": {"feature": [300.0, 300.0, 300.0]}});
     put(
@@ -854,8 +871,9 @@ fn ship_keeps_the_tuned_sampler_and_guidance_settings() {
     let params = &p["args"]["sparse_structure_sampler"]["params"];
     assert_eq!(params["cfg_strength"], 1.0, "{p}");
     assert_eq!(p["args"]["contact_guidance"], guidance, "{p}");
-    // everything else is the flow run's: its frame
+    // everything else is the flow run's: its frame and the colour of its occluded pixels
     assert_eq!(p["args"]["frame"], "view", "{p}");
+    assert_eq!(p["args"]["occluder_fill"], json!([128, 128, 128]), "{p}");
 }
 
 #[test]

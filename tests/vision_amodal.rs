@@ -251,3 +251,70 @@ fn rgba_input_is_processed_like_upstream() {
     );
     assert!(same > a.image.data.len() / 2, "{same} equal");
 }
+
+/// `occluder_fill` (the embedded default's `"occluder_fill"`, not upstream): the occluded
+/// pixels take the colour, the background stays black, the visible pixels and every mask and
+/// ratio are those of upstream's blacked-out form, for RGB and RGBA input.
+#[test]
+fn occluder_fill_paints_only_the_occluded_pixels() {
+    // 3 bands of 60 columns: occluded (0), visible (188), background (255); the image is red
+    let (w, h) = (180usize, 60usize);
+    let mask: Vec<u8> = (0..w * h)
+        .map(|i| match (i % w) / 60 {
+            0 => amodal::MASK_OCCLUDED,
+            1 => amodal::MASK_VISIBLE,
+            _ => amodal::MASK_BACKGROUND,
+        })
+        .collect();
+    let mask = image_io::Image8::from_vec(w, h, 1, mask).unwrap();
+    for channels in [3usize, 4] {
+        let mut px = vec![200u8, 30, 40, 255];
+        px.truncate(channels);
+        let rgb = image_io::Image8::from_vec(w, h, channels, px.repeat(w * h)).unwrap();
+        let black =
+            amodal::preprocess(&rgb, &mask, &amodal::AmodalParams::default(), None).unwrap();
+        let grey = [128u8, 127, 126];
+        let params = amodal::AmodalParams {
+            occluder_fill: Some(grey),
+            ..Default::default()
+        };
+        let filled = amodal::preprocess(&rgb, &mask, &params, None).unwrap();
+        assert_eq!(filled.vis_ratio, black.vis_ratio);
+        assert_eq!(filled.occ_ratio, black.occ_ratio);
+        assert_eq!(filled.masks, black.masks);
+        // sample the 518² output at each band's middle row and column
+        let at = |img: &image_io::Image8, col: usize| {
+            let (x, y) = (col * 518 / w, 518 / 2);
+            let i = (y * img.width + x) * img.channels;
+            img.data[i..i + 3].to_vec()
+        };
+        assert_eq!(at(&black.image, 30), vec![0, 0, 0], "{channels} channels");
+        assert_eq!(at(&filled.image, 30), grey.to_vec(), "{channels} channels");
+        assert_eq!(at(&filled.image, 90), vec![200, 30, 40]);
+        assert_eq!(at(&black.image, 90), vec![200, 30, 40]);
+        assert_eq!(at(&filled.image, 150), vec![0, 0, 0]);
+    }
+}
+
+#[test]
+fn occluder_fill_is_parsed_or_refused_naming_the_key() {
+    use serde_json::json;
+    let p = |v: serde_json::Value| {
+        amodal::parse_occluder_fill(Some(&v), "m/pipeline.json: \"occluder_fill\"")
+    };
+    assert_eq!(amodal::parse_occluder_fill(None, "x").unwrap(), None);
+    assert_eq!(p(json!([128, 0, 255])).unwrap(), Some([128, 0, 255]));
+    for bad in [
+        json!([1, 2]),
+        json!([256, 0, 0]),
+        json!([-1, 0, 0]),
+        json!([0.5, 0, 0]),
+        json!("grey"),
+    ] {
+        let e = p(bad.clone()).unwrap_err().to_string();
+        assert!(
+            e.contains("m/pipeline.json") && e.contains("occluder_fill") && e.contains("0..=255"),
+            "{bad}: {e}"
+        );
+    }
+}

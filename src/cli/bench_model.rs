@@ -445,6 +445,7 @@ fn bench_reconstruct<B: Backend>(
         },
         image_cond_model: None,
         frame: crate::pipeline::GeneratorFrame::Object,
+        occluder_fill: None,
         stage2: crate::stage2::Stage2Files::Absent("bench".to_string()),
     };
     let cond = amodal_random_cond(2);

@@ -269,6 +269,7 @@ pub fn run(argv: &[String]) -> Result<i32> {
                 masks,
                 crop,
                 kernel_size,
+                occluder_fill: md.occluder_fill,
             };
             let inputs = prepare_image_inputs(&opts, amodal)?;
             let dpath = find_dinov2(&model, md.image_cond_model.as_deref(), dinov2.as_deref())?;

@@ -171,7 +171,10 @@ pub fn run(rest: &[String]) -> Result<i32> {
 /// `"data_scan_prob"` (default 0.6), `"data_crop_prob"` (default 0.85), `"data_surface"`
 /// (default false: solid occupancy) and `"data_frame"` (`"object"`, the default, or `"view"`:
 /// targets in the camera's view frame, and the exported pipeline.json says `"frame": "view"`;
-/// [`crate::pipeline::GeneratorFrame`]). Returns the training
+/// [`crate::pipeline::GeneratorFrame`]) and `"data_occluder_fill"` (absent: occluded pixels
+/// black, as upstream; `[r, g, b]`: painted that colour, and the exported pipeline.json says
+/// `"occluder_fill": [r, g, b]`; [`crate::vision::amodal::AmodalParams::occluder_fill`]).
+/// Returns the training
 /// dataset and the fixed validation batch (`"val_samples"`, default 16: half held-out scans, half
 /// procedural shapes from a fixed seed); writes `out/val-meshes/manifest.json` listing the
 /// held-out scans for `bench synthetic`.
@@ -207,12 +210,17 @@ fn household_data(
             .and_then(crate::pipeline::GeneratorFrame::parse)
             .map_err(|e| Error::format(cfg_path, format!("\"data_frame\": {e}")))?,
     };
+    let occluder_fill = crate::vision::amodal::parse_occluder_fill(
+        v.get("data_occluder_fill"),
+        &format!("{}: \"data_occluder_fill\"", cfg_path.display()),
+    )?;
     let cfg = HouseholdConfig {
         res,
         scan_prob: num("data_scan_prob", 0.6)?,
         crop_prob: num("data_crop_prob", 0.85)?,
         surface,
         frame,
+        occluder_fill,
         ..Default::default()
     };
     let lib = match v.get("data_scans").and_then(|d| d.as_str()) {

@@ -167,6 +167,9 @@ pub struct HouseholdConfig {
     /// The generator frame of the targets: the unit frame (`Object`, with the crop's
     /// similarity) or the camera's view frame (`View`: the view rotation after it).
     pub frame: GeneratorFrame,
+    /// The colour of occluded pixels in the network's picture (`None`: black, as upstream;
+    /// [`AmodalParams::occluder_fill`]); the exported pipeline.json carries it.
+    pub occluder_fill: Option<[u8; 3]>,
 }
 
 impl Default for HouseholdConfig {
@@ -187,6 +190,7 @@ impl Default for HouseholdConfig {
             min_visible_pixels: 400,
             surface: false,
             frame: GeneratorFrame::Object,
+            occluder_fill: None,
         }
     }
 }
@@ -305,6 +309,7 @@ pub fn household_sample(
         let crop = (rng.next_f64() < cfg.crop_prob).then_some(&cfg.crop);
         let params = AmodalParams {
             kernel_size: cfg.kernel_size,
+            occluder_fill: cfg.occluder_fill,
         };
         let input = match amodal::preprocess(&rgb, &gray, &params, crop) {
             Ok(i) if i.vis_ratio.iter().any(|&v| v > 0.0) => i,

@@ -106,6 +106,7 @@ pub fn sample(rng: &mut Rng, cfg: &DataConfig, renderer: &Renderer<'_>) -> Resul
         let gray = o.gray_mask()?;
         let params = AmodalParams {
             kernel_size: cfg.kernel_size,
+            ..Default::default()
         };
         match amodal::preprocess(&img, &gray, &params, None) {
             Ok(input) if input.vis_ratio.iter().any(|&v| v > 0.0) => {

@@ -446,6 +446,7 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
     let gen_frame = net
         .as_ref()
         .map_or(GeneratorFrame::Object, |(md, _, _)| md.frame);
+    let occluder_fill = net.as_ref().and_then(|(md, _, _)| md.occluder_fill);
     let mut loaded = match &net {
         Some((md, w, sampler)) => {
             let dino = Dinov2::load(be, w)?;
@@ -594,6 +595,7 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
                         masks: MaskSource::Gray(mask_path.clone()),
                         crop: (c == Condition::Visible).then(|| o.crop.clone()),
                         kernel_size: o.kernel_size,
+                        occluder_fill,
                     };
                     let (report, sim, cond, cond_shape) =
                         match condition_inputs(be, dino, &opts, amodal, c, &cam, gen_frame) {

@@ -158,6 +158,7 @@ impl TrainConfig {
             "data_scan_prob",
             "data_crop_prob",
             "data_frame",
+            "data_occluder_fill",
             "val_every",
             "val_samples",
         ];
@@ -1133,6 +1134,11 @@ pub fn export(cfg: &TrainConfig, task: &Task, state: &TrainState, out: &Path) ->
             // the object frame, as in the released pipelines)
             if let Some(f) = cfg.raw.get("data_frame").and_then(|f| f.as_str()) {
                 p["args"]["frame"] = json!(f);
+            }
+            // the colour of occluded pixels in the picture (crate::vision::amodal; absent =
+            // black, as upstream)
+            if let Some(f) = cfg.raw.get("data_occluder_fill") {
+                p["args"]["occluder_fill"] = f.clone();
             }
             let text =
                 serde_json::to_string_pretty(&p).map_err(|e| Error::invalid(e.to_string()))?;

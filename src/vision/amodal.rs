@@ -6,7 +6,10 @@
 //! 1. `occ` = occluded mask dilated once by the `k×k` elliptical kernel (k = 3: the cross
 //!    `[[0,1,0],[1,1,1],[0,1,0]]`; k = 0 disables); pixels outside the image do not dilate inwards;
 //! 2. `notvisible = occ ∪ background`;
-//! 3. the image is blacked out where `notvisible` (visible pixels are unchanged);
+//! 3. the image is blacked out where `notvisible` (visible pixels are unchanged); with
+//!    [`AmodalParams::occluder_fill`] (not upstream: a model's own choice, `"occluder_fill"` of
+//!    its pipeline.json) the `occ` pixels are painted that colour instead, the background stays
+//!    black;
 //! 4. Lanczos resize (Pillow-exact) to 518 × 518, stretched (no aspect handling);
 //! 5. `vis_ratio = mask_patcher(1 − notvisible)`, `occ_ratio = mask_patcher(occ)`: 1369 values each.
 //!
@@ -40,12 +43,41 @@ pub struct AmodalParams {
     /// Side of the elliptical dilation kernel of the occluded mask (upstream `erode_kernel_size`,
     /// default 3; 0 disables the dilation).
     pub kernel_size: usize,
+    /// `None` (upstream, and every released model): occluded pixels are blacked out like the
+    /// background, so the picture does not show which edges of the visible part are occlusion
+    /// boundaries. `Some(rgb)`: occluded pixels (the dilated `occ` mask) take this colour
+    /// before the resize, for a model trained so (the embedded default's `"occluder_fill"`).
+    pub occluder_fill: Option<[u8; 3]>,
 }
 
 impl Default for AmodalParams {
     fn default() -> Self {
-        AmodalParams { kernel_size: 3 }
+        AmodalParams {
+            kernel_size: 3,
+            occluder_fill: None,
+        }
     }
+}
+
+/// `"occluder_fill"` of a pipeline.json's args or a training config: absent = `None`, else an
+/// array of three integers in 0..=255 (the colour of occluded pixels); `what` names the file
+/// and key for the error.
+pub fn parse_occluder_fill(v: Option<&serde_json::Value>, what: &str) -> Result<Option<[u8; 3]>> {
+    let Some(v) = v else { return Ok(None) };
+    let bad = || {
+        Error::invalid(format!(
+            "{what}: expected an array of three integers in 0..=255 (an RGB colour), got {v}"
+        ))
+    };
+    let a = v.as_array().filter(|a| a.len() == 3).ok_or_else(bad)?;
+    let mut out = [0u8; 3];
+    for (o, x) in out.iter_mut().zip(a) {
+        *o = x
+            .as_u64()
+            .and_then(|x| u8::try_from(x).ok())
+            .ok_or_else(bad)?;
+    }
+    Ok(Some(out))
 }
 
 /// The 0/1 masks at the input resolution, row-major `[height, width]`.
@@ -269,9 +301,21 @@ pub fn preprocess(
     let masks = masks_from_gray(&mask, params.kernel_size)?;
     let mut black = img;
     let c = black.channels;
-    for (p, &nv) in black.data.chunks_exact_mut(c).zip(&masks.notvisible) {
+    for ((p, &nv), &occ) in black
+        .data
+        .chunks_exact_mut(c)
+        .zip(&masks.notvisible)
+        .zip(&masks.occ)
+    {
         if nv != 0 {
-            p.fill(0);
+            match params.occluder_fill {
+                // the image is RGB or RGBA here (L was converted above): alpha opaque
+                Some(rgb) if occ != 0 => {
+                    p[..3].copy_from_slice(&rgb);
+                    p[3..].fill(255);
+                }
+                _ => p.fill(0),
+            }
         }
     }
     let image = lanczos::resize(&black, SIDE, SIDE)?.to_rgb();
