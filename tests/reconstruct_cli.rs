@@ -304,6 +304,13 @@ fn main_job_on_the_embedded_default_model() {
     assert_eq!(r["guidance"]["lambda"][0], 1000.0, "{}", r["guidance"]);
     // the default is trained in the camera's view frame: contacts and mesh are in that frame
     assert_eq!(r["frame"], "view", "{}", r["frame"]);
+    // and with its occluded pixels grey in the picture (pipeline.json "occluder_fill")
+    assert_eq!(
+        r["preprocessing"]["occluder_fill"],
+        serde_json::json!([128, 128, 128]),
+        "{}",
+        r["preprocessing"]
+    );
 }
 
 /// Contacts outside the generator's frame [-0.5, 0.5]³: refused by default (file, line, point and
