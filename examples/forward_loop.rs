@@ -79,8 +79,7 @@ fn main() -> contactgen::Result<()> {
             Box::new(move || {
                 let mut x = be.linear(&x, &blocks[0].0[1], None)?;
                 for ([qkv, proj, fc1, fc2], [bq, bd, bh]) in &blocks {
-                    let q = be.linear(&x, qkv, Some(bq))?;
-                    drop(q);
+                    drop(be.linear(&x, qkv, Some(bq))?);
                     // the attention's output stands in as x itself
                     x = be.linear_gated_residual(&x, &ls, &x, proj, Some(bd))?;
                     let f = be.linear_act(&x, fc1, Some(bh), contactgen::backend::Act::GeluErf)?;
@@ -96,6 +95,7 @@ fn main() -> contactgen::Result<()> {
                 .collect::<contactgen::Result<Vec<_>>>()?;
             Box::new(move || {
                 for qkv in &qkvs {
+                    // the download copies the output, as upstream's `.contiguous()` does
                     be.download(&be.attention_qkv(qkv, 16, 0.125)?)?;
                 }
                 Ok(())
