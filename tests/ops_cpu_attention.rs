@@ -173,23 +173,13 @@ fn naive_backward(
         vec![0f64; b * lk * c],
     );
     let sc = scale as f64;
+    let probs = naive_probs(q, k, dm, bias, scale);
     for bi in 0..b {
         for h in 0..heads {
             let at =
                 |x: &[f32], l: usize, t: usize, e: usize| x[(bi * l + t) * c + h * d + e] as f64;
             for i in 0..lq {
-                let s: Vec<f64> = (0..lk)
-                    .map(|j| {
-                        (0..d)
-                            .map(|e| at(q, lq, i, e) * at(k, lk, j, e))
-                            .sum::<f64>()
-                            * sc
-                            + bias.map_or(0.0, |bs| bs[bi * lk + j] as f64)
-                    })
-                    .collect();
-                let m = s.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
-                let z: f64 = s.iter().map(|x| (x - m).exp()).sum();
-                let p: Vec<f64> = s.iter().map(|x| (x - m).exp() / z).collect();
+                let p = probs(bi, h, i);
                 let dp: Vec<f64> = (0..lk)
                     .map(|j| (0..d).map(|e| at(dy, lq, i, e) * at(v, lk, j, e)).sum())
                     .collect();

@@ -125,6 +125,38 @@ pub fn max_rel(a: &[f32], b: &[f32]) -> f32 {
         / scale
 }
 
+/// The f64 softmax probabilities of attention, the direct form: `probs(bi, h, i)` = row `i` of
+/// head `h` in batch `bi`, `softmax_j(scale·q_i·k_j + bias[bi, j])` over the `lk` keys (`q [b, lq,
+/// heads·d]`, `k [b, lk, heads·d]`, `bias [b, lk]`).
+pub fn naive_probs<'a>(
+    q: &'a [f32],
+    k: &'a [f32],
+    dm: AttnDims,
+    bias: Option<&'a [f32]>,
+    scale: f32,
+) -> impl Fn(usize, usize, usize) -> Vec<f64> + 'a {
+    let AttnDims {
+        lq, lk, heads, d, ..
+    } = dm;
+    let c = heads * d;
+    move |bi, h, i| {
+        let s: Vec<f64> = (0..lk)
+            .map(|j| {
+                let t: f64 = (0..d)
+                    .map(|e| {
+                        q[(bi * lq + i) * c + h * d + e] as f64
+                            * k[(bi * lk + j) * c + h * d + e] as f64
+                    })
+                    .sum();
+                t * scale as f64 + bias.map_or(0.0, |bs| bs[bi * lk + j] as f64)
+            })
+            .collect();
+        let m = s.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+        let z: f64 = s.iter().map(|x| (x - m).exp()).sum();
+        s.iter().map(|x| (x - m).exp() / z).collect()
+    }
+}
+
 /// Softmax attention in f64, the direct form: `q [b, lq, heads·d]`, `k`, `v [b, lk, heads·d]`,
 /// `bias [b, lk]` → `[b, lq, heads·d]`.
 pub fn naive_attention(
@@ -143,31 +175,15 @@ pub fn naive_attention(
         d,
     } = dm;
     let c = heads * d;
+    let probs = naive_probs(q, k, dm, bias, scale);
     let mut y = vec![0f32; b * lq * c];
     for bi in 0..b {
         for h in 0..heads {
             for i in 0..lq {
-                let mut s: Vec<f64> = (0..lk)
-                    .map(|j| {
-                        let mut t = 0f64;
-                        for e in 0..d {
-                            t += q[(bi * lq + i) * c + h * d + e] as f64
-                                * k[(bi * lk + j) * c + h * d + e] as f64;
-                        }
-                        t * scale as f64 + bias.map_or(0.0, |bs| bs[bi * lk + j] as f64)
-                    })
-                    .collect();
-                let m = s.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
-                let z: f64 = s
-                    .iter_mut()
-                    .map(|x| {
-                        *x = (*x - m).exp();
-                        *x
-                    })
-                    .sum();
+                let p = probs(bi, h, i);
                 for e in 0..d {
                     let o: f64 = (0..lk)
-                        .map(|j| s[j] / z * v[(bi * lk + j) * c + h * d + e] as f64)
+                        .map(|j| p[j] * v[(bi * lk + j) * c + h * d + e] as f64)
                         .sum();
                     y[(bi * lq + i) * c + h * d + e] = o as f32;
                 }
