@@ -75,6 +75,17 @@ pub fn run(rest: &[String]) -> Result<i32> {
     // samples for flow training (default 512) and "data_surface" (default true: TRELLIS's
     // surface-voxel occupancy)
     let source = v.get("data").and_then(|d| d.as_str()).unwrap_or("simple");
+    // only the household data paint the occluder; elsewhere the exported pipeline.json would
+    // claim a preprocessing the model was never trained on
+    if source != "household" && v.get("data_occluder_fill").is_some() {
+        return Err(Error::format(
+            &cfg_path,
+            format!(
+                "\"data_occluder_fill\" needs \"data\": \"household\" (got {source:?}), the only data \
+                 that paint the occluder"
+            ),
+        ));
+    }
     let mut household: Option<(HouseholdDataset, crate::train::Batch)> = None;
     let mut data: Box<dyn crate::train::Dataset> = match source {
         "simple" => Box::new(ShapesDataset {
