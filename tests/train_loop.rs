@@ -327,29 +327,39 @@ fn train_cli_writes_loadable_checkpoints() {
     ]);
     let log = std::fs::read_to_string(fo.join("log.jsonl")).unwrap();
     assert_eq!(log.lines().count(), 2);
-    // an occluder colour on data that never paint one is refused, naming the file and the key
-    let mut bad = flow_config(false, Path::new("vae_out"));
-    bad["data_occluder_fill"] = json!([128, 128, 128]);
-    let bc = d.join("flow_fill.json");
-    std::fs::write(&bc, bad.to_string()).unwrap();
-    let o = std::process::Command::new(bin)
-        .args([
-            "train",
-            "flow",
-            "--config",
-            &s(&bc),
-            "--out",
-            &s(&d.join("fill_out")),
-        ])
-        .args(["--steps", "1"])
-        .output()
-        .unwrap();
-    let e = String::from_utf8_lossy(&o.stderr);
-    assert!(!o.status.success(), "{e}");
-    assert!(
-        e.contains("flow_fill.json") && e.contains("data_occluder_fill"),
-        "{e}"
-    );
+    // an occluder colour or a generator frame on data that never make one is refused, naming
+    // the file and the key (the export would otherwise claim it in pipeline.json)
+    for (key, value) in [
+        ("data_occluder_fill", json!([128, 128, 128])),
+        ("data_frame", json!("view")),
+    ] {
+        let mut bad = flow_config(false, Path::new("vae_out"));
+        bad[key] = value;
+        let bc = d.join(format!("flow_{key}.json"));
+        std::fs::write(&bc, bad.to_string()).unwrap();
+        let o = std::process::Command::new(bin)
+            .args([
+                "train",
+                "flow",
+                "--config",
+                &s(&bc),
+                "--out",
+                &s(&d.join("bad_out")),
+            ])
+            .args(["--steps", "1"])
+            .output()
+            .unwrap();
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "{e}");
+        assert!(
+            e.contains(&format!("flow_{key}.json")) && e.contains(key) && e.contains("household"),
+            "{e}"
+        );
+        assert!(
+            !d.join("bad_out").join("log.jsonl").exists(),
+            "{key}: trained anyway"
+        );
+    }
     run(&[
         "train",
         "flow",

@@ -75,16 +75,22 @@ pub fn run(rest: &[String]) -> Result<i32> {
     // samples for flow training (default 512) and "data_surface" (default true: TRELLIS's
     // surface-voxel occupancy)
     let source = v.get("data").and_then(|d| d.as_str()).unwrap_or("simple");
-    // only the household data paint the occluder; elsewhere the exported pipeline.json would
-    // claim a preprocessing the model was never trained on
-    if source != "household" && v.get("data_occluder_fill").is_some() {
-        return Err(Error::format(
-            &cfg_path,
-            format!(
-                "\"data_occluder_fill\" needs \"data\": \"household\" (got {source:?}), the only data \
-                 that paint the occluder"
-            ),
-        ));
+    // only the household data paint the occluder and place the targets in the view frame;
+    // elsewhere the exported pipeline.json would claim a preprocessing or a frame the model was
+    // never trained on
+    for (key, what) in [
+        ("data_occluder_fill", "paint the occluder"),
+        ("data_frame", "place their targets in a chosen frame"),
+    ] {
+        if source != "household" && v.get(key).is_some() {
+            return Err(Error::format(
+                &cfg_path,
+                format!(
+                    "{key:?} needs \"data\": \"household\" (got {source:?}), the only data that \
+                     {what}"
+                ),
+            ));
+        }
     }
     let mut household: Option<(HouseholdDataset, crate::train::Batch)> = None;
     let mut data: Box<dyn crate::train::Dataset> = match source {
