@@ -326,6 +326,12 @@ fn synthetic_bad_options_are_usage_errors() {
 #[test]
 fn gt_voxels_is_the_frame_ceiling() {
     let model = model_dir("synthetic_gtvox_model");
+    // a model that wants its occluder painted: the panel's input shows what the model was given
+    let fill = [200u8, 60, 20];
+    let pj = model.join("pipeline.json");
+    let mut p = json(&pj);
+    p["args"]["occluder_fill"] = json!(fill);
+    std::fs::write(&pj, p.to_string()).unwrap();
     let out = scratch_dir("synthetic_gtvox_out");
     let o = bench_synthetic(
         &model,
@@ -385,6 +391,38 @@ fn gt_voxels_is_the_frame_ceiling() {
             .join(id)
             .join(format!("{c}_gt-voxels.ply"));
         assert!(ply.is_file(), "{}", ply.display());
+    }
+    for obj in res["objects"].as_array().unwrap() {
+        let dir = out.join("objects").join(obj["id"].as_str().unwrap());
+        let load = |f: &str| contactgen::vision::image_io::load_image(&dir.join(f)).unwrap();
+        let (input, mask, panel) = (
+            load("input.png"),
+            load("mask.png"),
+            load("panel_visible.png"),
+        );
+        let (mut occluded, mut painted) = (0, 0);
+        for y in 0..64 {
+            for x in 0..64 {
+                // mask.png: 0 occluded (the protocol's input keeps them black)
+                if mask.data[(y * 64 + x) * mask.channels] != 0 {
+                    continue;
+                }
+                occluded += 1;
+                assert_eq!(&input.data[(y * 64 + x) * 3..][..3], &[0, 0, 0]);
+                let q = (y * panel.width + x) * panel.channels;
+                painted += usize::from(panel.data[q..q + 3] == fill);
+            }
+        }
+        // all but the contacts' crosses
+        assert!(
+            occluded > 500 && painted as f64 > 0.9 * occluded as f64,
+            "{painted} of {occluded} occluded pixels in the fill colour"
+        );
+        assert_eq!(
+            obj["conditions"]["visible"]["preprocessing"]["occluder_fill"],
+            json!(fill),
+            "{obj}"
+        );
     }
 }
 

@@ -733,7 +733,19 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
                     .find(|(m, _)| *m == Method::Net(k))
                     .map(|(_, m)| m)
             };
+            // the picture as the model was given it: the occluder in the model's fill colour
+            // (black, as rendered, for the released models)
             let mut input_tile = rgb.clone();
+            if let Some(fill) = occluder_fill {
+                for (px, _) in input_tile
+                    .data
+                    .chunks_exact_mut(3)
+                    .zip(&occ)
+                    .filter(|(_, &o)| o)
+                {
+                    px.copy_from_slice(&fill);
+                }
+            }
             panel::draw_contacts(&mut input_tile, &cam, &contacts);
             let mut tiles = vec![input_tile];
             let mut heats = Vec::new();
