@@ -733,8 +733,8 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
                     .find(|(m, _)| *m == Method::Net(k))
                     .map(|(_, m)| m)
             };
-            // the picture as the model was given it: the occluder in the model's fill colour
-            // (black, as rendered, for the released models)
+            // the occluder in the colour the model was given it in (its "occluder_fill"; black,
+            // as rendered, for the released models); the picture uncropped, the mask undilated
             let mut input_tile = rgb.clone();
             if let Some(fill) = occluder_fill {
                 for (px, _) in input_tile
