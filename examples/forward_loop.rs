@@ -23,6 +23,10 @@ use contactgen::Backend;
 use std::io::{BufRead, Write};
 use std::time::Instant;
 
+/// As the `contactgen` binary runs: large buffers on huge pages (`contactgen::alloc`).
+#[global_allocator]
+static ALLOC: contactgen::alloc::HugePageAlloc = contactgen::alloc::HugePageAlloc;
+
 fn main() -> contactgen::Result<()> {
     let which = std::env::args().nth(1).unwrap_or_default();
     let be = CpuBackend;

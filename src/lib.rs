@@ -7,6 +7,7 @@
 //! [`backend`] (the seam models are written against) → [`weights`] (checkpoints) → [`models`] →
 //! [`flow`] / [`guidance`] → [`geometry`], [`vision`] → [`cli`].
 
+pub mod alloc;
 pub mod backend;
 pub mod cli;
 pub mod conditioning;
