@@ -3,8 +3,10 @@
 //! The CPU backend gives every op a fresh output (`Vec<f32>`): DINOv2 ViT-L's fc1 writes a
 //! `[1374, 4096]` f32 tensor (22.5 MB) 24 times per forward, and its GEMM streams 16 MiB of
 //! weights. Every 4 KiB page of those buffers needs its own TLB entry (Zen 3: 64 in the L1
-//! dTLB, 2048 in the L2), so the GEMM's strided walks over them miss the TLB; a 2 MiB page
-//! covers 512 of them. Most Linux distributions ship THP in `madvise` mode
+//! dTLB, 2048 in the L2), and the GEMM reads A in place six rows at a time, each row on its own
+//! page (a 4 or 16 KiB stride), so its walks can outrun the TLB; a 2 MiB page covers 512 of
+//! them. (No hardware counters on the hosts of this writing: the mechanism is inferred, the
+//! gain is measured.) Most Linux distributions ship THP in `madvise` mode
 //! (`/sys/kernel/mm/transparent_hugepage/enabled`), where only regions advised with
 //! `MADV_HUGEPAGE` get huge pages, and the system allocator advises nothing.
 //!
