@@ -94,6 +94,15 @@ fn large_blocks_are_advised_where_thp_is_on() {
     if mode.contains("[never]") || std::env::var_os("CONTACTGEN_NO_HUGEPAGES").is_some() {
         return;
     }
+    // a process with THP turned off for it (prctl PR_SET_THP_DISABLE, e.g. by a container
+    // runtime) shows `THP_enabled: 0` and gets no huge pages whatever it advises
+    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    if status
+        .lines()
+        .any(|l| l.starts_with("THP_enabled:") && l.trim_end().ends_with('0'))
+    {
+        return;
+    }
     let mut v = vec![0f32; 3 * HUGE_MIN / 4];
     v[0] = 1.0;
     let eligible = thp_eligible(v.as_ptr() as usize);
