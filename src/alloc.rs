@@ -127,17 +127,15 @@ unsafe impl GlobalAlloc for HugePageAlloc {
     unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
         // SAFETY: as `alloc`; the block is `layout.size()` bytes long
         unsafe {
-            match served(layout) {
-                Some(_) => {
-                    let p = self.alloc(layout);
-                    if !p.is_null() {
-                        // after the advice, so that fresh pages fault in as huge pages
-                        std::ptr::write_bytes(p, 0, layout.size());
-                    }
-                    p
-                }
-                None => System.alloc_zeroed(layout),
+            if served(layout).is_none() {
+                return System.alloc_zeroed(layout);
             }
+            let p = self.alloc(layout);
+            if !p.is_null() {
+                // after the advice, so that fresh pages fault in as huge pages
+                std::ptr::write_bytes(p, 0, layout.size());
+            }
+            p
         }
     }
 

@@ -31,8 +31,9 @@ fn large_blocks_are_aligned_and_zeroed_small_ones_untouched() {
             .for_each(|(i, x)| *x = i as f32 + 1.0);
         drop(w);
     }
+    // small requests keep the system allocator's layout (16-byte alignment, not 2 MiB)
     let small = vec![1u8; 1000];
-    assert_eq!(small.len(), 1000);
+    assert_ne!(small.as_ptr() as usize % HUGE_PAGE, 0);
     // just below the threshold: the system allocator's usual 16-byte alignment, not 2 MiB
     let below: Vec<u8> = Vec::with_capacity(HUGE_MIN - 1);
     assert_ne!(below.as_ptr() as usize % HUGE_PAGE, 0);
