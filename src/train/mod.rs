@@ -2,7 +2,8 @@
 //! ([`store`]), AdamW + clipping + warm-up + EMA and resumable state ([`optim`]), the losses
 //! ([`loss`]), the data source ([`data`]), the loop and export ([`run`]), the loss curve
 //! ([`plot`]) the image encoder's view-aligned position-embedding start ([`pos_init`]), the VAE's
-//! latent rescaling ([`rescale`]) and the training-only patch-geometry head ([`aux_head`]).
+//! latent rescaling ([`rescale`]), the training-only patch-geometry head ([`aux_head`]) and the
+//! identity start of the blocks a deeper resume adds ([`grow`]).
 //!
 //! What upstream TRELLIS does (read from `microsoft/TRELLIS`, `trellis/trainers/` and
 //! `configs/`), and what is followed here:
@@ -30,6 +31,7 @@
 
 pub mod aux_head;
 pub mod data;
+pub mod grow;
 pub mod loss;
 pub mod optim;
 pub mod plot;

@@ -945,6 +945,15 @@ pub fn train_validated<B: Backend>(
         }
         // parameters the config adds (e.g. "aux_head") start fresh; nothing is dropped
         let added = s.add_missing(&task.init_params(cfg.seed)?);
+        let grown = super::grow::identity_new_blocks(&mut s, &added);
+        if !grown.is_empty() {
+            eprintln!(
+                "resuming {}: new {} start as the identity (zero adaLN modulation, cross-attention \
+                 outputs and layer scales), so the resumed model computes what the shallower one did",
+                out.display(),
+                grown.join(", ")
+            );
+        }
         if !added.is_empty() {
             eprintln!(
                 "resuming {} at step {}: {} new parameter tensor(s) start fresh: {}",

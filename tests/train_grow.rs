@@ -1,0 +1,147 @@
+//! Deeper resumes (`contactgen::train::grow`): a tiny Amodal3R flow state trained with 2 flow
+//! blocks and a 1-block image encoder, resumed through `train` under a config with 3 and 2,
+//! computes the same loss on the same batch and noise as before (the new blocks are the
+//! identity), while the zeroed tensors still get gradients; grown without the identity start,
+//! the loss differs.
+
+mod common;
+
+use contactgen::flow::rng::Rng;
+use contactgen::models::random::write_random_checkpoint;
+use contactgen::ops::CpuBackend;
+use contactgen::train::grow::identity_new_blocks;
+use contactgen::train::optim::TrainState;
+use contactgen::train::run::{make_task, state_stem, train, Kind, Task, TrainConfig};
+use contactgen::train::{Dataset, ShapesDataset};
+use serde_json::{json, Value};
+use std::path::Path;
+
+fn config(vae_dir: &Path, flow_blocks: usize, encoder_depth: usize) -> Value {
+    json!({
+        "flow": {"name": "SparseStructureFlowModelMaskAsCondWeighted",
+            "args": {"resolution": 4, "in_channels": 8, "out_channels": 8,
+            "model_channels": 32, "cond_channels": 16, "num_blocks": flow_blocks, "num_heads": 2,
+            "mlp_ratio": 4, "patch_size": 1, "pe_mode": "ape", "qk_rms_norm": true, "use_fp16": true}},
+        "image_encoder": {"embed_dim": 16, "depth": encoder_depth, "num_heads": 2, "mlp_ratio": 2,
+            "patch_size": 14, "num_register_tokens": 4, "img_size": 518},
+        "vae_dir": vae_dir.to_str().unwrap(), "batch_size": 1, "lr": 2e-3, "steps": 2,
+        "checkpoint_every": 1, "ema_rate": 0.9, "p_uncond": 0.0
+    })
+}
+
+fn task_of(v: &Value) -> (TrainConfig, Task) {
+    let cfg = TrainConfig::from_json(Kind::Flow, v, Path::new("cfg.json")).unwrap();
+    let task = make_task(&cfg).unwrap();
+    (cfg, task)
+}
+
+fn data() -> ShapesDataset {
+    ShapesDataset {
+        resolution: 8,
+        image_size: 518,
+        amodal: true,
+    }
+}
+
+#[test]
+fn a_deeper_resume_starts_its_new_blocks_as_the_identity() {
+    let d = common::scratch_dir("train_grow");
+    let enc = json!({"name": "SparseStructureEncoder", "args": {"in_channels": 1, "latent_channels": 8,
+        "num_res_blocks": 1, "num_res_blocks_middle": 1, "channels": [4, 8], "use_fp16": true}});
+    let dec = json!({"name": "SparseStructureDecoder", "args": {"out_channels": 1, "latent_channels": 8,
+        "num_res_blocks": 1, "num_res_blocks_middle": 1, "channels": [8, 4], "use_fp16": true}});
+    write_random_checkpoint(&d.join("ckpts/ss_enc"), &enc, 4).unwrap();
+    write_random_checkpoint(&d.join("ckpts/ss_dec"), &dec, 5).unwrap();
+    let out = d.join("run");
+    let shallow = config(&d, 2, 1);
+    let deep = config(&d, 3, 2);
+    let (scfg, stask) = task_of(&shallow);
+    let (dcfg, dtask) = task_of(&deep);
+    train(&CpuBackend, &scfg, &stask, &mut data(), &out, false, 2).unwrap();
+    let before = TrainState::load(&state_stem(&out)).unwrap();
+    // resumed under the deeper config with no steps left: the state gains the blocks and is saved
+    train(&CpuBackend, &dcfg, &dtask, &mut data(), &out, true, 2).unwrap();
+    let after = TrainState::load(&state_stem(&out)).unwrap();
+    assert_eq!(after.step, 2);
+    for k in before.params.params.keys() {
+        assert_eq!(
+            before.params.params[k], after.params.params[k],
+            "{k} changed"
+        );
+    }
+    let zeroed = [
+        "ss_flow/blocks.2.adaLN_modulation.1.weight",
+        "ss_flow/blocks.2.adaLN_modulation.1.bias",
+        "ss_flow/blocks.2.cross_attn.to_out.weight",
+        "ss_flow/blocks.2.cross_attn.to_out.bias",
+        "ss_flow/blocks.2.cross_attn_mask.to_out.weight",
+        "ss_flow/blocks.2.cross_attn_mask.to_out.bias",
+        "image_encoder/blocks.1.ls1.gamma",
+        "image_encoder/blocks.1.ls2.gamma",
+    ];
+    for k in zeroed {
+        let p = &after.params.params[k];
+        assert!(p.data.iter().all(|&x| x == 0.0), "{k} not zero");
+        assert!(
+            after.ema[k].iter().all(|&x| x == 0.0),
+            "EMA of {k} not zero"
+        );
+    }
+    // the new blocks' other tensors keep a random start
+    let qkv = &after.params.params["ss_flow/blocks.2.self_attn.to_qkv.weight"].data;
+    assert!(qkv.iter().any(|&x| x != 0.0));
+
+    // the same loss on the same batch and noise, shallow and grown
+    let batch = data().sample(&mut Rng::new(11), 1).unwrap();
+    let ls = stask
+        .step(&CpuBackend, &before.params, &batch, &mut Rng::new(12))
+        .unwrap();
+    let ld = dtask
+        .step(&CpuBackend, &after.params, &batch, &mut Rng::new(12))
+        .unwrap();
+    assert!(
+        (ls.loss - ld.loss).abs() <= 1e-6 * ls.loss,
+        "shallow {} vs grown {}",
+        ls.loss,
+        ld.loss
+    );
+    // the zeroed tensors learn: each has a nonzero gradient
+    for k in zeroed {
+        let g = ld.grads.get(k).unwrap_or_else(|| panic!("no gradient {k}"));
+        assert!(g.iter().any(|&x| x != 0.0), "{k}: zero gradient");
+    }
+
+    // grown without the identity start (random new blocks), the model computes something else
+    let mut plain = before.clone();
+    let added = plain.add_missing(&dtask.init_params(dcfg.seed).unwrap());
+    assert_eq!(
+        added.len(),
+        after.params.params.len() - before.params.params.len()
+    );
+    let lp = dtask
+        .step(&CpuBackend, &plain.params, &batch, &mut Rng::new(12))
+        .unwrap();
+    assert!(
+        (lp.loss - ls.loss).abs() > 1e-3 * ls.loss,
+        "random blocks kept the loss: {} vs {}",
+        lp.loss,
+        ls.loss
+    );
+    // and the identity start is what makes the difference
+    let grown = identity_new_blocks(&mut plain, &added);
+    assert_eq!(
+        grown,
+        vec!["ss_flow blocks 2..=2", "image_encoder blocks 1..=1"]
+    );
+    assert_eq!(plain.params, after.params);
+    // a state whose model had no blocks before is left as drawn
+    let mut fresh = TrainState::new(Default::default(), 1, json!({}));
+    let added = fresh.add_missing(&dtask.init_params(dcfg.seed).unwrap());
+    assert!(identity_new_blocks(&mut fresh, &added).is_empty());
+    assert!(
+        fresh.params.params["ss_flow/blocks.2.adaLN_modulation.1.weight"]
+            .data
+            .iter()
+            .any(|&x| x != 0.0)
+    );
+}
