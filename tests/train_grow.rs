@@ -9,7 +9,7 @@ mod common;
 use contactgen::flow::rng::Rng;
 use contactgen::models::random::write_random_checkpoint;
 use contactgen::ops::CpuBackend;
-use contactgen::train::grow::identity_new_blocks;
+use contactgen::train::grow::{identity_new_blocks, summarise_keys};
 use contactgen::train::optim::TrainState;
 use contactgen::train::run::{make_task, state_stem, train, Kind, Task, TrainConfig};
 use contactgen::train::{Dataset, ShapesDataset};
@@ -134,6 +134,22 @@ fn a_deeper_resume_starts_its_new_blocks_as_the_identity() {
         vec!["ss_flow blocks 2..=2", "image_encoder blocks 1..=1"]
     );
     assert_eq!(plain.params, after.params);
+    // the resume message names each new block once, with its tensor count
+    let flow_block = added
+        .iter()
+        .filter(|k| k.starts_with("ss_flow/blocks.2."))
+        .count();
+    let summary = summarise_keys(&added);
+    assert!(
+        summary.contains(&format!("ss_flow/blocks.2.* ({flow_block})"))
+            && summary.contains("image_encoder/blocks.1.* (")
+            && !summary.contains("to_qkv"),
+        "{summary}"
+    );
+    assert_eq!(
+        summarise_keys(&["aux_head/bias".into(), "aux_head/weight".into()]),
+        "aux_head/bias, aux_head/weight"
+    );
     // a state whose model had no blocks before is left as drawn
     let mut fresh = TrainState::new(Default::default(), 1, json!({}));
     let added = fresh.add_missing(&dtask.init_params(dcfg.seed).unwrap());

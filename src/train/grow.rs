@@ -85,3 +85,30 @@ pub fn identity_new_blocks(state: &mut TrainState, added: &[String]) -> Vec<Stri
     }
     grown
 }
+
+/// The keys in `keys` as a short list for a message: the tensors of one block as
+/// `"<model>/blocks.N.* (count)"`, other keys as they are, in their first order.
+pub fn summarise_keys(keys: &[String]) -> String {
+    let mut parts: Vec<(String, usize)> = Vec::new();
+    for k in keys {
+        let name = match split_block_key(k) {
+            Some((m, i, _)) => format!("{m}/blocks.{i}.*"),
+            None => k.clone(),
+        };
+        match parts.iter_mut().find(|(n, _)| *n == name) {
+            Some((_, c)) => *c += 1,
+            None => parts.push((name, 1)),
+        }
+    }
+    parts
+        .iter()
+        .map(|(n, c)| {
+            if n.ends_with('*') {
+                format!("{n} ({c})")
+            } else {
+                n.clone()
+            }
+        })
+        .collect::<Vec<_>>()
+        .join(", ")
+}

@@ -960,7 +960,7 @@ pub fn train_validated<B: Backend>(
                 out.display(),
                 s.step,
                 added.len(),
-                added.join(", ")
+                super::grow::summarise_keys(&added)
             );
         }
         s
