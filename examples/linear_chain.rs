@@ -12,6 +12,10 @@ use contactgen::ops::matmul::gemm::{gemm_init, BSource, Init};
 use contactgen::ops::matmul::linear;
 use std::time::Instant;
 
+#[path = "common/dinov2_linears.rs"]
+mod dinov2_linears;
+use dinov2_linears::{bias, first_input, next_input, weights, BLOCKS, D, H, M, SHAPES};
+
 fn main() {
     let chains: usize = std::env::args()
         .nth(1)
@@ -19,27 +23,10 @@ fn main() {
         .unwrap_or(3)
         .max(1);
     let reuse = std::env::var("REUSE").is_ok_and(|v| v == "1");
-    let (m, d, h) = (1374, 1024, 4096);
-    let shapes = [(d, 3 * d), (d, d), (d, h), (h, d)];
-    let blocks = 24;
-    // small weights, so that the chain neither grows nor vanishes (no denormals, no inf)
-    let weights: Vec<Vec<Vec<f32>>> = (0..blocks)
-        .map(|b| {
-            shapes
-                .iter()
-                .map(|&(k, n)| {
-                    let s = 1.0 / (k as f32).sqrt();
-                    (0..n * k)
-                        .map(|i| (((i * 7 + b * 13) % 17) as f32 - 8.0) / 8.0 * s)
-                        .collect()
-                })
-                .collect()
-        })
-        .collect();
-    let bias: Vec<f32> = vec![0.01; h.max(3 * d)];
-    let x0: Vec<f32> = (0..m * d)
-        .map(|i| ((i % 23) as f32 - 11.0) * 0.05)
-        .collect();
+    let (m, d, h, blocks, shapes) = (M, D, H, BLOCKS, SHAPES);
+    let weights = weights();
+    let bias = bias();
+    let x0 = first_input();
     let mut bufs: Vec<Vec<f32>> = shapes.iter().map(|&(_, n)| vec![0f32; m * n]).collect();
     let mut best = f64::MAX;
     for chain in 0..chains {
@@ -48,15 +35,7 @@ fn main() {
         let t_chain = Instant::now();
         for wb in &weights {
             for (s, &(k, n)) in shapes.iter().enumerate() {
-                // the qkv output's first 1024 columns stand in for the attention's output
-                let input: Vec<f32> = if x.len() == m * k {
-                    std::mem::take(&mut x)
-                } else {
-                    x.chunks(x.len() / m)
-                        .flat_map(|r| &r[..k])
-                        .copied()
-                        .collect()
-                };
+                let input = next_input(&mut x, k);
                 let t = Instant::now();
                 if reuse {
                     let out = &mut bufs[s];

@@ -18,32 +18,34 @@ use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
+#[path = "common/dinov2_linears.rs"]
+mod dinov2_linears;
+use dinov2_linears::{bias, first_input, next_input, weights, BLOCKS, M, SHAPES};
+
 /// Whether large requests go through `HugePageAlloc` now (`thp` mode's side 1).
 static HUGE: AtomicBool = AtomicBool::new(false);
 
 struct Switch;
+
+/// The allocator that serves `l` now: `HugePageAlloc` for a large request while `HUGE` is set.
+fn side(l: Layout) -> &'static dyn GlobalAlloc {
+    if HUGE.load(Ordering::Relaxed) && l.size() >= HUGE_MIN {
+        &HugePageAlloc
+    } else {
+        &System
+    }
+}
+
 // SAFETY: every block comes from `System` (directly or through `HugePageAlloc`, which serves
 // from `System`); freeing goes to glibc's `free`, which accepts any of them.
 unsafe impl GlobalAlloc for Switch {
     unsafe fn alloc(&self, l: Layout) -> *mut u8 {
         // SAFETY: forwarded under the caller's contract
-        unsafe {
-            if HUGE.load(Ordering::Relaxed) && l.size() >= HUGE_MIN {
-                HugePageAlloc.alloc(l)
-            } else {
-                System.alloc(l)
-            }
-        }
+        unsafe { side(l).alloc(l) }
     }
     unsafe fn alloc_zeroed(&self, l: Layout) -> *mut u8 {
         // SAFETY: forwarded under the caller's contract
-        unsafe {
-            if HUGE.load(Ordering::Relaxed) && l.size() >= HUGE_MIN {
-                HugePageAlloc.alloc_zeroed(l)
-            } else {
-                System.alloc_zeroed(l)
-            }
-        }
+        unsafe { side(l).alloc_zeroed(l) }
     }
     unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
         // SAFETY: see the impl's comment
@@ -103,33 +105,14 @@ fn main() {
         .and_then(|s| s.parse().ok())
         .unwrap_or(8)
         .max(1);
-    let (m, d, h) = (1374, 1024, 4096);
-    let shapes = [(d, 3 * d), (d, d), (d, h), (h, d)];
-    let blocks = 24;
-    let make = || -> Vec<Vec<Vec<f32>>> {
-        (0..blocks)
-            .map(|b| {
-                shapes
-                    .iter()
-                    .map(|&(k, n)| {
-                        let s = 1.0 / (k as f32).sqrt();
-                        (0..n * k)
-                            .map(|i| (((i * 7 + b * 13) % 17) as f32 - 8.0) / 8.0 * s)
-                            .collect()
-                    })
-                    .collect()
-            })
-            .collect()
-    };
-    let w0 = make();
+    let (m, blocks, shapes) = (M, BLOCKS, SHAPES);
+    let w0 = weights();
     // in `thp` mode side 1 has its own weights, made on huge pages; in `mm` both read w0
     HUGE.store(thp, Ordering::Relaxed);
-    let w1 = if thp { make() } else { Vec::new() };
+    let w1 = if thp { weights() } else { Vec::new() };
     HUGE.store(false, Ordering::Relaxed);
-    let bias: Vec<f32> = vec![0.01; h.max(3 * d)];
-    let x0: Vec<f32> = (0..m * d)
-        .map(|i| ((i % 23) as f32 - 11.0) * 0.05)
-        .collect();
+    let bias = bias();
+    let x0 = first_input();
     let (mut ratios, mut per_ratio) = (Vec::new(), vec![Vec::new(); 4]);
     for chain in 0..chains {
         let (mut tot, mut per) = ([0f64; 2], [[0f64; 4]; 2]);
@@ -137,15 +120,7 @@ fn main() {
         let mut first = chain % 2;
         for b in 0..blocks {
             for (s, &(k, n)) in shapes.iter().enumerate() {
-                // the qkv output's first 1024 columns stand in for the attention's output
-                let input: Vec<f32> = if x.len() == m * k {
-                    std::mem::take(&mut x)
-                } else {
-                    x.chunks(x.len() / m)
-                        .flat_map(|r| &r[..k])
-                        .copied()
-                        .collect()
-                };
+                let input = next_input(&mut x, k);
                 let mut outs = [Vec::new(), Vec::new()];
                 for side in [first, 1 - first] {
                     HUGE.store(thp && side == 1, Ordering::Relaxed);
