@@ -47,7 +47,7 @@ fn split_block_key(key: &str) -> Option<(&str, usize, &str)> {
 
 /// Make the blocks that `added` (the keys [`TrainState::add_missing`] just added) brings to a
 /// model which already had blocks the identity, as the module doc says. A model whose blocks
-/// are all new (none before) is left as drawn. Returns `"<model> blocks a..b"` for each model
+/// are all new (none before) is left as drawn. Returns `"<model> blocks lo..=hi"` for each model
 /// grown, for the resume message.
 pub fn identity_new_blocks(state: &mut TrainState, added: &[String]) -> Vec<String> {
     let mut grown = Vec::new();
@@ -59,7 +59,8 @@ pub fn identity_new_blocks(state: &mut TrainState, added: &[String]) -> Vec<Stri
         if !had_blocks {
             continue;
         }
-        let mut new_blocks: Vec<usize> = Vec::new();
+        // the lowest and highest new block index, for the message
+        let mut span: Option<(usize, usize)> = None;
         for k in added {
             let Some((m, i, name)) = split_block_key(k) else {
                 continue;
@@ -67,19 +68,17 @@ pub fn identity_new_blocks(state: &mut TrainState, added: &[String]) -> Vec<Stri
             if m != model {
                 continue;
             }
-            if !new_blocks.contains(&i) {
-                new_blocks.push(i);
-            }
+            span = Some(span.map_or((i, i), |(lo, hi)| (lo.min(i), hi.max(i))));
             if identity_tensors(model).contains(&name) {
                 if let Some(p) = state.params.params.get_mut(k) {
-                    p.data.iter_mut().for_each(|x| *x = 0.0);
+                    p.data.fill(0.0);
                 }
                 if let Some(e) = state.ema.get_mut(k) {
-                    e.iter_mut().for_each(|x| *x = 0.0);
+                    e.fill(0.0);
                 }
             }
         }
-        if let (Some(lo), Some(hi)) = (new_blocks.iter().min(), new_blocks.iter().max()) {
+        if let Some((lo, hi)) = span {
             grown.push(format!("{model} blocks {lo}..={hi}"));
         }
     }
