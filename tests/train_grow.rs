@@ -87,6 +87,12 @@ fn a_deeper_resume_starts_its_new_blocks_as_the_identity() {
             "EMA of {k} not zero"
         );
     }
+    // every new tensor's Adam bias correction counts from the step it joined at (2), the old
+    // ones' from 0, and that is in the saved state
+    for k in after.params.params.keys() {
+        let want = (!before.params.params.contains_key(k)).then_some(&2);
+        assert_eq!(after.born.get(k), want, "{k}: born");
+    }
     // the new blocks' other tensors keep a random start
     let qkv = &after.params.params["ss_flow/blocks.2.self_attn.to_qkv.weight"].data;
     assert!(qkv.iter().any(|&x| x != 0.0));

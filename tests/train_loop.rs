@@ -104,6 +104,73 @@ fn adamw_step_matches_hand_computation() {
     assert!(st.apply(&opt, &mut bad).is_err());
 }
 
+/// A tensor added to a resumed state counts its bias correction from the step it joined at:
+/// its first update is `lr·g/(|g| + ε)` (one lr per element, as in a fresh run), where the
+/// global count (step 24,000: `1 − β^24001 ≈ 1`) would give `lr·0.1·g/√(0.001·g²) ≈ 3.2·lr`; the
+/// old tensor keeps the global count; the birth step survives save + load, and a birth after the
+/// state's step is refused.
+#[test]
+fn added_tensors_count_adam_bias_correction_from_their_birth() {
+    let param = |v: f32| Param {
+        shape: vec![1],
+        data: vec![v],
+        dtype: FileDType::F32,
+        trainable: true,
+        decay: false,
+    };
+    let mut s = ParamStore::default();
+    s.params.insert("m/old".into(), param(0.0));
+    let mut st = TrainState::new(s, 0, json!({}));
+    st.step = 24_000;
+    let mut fresh = ParamStore::default();
+    fresh.params.insert("m/old".into(), param(5.0));
+    fresh.params.insert("m/new".into(), param(0.0));
+    assert_eq!(st.add_missing(&fresh), vec!["m/new".to_string()]);
+    assert_eq!(st.born.get("m/new"), Some(&24_000));
+    assert!(!st.born.contains_key("m/old"));
+    let opt = AdamWConfig {
+        lr: 0.01,
+        grad_clip: None,
+        ..AdamWConfig::default()
+    };
+    let mut g: BTreeMap<String, Vec<f32>> =
+        [("m/old".into(), vec![0.5]), ("m/new".into(), vec![0.5])].into();
+    st.apply(&opt, &mut g).unwrap();
+    let new = st.params.params["m/new"].data[0] as f64;
+    assert!(
+        (new + 0.01).abs() < 1e-7,
+        "new tensor moved {new}, want -0.01"
+    );
+    // the old tensor: m = 0.05, v = 0.00025, bias corrections 1 − β^24001 (both ≈ 1)
+    let (bc1, bc2) = (1.0 - 0.9f64.powi(24_001), 1.0 - 0.999f64.powi(24_001));
+    let want_old = -0.01 * (0.05 / bc1) / ((0.00025f64 / bc2).sqrt() + 1e-8);
+    let old = st.params.params["m/old"].data[0] as f64;
+    // (relative 1e-4: the step runs in f32, where 1 − 0.999 is 1.00005e-3)
+    assert!(
+        (old - want_old).abs() < 1e-4 * want_old.abs(),
+        "{old} vs {want_old}"
+    );
+    assert!(
+        want_old < -0.03,
+        "the global count's first step is ~3x lr: {want_old}"
+    );
+
+    let dir = std::env::temp_dir().join("contactgen_adam_born");
+    std::fs::create_dir_all(&dir).unwrap();
+    let stem = dir.join("train_state");
+    st.save(&stem).unwrap();
+    let back = TrainState::load(&stem).unwrap();
+    assert_eq!(back, st);
+    // a birth later than the state's step is a clear error naming the tensor
+    let jp = stem.with_extension("json");
+    let text = std::fs::read_to_string(&jp).unwrap();
+    let mut j: Value = serde_json::from_str(&text).unwrap();
+    j["params"]["m/new"]["born"] = json!(30_000);
+    std::fs::write(&jp, serde_json::to_string(&j).unwrap()).unwrap();
+    let err = TrainState::load(&stem).unwrap_err().to_string();
+    assert!(err.contains("m/new") && err.contains("born"), "{err}");
+}
+
 fn run_vae(dir: &Path, steps: u64, resume: bool) {
     let cfgp = dir.join("cfg.json");
     let v = vae_config(json!({}));

@@ -10,6 +10,12 @@
 //! ema ← r·ema + (1 − r)·p
 //! ```
 //! Clipping: with G = √(Σ g²) over every trainable gradient, g ← g·c/(G + 1e-6) when G > c.
+//!
+//! A tensor added to a resumed state ([`TrainState::add_missing`], a deeper config) starts its
+//! moments at step `s₀` (its entry in [`TrainState::born`]) and its bias correction counts its
+//! own steps, `1 − β^(t+1−s₀)`: its first update is `η_t·g/(|g| + ε)` as for a fresh run, not
+//! the `η_t·0.1·g/√(0.001·g²) ≈ 3.2·η_t` that the global count (`1 − β^t ≈ 1` late in a run)
+//! would give. The learning rate's warm-up and decay stay on the global step.
 
 use super::store::{write_atomic, Param, ParamStore};
 use crate::weights::safetensors::SafeTensors;
@@ -93,6 +99,10 @@ pub struct TrainState {
     pub m: BTreeMap<String, Vec<f32>>,
     pub v: BTreeMap<String, Vec<f32>>,
     pub ema: BTreeMap<String, Vec<f32>>,
+    /// The step at which each tensor added by [`TrainState::add_missing`] after step 0 started
+    /// its moments (tensors of the first step are absent: they count from 0). Saved as the
+    /// parameter's `"born"` in the state's JSON.
+    pub born: BTreeMap<String, u64>,
     pub step: u64,
     pub seed: u64,
     pub config: Value,
@@ -129,6 +139,7 @@ impl TrainState {
             m,
             v,
             ema,
+            born: BTreeMap::new(),
             step: 0,
             seed,
             config,
@@ -136,7 +147,8 @@ impl TrainState {
     }
 
     /// Add the parameters of `fresh` this state lacks, with zero moments and EMA = their
-    /// value (as [`TrainState::new`] starts them); returns their keys. Existing ones are kept.
+    /// value (as [`TrainState::new`] starts them) and their bias correction counting from the
+    /// present step ([`TrainState::born`]); returns their keys. Existing ones are kept.
     pub fn add_missing(&mut self, fresh: &ParamStore) -> Vec<String> {
         let mut added = Vec::new();
         for (k, p) in &fresh.params {
@@ -147,6 +159,9 @@ impl TrainState {
                 self.m.insert(k.clone(), vec![0.0; p.data.len()]);
                 self.v.insert(k.clone(), vec![0.0; p.data.len()]);
                 self.ema.insert(k.clone(), p.data.clone());
+                if self.step > 0 {
+                    self.born.insert(k.clone(), self.step);
+                }
             }
             self.params.params.insert(k.clone(), p.clone());
             added.push(k.clone());
@@ -199,8 +214,10 @@ impl TrainState {
         }
         let t = self.step + 1;
         let lr = opt.lr_at(self.step);
-        let bc1 = 1.0 - opt.beta1.powi(t as i32);
-        let bc2 = 1.0 - opt.beta2.powi(t as i32);
+        // β^n in f64; n saturates at i32::MAX, where β^n is 0 to f64 precision anyway
+        let bc = |beta: f64, born: u64| {
+            1.0 - beta.powi(i32::try_from(t.saturating_sub(born)).unwrap_or(i32::MAX))
+        };
         let (b1, b2) = (opt.beta1 as f32, opt.beta2 as f32);
         for (k, p) in self.params.params.iter_mut() {
             if !p.trainable {
@@ -214,6 +231,8 @@ impl TrainState {
                 )));
             };
             let g = grads.get(k);
+            let born = self.born.get(k).copied().unwrap_or(0);
+            let (bc1, bc2) = (bc(opt.beta1, born), bc(opt.beta2, born));
             step_param(p, m, v, g.map(|g| g.as_slice()), opt, lr, bc1, bc2, b1, b2);
             let r = opt.ema_rate as f32;
             for (ei, &pi) in e.iter_mut().zip(&p.data) {
@@ -262,10 +281,12 @@ impl TrainState {
             .params
             .iter()
             .map(|(k, p)| {
-                (
-                    k.as_str(),
-                    json!({"dtype": p.dtype.name(), "trainable": p.trainable, "decay": p.decay}),
-                )
+                let mut info =
+                    json!({"dtype": p.dtype.name(), "trainable": p.trainable, "decay": p.decay});
+                if let Some(&b) = self.born.get(k) {
+                    info["born"] = json!(b);
+                }
+                (k.as_str(), info)
             })
             .collect();
         let j =
@@ -307,6 +328,7 @@ impl TrainState {
         }
         let mut params = ParamStore::default();
         let (mut m, mut v, mut ema) = (BTreeMap::new(), BTreeMap::new(), BTreeMap::new());
+        let mut born = BTreeMap::new();
         for (k, info) in meta {
             let (shape, data) = read(&format!("param/{k}"))?;
             let dtype = info["dtype"]
@@ -314,6 +336,18 @@ impl TrainState {
                 .and_then(crate::weights::FileDType::parse)
                 .ok_or_else(|| Error::format(&jp, format!("params.{k}: bad dtype")))?;
             let trainable = info["trainable"].as_bool().unwrap_or(true);
+            match &info["born"] {
+                Value::Null => {}
+                b => {
+                    let b = b.as_u64().filter(|&b| b <= step).ok_or_else(|| {
+                        Error::format(
+                            &jp,
+                            format!("params.{k}.born: {b} is not a step in 0..={step}"),
+                        )
+                    })?;
+                    born.insert(k.clone(), b);
+                }
+            }
             if trainable {
                 for (pre, map) in [("adam_m", &mut m), ("adam_v", &mut v), ("ema", &mut ema)] {
                     let (s2, d) = read(&format!("{pre}/{k}"))?;
@@ -342,6 +376,7 @@ impl TrainState {
             m,
             v,
             ema,
+            born,
             step,
             seed,
             config: j["config"].clone(),
