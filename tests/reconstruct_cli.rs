@@ -301,7 +301,14 @@ fn main_job_on_the_embedded_default_model() {
     let r: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
     assert_eq!(r["guidance"]["fine_radius"], 5, "{}", r["guidance"]);
-    assert_eq!(r["guidance"]["lambda"][0], 1000.0, "{}", r["guidance"]);
+    // λ is the folder's own (pipeline.json's contact_guidance), not the paper's default of 1
+    let pj: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(root.join("assets/default-model/pipeline.json")).unwrap(),
+    )
+    .unwrap();
+    let lambda = &pj["args"]["contact_guidance"]["lambda"]["feature"];
+    assert!(lambda[0].as_f64().is_some_and(|l| l > 1.0), "{lambda}");
+    assert_eq!(r["guidance"]["lambda"], *lambda, "{}", r["guidance"]);
     // the default is trained in the camera's view frame: contacts and mesh are in that frame
     assert_eq!(r["frame"], "view", "{}", r["frame"]);
     // and with its occluded pixels grey in the picture (pipeline.json "occluder_fill")
