@@ -137,7 +137,10 @@ fn a_deeper_resume_starts_its_new_blocks_as_the_identity() {
     let grown = identity_new_blocks(&mut plain, &added);
     assert_eq!(
         grown,
-        vec!["ss_flow blocks 2..=2", "image_encoder blocks 1..=1"]
+        vec![
+            "ss_flow blocks 2..=2 (zero adaLN modulation and cross-attention outputs)",
+            "image_encoder blocks 1..=1 (zero layer scales)"
+        ]
     );
     assert_eq!(plain.params, after.params);
     // the resume message names each new block once, with its tensor count

@@ -37,6 +37,15 @@ fn identity_tensors(model: &str) -> &'static [&'static str] {
     }
 }
 
+/// What [`identity_tensors`] zeroes in each model, in words, for the resume message.
+fn identity_words(model: &str) -> &'static str {
+    match model {
+        FLOW => "zero adaLN modulation and cross-attention outputs",
+        IMAGE_ENCODER => "zero layer scales",
+        _ => "",
+    }
+}
+
 /// `("ss_flow", 5, "adaLN_modulation.1.weight")` from `ss_flow/blocks.5.adaLN_modulation.1.weight`.
 fn split_block_key(key: &str) -> Option<(&str, usize, &str)> {
     let (model, rest) = key.split_once('/')?;
@@ -47,8 +56,8 @@ fn split_block_key(key: &str) -> Option<(&str, usize, &str)> {
 
 /// Make the blocks that `added` (the keys [`TrainState::add_missing`] just added) brings to a
 /// model which already had blocks the identity, as the module doc says. A model whose blocks
-/// are all new (none before) is left as drawn. Returns `"<model> blocks lo..=hi"` for each model
-/// grown, for the resume message.
+/// are all new (none before) is left as drawn. Returns `"<model> blocks lo..=hi (what was
+/// zeroed)"` for each model grown, for the resume message.
 pub fn identity_new_blocks(state: &mut TrainState, added: &[String]) -> Vec<String> {
     let mut grown = Vec::new();
     for model in [FLOW, IMAGE_ENCODER] {
@@ -79,7 +88,10 @@ pub fn identity_new_blocks(state: &mut TrainState, added: &[String]) -> Vec<Stri
             }
         }
         if let Some((lo, hi)) = span {
-            grown.push(format!("{model} blocks {lo}..={hi}"));
+            grown.push(format!(
+                "{model} blocks {lo}..={hi} ({})",
+                identity_words(model)
+            ));
         }
     }
     grown

@@ -948,18 +948,20 @@ pub fn train_validated<B: Backend>(
         let grown = super::grow::identity_new_blocks(&mut s, &added);
         if !grown.is_empty() {
             eprintln!(
-                "resuming {}: new {} start as the identity (zero adaLN modulation, cross-attention \
-                 outputs and layer scales), so the resumed model computes what the shallower one did",
+                "resuming {}: new {} start as the identity, so the resumed model computes what \
+                 the shallower one did",
                 out.display(),
                 grown.join(", ")
             );
         }
         if !added.is_empty() {
             eprintln!(
-                "resuming {} at step {}: {} new parameter tensor(s) start fresh: {}",
+                "resuming {} at step {}: {} new parameter tensor(s) start fresh (Adam's bias \
+                 correction counting from step {}): {}",
                 out.display(),
                 s.step,
                 added.len(),
+                s.step,
                 super::grow::summarise_keys(&added)
             );
         }
