@@ -150,14 +150,13 @@ fn added_tensors_count_adam_bias_correction_from_their_birth() {
         (old - want_old).abs() < 1e-4 * want_old.abs(),
         "{old} vs {want_old}"
     );
+    // the same gradient moves the old tensor (global count) about 3.2 times as far as the new one
     assert!(
-        want_old < -0.03,
-        "the global count's first step is ~3x lr: {want_old}"
+        old < 3.0 * new,
+        "the global count's first step is ~3x lr: old {old}, new {new}"
     );
 
-    let dir = std::env::temp_dir().join("contactgen_adam_born");
-    std::fs::create_dir_all(&dir).unwrap();
-    let stem = dir.join("train_state");
+    let stem = common::scratch_dir("adam_born").join("train_state");
     st.save(&stem).unwrap();
     let back = TrainState::load(&stem).unwrap();
     assert_eq!(back, st);

@@ -21,28 +21,23 @@
 use super::optim::TrainState;
 use super::run::{FLOW, IMAGE_ENCODER};
 
-/// The block-local tensor names zeroed in a new block of each model.
-fn identity_tensors(model: &str) -> &'static [&'static str] {
+/// The block-local tensor names zeroed in a new block of each model, and the same in words for
+/// the resume message.
+fn identity_tensors(model: &str) -> (&'static [&'static str], &'static str) {
     match model {
-        FLOW => &[
-            "adaLN_modulation.1.weight",
-            "adaLN_modulation.1.bias",
-            "cross_attn.to_out.weight",
-            "cross_attn.to_out.bias",
-            "cross_attn_mask.to_out.weight",
-            "cross_attn_mask.to_out.bias",
-        ],
-        IMAGE_ENCODER => &["ls1.gamma", "ls2.gamma"],
-        _ => &[],
-    }
-}
-
-/// What [`identity_tensors`] zeroes in each model, in words, for the resume message.
-fn identity_words(model: &str) -> &'static str {
-    match model {
-        FLOW => "zero adaLN modulation and cross-attention outputs",
-        IMAGE_ENCODER => "zero layer scales",
-        _ => "",
+        FLOW => (
+            &[
+                "adaLN_modulation.1.weight",
+                "adaLN_modulation.1.bias",
+                "cross_attn.to_out.weight",
+                "cross_attn.to_out.bias",
+                "cross_attn_mask.to_out.weight",
+                "cross_attn_mask.to_out.bias",
+            ],
+            "zero adaLN modulation and cross-attention outputs",
+        ),
+        IMAGE_ENCODER => (&["ls1.gamma", "ls2.gamma"], "zero layer scales"),
+        _ => (&[], ""),
     }
 }
 
@@ -68,6 +63,7 @@ pub fn identity_new_blocks(state: &mut TrainState, added: &[String]) -> Vec<Stri
         if !had_blocks {
             continue;
         }
+        let (zeroed, words) = identity_tensors(model);
         // the lowest and highest new block index, for the message
         let mut span: Option<(usize, usize)> = None;
         for k in added {
@@ -78,7 +74,7 @@ pub fn identity_new_blocks(state: &mut TrainState, added: &[String]) -> Vec<Stri
                 continue;
             }
             span = Some(span.map_or((i, i), |(lo, hi)| (lo.min(i), hi.max(i))));
-            if identity_tensors(model).contains(&name) {
+            if zeroed.contains(&name) {
                 if let Some(p) = state.params.params.get_mut(k) {
                     p.data.fill(0.0);
                 }
@@ -88,10 +84,7 @@ pub fn identity_new_blocks(state: &mut TrainState, added: &[String]) -> Vec<Stri
             }
         }
         if let Some((lo, hi)) = span {
-            grown.push(format!(
-                "{model} blocks {lo}..={hi} ({})",
-                identity_words(model)
-            ));
+            grown.push(format!("{model} blocks {lo}..={hi} ({words})"));
         }
     }
     grown
