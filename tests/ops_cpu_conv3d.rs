@@ -140,6 +140,28 @@ fn conv3d_k2s2_values_and_backward() {
 }
 
 #[test]
+fn narrow_k3p1_conv_matches_direct_loop() {
+    // at most 4 output channels take the dot-product path (the SS decoder's last layer is
+    // 32 → 1): threaded over planes, odd sizes, with and without bias, two batch items
+    use contactgen::ops::conv3d::implicit::{conv3d_k3p1_narrow, NARROW_CO};
+    assert_eq!(NARROW_CO, 4);
+    for (s, co, bias) in [
+        ([1, 32, 16, 16, 16], 1, true),
+        ([2, 5, 7, 3, 9], 4, false),
+        ([1, 3, 1, 1, 1], 2, true),
+    ] {
+        let x = rand_t(21, &s);
+        let w = rand_t(22, &[co, s[1], 3, 3, 3]);
+        let b = rand_t(23, &[co]);
+        let bo = bias.then_some(&b.data[..]);
+        let y = conv3d_k3p1_narrow(&x.data, s[0], s[1], s[2], s[3], s[4], &w.data, co, bo);
+        let want = naive(Conv3dKind::K3P1, &x.data, s, &w.data, co, bo);
+        let e = norm_err(&y, &want);
+        assert!(e < 2e-6, "narrow {s:?} → {co}: normalised error {e:e}");
+    }
+}
+
+#[test]
 fn conv3d_threaded_size_matches_direct_loop() {
     // 16³ × 8 → 8: goes through the threaded path
     let cpu = CpuBackend;

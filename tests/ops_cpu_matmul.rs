@@ -275,12 +275,20 @@ fn linear_shape_errors_name_op_and_shapes() {
     assert_eq!(cpu.reshape(&x, &[91]).unwrap().shape, vec![91]);
 }
 
-/// Every micro-kernel the CPU has (portable, AVX2 6×16, and the AVX-512 6×32 panel pairs with
-/// their AVX2 edges where present) against an f64 product, on shapes with partial row strips,
-/// an odd panel count, a partial last panel and several K blocks.
+/// Every micro-kernel the CPU has (portable, AVX2 6×16, and the AVX-512 panel pairs, 12×32 on
+/// packed A and 6×32 on A's rows in place, with their AVX2 edges, where present) against an
+/// f64 product, on shapes with partial row strips, an odd panel count, a partial last panel and
+/// several K blocks.
 #[test]
 fn every_gemm_micro_kernel_matches_naive() {
-    for (m, k, n) in [(13, 300, 40), (12, 70, 64), (7, 513, 33), (25, 16, 96)] {
+    // (14 × 300 → 300: 19 panels, past the direct paths' 16, with a ragged strip and panel)
+    for (m, k, n) in [
+        (13, 300, 40),
+        (12, 70, 64),
+        (7, 513, 33),
+        (25, 16, 96),
+        (14, 300, 300),
+    ] {
         let (lda, ldb, ldc) = (k + 3, n + 5, n + 2);
         let a = rand_vec(50 + m as u64, m * lda);
         let b = rand_vec(60 + n as u64, k * ldb);
@@ -289,12 +297,17 @@ fn every_gemm_micro_kernel_matches_naive() {
                 .map(|p| a[i * lda + p] as f64 * b[p * ldb + j] as f64)
                 .sum::<f64>()
         };
-        for path in ["auto", "avx2", "portable"] {
+        for path in ["auto", "avx2", "avx512", "portable"] {
             let mut c = vec![0.5f32; m * ldc];
             match path {
                 "auto" => matmul::gemm(m, n, k, &a, lda, &b, ldb, &mut c, ldc, true),
                 "avx2" => {
                     if !matmul::gemm_serial_avx2_only(m, n, k, &a, lda, &b, ldb, &mut c, ldc) {
+                        continue;
+                    }
+                }
+                "avx512" => {
+                    if !matmul::gemm_serial_avx512_only(m, n, k, &a, lda, &b, ldb, &mut c, ldc) {
                         continue;
                     }
                 }

@@ -131,6 +131,138 @@ pub(super) fn pad_channels_last(
     xp
 }
 
+/// Output channels at most for [`conv3d_k3p1_narrow`]: below one GEMM panel's width the GEMM
+/// would compute [`NR`] columns for each real one (the SS decoder's last convolution, 32 → 1 at
+/// 64³, took ~130 ms through it on a 2-core AMD EPYC Zen 5 host, against ~40 for upstream).
+pub const NARROW_CO: usize = 4;
+
+/// `Σ_g Σ_{j<k} x[offs[g] + j]·w[g·k + j]` over the 9 `(kd, kh)` groups, in 8 partial sums.
+#[inline(always)]
+fn dot9(x: &[f32], offs: &[usize; 9], w: &[f32], k: usize) -> f32 {
+    let mut acc = [0f32; 8];
+    let mut tail = 0f32;
+    for (g, &o) in offs.iter().enumerate() {
+        let xs = &x[o..o + k];
+        let ws = &w[g * k..(g + 1) * k];
+        let (xc, wc) = (xs.chunks_exact(8), ws.chunks_exact(8));
+        for (a, b) in xc.remainder().iter().zip(wc.remainder()) {
+            tail = a.mul_add(*b, tail);
+        }
+        for (a, b) in xc.zip(wc) {
+            for l in 0..8 {
+                acc[l] = a[l].mul_add(b[l], acc[l]);
+            }
+        }
+    }
+    tail + acc.iter().sum::<f32>()
+}
+
+/// One output plane `z` of [`conv3d_k3p1_narrow`]: `out [Co, H·W]` of that plane.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn narrow_plane(
+    xp: &[f32],
+    wn: &[f32],
+    b: Option<&[f32]>,
+    ci: usize,
+    [h, w]: [usize; 2],
+    z: usize,
+    co: usize,
+    out: &mut [f32],
+) {
+    let (hp, wp) = (h + 2, w + 2);
+    let k = 3 * ci;
+    let hw = h * w;
+    for yy in 0..h {
+        for xx in 0..w {
+            let mut offs = [0usize; 9];
+            for (g, o) in offs.iter_mut().enumerate() {
+                let (kd, kh) = (g / 3, g % 3);
+                *o = (((z + kd) * hp + yy + kh) * wp + xx) * ci;
+            }
+            for o in 0..co {
+                let v = dot9(xp, &offs, &wn[o * 9 * k..(o + 1) * 9 * k], k);
+                out[o * hw + yy * w + xx] = b.map_or(0.0, |b| b[o]) + v;
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn narrow_plane_avx2(
+    xp: &[f32],
+    wn: &[f32],
+    b: Option<&[f32]>,
+    ci: usize,
+    hw: [usize; 2],
+    z: usize,
+    co: usize,
+    out: &mut [f32],
+) {
+    narrow_plane(xp, wn, b, ci, hw, z, co, out)
+}
+
+/// K3P1 convolution with at most [`NARROW_CO`] output channels, voxel by voxel: each output is
+/// `b[o] + Σ_{kd,kh} Σ_{j<3·Ci} xp[(r + kd·P + kh·(W+2))·Ci + j]·Wn[o, kd, kh, j]` with
+/// `Wn[o, kd, kh, kw·Ci + ci] = w[o, ci, kd, kh, kw]` (the module doc's groups, as dot
+/// products). Shapes as [`conv3d_k3p1`].
+#[allow(clippy::too_many_arguments)]
+pub fn conv3d_k3p1_narrow(
+    x: &[f32],
+    bsz: usize,
+    ci: usize,
+    d: usize,
+    h: usize,
+    w: usize,
+    wt: &[f32],
+    co: usize,
+    b: Option<&[f32]>,
+) -> Vec<f32> {
+    let k = 3 * ci;
+    let mut wn = vec![0f32; co * 9 * k];
+    for o in 0..co {
+        for c in 0..ci {
+            for t in 0..27 {
+                let (g, kw) = (t / 3, t % 3);
+                wn[(o * 9 + g) * k + kw * ci + c] = wt[(o * ci + c) * 27 + t];
+            }
+        }
+    }
+    let (vol, hw) = (d * h * w, h * w);
+    let mut y = vec![0f32; bsz * co * vol];
+    let mut plane = vec![0f32; co * hw];
+    for bi in 0..bsz {
+        let xp = pad_channels_last(
+            &x[bi * ci * vol..(bi + 1) * ci * vol],
+            ci,
+            [d, h, w],
+            [d + 2, h + 2, w + 2],
+        );
+        // planes [D][Co][H·W], then spread to [Co][D][H·W]
+        let mut planes = std::mem::take(&mut plane);
+        planes.resize(d * co * hw, 0.0);
+        par_chunks_mut(&mut planes, co * hw, vol * co * 27 * ci, |z, out| {
+            #[cfg(target_arch = "x86_64")]
+            if super::super::vmath::has_avx2_fma() {
+                // SAFETY: the CPU has AVX2 and FMA.
+                unsafe { narrow_plane_avx2(&xp, &wn, b, ci, [h, w], z, co, out) };
+                return;
+            }
+            narrow_plane(&xp, &wn, b, ci, [h, w], z, co, out);
+        });
+        let yb = &mut y[bi * co * vol..(bi + 1) * co * vol];
+        for z in 0..d {
+            for o in 0..co {
+                yb[o * vol + z * hw..][..hw].copy_from_slice(&planes[(z * co + o) * hw..][..hw]);
+            }
+        }
+        plane = planes;
+    }
+    y
+}
+
 /// K3P1 convolution (see the module doc): `x [B, Ci, D, H, W]`, `w [Co, Ci, 3, 3, 3]`, `b [Co]`
 /// → `y [B, Co, D, H, W]`.
 #[allow(clippy::too_many_arguments)]
@@ -145,6 +277,9 @@ pub fn conv3d_k3p1(
     co: usize,
     b: Option<&[f32]>,
 ) -> Vec<f32> {
+    if co <= NARROW_CO {
+        return conv3d_k3p1_narrow(x, bsz, ci, d, h, w, wt, co, b);
+    }
     let pw = PackedWeights::new(wt, co, ci);
     let (hp, wp) = (h + 2, w + 2);
     let plane = hp * wp;

@@ -296,6 +296,84 @@ fn output_tile<const W: usize>(
     }
 }
 
+/// [`input_tile`] over all `ci` channels of one tile, [`CB`] at a time (8-lane AVX2 code where
+/// the CPU has it: the crate's baseline is SSE2's 4 lanes).
+///
+/// # Safety
+/// As [`input_tile`], for every channel.
+unsafe fn input_tiles(
+    xp: &[f32],
+    base: usize,
+    plane: usize,
+    wp: usize,
+    ci: usize,
+    out: *mut f32,
+    ld: usize,
+) {
+    #[inline(always)]
+    unsafe fn body(
+        xp: &[f32],
+        base: usize,
+        plane: usize,
+        wp: usize,
+        ci: usize,
+        out: *mut f32,
+        ld: usize,
+    ) {
+        let full = ci / CB * CB;
+        for c0 in (0..full).step_by(CB) {
+            unsafe { input_tile::<CB>(xp, base, plane, wp, ci, c0, out, ld) };
+        }
+        for c0 in full..ci {
+            unsafe { input_tile::<1>(xp, base, plane, wp, ci, c0, out, ld) };
+        }
+    }
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn avx2(
+        xp: &[f32],
+        base: usize,
+        plane: usize,
+        wp: usize,
+        ci: usize,
+        out: *mut f32,
+        ld: usize,
+    ) {
+        unsafe { body(xp, base, plane, wp, ci, out, ld) }
+    }
+    #[cfg(target_arch = "x86_64")]
+    if super::super::vmath::has_avx2_fma() {
+        // SAFETY: the CPU has AVX2 and FMA; the rest is the caller's contract.
+        return unsafe { avx2(xp, base, plane, wp, ci, out, ld) };
+    }
+    unsafe { body(xp, base, plane, wp, ci, out, ld) }
+}
+
+/// [`output_tile`] over all `co` channels of tile `tl`, [`CB`] at a time (AVX2 where present).
+fn output_tiles(m: &[f32], ts: usize, tl: usize, co: usize, out: &mut [f32]) {
+    #[inline(always)]
+    fn body(m: &[f32], ts: usize, tl: usize, co: usize, out: &mut [f32]) {
+        let full = co / CB * CB;
+        for c0 in (0..full).step_by(CB) {
+            output_tile::<CB>(m, ts, tl, co, c0, out);
+        }
+        for c0 in full..co {
+            output_tile::<1>(m, ts, tl, co, c0, out);
+        }
+    }
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn avx2(m: &[f32], ts: usize, tl: usize, co: usize, out: &mut [f32]) {
+        body(m, ts, tl, co, out)
+    }
+    #[cfg(target_arch = "x86_64")]
+    if super::super::vmath::has_avx2_fma() {
+        // SAFETY: the CPU has AVX2 and FMA.
+        return unsafe { avx2(m, ts, tl, co, out) };
+    }
+    body(m, ts, tl, co, out)
+}
+
 /// K3P1 convolution by Winograd F(2×2×2, 3×3×3) (see the module doc): `x [B, Ci, D, H, W]`,
 /// `w [Co, Ci, 3, 3, 3]`, `b [Co]` → `y [B, Co, D, H, W]`.
 #[allow(clippy::too_many_arguments)]
@@ -344,16 +422,9 @@ pub fn conv3d_k3p1_winograd(
                     t % tiles[2],
                 );
                 let base = 2 * td * plane + 2 * th * wp + 2 * tw;
-                let full = ci / CB * CB;
                 // SAFETY: tile tl writes only row tl of each V[ξ] (ci floats at ξ·ld + tl·ci),
                 // inside the 64·ts·ci elements of v, and no other tile writes them.
-                let out = unsafe { vp.get().add(tl * ci) };
-                for c0 in (0..full).step_by(CB) {
-                    unsafe { input_tile::<CB>(&xp, base, plane, wp, ci, c0, out, ld) };
-                }
-                for c0 in full..ci {
-                    unsafe { input_tile::<1>(&xp, base, plane, wp, ci, c0, out, ld) };
-                }
+                unsafe { input_tiles(&xp, base, plane, wp, ci, vp.get().add(tl * ci), ld) };
             });
             // 2. one GEMM per position: M[ξ] [ts, co] = V[:, ξ, :]·U[ξ]
             let m = &mut m[..64 * ts * co];
@@ -377,13 +448,7 @@ pub fn conv3d_k3p1_winograd(
             // 3. output transform into the slab's tiles
             let ys = &mut yt[t0 * 8 * co..(t0 + ts) * 8 * co];
             par_chunks_mut(ys, 8 * co, ts * 64 * co * 8, |tl, out| {
-                let full = co / CB * CB;
-                for c0 in (0..full).step_by(CB) {
-                    output_tile::<CB>(m, ts, tl, co, c0, out);
-                }
-                for c0 in full..co {
-                    output_tile::<1>(m, ts, tl, co, c0, out);
-                }
+                output_tiles(m, ts, tl, co, out)
             });
         }
         // [nt][8][co] → y [Co, D, H, W] + bias, dropping the outputs past odd ends

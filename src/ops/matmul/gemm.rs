@@ -22,6 +22,13 @@
 //!   micro-kernel broadcasts straight from A's rows ([`direct_block`]). [`gemm`]'s jobs then go
 //!   through C in chunks of that many panels, outermost, so every chunk takes that path and a
 //!   job's C band stays in cache over the K-blocks.
+//! - On the AVX-512 path the same holds for calls over at most [`DIRECT_PANELS`] panels
+//!   ([`direct_block_512`], a 6 × 32 tile on A's rows in place), but [`gemm`]'s jobs keep the
+//!   whole width, so only narrow products take it: the convolutions' GEMMs (a 32-channel
+//!   layer at 64³ is two panels, so packing A cost about as much as its FMAs). On a 2-core AMD
+//!   EPYC Zen 5 host the SS decoder's four 32 → 32 convolutions at 64³ went from ~575 to ~350
+//!   ms (`contactgen profile bench model --backend cpu --skip flow,dinov2 --trace`, twice each,
+//!   alternated).
 
 use super::super::{num_threads, vmath};
 use rayon::prelude::*;
@@ -550,6 +557,8 @@ pub enum ForcedKernel {
     Portable,
     /// The AVX2 6 × 16 tile, also on CPUs with AVX-512.
     Avx2,
+    /// The AVX-512 tiles (12 × 32 packed, 6 × 32 direct, AVX2 at the edges).
+    Avx512,
 }
 
 /// `C += A·B` (B row-major) through [`kernel`]'s blocked loops on one chosen micro-kernel, single
@@ -569,10 +578,12 @@ pub fn gemm_forced(
     ldc: usize,
 ) -> bool {
     #[cfg(target_arch = "x86_64")]
-    let avx2 = vmath::has_avx2_fma();
+    let (avx2, avx512) = (vmath::has_avx2_fma(), vmath::has_avx512f());
     #[cfg(not(target_arch = "x86_64"))]
-    let avx2 = false;
-    if which == ForcedKernel::Avx2 && !avx2 {
+    let (avx2, avx512) = (false, false);
+    if (which == ForcedKernel::Avx2 && !avx2)
+        || (which == ForcedKernel::Avx512 && !(avx2 && avx512))
+    {
         return false;
     }
     if m == 0 || n == 0 || k == 0 {
@@ -592,8 +603,13 @@ pub fn gemm_forced(
         // construction.
         #[cfg(target_arch = "x86_64")]
         ForcedKernel::Avx2 => unsafe { kernel_avx2(m, pans, n, k, a, rows, p, c, ldc) },
+        // SAFETY: the CPU has AVX-512F, AVX2 and FMA (checked above).
+        #[cfg(target_arch = "x86_64")]
+        ForcedKernel::Avx512 => unsafe { kernel_avx512(m, pans, n, k, a, rows, p, c, ldc) },
         #[cfg(not(target_arch = "x86_64"))]
-        ForcedKernel::Avx2 => unreachable!("no AVX2 off x86_64 (returned above)"),
+        ForcedKernel::Avx2 | ForcedKernel::Avx512 => {
+            unreachable!("no AVX2 off x86_64 (returned above)")
+        }
     }
     true
 }
@@ -676,6 +692,24 @@ fn kernel_blocks<const SIMD: u8>(
     let step = if SIMD == 2 { 2 } else { 1 };
     for i0b in (0..m).step_by(MC) {
         let mc = MC.min(m - i0b);
+        if SIMD == 2 && pans.len() <= DIRECT_PANELS {
+            // AVX-512 over few panels: the same, with 6 × 32 tiles over panel pairs
+            direct_block_512(
+                i0b,
+                mc,
+                m,
+                pans.clone(),
+                n,
+                kc,
+                a,
+                arows,
+                b,
+                c,
+                ldc,
+                &mut tmp,
+            );
+            continue;
+        }
         if SIMD == 1 && pans.len() <= DIRECT_PANELS {
             // AVX2 over few panels: the micro-kernel broadcasts A straight from its rows
             direct_block(
@@ -840,6 +874,65 @@ fn direct_block(
     }
 }
 
+/// [`direct_block`] on the AVX-512 path: panel pairs take [`micro_avx512_rows`]'s 6 × 32 tile on
+/// A's rows in place (a ragged last strip through a 6 × 32 scratch tile), a lone or ragged last
+/// panel the AVX2 [`direct_block`].
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn direct_block_512(
+    i0b: usize,
+    mc: usize,
+    m: usize,
+    pans: std::ops::Range<usize>,
+    n: usize,
+    kc: usize,
+    a: &[f32],
+    arows: ARows<'_>,
+    b: Packed<'_>,
+    c: &mut [f32],
+    ldc: usize,
+    tmp: &mut [[f32; NR]; MR],
+) {
+    let mut pj = pans.start;
+    while pj < pans.end {
+        if !(pj + 1 < pans.end && (pj + 2) * NR <= n) {
+            direct_block(i0b, mc, m, pj..pj + 1, n, kc, a, arows, b, c, ldc, tmp);
+            pj += 1;
+            continue;
+        }
+        let p0 = b.data[pj * b.panel_stride..].as_ptr();
+        let p1 = b.data[(pj + 1) * b.panel_stride..].as_ptr();
+        for i0 in (i0b..i0b + mc).step_by(MR) {
+            let mr = MR.min(m - i0);
+            let mut rows = [std::ptr::null::<f32>(); MR];
+            for (r, p) in rows.iter_mut().enumerate() {
+                // in bounds: `kernel` asserted every row's kc values lie inside `a`
+                *p = a[arows.at((i0 + r).min(m - 1))..].as_ptr();
+            }
+            let j0 = pj * NR;
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: only reached on the AVX-512F path (SIMD == 2); each row pointer has kc
+            // values after it and both panels kc·NR (asserted in `kernel`); the pair lies inside
+            // C's width (checked above), and a ragged strip goes through `t2`.
+            unsafe {
+                if mr == MR {
+                    micro_avx512_rows(kc, rows, p0, p1, c[i0 * ldc + j0..].as_mut_ptr(), ldc);
+                    continue;
+                }
+                let mut t2 = [[0f32; 2 * NR]; MR];
+                micro_avx512_rows(kc, rows, p0, p1, t2.as_mut_ptr().cast(), 2 * NR);
+                for (r, t) in t2.iter().enumerate().take(mr) {
+                    let row = &mut c[(i0 + r) * ldc + j0..][..2 * NR];
+                    for (x, &v) in row.iter_mut().zip(t) {
+                        *x += v;
+                    }
+                }
+            }
+        }
+        pj += 2;
+    }
+}
+
 /// `C[r][j] += tmp[r][j]` for the `mr × nr` corner of a ragged tile computed into `tmp`.
 #[inline(always)]
 fn add_tile(cblk: &mut [f32], ldc: usize, tmp: &[[f32; NR]; MR], mr: usize, nr: usize) {
@@ -906,6 +999,38 @@ unsafe fn micro_avx2_rows<const STEP: usize>(
             cr.add(8),
             _mm256_add_ps(_mm256_loadu_ps(cr.add(8)), acc[2 * r + 1]),
         );
+    }
+}
+
+/// `C[r][j] += Σ_p rows[r][p]·B[p][j]` for a 6 × 32 tile of C at `c` (row stride `ldc`), A's
+/// six rows read in place, B's columns 0..16 in panel `p0` and 16..32 in `p1`: twelve 16-lane
+/// accumulators, two B loads and six broadcasts per 12 FMAs.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn micro_avx512_rows(
+    kc: usize,
+    rows: [*const f32; MR],
+    p0: *const f32,
+    p1: *const f32,
+    c: *mut f32,
+    ldc: usize,
+) {
+    use std::arch::x86_64::*;
+    let mut acc = [[_mm512_setzero_ps(); 2]; MR];
+    for p in 0..kc {
+        let b0 = _mm512_loadu_ps(p0.add(p * NR));
+        let b1 = _mm512_loadu_ps(p1.add(p * NR));
+        for (r, acc) in acc.iter_mut().enumerate() {
+            let a = _mm512_set1_ps(*rows[r].add(p));
+            acc[0] = _mm512_fmadd_ps(a, b0, acc[0]);
+            acc[1] = _mm512_fmadd_ps(a, b1, acc[1]);
+        }
+    }
+    for (r, a) in acc.iter().enumerate() {
+        let cr = c.add(r * ldc);
+        _mm512_storeu_ps(cr, _mm512_add_ps(_mm512_loadu_ps(cr), a[0]));
+        _mm512_storeu_ps(cr.add(16), _mm512_add_ps(_mm512_loadu_ps(cr.add(16)), a[1]));
     }
 }
 

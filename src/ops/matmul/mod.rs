@@ -187,3 +187,21 @@ pub fn gemm_serial_avx2_only(
 ) -> bool {
     gemm::gemm_forced(gemm::ForcedKernel::Avx2, m, n, k, a, lda, b, ldb, c, ldc)
 }
+
+/// `C += A·B` on the AVX-512 tiles (single threaded, B packed whole: the direct 6 × 32 tile
+/// over at most 16 panels, the packed 12 × 32 one beyond), for tests that must reach them
+/// whatever the shape; `false` (nothing done) on CPUs without AVX-512F.
+#[allow(clippy::too_many_arguments)]
+pub fn gemm_serial_avx512_only(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[f32],
+    lda: usize,
+    b: &[f32],
+    ldb: usize,
+    c: &mut [f32],
+    ldc: usize,
+) -> bool {
+    gemm::gemm_forced(gemm::ForcedKernel::Avx512, m, n, k, a, lda, b, ldb, c, ldc)
+}
