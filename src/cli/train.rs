@@ -23,7 +23,7 @@ use std::path::PathBuf;
 pub const HELP: &str = "\
 usage: contactgen train vae|flow --config FILE.json --out DIR [--resume] [--steps N]
                         [--backend auto|gpu|cpu] [--vae DIR]
-       contactgen train recon-summary|plot|ship|rescale-vae ... (helpers of training/train.sh)
+       contactgen train recon-summary|plot|ship|rescale-vae|widen-encoder ... (helpers of training/train.sh)
   trains on procedural shapes; logs DIR/log.jsonl, checkpoints DIR/train_state.*, writes the EMA
   weights as released checkpoints under DIR/ckpts/ (flow: also DIR/pipeline.json and the image
   encoder, a model folder) and DIR/loss.png. --backend defaults to cpu (fastest for tiny models);
@@ -34,7 +34,7 @@ pub fn run(rest: &[String]) -> Result<i32> {
     if let Some(t) = rest.first().filter(|t| {
         matches!(
             t.as_str(),
-            "recon-summary" | "plot" | "ship" | "rescale-vae"
+            "recon-summary" | "plot" | "ship" | "rescale-vae" | "widen-encoder"
         )
     }) {
         return super::train_tools::run(t, &rest[1..]);

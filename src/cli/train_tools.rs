@@ -11,7 +11,12 @@
 //!   strength and interval, steps, `rescale_t`; a training run writes the released ones);
 //! - `train rescale-vae --vae DIR --scale S --out DIR`: write the VAE of `DIR/ckpts` with its
 //!   latent scaled by `1/S` (an exact reparametrisation, [`crate::train::rescale`]) to
-//!   `OUT/ckpts`, for a flow run's `"vae_dir"`.
+//!   `OUT/ckpts`, for a flow run's `"vae_dir"`;
+//! - `train widen-encoder --state DIR --width C --out DIR [--noise R] [--seed S]`: the flow
+//!   training state of `DIR` with its image encoder `2C` wide (twice the heads) and the flow's
+//!   condition width following, computing what the narrow model did
+//!   ([`crate::train::widen`]), written to `OUT` with the run's logs; resume it under a config
+//!   with the encoder's `embed_dim` / `num_heads` and the flow's `cond_channels` doubled.
 
 use super::args::Args;
 use crate::train::plot::{chart, moving_average};
@@ -24,6 +29,7 @@ usage: contactgen train recon-summary --results FILE --step N
        contactgen train plot --vae DIR --flow DIR --out DIR
        contactgen train ship --vae DIR --flow DIR --out DIR
        contactgen train rescale-vae --vae DIR --scale S --out DIR
+       contactgen train widen-encoder --state DIR --width C --out DIR [--noise R] [--seed S]
 ";
 
 /// Run one helper; `name` is the positional after `train`.
@@ -57,9 +63,70 @@ pub fn run(name: &str, rest: &[String]) -> Result<i32> {
             a.finish()?;
             rescale_vae_dir(&vae, scale, &out)?;
         }
+        "widen-encoder" => {
+            let state = PathBuf::from(a.require("state")?);
+            let out = PathBuf::from(a.require("out")?);
+            let width: usize = a
+                .parse_opt("width")?
+                .ok_or_else(|| Error::usage("widen-encoder needs --width C"))?;
+            let noise: f32 = a.parse_opt("noise")?.unwrap_or(0.1);
+            let seed: u64 = a.parse_opt("seed")?.unwrap_or(0);
+            a.finish()?;
+            widen_encoder_dir(&state, width, noise, seed, &out)?;
+        }
         _ => return Err(Error::usage(HELP)),
     }
     Ok(0)
+}
+
+/// `train widen-encoder`: see the module docs. The state's recorded config gets the new widths;
+/// `log.jsonl`, `val.jsonl` and `recon.jsonl` are copied so the curves go on.
+pub fn widen_encoder_dir(
+    state_dir: &Path,
+    width: usize,
+    noise: f32,
+    seed: u64,
+    out: &Path,
+) -> Result<()> {
+    use crate::train::optim::TrainState;
+    use crate::train::run::state_stem;
+    if out == state_dir {
+        return Err(Error::usage(
+            "widen-encoder: --out must be another folder than --state (the narrow state stays)",
+        ));
+    }
+    let mut s = TrainState::load(&state_stem(state_dir))?;
+    let keys = crate::train::widen::widen_image_encoder(&mut s, width, noise, seed)?;
+    let cfg = &mut s.config;
+    for (path, key) in [
+        (&["image_encoder"][..], "embed_dim"),
+        (&["image_encoder"][..], "num_heads"),
+        (&["flow", "args"][..], "cond_channels"),
+    ] {
+        let mut v = &mut *cfg;
+        for p in path {
+            v = &mut v[*p];
+        }
+        if let Some(n) = v[key].as_u64() {
+            v[key] = json!(2 * n);
+        }
+    }
+    std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
+    s.save(&state_stem(out))?;
+    for f in ["log.jsonl", "val.jsonl", "recon.jsonl"] {
+        let src = state_dir.join(f);
+        if src.exists() {
+            std::fs::copy(&src, out.join(f)).map_err(|e| Error::io(&src, e))?;
+        }
+    }
+    eprintln!(
+        "widened {} tensors at step {} ({width} -> {} channels, heads x2) into {}",
+        keys.len(),
+        s.step,
+        2 * width,
+        out.display()
+    );
+    Ok(())
 }
 
 /// `train rescale-vae`: `vae/ckpts/ss_{enc,dec}` → `out/ckpts/ss_{enc,dec}` with the latent

@@ -39,6 +39,7 @@ pub mod pos_init;
 pub mod rescale;
 pub mod run;
 pub mod store;
+pub mod widen;
 
 pub use data::{Batch, Dataset, ShapesDataset};
 pub use optim::{AdamWConfig, TrainState};
