@@ -7,60 +7,49 @@
 mod common;
 
 use contactgen::flow::rng::Rng;
-use contactgen::models::random::write_random_checkpoint;
 use contactgen::ops::CpuBackend;
 use contactgen::train::grow::{identity_new_blocks, summarise_keys};
 use contactgen::train::optim::TrainState;
-use contactgen::train::run::{make_task, state_stem, train, Kind, Task, TrainConfig};
-use contactgen::train::{Dataset, ShapesDataset};
-use serde_json::{json, Value};
+use contactgen::train::run::{state_stem, train};
+use contactgen::train::Dataset;
+use serde_json::json;
 use std::path::Path;
 
-fn config(vae_dir: &Path, flow_blocks: usize, encoder_depth: usize) -> Value {
-    json!({
-        "flow": {"name": "SparseStructureFlowModelMaskAsCondWeighted",
-            "args": {"resolution": 4, "in_channels": 8, "out_channels": 8,
-            "model_channels": 32, "cond_channels": 16, "num_blocks": flow_blocks, "num_heads": 2,
-            "mlp_ratio": 4, "patch_size": 1, "pe_mode": "ape", "qk_rms_norm": true, "use_fp16": true}},
-        "image_encoder": {"embed_dim": 16, "depth": encoder_depth, "num_heads": 2, "mlp_ratio": 2,
-            "patch_size": 14, "num_register_tokens": 4, "img_size": 518},
-        "vae_dir": vae_dir.to_str().unwrap(), "batch_size": 1, "lr": 2e-3, "steps": 2,
-        "checkpoint_every": 1, "ema_rate": 0.9, "p_uncond": 0.0
-    })
-}
-
-fn task_of(v: &Value) -> (TrainConfig, Task) {
-    let cfg = TrainConfig::from_json(Kind::Flow, v, Path::new("cfg.json")).unwrap();
-    let task = make_task(&cfg).unwrap();
-    (cfg, task)
-}
-
-fn data() -> ShapesDataset {
-    ShapesDataset {
-        resolution: 8,
-        image_size: 518,
-        amodal: true,
-    }
+fn config(vae_dir: &Path, flow_blocks: usize, encoder_depth: usize) -> serde_json::Value {
+    common::tiny_flow_config(vae_dir, flow_blocks, encoder_depth, 16, 2)
 }
 
 #[test]
 fn a_deeper_resume_starts_its_new_blocks_as_the_identity() {
     let d = common::scratch_dir("train_grow");
-    let enc = json!({"name": "SparseStructureEncoder", "args": {"in_channels": 1, "latent_channels": 8,
-        "num_res_blocks": 1, "num_res_blocks_middle": 1, "channels": [4, 8], "use_fp16": true}});
-    let dec = json!({"name": "SparseStructureDecoder", "args": {"out_channels": 1, "latent_channels": 8,
-        "num_res_blocks": 1, "num_res_blocks_middle": 1, "channels": [8, 4], "use_fp16": true}});
-    write_random_checkpoint(&d.join("ckpts/ss_enc"), &enc, 4).unwrap();
-    write_random_checkpoint(&d.join("ckpts/ss_dec"), &dec, 5).unwrap();
+    common::write_tiny_vae(&d);
     let out = d.join("run");
     let shallow = config(&d, 2, 1);
     let deep = config(&d, 3, 2);
-    let (scfg, stask) = task_of(&shallow);
-    let (dcfg, dtask) = task_of(&deep);
-    train(&CpuBackend, &scfg, &stask, &mut data(), &out, false, 2).unwrap();
+    let (scfg, stask) = common::flow_task(&shallow);
+    let (dcfg, dtask) = common::flow_task(&deep);
+    train(
+        &CpuBackend,
+        &scfg,
+        &stask,
+        &mut common::tiny_flow_data(),
+        &out,
+        false,
+        2,
+    )
+    .unwrap();
     let before = TrainState::load(&state_stem(&out)).unwrap();
     // resumed under the deeper config with no steps left: the state gains the blocks and is saved
-    train(&CpuBackend, &dcfg, &dtask, &mut data(), &out, true, 2).unwrap();
+    train(
+        &CpuBackend,
+        &dcfg,
+        &dtask,
+        &mut common::tiny_flow_data(),
+        &out,
+        true,
+        2,
+    )
+    .unwrap();
     let after = TrainState::load(&state_stem(&out)).unwrap();
     assert_eq!(after.step, 2);
     for k in before.params.params.keys() {
@@ -98,7 +87,9 @@ fn a_deeper_resume_starts_its_new_blocks_as_the_identity() {
     assert!(qkv.iter().any(|&x| x != 0.0));
 
     // the same loss on the same batch and noise, shallow and grown
-    let batch = data().sample(&mut Rng::new(11), 1).unwrap();
+    let batch = common::tiny_flow_data()
+        .sample(&mut Rng::new(11), 1)
+        .unwrap();
     let ls = stask
         .step(&CpuBackend, &before.params, &batch, &mut Rng::new(12))
         .unwrap();

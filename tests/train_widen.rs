@@ -7,56 +7,37 @@
 mod common;
 
 use contactgen::flow::rng::Rng;
-use contactgen::models::random::write_random_checkpoint;
 use contactgen::ops::CpuBackend;
 use contactgen::train::optim::TrainState;
-use contactgen::train::run::{make_task, state_stem, train, Kind, Task, TrainConfig};
+use contactgen::train::run::{state_stem, train};
 use contactgen::train::widen::widen_image_encoder;
-use contactgen::train::{Dataset, ShapesDataset};
+use contactgen::train::Dataset;
 use serde_json::{json, Value};
 use std::path::Path;
 
 fn config(vae_dir: &Path, width: usize, heads: usize) -> Value {
-    json!({
-        "flow": {"name": "SparseStructureFlowModelMaskAsCondWeighted",
-            "args": {"resolution": 4, "in_channels": 8, "out_channels": 8,
-            "model_channels": 32, "cond_channels": width, "num_blocks": 2, "num_heads": 2,
-            "mlp_ratio": 4, "patch_size": 1, "pe_mode": "ape", "qk_rms_norm": true, "use_fp16": true}},
-        "image_encoder": {"embed_dim": width, "depth": 2, "num_heads": heads, "mlp_ratio": 2,
-            "patch_size": 14, "num_register_tokens": 4, "img_size": 518},
-        "aux_head": {"weight": 1.0, "patch_bias": true},
-        "vae_dir": vae_dir.to_str().unwrap(), "batch_size": 1, "lr": 2e-3, "steps": 2,
-        "checkpoint_every": 1, "ema_rate": 0.9, "p_uncond": 0.0
-    })
-}
-
-fn task_of(v: &Value) -> (TrainConfig, Task) {
-    let cfg = TrainConfig::from_json(Kind::Flow, v, Path::new("cfg.json")).unwrap();
-    let task = make_task(&cfg).unwrap();
-    (cfg, task)
-}
-
-fn data() -> ShapesDataset {
-    ShapesDataset {
-        resolution: 8,
-        image_size: 518,
-        amodal: true,
-    }
+    let mut v = common::tiny_flow_config(vae_dir, 2, 2, width, heads);
+    v["aux_head"] = json!({"weight": 1.0, "patch_bias": true});
+    v
 }
 
 #[test]
 fn a_widened_encoder_computes_what_the_narrow_one_did() {
     let d = common::scratch_dir("train_widen");
-    let enc = json!({"name": "SparseStructureEncoder", "args": {"in_channels": 1, "latent_channels": 8,
-        "num_res_blocks": 1, "num_res_blocks_middle": 1, "channels": [4, 8], "use_fp16": true}});
-    let dec = json!({"name": "SparseStructureDecoder", "args": {"out_channels": 1, "latent_channels": 8,
-        "num_res_blocks": 1, "num_res_blocks_middle": 1, "channels": [8, 4], "use_fp16": true}});
-    write_random_checkpoint(&d.join("ckpts/ss_enc"), &enc, 4).unwrap();
-    write_random_checkpoint(&d.join("ckpts/ss_dec"), &dec, 5).unwrap();
+    common::write_tiny_vae(&d);
     let out = d.join("run");
-    let (ncfg, ntask) = task_of(&config(&d, 16, 2));
-    let (_wcfg, wtask) = task_of(&config(&d, 32, 4));
-    train(&CpuBackend, &ncfg, &ntask, &mut data(), &out, false, 2).unwrap();
+    let (ncfg, ntask) = common::flow_task(&config(&d, 16, 2));
+    let (_wcfg, wtask) = common::flow_task(&config(&d, 32, 4));
+    train(
+        &CpuBackend,
+        &ncfg,
+        &ntask,
+        &mut common::tiny_flow_data(),
+        &out,
+        false,
+        2,
+    )
+    .unwrap();
     let narrow = TrainState::load(&state_stem(&out)).unwrap();
 
     let mut wide = narrow.clone();
@@ -79,7 +60,9 @@ fn a_widened_encoder_computes_what_the_narrow_one_did() {
     assert_eq!(wide.m[k], narrow.m[k]);
 
     // the same loss on the same batch and noise, narrow and wide (the split noise cancels)
-    let batch = data().sample(&mut Rng::new(11), 1).unwrap();
+    let batch = common::tiny_flow_data()
+        .sample(&mut Rng::new(11), 1)
+        .unwrap();
     let ln = ntask
         .step(&CpuBackend, &narrow.params, &batch, &mut Rng::new(12))
         .unwrap();

@@ -39,10 +39,9 @@ use crate::{Error, Result};
 enum Rule {
     /// `[.., C] → [.., 2C]`: repeat along the last axis.
     RepeatLast,
-    /// `[C, ..] → [2C, ..]`: repeat along the first axis (patch-embed weight, 1-D vectors).
-    RepeatFirst,
-    /// A 1-D bias of `sections` sections, each repeated.
-    RepeatSections(usize),
+    /// `[S·C, ..] → [2·S·C, ..]`: the first axis in `S` sections, each repeated (`S = 1`: the
+    /// patch-embed weight, 1-D vectors; 3: qkv's bias).
+    Repeat(usize),
     /// A 2-D weight `[out, in]`: output sections repeated (0 = not), input split.
     Linear { sections: usize },
 }
@@ -56,13 +55,15 @@ fn rule(model: &str, name: &str) -> Option<Rule> {
         .map(|(_, n)| n);
     match model {
         IMAGE_ENCODER => Some(match (block, name) {
-            (None, "patch_embed.proj.weight" | "patch_embed.proj.bias") => Rule::RepeatFirst,
-            (None, "norm.weight" | "norm.bias") => Rule::RepeatFirst,
+            (
+                None,
+                "patch_embed.proj.weight" | "patch_embed.proj.bias" | "norm.weight" | "norm.bias",
+            ) => Rule::Repeat(1),
             (None, "cls_token" | "register_tokens" | "mask_token" | "pos_embed") => {
                 Rule::RepeatLast
             }
             (Some("attn.qkv.weight"), _) => Rule::Linear { sections: 3 },
-            (Some("attn.qkv.bias"), _) => Rule::RepeatSections(3),
+            (Some("attn.qkv.bias"), _) => Rule::Repeat(3),
             (Some("attn.proj.weight" | "mlp.fc1.weight" | "mlp.fc2.weight"), _) => {
                 Rule::Linear { sections: 1 }
             }
@@ -72,7 +73,7 @@ fn rule(model: &str, name: &str) -> Option<Rule> {
                     | "norm1.weight" | "norm1.bias" | "norm2.weight" | "norm2.bias",
                 ),
                 _,
-            ) => Rule::RepeatFirst,
+            ) => Rule::Repeat(1),
             // an unknown encoder tensor: refused by the caller, never left narrow
             _ => return None,
         }),
@@ -107,23 +108,15 @@ fn widen_tensor(
             *s.last_mut().expect("non-scalar") *= 2;
             (out, s)
         }
-        Rule::RepeatFirst => {
-            let (c, inner) = (shape[0], data.len() / shape[0]);
+        Rule::Repeat(k) => {
             let mut out = Vec::with_capacity(2 * data.len());
-            out.extend_from_slice(&data[..c * inner]);
-            out.extend_from_slice(&data[..c * inner]);
-            let mut s = shape.to_vec();
-            s[0] *= 2;
-            (out, s)
-        }
-        Rule::RepeatSections(k) => {
-            let len = data.len() / k;
-            let mut out = Vec::with_capacity(2 * data.len());
-            for sec in data.chunks(len) {
+            for sec in data.chunks(data.len() / k) {
                 out.extend_from_slice(sec);
                 out.extend_from_slice(sec);
             }
-            (out, vec![2 * data.len()])
+            let mut s = shape.to_vec();
+            s[0] *= 2;
+            (out, s)
         }
         Rule::Linear { sections } => {
             let (rows, cols) = (shape[0], shape[1]);
@@ -180,11 +173,10 @@ pub fn widen_image_encoder(
         }
         let Some(r) = r else { continue };
         // the encoder's width shows in its final norm; what reads the condition must match
-        let ok = match (model, r) {
-            (IMAGE_ENCODER, _) if name == "norm.weight" => p.shape == [width],
-            (IMAGE_ENCODER, _) => true,
-            (_, Rule::Linear { .. }) => p.shape.len() == 2 && p.shape[1] == width,
-            _ => false,
+        let ok = if model == IMAGE_ENCODER {
+            name != "norm.weight" || p.shape == [width]
+        } else {
+            p.shape.len() == 2 && p.shape[1] == width
         };
         if !ok {
             return Err(Error::invalid(format!(

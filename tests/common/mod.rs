@@ -125,3 +125,59 @@ pub fn check_case<B: contactgen::Backend>(
     }
     assert!(checked >= 2, "{case}: compared only {checked} tensors");
 }
+
+/// A tiny random stage-1 VAE (8 latent channels) under `<dir>/ckpts/ss_{enc,dec}`, the
+/// `"vae_dir"` of [`tiny_flow_config`].
+pub fn write_tiny_vae(dir: &std::path::Path) {
+    use contactgen::models::random::write_random_checkpoint;
+    use serde_json::json;
+    let enc = json!({"name": "SparseStructureEncoder", "args": {"in_channels": 1, "latent_channels": 8,
+        "num_res_blocks": 1, "num_res_blocks_middle": 1, "channels": [4, 8], "use_fp16": true}});
+    let dec = json!({"name": "SparseStructureDecoder", "args": {"out_channels": 1, "latent_channels": 8,
+        "num_res_blocks": 1, "num_res_blocks_middle": 1, "channels": [8, 4], "use_fp16": true}});
+    write_random_checkpoint(&dir.join("ckpts/ss_enc"), &enc, 4).unwrap();
+    write_random_checkpoint(&dir.join("ckpts/ss_dec"), &dec, 5).unwrap();
+}
+
+/// A tiny Amodal3R flow training config on the VAE of [`write_tiny_vae`]: a 32-wide flow of
+/// `flow_blocks` blocks, an image encoder `width` wide with `heads` heads and `depth` blocks
+/// (the flow's `cond_channels` = `width`), batch 1, 2 steps, a checkpoint every step.
+pub fn tiny_flow_config(
+    vae_dir: &std::path::Path,
+    flow_blocks: usize,
+    depth: usize,
+    width: usize,
+    heads: usize,
+) -> serde_json::Value {
+    serde_json::json!({
+        "flow": {"name": "SparseStructureFlowModelMaskAsCondWeighted",
+            "args": {"resolution": 4, "in_channels": 8, "out_channels": 8,
+            "model_channels": 32, "cond_channels": width, "num_blocks": flow_blocks, "num_heads": 2,
+            "mlp_ratio": 4, "patch_size": 1, "pe_mode": "ape", "qk_rms_norm": true, "use_fp16": true}},
+        "image_encoder": {"embed_dim": width, "depth": depth, "num_heads": heads, "mlp_ratio": 2,
+            "patch_size": 14, "num_register_tokens": 4, "img_size": 518},
+        "vae_dir": vae_dir.to_str().unwrap(), "batch_size": 1, "lr": 2e-3, "steps": 2,
+        "checkpoint_every": 1, "ema_rate": 0.9, "p_uncond": 0.0
+    })
+}
+
+/// The flow config and task of a config JSON.
+pub fn flow_task(
+    v: &serde_json::Value,
+) -> (contactgen::train::TrainConfig, contactgen::train::run::Task) {
+    use contactgen::train::run::{make_task, Kind};
+    let cfg =
+        contactgen::train::TrainConfig::from_json(Kind::Flow, v, std::path::Path::new("cfg.json"))
+            .unwrap();
+    let task = make_task(&cfg).unwrap();
+    (cfg, task)
+}
+
+/// The built-in shapes at 8³ with 518² Amodal3R images (the tiny flow configs' data).
+pub fn tiny_flow_data() -> contactgen::train::ShapesDataset {
+    contactgen::train::ShapesDataset {
+        resolution: 8,
+        image_size: 518,
+        amodal: true,
+    }
+}
