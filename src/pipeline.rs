@@ -48,6 +48,9 @@ pub struct ModelDir {
     pub occluder_fill: Option<[u8; 3]>,
     /// Stage 2's checkpoints and settings, or why there are none.
     pub stage2: Stage2Files,
+    /// `"background_carving"` of pipeline.json's args ([`crate::vision::silhouette`]; only for
+    /// the view frame): `None` when absent (every released model).
+    pub carving: Option<crate::vision::silhouette::CarveParams>,
 }
 
 impl ModelDir {
@@ -92,6 +95,21 @@ impl ModelDir {
             .map(|s| s.to_string());
         let stage2 = Stage2Files::detect(dir, args, &pj)?;
         let frame = GeneratorFrame::from_args(args, &pj)?;
+        let carving = match args.get("background_carving") {
+            None => None,
+            Some(v) => {
+                let p = crate::vision::silhouette::CarveParams::from_json(v)
+                    .map_err(|e| Error::format(&pj, e))?;
+                if frame != GeneratorFrame::View {
+                    return Err(Error::format(
+                        &pj,
+                        "\"background_carving\" needs \"frame\": \"view\" (in the object frame \
+                         voxels do not project to fixed pixels)",
+                    ));
+                }
+                Some(p)
+            }
+        };
         let occluder_fill = crate::vision::amodal::parse_occluder_fill(
             args.get("occluder_fill"),
             &format!("{}: \"occluder_fill\"", pj.display()),
@@ -107,6 +125,7 @@ impl ModelDir {
             frame,
             occluder_fill,
             stage2,
+            carving,
         })
     }
 }
@@ -196,6 +215,9 @@ pub struct ReconstructOptions {
     pub stage2: Stage2Mode,
     /// `None` = the folder's `slat_sampler`.
     pub stage2_sampler: Option<SamplerParams>,
+    /// Background carving of the picture ([`crate::vision::silhouette`]), applied to the
+    /// decoded occupancy of every pass (the reference's before its drag sources are found).
+    pub background: Option<crate::vision::silhouette::BackgroundPicture>,
 }
 
 impl Default for ReconstructOptions {
@@ -210,6 +232,7 @@ impl Default for ReconstructOptions {
             contacts_outside: OutsideFrame::Error,
             stage2: Stage2Mode::Auto,
             stage2_sampler: None,
+            background: None,
         }
     }
 }
@@ -222,6 +245,11 @@ pub struct PassResult {
     /// J per step (one value per repetition) of a guided pass.
     pub energies: Vec<Vec<f32>>,
     pub seconds: f64,
+    /// `[R³]`: the voxels background carving emptied (occupied before it); `None` = no
+    /// carving. Meshing picks the largest region with these still in
+    /// ([`crate::geometry::keep_largest_component_joined`]), so a region that carving splits
+    /// keeps all its pieces.
+    pub carved: Option<Vec<bool>>,
 }
 
 /// The result of [`Reconstructor::reconstruct`].
@@ -254,6 +282,8 @@ pub struct Reconstruction {
     /// Stage 2's result when it ran, else why not.
     pub stage2: Option<Stage2Result>,
     pub stage2_skipped: Option<String>,
+    /// The voxels background carving emptied in the final result ([`PassResult::carved`]).
+    pub carved: Option<Vec<bool>>,
 }
 
 /// A loaded model folder on a backend.
@@ -503,11 +533,12 @@ impl<'b, B: Backend> Reconstructor<'b, B> {
         be.trim_memory();
         let t1 = Instant::now();
         let ref_logits = self.decoder.forward(be, &ref_out.x0)?;
-        let ref_logits_h = be.download(&ref_logits)?;
+        let mut ref_logits_h = be.download(&ref_logits)?;
         check_finite(
             if guided { "reference pass" } else { "sample" },
             &ref_logits_h,
         )?;
+        let ref_removed = self.carve(&mut ref_logits_h)?;
         let ref_latent_h = be.download(&ref_out.x0)?;
         timings.push(("decode_reference".to_string(), t1.elapsed().as_secs_f64()));
         let logits_shape = ref_logits.shape().to_vec();
@@ -517,6 +548,7 @@ impl<'b, B: Backend> Reconstructor<'b, B> {
             logits: ref_logits_h.clone(),
             energies: vec![],
             seconds: ref_secs,
+            carved: ref_removed.clone(),
         };
         if !guided {
             return Ok(Reconstruction {
@@ -538,6 +570,7 @@ impl<'b, B: Backend> Reconstructor<'b, B> {
                 preprocessing: serde_json::Value::Null,
                 stage2: None,
                 stage2_skipped: None,
+                carved: ref_removed,
             });
         }
 
@@ -652,8 +685,9 @@ impl<'b, B: Backend> Reconstructor<'b, B> {
         be.trim_memory();
         let t3 = Instant::now();
         let logits = self.decoder.forward(be, &guided_out.x0)?;
-        let logits_h = be.download(&logits)?;
+        let mut logits_h = be.download(&logits)?;
         check_finite("guided pass", &logits_h)?;
+        let removed = self.carve(&mut logits_h)?;
         let latent_h = be.download(&guided_out.x0)?;
         timings.push(("decode".to_string(), t3.elapsed().as_secs_f64()));
         let energies = self.energies(&guided_out)?;
@@ -668,6 +702,7 @@ impl<'b, B: Backend> Reconstructor<'b, B> {
                 logits: logits_h,
                 energies,
                 seconds: secs,
+                carved: removed.clone(),
             },
             contacts: used,
             contacts_outside,
@@ -681,7 +716,20 @@ impl<'b, B: Backend> Reconstructor<'b, B> {
             preprocessing: serde_json::Value::Null,
             stage2: None,
             stage2_skipped: None,
+            carved: removed,
         })
+    }
+
+    /// [`ReconstructOptions::background`] on one pass's decoded logits.
+    fn carve(&self, logits: &mut [f32]) -> Result<Option<Vec<bool>>> {
+        self.options
+            .background
+            .as_ref()
+            .map(|b| {
+                let res = (logits.len() as f64).cbrt().round() as usize;
+                b.voxels(res)?.apply(logits)
+            })
+            .transpose()
     }
 
     fn voxel_energy(&self, x0: &B::Tensor, g: &VoxelGuide<'_, B>) -> Result<f64> {
@@ -744,6 +792,45 @@ fn check_finite(pass: &str, logits: &[f32]) -> Result<()> {
 mod tests {
     use super::*;
     use crate::ops::CpuBackend;
+
+    /// `args.background_carving` is read from pipeline.json, and refused (naming the file) with
+    /// unknown keys or a model that does not generate in the view frame.
+    #[test]
+    fn background_carving_is_read_and_needs_the_view_frame() {
+        let dir = std::env::temp_dir().join(format!("contactgen-carve-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        crate::models::random::write_tiny_model_dir(&dir, false, 8, 32, 16, &[16, 8, 8], 3)
+            .unwrap();
+        let pj = dir.join("pipeline.json");
+        let base: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&pj).unwrap()).unwrap();
+        assert!(ModelDir::open(&dir).unwrap().carving.is_none());
+        let with = |frame: Option<&str>, carving: serde_json::Value| {
+            let mut v = base.clone();
+            let args = if v.get("args").is_some() {
+                v["args"].as_object_mut().unwrap()
+            } else {
+                v.as_object_mut().unwrap()
+            };
+            if let Some(f) = frame {
+                args.insert("frame".into(), serde_json::json!(f));
+            }
+            args.insert("background_carving".into(), carving);
+            std::fs::write(&pj, serde_json::to_string(&v).unwrap()).unwrap();
+            ModelDir::open(&dir)
+        };
+        let md = with(Some("view"), serde_json::json!({"margin": 2, "logit": 8.0})).unwrap();
+        let c = md.carving.unwrap();
+        assert_eq!((c.margin, c.logit), (2, 8.0));
+        let e = with(None, serde_json::json!({})).err().unwrap().to_string();
+        assert!(e.contains("pipeline.json") && e.contains("\"view\""), "{e}");
+        let e = with(Some("view"), serde_json::json!({"radius": 1}))
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("pipeline.json") && e.contains("radius"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 
     /// The library refuses out-of-frame and non-finite contacts with a clear error, and clamps /
     /// drops them only when the options say so (listing them in the result).

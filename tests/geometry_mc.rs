@@ -210,3 +210,39 @@ fn keep_largest_component_drops_floaters_and_leaves_the_kept_surface_unchanged()
     assert_eq!(m.components(), 1);
     assert_eq!(keep_largest_component(&mut [-1.0; 8], 2, 0.0), 0);
 }
+
+#[test]
+fn joined_voxels_hold_a_cut_region_together_and_keep_their_values() {
+    use contactgen::geometry::{keep_largest_component, keep_largest_component_joined};
+    let r = 12;
+    let idx = |x: usize, y: usize, z: usize| (x * r + y) * r + z;
+    // a bar of 9 voxels along x cut at x = 5 (emptied by carving: logit −8), beside a block of 8
+    let mut field = vec![-1.0f32; r * r * r];
+    let mut joined = vec![false; r * r * r];
+    for x in 1..10 {
+        field[idx(x, 2, 2)] = 1.0;
+    }
+    field[idx(5, 2, 2)] = -8.0;
+    joined[idx(5, 2, 2)] = true;
+    for x in 7..9 {
+        for y in 6..8 {
+            for z in 6..8 {
+                field[idx(x, y, z)] = 1.0;
+            }
+        }
+    }
+    // without the join the block (8) beats each half of the bar (4 + 4)
+    let mut plain = field.clone();
+    assert_eq!(keep_largest_component(&mut plain, r, 0.0), 8);
+    assert!(plain[idx(8, 6, 6)] > 0.0 && plain[idx(1, 2, 2)] < 0.0);
+    // joined, the bar is one region of 9 and both halves stay; the cut voxel keeps its −8
+    let mut f = field.clone();
+    assert_eq!(keep_largest_component_joined(&mut f, r, 0.0, &joined), 8);
+    assert!(f[idx(1, 2, 2)] > 0.0 && f[idx(9, 2, 2)] > 0.0);
+    assert_eq!(f[idx(5, 2, 2)], -8.0);
+    assert!(f[idx(8, 6, 6)] < 0.0);
+    // a join mask of the wrong size changes nothing
+    let mut g = field.clone();
+    assert_eq!(keep_largest_component_joined(&mut g, r, 0.0, &[true; 5]), 0);
+    assert_eq!(g, field);
+}

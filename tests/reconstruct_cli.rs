@@ -318,6 +318,51 @@ fn main_job_on_the_embedded_default_model() {
         "{}",
         r["preprocessing"]
     );
+    // and carves what the picture shows as background (pipeline.json "background_carving")
+    let bc = &r["background_carving"];
+    assert_eq!(bc["on"], true, "{bc}");
+    assert_eq!(bc["settings"], pj["args"]["background_carving"], "{bc}");
+    let (rays, missed) = (
+        bc["visible_rays"].as_u64().unwrap(),
+        bc["visible_rays_missed"].as_u64().unwrap(),
+    );
+    assert!(rays > 1000 && missed < rays, "{bc}");
+    assert!(bc["occupied_voxels_removed"].is_u64(), "{bc}");
+    // --carve off: the same job without it, said so in the report
+    let out_off = scratch_dir("main_job_default_uncarved");
+    let st = bin()
+        .current_dir(&root)
+        .args([
+            "reconstruct",
+            "--image",
+            "examples/mug.png",
+            "--mask",
+            "examples/mug_mask.png",
+            "--backend",
+            "cpu",
+            "--quiet",
+            "--guidance",
+            "none",
+            "--carve",
+            "off",
+            "--out",
+        ])
+        .arg(&out_off)
+        .output()
+        .unwrap();
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out_off.join("report.json")).unwrap())
+            .unwrap();
+    assert_eq!(
+        r["background_carving"]["on"], false,
+        "{}",
+        r["background_carving"]
+    );
 }
 
 /// Contacts outside the generator's frame [-0.5, 0.5]³: refused by default (file, line, point and

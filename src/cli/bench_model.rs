@@ -447,6 +447,7 @@ fn bench_reconstruct<B: Backend>(
         frame: crate::pipeline::GeneratorFrame::Object,
         occluder_fill: None,
         stage2: crate::stage2::Stage2Files::Absent("bench".to_string()),
+        carving: None,
     };
     let cond = amodal_random_cond(2);
     let mut rng = Rng::new(9);

@@ -30,6 +30,8 @@ contactgen bench synthetic --model DIR --meshes DIR [--objects N] [--seed S] --o
   --components largest|all   score the largest connected occupied region of each prediction
                          (default, as reconstruct meshes it) or every region
   --erode-kernel N       dilation of the occluded mask (default 3)
+  --carve auto|on|off    background carving of the predictions, as reconstruct's (default auto:
+                         as the model's pipeline.json says)
   --dinov2 PATH          DINOv2 weights (default: in --model)
   --backend auto|gpu|cpu networks and renderer; auto (default): the GPU on a hardware adapter,
                          the CPU backend on a software one (lavapipe ...) or with none   --quiet
@@ -86,6 +88,7 @@ pub fn run(argv: &[String]) -> Result<i32> {
             )))
         }
     };
+    o.carve = crate::vision::silhouette::CarveMode::parse(a.get("carve").unwrap_or("auto"))?;
     let request = BackendRequest::parse(a.get("backend").unwrap_or("auto"))?;
     a.finish()?;
     if !a.positional.is_empty() {

@@ -57,6 +57,11 @@ contactgen reconstruct [--model DIR] (--image RGB --mask MASK | --cond COND.safe
   --mesh-format ply|obj|glb (default ply)   --quiet
   --components largest|all   mesh only the largest 26-connected occupied region (default; small
                          floating pieces are dropped, counted in report.json) or every region
+  --carve auto|on|off    background carving (view-frame models): voxels whose pixel the picture
+                         shows as background (neither visible nor occluded) are emptied, in the
+                         reference pass (before the drag sources are found) and the result;
+                         auto (default) = as pipeline.json's \"background_carving\" says (on for
+                         the embedded default). Needs --image; report.json records what it removed
   --backend auto|gpu|cpu auto (default): the GPU when the adapter wgpu would use is a hardware
                          GPU, the CPU backend on a software adapter (lavapipe, SwiftShader, WARP)
                          or with no adapter; gpu / cpu force either (choice in report.json)
@@ -157,11 +162,25 @@ pub fn run(argv: &[String]) -> Result<i32> {
     let rescale: Option<f64> = a.parse_opt("rescale-t")?;
     let sigma_min: Option<f64> = a.parse_opt("sigma-min")?;
     let no_batch_cfg = a.flag("no-batch-cfg");
+    let carve_mode = crate::vision::silhouette::CarveMode::parse(a.get("carve").unwrap_or("auto"))?;
     a.finish()?;
 
     // every file is read and checked before any GPU work
     let md = ModelDir::open(&model)?;
     let md_frame = md.frame;
+    let carving = carve_mode.resolve(
+        md.carving,
+        md.frame == crate::pipeline::GeneratorFrame::View,
+        &model.join("pipeline.json"),
+    )?;
+    if carving.is_some()
+        && cond_path.is_some()
+        && carve_mode == crate::vision::silhouette::CarveMode::On
+    {
+        return Err(Error::usage(
+            "--carve on needs the picture (--image and its masks), not --cond",
+        ));
+    }
     let stage2_sampler = match (&md.stage2, stage2) {
         (crate::stage2::Stage2Files::Absent(why), crate::stage2::Stage2Mode::On) => {
             return Err(Error::invalid(format!("--stage2 on: {why}")))
@@ -305,6 +324,25 @@ pub fn run(argv: &[String]) -> Result<i32> {
         Some(p) => Some(read_tensor(p, "noise")?.0),
         None => None,
     };
+    let (background, carving_report) = match (&source, carving) {
+        (_, None) => (
+            None,
+            json!({"on": false, "why": if carve_mode == crate::vision::silhouette::CarveMode::Off { "--carve off" } else { "the model folder does not ask for it" }}),
+        ),
+        (Source::Image(inputs, _), Some(p)) => match &inputs.amodal {
+            Some(a) => (
+                Some(crate::vision::silhouette::BackgroundPicture::new(a, p)?),
+                json!({"on": true, "settings": p.json()}),
+            ),
+            None => (
+                None,
+                json!({"on": false, "why": "not an Amodal3R model (no masks)"}),
+            ),
+        },
+        (Source::Tokens(..), Some(_)) => {
+            (None, json!({"on": false, "why": "--cond gives no picture"}))
+        }
+    };
     let opts = ReconstructOptions {
         guidance: gp,
         sampler: Some(sampler),
@@ -316,6 +354,7 @@ pub fn run(argv: &[String]) -> Result<i32> {
         contacts_outside: outside,
         stage2,
         stage2_sampler,
+        background,
     };
     std::fs::create_dir_all(&out).map_err(|e| Error::io(&out, e))?;
     let t0 = std::time::Instant::now();
@@ -352,6 +391,14 @@ pub fn run(argv: &[String]) -> Result<i32> {
     let mut extra = serde_json::Map::new();
     extra.insert("backend".into(), backend.json());
     extra.insert("frame".into(), json!(md_frame.name()));
+    let mut carving_report = carving_report;
+    if let (Some(c), Some(b)) = (&rec.carved, &opts.background) {
+        carving_report["occupied_voxels_removed"] = json!(c.iter().filter(|&&v| v).count());
+        let (rays, missed) = b.visible_rays_missed(&rec.logits, 2)?;
+        carving_report["visible_rays"] = json!(rays);
+        carving_report["visible_rays_missed"] = json!(missed);
+    }
+    extra.insert("background_carving".into(), carving_report);
     extra.insert(
         "contacts_outside".into(),
         match &framed {
@@ -393,7 +440,8 @@ pub struct MeshOptions {
 }
 
 /// Write mesh, occupancy.safetensors and report.json (with the `extra` keys added at its top
-/// level). `occupancy.safetensors` keeps the raw logits; only the meshes drop other regions.
+/// level). `occupancy.safetensors` keeps the logits (after background carving, when it ran);
+/// only the meshes drop other regions.
 pub fn write_outputs(
     out: &Path,
     rec: &Reconstruction,
@@ -406,16 +454,19 @@ pub fn write_outputs(
     let res = rec.logits_shape[2];
     let t_mesh = std::time::Instant::now();
     let mesh_format = &mesh_opts.format;
-    let mesh_of = |logits: &[f32]| -> Result<(crate::geometry::Mesh, usize)> {
-        let mut l = logits.to_vec();
-        let cleared = if mesh_opts.largest_only {
-            crate::geometry::keep_largest_component(&mut l, res, 0.0)
-        } else {
-            0
+    let mesh_of =
+        |logits: &[f32], carved: &Option<Vec<bool>>| -> Result<(crate::geometry::Mesh, usize)> {
+            let mut l = logits.to_vec();
+            let cleared = if mesh_opts.largest_only {
+                // the region as the network made it, carved voxels included
+                let joined = carved.as_deref().unwrap_or(&[]);
+                crate::geometry::keep_largest_component_joined(&mut l, res, 0.0, joined)
+            } else {
+                0
+            };
+            Ok((crate::geometry::marching_cubes(&l, res, 0.0)?, cleared))
         };
-        Ok((crate::geometry::marching_cubes(&l, res, 0.0)?, cleared))
-    };
-    let (coarse, cleared) = mesh_of(&rec.logits)?;
+    let (coarse, cleared) = mesh_of(&rec.logits, &rec.carved)?;
     let mesh_path = out.join(format!("mesh.{mesh_format}"));
     // with stage 2, mesh.* is its FlexiCubes mesh and mesh_coarse.* the stage-1 surface
     let (mesh, coarse_path) = match &rec.stage2 {
@@ -453,7 +504,7 @@ pub fn write_outputs(
         result_distance.clone()
     };
     let reference_distance = match &rec.reference {
-        Some(r) if !pts.is_empty() => dist(&mesh_of(&r.logits)?.0)?,
+        Some(r) if !pts.is_empty() => dist(&mesh_of(&r.logits, &r.carved)?.0)?,
         _ => coarse_distance.clone(),
     };
     let mut tensors: Vec<(&str, &[usize], &[f32])> = vec![

@@ -223,15 +223,30 @@ pub fn mesh_from_binary(occ: &[bool], res: usize) -> Result<Mesh> {
 /// untouched. Returns the number of samples cleared. Ties keep the component found first (lowest
 /// index). `field` is `[res³]`, index `x·R² + y·R + z`.
 pub fn keep_largest_component(field: &mut [f32], res: usize, level: f32) -> usize {
+    keep_largest_component_joined(field, res, level, &[])
+}
+
+/// [`keep_largest_component`] with the voxels of `joined` (`[res³]`, or empty for none)
+/// counted as occupied while the regions are found, though their values stay as they are: the
+/// regions are those of `field > level ∨ joined`, the largest by voxel count is kept, and the
+/// voxels with `field > level` outside it are cleared (returned count). Background carving
+/// passes the voxels it emptied, so that a region it cut in two is still one region.
+pub fn keep_largest_component_joined(
+    field: &mut [f32],
+    res: usize,
+    level: f32,
+    joined: &[bool],
+) -> usize {
     let n = res * res * res;
-    if field.len() != n || n == 0 {
+    if field.len() != n || n == 0 || !(joined.is_empty() || joined.len() == n) {
         return 0;
     }
+    let occ = |f: &[f32], v: usize| f[v] > level || joined.get(v).copied().unwrap_or(false);
     let mut label = vec![u32::MAX; n];
     let mut sizes: Vec<usize> = Vec::new();
     let mut stack = Vec::new();
     for start in 0..n {
-        if field[start] <= level || label[start] != u32::MAX {
+        if !occ(field, start) || label[start] != u32::MAX {
             continue;
         }
         let id = sizes.len() as u32;
@@ -255,7 +270,7 @@ pub fn keep_largest_component(field: &mut [f32], res: usize, level: f32) -> usiz
                             continue;
                         }
                         let u = (a as usize * res + b as usize) * res + c as usize;
-                        if field[u] > level && label[u] == u32::MAX {
+                        if occ(field, u) && label[u] == u32::MAX {
                             label[u] = id;
                             stack.push(u);
                         }
@@ -271,7 +286,7 @@ pub fn keep_largest_component(field: &mut [f32], res: usize, level: f32) -> usiz
     };
     let mut cleared = 0;
     for (v, l) in field.iter_mut().zip(&label) {
-        if *l != u32::MAX && *l as usize != keep {
+        if *l != u32::MAX && *l as usize != keep && *v > level {
             *v = level - 1.0;
             cleared += 1;
         }

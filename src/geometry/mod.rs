@@ -23,7 +23,8 @@ pub use contacts::{read_contacts, read_contacts_in_frame, write_contacts, Outsid
 pub use fps::fps;
 pub use frames::{normalize_to_unit, obb, obb_scale_match, read_pose, Obb, Similarity};
 pub use mc::{
-    keep_largest_component, marching_cubes, marching_cubes_padded, mesh_from_binary, PAD_LOGIT,
+    keep_largest_component, keep_largest_component_joined, marching_cubes, marching_cubes_padded,
+    mesh_from_binary, PAD_LOGIT,
 };
 pub use mesh::{read_mesh, write_mesh, Mesh};
 pub use metrics::{

@@ -156,6 +156,8 @@ pub struct SyntheticOptions {
     pub quiet: bool,
     /// Mesh only the largest connected occupied region of each prediction (as `reconstruct`).
     pub largest_only: bool,
+    /// Background carving of the network's predictions ([`crate::vision::silhouette`]).
+    pub carve: crate::vision::silhouette::CarveMode,
 }
 
 impl Default for SyntheticOptions {
@@ -187,6 +189,7 @@ impl Default for SyntheticOptions {
             dinov2: None,
             quiet: false,
             largest_only: true,
+            carve: crate::vision::silhouette::CarveMode::Auto,
         }
     }
 }
@@ -447,6 +450,14 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
         .as_ref()
         .map_or(GeneratorFrame::Object, |(md, _, _)| md.frame);
     let occluder_fill = net.as_ref().and_then(|(md, _, _)| md.occluder_fill);
+    let carving = match &net {
+        Some((md, _, _)) => o.carve.resolve(
+            md.carving,
+            md.frame == GeneratorFrame::View,
+            &o.model.join("pipeline.json"),
+        )?,
+        None => None,
+    };
     let mut loaded = match &net {
         Some((md, w, sampler)) => {
             let dino = Dinov2::load(be, w)?;
@@ -468,6 +479,7 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
                 // the benchmark scores the stage-1 occupancy
                 stage2: crate::stage2::Stage2Mode::Off,
                 stage2_sampler: None,
+                background: None,
             };
             Some((dino, Reconstructor::from_dir(be, md, opts)?))
         }
@@ -597,35 +609,38 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
                         kernel_size: o.kernel_size,
                         occluder_fill,
                     };
-                    let (report, sim, cond, cond_shape) =
-                        match condition_inputs(be, dino, &opts, amodal, c, &cam, gen_frame) {
-                            Ok(v) => v,
-                            Err(e) => {
-                                // this object's condition fails (e.g. nothing visible is left after
-                                // dilating the occluded mask): error rows, the run goes on
-                                let msg = e.to_string();
-                                if !o.quiet {
-                                    eprintln!("[synthetic] {id} · {}: {msg}", c.name());
-                                }
-                                cinfo = json!({"error": msg});
-                                for k in &kinds {
-                                    rows.push(row(
-                                        id,
-                                        i,
-                                        k.name(),
-                                        c.name(),
-                                        json!({"error": msg}),
-                                    ));
-                                    prog.step(&format!(
-                                        "object {}/{n_obj} {id} · {} · {} (failed)",
-                                        i + 1,
-                                        c.name(),
-                                        k.name()
-                                    ));
-                                }
-                                break 'net;
+                    let side = GeneratorSide {
+                        frame: gen_frame,
+                        carving,
+                    };
+                    let ConditionInputs {
+                        report,
+                        sim,
+                        cond,
+                        cond_shape,
+                        background,
+                    } = match condition_inputs(be, dino, &opts, amodal, c, &cam, side) {
+                        Ok(v) => v,
+                        Err(e) => {
+                            // this object's condition fails (e.g. nothing visible is left after
+                            // dilating the occluded mask): error rows, the run goes on
+                            let msg = e.to_string();
+                            if !o.quiet {
+                                eprintln!("[synthetic] {id} · {}: {msg}", c.name());
                             }
-                        };
+                            cinfo = json!({"error": msg});
+                            for k in &kinds {
+                                rows.push(row(id, i, k.name(), c.name(), json!({"error": msg})));
+                                prog.step(&format!(
+                                    "object {}/{n_obj} {id} · {} · {} (failed)",
+                                    i + 1,
+                                    c.name(),
+                                    k.name()
+                                ));
+                            }
+                            break 'net;
+                        }
+                    };
                     cinfo = json!({"similarity": {"scale": sim.scale, "translation": v3(sim.translation),
                                                   "rotation_xyzw": sim.rotation.to_array(),
                                                   "frame": gen_frame.name()},
@@ -638,6 +653,7 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
                         .filter(|p| !crate::geometry::contacts::in_frame(Vec3::from(**p)))
                         .count());
                     rec.options.seed = si;
+                    rec.options.background = background;
                     // guided kinds first: their reference pass is the unguided result
                     let mut order: Vec<GuidanceKind> = kinds
                         .iter()
@@ -647,7 +663,8 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
                     if kinds.contains(&GuidanceKind::None) {
                         order.push(GuidanceKind::None);
                     }
-                    let mut reference: Option<(Vec<f32>, f64)> = None;
+                    // (logits, carved voxels) of the unguided reference pass
+                    let mut reference: Option<(Vec<f32>, Option<Vec<bool>>)> = None;
                     // the occupancy resolution of the predictions (for gt-voxels)
                     let mut out_res: Option<usize> = None;
                     for k in order {
@@ -655,24 +672,26 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
                         rec.options.guidance = params_of(k);
                         let logits = if k == GuidanceKind::None {
                             match reference.take() {
-                                Some((l, _)) => Ok(l),
-                                None => rec.reconstruct(&cond, &cond_shape, &[]).map(|r| r.logits),
+                                Some(l) => Ok(l),
+                                None => rec
+                                    .reconstruct(&cond, &cond_shape, &[])
+                                    .map(|r| (r.logits, r.carved)),
                             }
                         } else {
                             rec.reconstruct(&cond, &cond_shape, &gen_contacts).map(|r| {
                                 if reference.is_none() {
                                     if let Some(p) = &r.reference {
-                                        reference = Some((p.logits.clone(), p.seconds));
+                                        reference = Some((p.logits.clone(), p.carved.clone()));
                                     }
                                 }
-                                r.logits
+                                (r.logits, r.carved)
                             })
                         };
                         let mut v = match logits {
-                            Ok(l) => {
+                            Ok((l, carved)) => {
                                 let res = (l.len() as f64).cbrt().round() as usize;
                                 out_res = Some(res);
-                                let m = mesh_back(l, res, o.largest_only, &sim)?;
+                                let m = mesh_back(l, res, o.largest_only, &sim, carved.as_deref())?;
                                 if !m.faces.is_empty() {
                                     write_mesh(
                                         dir.join(format!("{}_{}.ply", c.name(), k.name())),
@@ -806,6 +825,10 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
             None => "sampler steps: –, cfg –, rescale_t –".to_string(),
         },
         format!("meshes: {}", if o.largest_only { "the largest connected occupied region of each prediction" } else { "every occupied region" }),
+        match carving {
+            Some(p) => format!("background carving: on (margin {} px, logit cap {})", p.margin, p.logit),
+            None => "background carving: off".to_string(),
+        },
     ];
     let md = table::table_md(&rows, &names, &cond_names, &notes);
     let tp = o.out.join("table.md");
@@ -822,6 +845,7 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
             "crop": {"fraction": o.crop.fraction, "left_offset": o.crop.left_offset, "out_size": o.crop.out_size},
             "kernel_size": o.kernel_size, "renderer": renderer.name(),
             "regions": if o.largest_only { "largest" } else { "all" },
+            "background_carving": carving.map(|p| p.json()),
             "seconds": prog.t0.elapsed().as_secs_f64(),
         },
         "objects": objects,
@@ -833,9 +857,27 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
     Ok(results)
 }
 
-/// The flow condition of one input condition: preprocessing report, the 3D similarity from the
-/// GT frame to the generator frame (`S(GT frame)`: the crop's, then the camera's view rotation
-/// for a model that generates in the view frame), the condition tokens and their shape.
+/// What the network is given for one input condition.
+struct ConditionInputs {
+    /// The preprocessing report.
+    report: Value,
+    /// GT frame → generator frame (`S(GT frame)`: the crop's, then the camera's view rotation
+    /// for a model that generates in the view frame).
+    sim: crate::geometry::Similarity,
+    cond: Vec<f32>,
+    cond_shape: Vec<usize>,
+    /// The picture's background, when the predictions are carved.
+    background: Option<crate::vision::silhouette::BackgroundPicture>,
+}
+
+/// The frame a model generates in and how its predictions are carved.
+#[derive(Clone, Copy)]
+struct GeneratorSide {
+    frame: GeneratorFrame,
+    carving: Option<crate::vision::silhouette::CarveParams>,
+}
+
+/// The flow condition of one input condition ([`ConditionInputs`]).
 fn condition_inputs<B: Backend>(
     be: &B,
     dino: &Dinov2<B>,
@@ -843,9 +885,14 @@ fn condition_inputs<B: Backend>(
     amodal: bool,
     c: Condition,
     cam: &Camera,
-    frame: GeneratorFrame,
-) -> Result<(Value, crate::geometry::Similarity, Vec<f32>, Vec<usize>)> {
+    side: GeneratorSide,
+) -> Result<ConditionInputs> {
+    let GeneratorSide { frame, carving } = side;
     let inputs = prepare_image_inputs(opts, amodal)?;
+    let background = match (&inputs.amodal, carving) {
+        (Some(a), Some(p)) => Some(crate::vision::silhouette::BackgroundPicture::new(a, p)?),
+        _ => None,
+    };
     let crop = match (c, &inputs.amodal) {
         (Condition::Oracle, _) => crate::geometry::Similarity::IDENTITY,
         (Condition::Visible, Some(a)) => match &a.crop {
@@ -867,8 +914,14 @@ fn condition_inputs<B: Backend>(
         }
     };
     let sim = frame.similarity(cam, crop);
-    let (cond, shape) = image_condition(be, dino, &inputs)?;
-    Ok((inputs.report, sim, cond, shape))
+    let (cond, cond_shape) = image_condition(be, dino, &inputs)?;
+    Ok(ConditionInputs {
+        report: inputs.report,
+        sim,
+        cond,
+        cond_shape,
+        background,
+    })
 }
 
 /// The `gt-voxels` prediction: `gt`'s solid occupancy in the generator frame `sim(gt)` at `res`³
@@ -882,19 +935,27 @@ pub fn gt_voxels_mesh(
 ) -> Result<Mesh> {
     let occ = crate::shapes::occupancy::occupancy(&gt.map_vertices(|p| sim.apply(p)), res)?;
     let logits: Vec<f32> = occ.iter().map(|&o| 2.0 * o - 1.0).collect();
-    mesh_back(logits, res, largest_only, sim)
+    mesh_back(logits, res, largest_only, sim, None)
 }
 
 /// A prediction's mesh in the GT frame: `logits` (`res`³ in the generator frame), their largest
 /// occupied region when `largest_only`, meshed at 0 and mapped back by `sim⁻¹`.
+/// `carved`: the voxels background carving emptied (counted into the regions, as
+/// `reconstruct` meshes).
 fn mesh_back(
     mut logits: Vec<f32>,
     res: usize,
     largest_only: bool,
     sim: &crate::geometry::Similarity,
+    carved: Option<&[bool]>,
 ) -> Result<Mesh> {
     if largest_only {
-        crate::geometry::keep_largest_component(&mut logits, res, 0.0);
+        crate::geometry::keep_largest_component_joined(
+            &mut logits,
+            res,
+            0.0,
+            carved.unwrap_or(&[]),
+        );
     }
     let inv = sim.inverse();
     Ok(marching_cubes(&logits, res, 0.0)?.map_vertices(|p| inv.apply(p)))

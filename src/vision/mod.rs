@@ -13,6 +13,7 @@ pub mod amodal;
 pub mod crop;
 pub mod image_io;
 pub mod lanczos;
+pub mod silhouette;
 pub mod trellis;
 
 pub use image_io::Image8;
