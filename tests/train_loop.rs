@@ -898,7 +898,8 @@ fn household_run_resumes_from_its_state_files_alone() {
 
 /// `train ship`: the flow run's folder (weights, image encoder, its pipeline.json) replaces the
 /// shipped one, but what was tuned for the shipped folder stays: its `contact_guidance` block
-/// and its sampler's `params` (a training run writes the released cfg 7.5). A VAE that is not
+/// and its sampler's `params` (a training run writes the released cfg 7.5), and its
+/// `background_carving` block when the new model is a view-frame one. A VAE that is not
 /// the one the flow was trained on is refused, naming both files, before anything is copied.
 #[test]
 fn ship_keeps_the_tuned_sampler_and_guidance_settings() {
@@ -939,7 +940,11 @@ fn ship_keeps_the_tuned_sampler_and_guidance_settings() {
     let guidance = json!({"fine_radius": 5, "lambda": {"feature": [300.0, 300.0, 300.0]}});
     put(
         out.join("pipeline.json"),
-        &pipeline(1.0, "unit", json!({"contact_guidance": guidance})),
+        &pipeline(
+            1.0,
+            "unit",
+            json!({"contact_guidance": guidance, "background_carving": {"margin": 1}}),
+        ),
     );
     // a VAE the flow was not trained on: refused, nothing copied
     put(vae.join("ckpts/ss_enc.safetensors"), "other encoder");
@@ -973,6 +978,15 @@ fn ship_keeps_the_tuned_sampler_and_guidance_settings() {
     // everything else is the flow run's: its frame and the colour of its occluded pixels
     assert_eq!(p["args"]["frame"], "view", "{p}");
     assert_eq!(p["args"]["occluder_fill"], json!([128, 128, 128]), "{p}");
+    assert_eq!(p["args"]["background_carving"], json!({"margin": 1}), "{p}");
+    // an object-frame model does not take it (carving needs the view frame)
+    put(
+        flow.join("pipeline.json"),
+        &pipeline(7.5, "object", json!({})),
+    );
+    ship(&vae, &flow, &out).unwrap();
+    let p: Value = serde_json::from_str(&read(out.join("pipeline.json"))).unwrap();
+    assert!(p["args"].get("background_carving").is_none(), "{p}");
 }
 
 #[test]

@@ -7,8 +7,9 @@
 //!   `recon_cd.png`, `recon_f.png`; see [`plot`]);
 //! - `train ship --vae DIR --flow DIR --out DIR`: copy the flow run's model folder (which holds
 //!   the VAE it was trained on) to a model folder, keeping what was tuned for the folder's
-//!   existing `pipeline.json`: its `contact_guidance` block and its sampler's `params` (CFG
-//!   strength and interval, steps, `rescale_t`; a training run writes the released ones);
+//!   existing `pipeline.json`: its `contact_guidance` block, its sampler's `params` (CFG
+//!   strength and interval, steps, `rescale_t`; a training run writes the released ones) and,
+//!   when the new model generates in the view frame, its `background_carving` block;
 //! - `train rescale-vae --vae DIR --scale S --out DIR`: write the VAE of `DIR/ckpts` with its
 //!   latent scaled by `1/S` (an exact reparametrisation, [`crate::train::rescale`]) to
 //!   `OUT/ckpts`, for a flow run's `"vae_dir"`;
@@ -285,6 +286,12 @@ pub fn ship(vae: &Path, flow: &Path, out: &Path) -> Result<()> {
         if let Some(g) = o["args"].get("contact_guidance") {
             p["args"]["contact_guidance"] = g.clone();
             println!("kept contact_guidance of {}", old.display());
+        }
+        if let Some(c) = o["args"].get("background_carving") {
+            if p["args"]["frame"] == "view" {
+                p["args"]["background_carving"] = c.clone();
+                println!("kept background_carving of {}", old.display());
+            }
         }
         let key = "sparse_structure_sampler";
         if let Some(sp) = o["args"][key].get("params") {
