@@ -633,7 +633,16 @@ impl<'b, B: Backend> Reconstructor<'b, B> {
                     ));
                 }
                 let ps = be.upload_pairs(&pairs)?;
-                let soft = be.act(Act::Sigmoid, &ref_logits)?;
+                // s*₀ of the reference as carved (the device logits are not, when carving ran)
+                let carved_ref;
+                let ref_l = match ref_removed {
+                    Some(_) => {
+                        carved_ref = be.upload(&logits_shape, &ref_logits_h)?;
+                        &carved_ref
+                    }
+                    None => &ref_logits,
+                };
+                let soft = be.act(Act::Sigmoid, ref_l)?;
                 let reference = be.reshape(&soft, &[soft.numel(), 1])?;
                 let mut g = VoxelGuide {
                     params: gp.clone(),
