@@ -203,75 +203,73 @@ impl BackgroundPicture {
 
     /// The background voxels of the module doc at grid side `res`.
     pub fn voxels(&self, res: usize) -> Result<BackgroundVoxels> {
-        background_voxels(self, res)
-    }
-}
-
-fn background_voxels(pic: &BackgroundPicture, res: usize) -> Result<BackgroundVoxels> {
-    let (m, input_size, margin, cap) = (&pic.masks, pic.input_size, pic.margin, pic.cap);
-    if res == 0 || res > 512 {
-        return Err(Error::invalid(format!(
-            "background carving: grid side {res} must be in 1..=512"
-        )));
-    }
-    let (w, h) = input_size;
-    let cam = reference_camera(w, h)?;
-    let (sim, canvas_of) = match &pic.crop {
-        Some(ci) => (
-            crate::synthetic::scene::visible_crop_similarity(&cam, ci),
-            Some(ci),
-        ),
-        None => (crate::geometry::Similarity::IDENTITY, None),
-    };
-    let inv = sim.inverse();
-    // summed-area table of the pixels that may show the object (not background)
-    let (mw, mh) = (m.width, m.height);
-    let mut sat = vec![0u32; (mw + 1) * (mh + 1)];
-    for y in 0..mh {
-        let mut row = 0u32;
-        for x in 0..mw {
-            let i = y * mw + x;
-            let background = m.notvisible[i] != 0 && m.occ[i] == 0;
-            row += u32::from(!background);
-            sat[(y + 1) * (mw + 1) + x + 1] = sat[y * (mw + 1) + x + 1] + row;
+        let pic = self;
+        let (m, input_size, margin, cap) = (&pic.masks, pic.input_size, pic.margin, pic.cap);
+        if res == 0 || res > 512 {
+            return Err(Error::invalid(format!(
+                "background carving: grid side {res} must be in 1..=512"
+            )));
         }
-    }
-    let possible_in = |x0: usize, y0: usize, x1: usize, y1: usize| -> u32 {
-        // inclusive box
-        let s = |x: usize, y: usize| sat[y * (mw + 1) + x];
-        s(x1 + 1, y1 + 1) + s(x0, y0) - s(x0, y1 + 1) - s(x1 + 1, y0)
-    };
-    let rf = res as f32;
-    let mut carved = vec![false; res * res * res];
-    for i in 0..res {
-        for j in 0..res {
-            for k in 0..res {
-                let c = |v: usize| (v as f32 + 0.5) / rf - 0.5;
-                let q = glam::Vec3::new(c(i), c(j), c(k));
-                let Some(px) = cam.project(inv.apply(q)) else {
-                    continue;
-                };
-                let (x, y) = (px.x as f64, px.y as f64);
-                if !(x >= 0.0 && y >= 0.0 && x < w as f64 && y < h as f64) {
-                    continue;
-                }
-                let (u, v) = match canvas_of {
-                    Some(ci) => ci.map(x, y),
-                    None => (x, y),
-                };
-                let (u, v) = (u.floor(), v.floor());
-                let mg = margin as f64;
-                if !(u - mg >= 0.0 && v - mg >= 0.0 && u + mg < mw as f64 && v + mg < mh as f64) {
-                    continue;
-                }
-                let (u, v) = (u as usize, v as usize);
-                if possible_in(u - margin, v - margin, u + margin, v + margin) == 0 {
-                    carved[(i * res + j) * res + k] = true;
+        let (w, h) = input_size;
+        let cam = reference_camera(w, h)?;
+        let (sim, canvas_of) = match &pic.crop {
+            Some(ci) => (
+                crate::synthetic::scene::visible_crop_similarity(&cam, ci),
+                Some(ci),
+            ),
+            None => (crate::geometry::Similarity::IDENTITY, None),
+        };
+        let inv = sim.inverse();
+        // summed-area table of the pixels that may show the object (not background)
+        let (mw, mh) = (m.width, m.height);
+        let mut sat = vec![0u32; (mw + 1) * (mh + 1)];
+        for y in 0..mh {
+            let mut row = 0u32;
+            for x in 0..mw {
+                let i = y * mw + x;
+                let background = m.notvisible[i] != 0 && m.occ[i] == 0;
+                row += u32::from(!background);
+                sat[(y + 1) * (mw + 1) + x + 1] = sat[y * (mw + 1) + x + 1] + row;
+            }
+        }
+        let possible_in = |x0: usize, y0: usize, x1: usize, y1: usize| -> u32 {
+            // inclusive box
+            let s = |x: usize, y: usize| sat[y * (mw + 1) + x];
+            s(x1 + 1, y1 + 1) + s(x0, y0) - s(x0, y1 + 1) - s(x1 + 1, y0)
+        };
+        let rf = res as f32;
+        let mut carved = vec![false; res * res * res];
+        for i in 0..res {
+            for j in 0..res {
+                for k in 0..res {
+                    let c = |v: usize| (v as f32 + 0.5) / rf - 0.5;
+                    let q = glam::Vec3::new(c(i), c(j), c(k));
+                    let Some(px) = cam.project(inv.apply(q)) else {
+                        continue;
+                    };
+                    let (x, y) = (px.x as f64, px.y as f64);
+                    if !(x >= 0.0 && y >= 0.0 && x < w as f64 && y < h as f64) {
+                        continue;
+                    }
+                    let (u, v) = match canvas_of {
+                        Some(ci) => ci.map(x, y),
+                        None => (x, y),
+                    };
+                    let (u, v) = (u.floor(), v.floor());
+                    let mg = margin as f64;
+                    if !(u - mg >= 0.0 && v - mg >= 0.0 && u + mg < mw as f64 && v + mg < mh as f64)
+                    {
+                        continue;
+                    }
+                    let (u, v) = (u as usize, v as usize);
+                    if possible_in(u - margin, v - margin, u + margin, v + margin) == 0 {
+                        carved[(i * res + j) * res + k] = true;
+                    }
                 }
             }
         }
+        Ok(BackgroundVoxels { res, carved, cap })
     }
-    Ok(BackgroundVoxels { res, carved, cap })
 }
 
 impl BackgroundPicture {
