@@ -19,9 +19,12 @@
 //! voxelisation is (a voxel is occupied when its centre is inside the mesh, and every point
 //! inside projects into the amodal silhouette ⊂ visible ∪ occluded).
 //!
-//! The exact inverse of the crop is used here (perspective projection of `S⁻¹(q)`), not the
-//! weak-perspective approximation itself, so the GT voxelised in the generator frame is never
-//! carved (tested in `tests/silhouette_carve.rs`).
+//! `S` is the similarity the training targets and `bench synthetic` use (a weak-perspective
+//! model of the 2D crop), so `S⁻¹(q)` is the point as the camera saw it, and projecting it with
+//! the perspective camera into the input image and then through the 2D crop is exact. Projecting
+//! `q` straight onto the canvas would carry the crop's weak-perspective error (a few voxels for
+//! large crop shifts). The GT voxelised in the generator frame is never carved (tested in
+//! `tests/silhouette_carve.rs`).
 
 use super::amodal::{AmodalInput, AmodalMasks};
 use super::crop::CropInfo;
