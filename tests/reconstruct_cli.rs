@@ -180,6 +180,22 @@ fn bad_inputs_give_clear_errors() {
         a.extend_from_slice(extra);
         run(&a)
     };
+    // --carve on with a model of the object frame (the random amodal folder has no "frame"):
+    // refused before any work, naming its pipeline.json
+    let (ok, err) = base(&[
+        "--image",
+        rgb.to_str().unwrap(),
+        "--mask",
+        mask.to_str().unwrap(),
+        "--carve",
+        "on",
+    ]);
+    assert!(
+        !ok && err.contains("object frame") && err.contains("pipeline.json"),
+        "{err}"
+    );
+    let (ok, err) = base(&["--carve", "sometimes"]);
+    assert!(!ok && err.contains("--carve"), "{err}");
     // a contact file with a bad line: the error names the file and the line
     let bad = d.join("bad_contacts.txt");
     std::fs::write(&bad, "0 0 0\n0.1 zero 0.2\n").unwrap();
