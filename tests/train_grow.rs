@@ -6,12 +6,10 @@
 
 mod common;
 
-use contactgen::flow::rng::Rng;
 use contactgen::ops::CpuBackend;
 use contactgen::train::grow::{identity_new_blocks, summarise_keys};
 use contactgen::train::optim::TrainState;
 use contactgen::train::run::{state_stem, train};
-use contactgen::train::Dataset;
 use serde_json::json;
 use std::path::Path;
 
@@ -87,15 +85,7 @@ fn a_deeper_resume_starts_its_new_blocks_as_the_identity() {
     assert!(qkv.iter().any(|&x| x != 0.0));
 
     // the same loss on the same batch and noise, shallow and grown
-    let batch = common::tiny_flow_data()
-        .sample(&mut Rng::new(11), 1)
-        .unwrap();
-    let ls = stask
-        .step(&CpuBackend, &before.params, &batch, &mut Rng::new(12))
-        .unwrap();
-    let ld = dtask
-        .step(&CpuBackend, &after.params, &batch, &mut Rng::new(12))
-        .unwrap();
+    let (ls, ld) = common::same_batch_steps(&stask, &before.params, &dtask, &after.params);
     assert!(
         (ls.loss - ld.loss).abs() <= 1e-6 * ls.loss,
         "shallow {} vs grown {}",
@@ -115,9 +105,7 @@ fn a_deeper_resume_starts_its_new_blocks_as_the_identity() {
         added.len(),
         after.params.params.len() - before.params.params.len()
     );
-    let lp = dtask
-        .step(&CpuBackend, &plain.params, &batch, &mut Rng::new(12))
-        .unwrap();
+    let (_, lp) = common::same_batch_steps(&stask, &before.params, &dtask, &plain.params);
     assert!(
         (lp.loss - ls.loss).abs() > 1e-3 * ls.loss,
         "random blocks kept the loss: {} vs {}",

@@ -6,12 +6,10 @@
 
 mod common;
 
-use contactgen::flow::rng::Rng;
 use contactgen::ops::CpuBackend;
 use contactgen::train::optim::TrainState;
 use contactgen::train::run::{state_stem, train};
 use contactgen::train::widen::widen_image_encoder;
-use contactgen::train::Dataset;
 use serde_json::{json, Value};
 use std::path::Path;
 
@@ -60,15 +58,7 @@ fn a_widened_encoder_computes_what_the_narrow_one_did() {
     assert_eq!(wide.m[k], narrow.m[k]);
 
     // the same loss on the same batch and noise, narrow and wide (the split noise cancels)
-    let batch = common::tiny_flow_data()
-        .sample(&mut Rng::new(11), 1)
-        .unwrap();
-    let ln = ntask
-        .step(&CpuBackend, &narrow.params, &batch, &mut Rng::new(12))
-        .unwrap();
-    let lw = wtask
-        .step(&CpuBackend, &wide.params, &batch, &mut Rng::new(12))
-        .unwrap();
+    let (ln, lw) = common::same_batch_steps(&ntask, &narrow.params, &wtask, &wide.params);
     assert!(
         (ln.loss - lw.loss).abs() <= 1e-5 * ln.loss,
         "narrow {} vs wide {}",
@@ -76,12 +66,8 @@ fn a_widened_encoder_computes_what_the_narrow_one_did() {
         lw.loss
     );
     // the EMA model too (exact map, no noise)
-    let le_n = ntask
-        .step(&CpuBackend, &narrow.ema_store(), &batch, &mut Rng::new(12))
-        .unwrap();
-    let le_w = wtask
-        .step(&CpuBackend, &wide.ema_store(), &batch, &mut Rng::new(12))
-        .unwrap();
+    let (le_n, le_w) =
+        common::same_batch_steps(&ntask, &narrow.ema_store(), &wtask, &wide.ema_store());
     assert!(
         (le_n.loss - le_w.loss).abs() <= 1e-5 * le_n.loss,
         "EMA narrow {} vs wide {}",

@@ -181,3 +181,24 @@ pub fn tiny_flow_data() -> contactgen::train::ShapesDataset {
         amodal: true,
     }
 }
+
+/// One step of two flow tasks on the same batch of [`tiny_flow_data`] (draw seed 11) with the
+/// same noise (seed 12): `(a on pa, b on pb)`, for checks that a reshaped model computes what
+/// the original did.
+pub fn same_batch_steps(
+    a: &contactgen::train::run::Task,
+    pa: &contactgen::train::ParamStore,
+    b: &contactgen::train::run::Task,
+    pb: &contactgen::train::ParamStore,
+) -> (
+    contactgen::train::run::StepOut,
+    contactgen::train::run::StepOut,
+) {
+    use contactgen::flow::rng::Rng;
+    use contactgen::ops::CpuBackend;
+    use contactgen::train::Dataset;
+    let batch = tiny_flow_data().sample(&mut Rng::new(11), 1).unwrap();
+    let la = a.step(&CpuBackend, pa, &batch, &mut Rng::new(12)).unwrap();
+    let lb = b.step(&CpuBackend, pb, &batch, &mut Rng::new(12)).unwrap();
+    (la, lb)
+}
