@@ -42,6 +42,40 @@ fn run(args: &[&str]) -> (bool, String) {
     )
 }
 
+/// `OUT/report.json`, parsed.
+fn report(out: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap()
+}
+
+/// The README's main job on the embedded default (CPU backend, quiet) with `extra` arguments,
+/// from the crate root, into a scratch folder `name`; fails the test on a non-zero exit.
+fn main_job(name: &str, extra: &[&str]) -> PathBuf {
+    let out = scratch_dir(name);
+    let st = bin()
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .args([
+            "reconstruct",
+            "--image",
+            "examples/mug.png",
+            "--mask",
+            "examples/mug_mask.png",
+            "--backend",
+            "cpu",
+            "--quiet",
+        ])
+        .args(extra)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    out
+}
+
 #[test]
 fn reconstruct_from_image_and_mask_writes_mesh_report_and_inputs() {
     let d = amodal_dir("rec_image");
@@ -68,8 +102,7 @@ fn reconstruct_from_image_and_mask_writes_mesh_report_and_inputs() {
     ]);
     assert!(ok, "{err}");
     let mesh = contactgen::geometry::read_mesh(out.join("mesh.ply")).unwrap();
-    let report: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    let report = report(&out);
     assert_eq!(
         report["mesh"]["faces"].as_u64().unwrap() as usize,
         mesh.faces.len()
@@ -146,9 +179,7 @@ fn reconstruct_from_condition_file_all_guidance_kinds_and_formats() {
         ]);
         assert!(ok, "{kind}: {err}");
         let m = contactgen::geometry::read_mesh(out.join(format!("mesh.{fmt}"))).unwrap();
-        let r: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap())
-                .unwrap();
+        let r = report(&out);
         assert_eq!(
             r["mesh"]["faces"].as_u64().unwrap() as usize,
             m.faces.len(),
@@ -285,37 +316,16 @@ fn bench_model_refuses_zero_repeats() {
 #[test]
 fn main_job_on_the_embedded_default_model() {
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
-    let out = scratch_dir("main_job_default");
-    let st = bin()
-        .current_dir(&root)
-        .args([
-            "reconstruct",
-            "--image",
-            "examples/mug.png",
-            "--mask",
-            "examples/mug_mask.png",
-            "--contacts",
-            "examples/mug_contacts.txt",
-            "--backend",
-            "cpu",
-            "--quiet",
-            "--out",
-        ])
-        .arg(&out)
-        .output()
-        .unwrap();
-    assert!(
-        st.status.success(),
-        "{}",
-        String::from_utf8_lossy(&st.stderr)
+    let out = main_job(
+        "main_job_default",
+        &["--contacts", "examples/mug_contacts.txt"],
     );
     let mesh = contactgen::geometry::read_mesh(out.join("mesh.ply")).unwrap();
     assert!(!mesh.faces.is_empty(), "empty mesh from the default model");
     assert!(mesh.is_closed());
     let (lo, hi) = mesh.bounds().unwrap();
     assert!(lo.min_element() >= -0.5 - 1e-4 && hi.max_element() <= 0.5 + 1e-4);
-    let r: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    let r = report(&out);
     assert_eq!(r["guidance"]["fine_radius"], 5, "{}", r["guidance"]);
     // λ is the folder's own (pipeline.json's contact_guidance), not the paper's default of 1
     let pj: serde_json::Value = serde_json::from_str(
@@ -345,40 +355,16 @@ fn main_job_on_the_embedded_default_model() {
     assert!(rays > 1000 && missed < rays, "{bc}");
     assert!(bc["occupied_voxels_removed"].is_u64(), "{bc}");
     // --carve off: the same job without it, said so in the report
-    let out_off = scratch_dir("main_job_default_uncarved");
-    let st = bin()
-        .current_dir(&root)
-        .args([
-            "reconstruct",
-            "--image",
-            "examples/mug.png",
-            "--mask",
-            "examples/mug_mask.png",
-            "--backend",
-            "cpu",
-            "--quiet",
-            "--guidance",
-            "none",
-            "--carve",
-            "off",
-            "--out",
-        ])
-        .arg(&out_off)
-        .output()
-        .unwrap();
-    assert!(
-        st.status.success(),
-        "{}",
-        String::from_utf8_lossy(&st.stderr)
-    );
-    let r: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out_off.join("report.json")).unwrap())
-            .unwrap();
+    let r = report(&main_job(
+        "main_job_default_uncarved",
+        &["--guidance", "none", "--carve", "off"],
+    ));
     assert_eq!(
         r["background_carving"]["on"], false,
         "{}",
         r["background_carving"]
     );
+    assert_eq!(r["background_carving"]["why"], "--carve off");
 }
 
 /// Contacts outside the generator's frame [-0.5, 0.5]³: refused by default (file, line, point and
@@ -426,9 +412,6 @@ fn contacts_outside_the_frame_are_refused_unless_clamped_or_dropped() {
         assert!(err.contains(want), "{want:?} missing in: {err}");
     }
     assert!(!out.join("report.json").exists());
-    let report = |out: &Path| -> serde_json::Value {
-        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap()
-    };
     // clamp: the point moves onto the box's corner, counted on stderr and in report.json
     let (ok, err, out) = base(
         "out_clamp",
