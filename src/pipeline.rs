@@ -538,10 +538,16 @@ impl<'b, B: Backend> Reconstructor<'b, B> {
             if guided { "reference pass" } else { "sample" },
             &ref_logits_h,
         )?;
-        let ref_removed = self.carve(&mut ref_logits_h)?;
+        let logits_shape = ref_logits.shape().to_vec();
+        // the picture's background at the decoder's grid, once for both passes
+        let background = match &self.options.background {
+            Some(b) => Some(b.voxels(logits_shape[2])?),
+            None => None,
+        };
+        let carve = |logits: &mut [f32]| background.as_ref().map(|v| v.apply(logits)).transpose();
+        let ref_removed = carve(&mut ref_logits_h)?;
         let ref_latent_h = be.download(&ref_out.x0)?;
         timings.push(("decode_reference".to_string(), t1.elapsed().as_secs_f64()));
-        let logits_shape = ref_logits.shape().to_vec();
         let latent_shape = ref_out.x0.shape().to_vec();
         let ref_pass = PassResult {
             latent: ref_latent_h.clone(),
@@ -696,7 +702,7 @@ impl<'b, B: Backend> Reconstructor<'b, B> {
         let logits = self.decoder.forward(be, &guided_out.x0)?;
         let mut logits_h = be.download(&logits)?;
         check_finite("guided pass", &logits_h)?;
-        let removed = self.carve(&mut logits_h)?;
+        let removed = carve(&mut logits_h)?;
         let latent_h = be.download(&guided_out.x0)?;
         timings.push(("decode".to_string(), t3.elapsed().as_secs_f64()));
         let energies = self.energies(&guided_out)?;
@@ -727,18 +733,6 @@ impl<'b, B: Backend> Reconstructor<'b, B> {
             stage2_skipped: None,
             carved: removed,
         })
-    }
-
-    /// [`ReconstructOptions::background`] on one pass's decoded logits.
-    fn carve(&self, logits: &mut [f32]) -> Result<Option<Vec<bool>>> {
-        self.options
-            .background
-            .as_ref()
-            .map(|b| {
-                let res = (logits.len() as f64).cbrt().round() as usize;
-                b.voxels(res)?.apply(logits)
-            })
-            .transpose()
     }
 
     fn voxel_energy(&self, x0: &B::Tensor, g: &VoxelGuide<'_, B>) -> Result<f64> {
@@ -802,14 +796,20 @@ mod tests {
     use super::*;
     use crate::ops::CpuBackend;
 
+    /// A tiny random model folder (object frame) in a fresh temp folder named by `tag`.
+    fn tiny_model_dir(tag: &str) -> PathBuf {
+        let dir = std::env::temp_dir().join(format!("contactgen-{tag}-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        crate::models::random::write_tiny_model_dir(&dir, false, 8, 32, 16, &[16, 8, 8], 3)
+            .unwrap();
+        dir
+    }
+
     /// `args.background_carving` is read from pipeline.json, and refused (naming the file) with
     /// unknown keys or a model that does not generate in the view frame.
     #[test]
     fn background_carving_is_read_and_needs_the_view_frame() {
-        let dir = std::env::temp_dir().join(format!("contactgen-carve-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        crate::models::random::write_tiny_model_dir(&dir, false, 8, 32, 16, &[16, 8, 8], 3)
-            .unwrap();
+        let dir = tiny_model_dir("carve");
         let pj = dir.join("pipeline.json");
         let base: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(&pj).unwrap()).unwrap();
@@ -845,10 +845,7 @@ mod tests {
     /// drops them only when the options say so (listing them in the result).
     #[test]
     fn reconstruct_checks_contacts_against_the_frame() {
-        let dir = std::env::temp_dir().join(format!("contactgen-frame-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        crate::models::random::write_tiny_model_dir(&dir, false, 8, 32, 16, &[16, 8, 8], 3)
-            .unwrap();
+        let dir = tiny_model_dir("frame");
         let md = ModelDir::open(&dir).unwrap();
         let be = CpuBackend;
         let cond = Rng::new(1).normals(9 * 16);

@@ -62,6 +62,21 @@ impl Camera {
         Ok(c)
     }
 
+    /// The view frame's reference camera ([`Camera::view_rotation`] is the identity): the TRELLIS
+    /// camera at yaw −90°, pitch 0, radius 2, fov 40°, on −Y looking along +Y, Z up, over a
+    /// `width × height` image. In the view frame ([`crate::pipeline::GeneratorFrame::View`]) it
+    /// projects every point as the picture's own camera saw it.
+    pub fn view_frame_reference(width: usize, height: usize) -> Result<Camera> {
+        Camera::trellis(
+            -std::f32::consts::FRAC_PI_2,
+            0.0,
+            TRELLIS_RADIUS,
+            TRELLIS_FOV_DEG,
+            width,
+            height,
+        )
+    }
+
     /// TRELLIS's camera (dataset_toolkits/blender_script/render.py): at
     /// `radius · (cos yaw cos pitch, sin yaw cos pitch, sin pitch)`, looking at the origin, Z up.
     pub fn trellis(

@@ -17,20 +17,13 @@
 //! meets the patch. `voxel = (p + ½)·R − ½` for a unit-frame coordinate `p` and the flow's
 //! resolution `R`. The class token keeps its random start; the weights are trained from there.
 
-use crate::render::camera::{Camera, TRELLIS_FOV_DEG, TRELLIS_RADIUS};
+use crate::render::camera::{Camera, TRELLIS_RADIUS};
 use crate::{Error, Result};
 
 /// The view frame's reference camera (TRELLIS camera at yaw −90°, pitch 0, radius 2, fov 40°:
 /// identity view rotation) over a `grid × grid` image, one pixel per patch.
 pub fn reference_camera(grid: usize) -> Result<Camera> {
-    Camera::trellis(
-        -std::f32::consts::FRAC_PI_2,
-        0.0,
-        TRELLIS_RADIUS,
-        TRELLIS_FOV_DEG,
-        grid,
-        grid,
-    )
+    Camera::view_frame_reference(grid, grid)
 }
 
 /// `pos_embed [1, 1 + g², channels]` as described in the module doc, the class token's row

@@ -28,7 +28,8 @@
 
 use super::amodal::{AmodalInput, AmodalMasks};
 use super::crop::CropInfo;
-use crate::render::camera::{Camera, TRELLIS_FOV_DEG, TRELLIS_RADIUS};
+use crate::geometry::Similarity;
+use crate::render::camera::{Camera, TRELLIS_RADIUS};
 use crate::{Error, Result};
 
 /// Logit a carved voxel is capped at by default (`min(logit, −CARVE_LOGIT)`).
@@ -152,18 +153,6 @@ impl BackgroundVoxels {
     }
 }
 
-/// The view frame's reference camera over a `W × H` input.
-fn reference_camera(w: usize, h: usize) -> Result<Camera> {
-    Camera::trellis(
-        -std::f32::consts::FRAC_PI_2,
-        0.0,
-        TRELLIS_RADIUS,
-        TRELLIS_FOV_DEG,
-        w,
-        h,
-    )
-}
-
 /// What background carving needs of one picture: its masks on the canvas, the crop that made
 /// the canvas, the input image's size, the margin (canvas pixels) and the logit cap.
 #[derive(Clone, Debug, PartialEq)]
@@ -204,24 +193,28 @@ impl BackgroundPicture {
         })
     }
 
+    /// The reference camera over the input image and the crop's 3D similarity `S` (the
+    /// identity without a crop): generator frame = `S(camera's view frame)`.
+    fn camera_and_crop(&self) -> Result<(Camera, Similarity)> {
+        let cam = Camera::view_frame_reference(self.input_size.0, self.input_size.1)?;
+        let sim = match &self.crop {
+            Some(ci) => crate::synthetic::scene::visible_crop_similarity(&cam, ci),
+            None => Similarity::IDENTITY,
+        };
+        Ok((cam, sim))
+    }
+
     /// The background voxels of the module doc at grid side `res`.
     pub fn voxels(&self, res: usize) -> Result<BackgroundVoxels> {
-        let pic = self;
-        let (m, input_size, margin, cap) = (&pic.masks, pic.input_size, pic.margin, pic.cap);
+        let (m, margin, cap) = (&self.masks, self.margin, self.cap);
+        let (w, h) = self.input_size;
         if res == 0 || res > 512 {
             return Err(Error::invalid(format!(
                 "background carving: grid side {res} must be in 1..=512"
             )));
         }
-        let (w, h) = input_size;
-        let cam = reference_camera(w, h)?;
-        let (sim, canvas_of) = match &pic.crop {
-            Some(ci) => (
-                crate::synthetic::scene::visible_crop_similarity(&cam, ci),
-                Some(ci),
-            ),
-            None => (crate::geometry::Similarity::IDENTITY, None),
-        };
+        let (cam, sim) = self.camera_and_crop()?;
+        let canvas_of = self.crop.as_ref();
         let inv = sim.inverse();
         // summed-area table of the pixels that may show the object (not background)
         let (mw, mh) = (m.width, m.height);
@@ -289,13 +282,8 @@ impl BackgroundPicture {
                 format!("{} logits are not a cubic grid", logits.len()),
             ));
         }
-        let (w, h) = self.input_size;
-        let cam = reference_camera(w, h)?;
+        let (cam, sim) = self.camera_and_crop()?;
         let m = &self.masks;
-        let sim = match &self.crop {
-            Some(ci) => crate::synthetic::scene::visible_crop_similarity(&cam, ci),
-            None => crate::geometry::Similarity::IDENTITY,
-        };
         let rf = res as f32;
         let idx = |c: f32| {
             let t = ((c + 0.5) * rf).floor();
