@@ -173,10 +173,8 @@ pub fn run(argv: &[String]) -> Result<i32> {
         md.frame == crate::pipeline::GeneratorFrame::View,
         &model.join("pipeline.json"),
     )?;
-    if carving.is_some()
-        && cond_path.is_some()
-        && carve_mode == crate::vision::silhouette::CarveMode::On
-    {
+    // (`resolve` gives On its settings or an error, so On here means carving)
+    if cond_path.is_some() && carve_mode == crate::vision::silhouette::CarveMode::On {
         return Err(Error::usage(
             "--carve on needs the picture (--image and its masks), not --cond",
         ));
