@@ -296,6 +296,10 @@ fn synthetic_bad_options_are_usage_errors() {
         (vec!["--occluder", "left"], "--occluder"),
         (vec!["--side", "4"], "--side"),
         (vec!["--methods", "gt-voxels"], "needs a network method"),
+        (vec!["--seeds", "4-3"], "runs upwards"),
+        (vec!["--seeds", "1,0-2"], "seed 1 twice"),
+        (vec!["--seeds", "x"], "not a seed"),
+        (vec!["--seed", "1", "--seeds", "2-3"], "give one"),
     ] {
         let mut a = vec!["--backend", "cpu"];
         a.extend(args);
@@ -562,4 +566,83 @@ fn flat_mesh_folder_with_a_non_unit_mesh() {
     assert_eq!(res["objects"][0]["normalized"], true);
     assert_eq!(res["objects"][1]["normalized"], false);
     assert_eq!(res["rows"].as_array().unwrap().len(), 4);
+}
+
+/// `--seeds 3-4`: one run per seed in `seed-S/`, each what `--seed S` alone writes, and the
+/// pooled results.json / table.md: every object and seed a row, the table's means those of the
+/// pooled rows, its per-seed column the seed's own mean, and the paired difference of `box` to
+/// `none` the mean of the per-(object, seed) differences.
+#[test]
+fn several_seeds_are_pooled() {
+    let model = model_dir("synthetic_seeds_model");
+    let out = scratch_dir("synthetic_seeds_out");
+    let common = [
+        "--objects",
+        "2",
+        "--backend",
+        "cpu",
+        "--steps",
+        "2",
+        "--side",
+        "64",
+        "--samples",
+        "2000",
+        "--conditions",
+        "visible",
+        "--methods",
+        "none,box",
+        "--quiet",
+    ];
+    let mut args = common.to_vec();
+    args.extend(["--seeds", "3-4"]);
+    let o = bench_synthetic(&model, &out, &args);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // seed 4 alone, as --seed writes it
+    let alone = scratch_dir("synthetic_seeds_alone");
+    let mut args = common.to_vec();
+    args.extend(["--seed", "4"]);
+    let o = bench_synthetic(&model, &alone, &args);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let cd = |rows: &[Value], m: &str| -> Vec<f64> {
+        rows.iter()
+            .filter(|r| r["method"] == m)
+            .map(|r| r["cd_l1"].as_f64().unwrap())
+            .collect()
+    };
+    let one = json(&alone.join("results.json"));
+    let s4 = json(&out.join("seed-4/results.json"));
+    let rows4 = s4["rows"].as_array().unwrap();
+    assert_eq!(
+        cd(rows4, "none"),
+        cd(one["rows"].as_array().unwrap(), "none")
+    );
+    assert!(out.join("seed-3/table.md").is_file());
+    let pooled = json(&out.join("results.json"));
+    assert_eq!(pooled["protocol"]["seeds"], json!([3, 4]));
+    let rows = pooled["rows"].as_array().unwrap();
+    // 2 objects × 2 seeds × 2 methods
+    assert_eq!(rows.len(), 8, "{rows:#?}");
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    let md = std::fs::read_to_string(out.join("table.md")).unwrap();
+    assert!(md.contains("× 2 seeds (3, 4), pooled"), "{md}");
+    let means = section(&md, "## condition visible — mean");
+    let none = means.iter().find(|r| r[0] == "none").unwrap();
+    assert_eq!(none[1], "4");
+    let got: f64 = none[2].parse().unwrap();
+    assert!((got - mean(&cd(rows, "none"))).abs() < 1e-6, "{none:?}");
+    let per = section(&md, "## condition visible — CD-L1 per seed");
+    let none = per.iter().find(|r| r[0] == "none").unwrap();
+    let seed4: f64 = none[2].parse().unwrap();
+    assert!((seed4 - mean(&cd(rows4, "none"))).abs() < 1e-6, "{per:?}");
+    let boxes = per.iter().find(|r| r[0] == "box").unwrap();
+    let want = mean(
+        &cd(rows, "box")
+            .iter()
+            .zip(cd(rows, "none"))
+            .map(|(b, n)| b - n)
+            .collect::<Vec<_>>(),
+    );
+    let diff: f64 = boxes[4].split_whitespace().next().unwrap().parse().unwrap();
+    assert!((diff - want).abs() < 1e-6, "{boxes:?} against {want}");
+    assert!(boxes[4].contains("4 pairs"), "{boxes:?}");
 }

@@ -13,6 +13,10 @@ contactgen bench synthetic --model DIR --meshes DIR [--objects N] [--seed S] --o
   --model DIR            model folder (pipeline.json + checkpoints + DINOv2 weights)
   --meshes DIR           manifest.json + unit/*.ply (shared/data/meshes), or a folder of meshes
   --objects N            the first N objects (default all)    --seed S   (default 0)
+  --seeds LIST           several seeds instead (e.g. 0-7 or 0,3,5-6): each seed's run in
+                         OUT/seed-S/, and OUT/results.json + table.md pooled over them (every
+                         object and seed a row), with each method's CD-L1 per seed and its
+                         paired difference to the first method
   --out DIR              results.json, table.md, objects/<id>/{input,mask,panel_*}.png, meshes
   --occluder right|halfplane   the right half (default) or a seeded half-plane through the centre
   --methods LIST         of none,voxel,latent,feature,box (default all), and gt-voxels: the GT's
@@ -59,6 +63,10 @@ pub fn run(argv: &[String]) -> Result<i32> {
     };
     o.objects = a.parse_opt("objects")?;
     o.seed = a.parse_or("seed", 0)?;
+    let seeds = a.get("seeds").map(parse_seeds).transpose()?;
+    if seeds.is_some() && a.get("seed").is_some() {
+        return Err(Error::usage("--seed and --seeds: give one of them"));
+    }
     o.occluder = a.get("occluder").unwrap_or("right").to_string();
     if let Some(s) = a.get("methods") {
         o.methods = list(s, Method::parse)?;
@@ -99,14 +107,13 @@ pub fn run(argv: &[String]) -> Result<i32> {
     }
     let backend = BackendChoice::resolve(request)?;
     backend.announce(o.quiet);
+    let seeds = seeds.unwrap_or_default();
     match backend.kind {
-        BackendKind::Cpu => {
-            crate::synthetic::run(&crate::ops::CpuBackend, &Renderer::Cpu, &o)?;
-        }
+        BackendKind::Cpu => run_seeds(&crate::ops::CpuBackend, &Renderer::Cpu, &o, &seeds)?,
         BackendKind::Gpu => {
             let gpu = crate::gpu::GpuBackend::new()?;
             let r = Renderer::Gpu(GpuRenderer::new(&gpu.ctx)?);
-            crate::synthetic::run(&gpu, &r, &o)?;
+            run_seeds(&gpu, &r, &o, &seeds)?
         }
     }
     if !o.quiet {
@@ -117,4 +124,110 @@ pub fn run(argv: &[String]) -> Result<i32> {
         );
     }
     Ok(0)
+}
+
+/// `--seeds`: a comma list of seeds and inclusive ranges `A-B`, in the order given, each seed
+/// once.
+fn parse_seeds(s: &str) -> Result<Vec<u64>> {
+    let bad = |why: &str| Error::usage(format!("--seeds {s:?}: {why} (e.g. 0-7 or 0,3,5-6)"));
+    let mut out: Vec<u64> = Vec::new();
+    for part in s.split(',').map(str::trim).filter(|p| !p.is_empty()) {
+        let num = |x: &str| x.trim().parse::<u64>().map_err(|_| bad("not a seed"));
+        let (a, b) = match part.split_once('-') {
+            Some((a, b)) => (num(a)?, num(b)?),
+            None => (num(part)?, num(part)?),
+        };
+        if a > b {
+            return Err(bad("a range runs upwards"));
+        }
+        if b - a >= 1000 {
+            return Err(bad("at most 1000 seeds"));
+        }
+        for v in a..=b {
+            if out.contains(&v) {
+                return Err(bad(&format!("seed {v} twice")));
+            }
+            out.push(v);
+        }
+    }
+    if out.is_empty() {
+        return Err(bad("no seed"));
+    }
+    Ok(out)
+}
+
+/// One run at `o.seed` (`seeds` empty), or one per seed into `OUT/seed-S/` and the pooled
+/// `OUT/results.json` and `OUT/table.md`.
+fn run_seeds<B: crate::backend::Backend>(
+    be: &B,
+    renderer: &Renderer<'_>,
+    o: &SyntheticOptions,
+    seeds: &[u64],
+) -> Result<()> {
+    if seeds.is_empty() {
+        crate::synthetic::run(be, renderer, o)?;
+        return Ok(());
+    }
+    let mut rows = Vec::new();
+    let mut first: Option<serde_json::Value> = None;
+    for &s in seeds {
+        let one = SyntheticOptions {
+            seed: s,
+            out: o.out.join(format!("seed-{s}")),
+            ..o.clone()
+        };
+        let res = crate::synthetic::run(be, renderer, &one)?;
+        for r in res["rows"].as_array().into_iter().flatten() {
+            let mut r = r.clone();
+            r["seed"] = s.into();
+            rows.push(r);
+        }
+        first.get_or_insert(res);
+    }
+    let first = first.expect("at least one seed");
+    let mut protocol = first["protocol"].clone();
+    protocol["seed"] = serde_json::Value::Null;
+    protocol["seeds"] = seeds.into();
+    let n_obj = first["objects"].as_array().map_or(0, |v| v.len());
+    let mut notes: Vec<String> = protocol["notes"]
+        .as_array()
+        .into_iter()
+        .flatten()
+        .filter_map(|v| v.as_str().map(str::to_string))
+        .collect();
+    let pooled =
+        format!(
+        "{n_obj} objects from {} × {} seeds ({}), pooled: every object and seed one row (object i \
+         at seed S is rendered and sampled with seed S + i); each seed's own run in seed-S/",
+        o.meshes.display(),
+        seeds.len(),
+        seeds.iter().map(|s| s.to_string()).collect::<Vec<_>>().join(", ")
+    );
+    match notes.first_mut() {
+        Some(n) => *n = pooled,
+        None => notes.push(pooled),
+    }
+    protocol["notes"] = notes.clone().into();
+    let strs = |key: &str| -> Vec<String> {
+        protocol[key]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .filter_map(|v| v.as_str().map(str::to_string))
+            .collect()
+    };
+    let (methods, conditions) = (strs("methods"), strs("conditions"));
+    let methods: Vec<&str> = methods.iter().map(String::as_str).collect();
+    let conditions: Vec<&str> = conditions.iter().map(String::as_str).collect();
+    // the per-seed section goes before the paper's reference block
+    let mut md = crate::synthetic::table::table_md(&rows, &methods, &conditions, &notes);
+    let per_seed = crate::synthetic::table::seeds_md(&rows, &methods, &conditions, seeds);
+    md.insert_str(md.find("## reference").unwrap_or(md.len()), &per_seed);
+    let tp = o.out.join("table.md");
+    std::fs::write(&tp, md).map_err(|e| Error::io(&tp, e))?;
+    let results = serde_json::json!({ "protocol": protocol, "rows": rows });
+    let rp = o.out.join("results.json");
+    std::fs::write(&rp, serde_json::to_string_pretty(&results).expect("json"))
+        .map_err(|e| Error::io(&rp, e))?;
+    Ok(())
 }

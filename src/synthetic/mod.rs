@@ -847,6 +847,7 @@ pub fn run<B: Backend>(be: &B, renderer: &Renderer<'_>, o: &SyntheticOptions) ->
             "regions": if o.largest_only { "largest" } else { "all" },
             "background_carving": carving.map(|p| p.json()),
             "seconds": prog.t0.elapsed().as_secs_f64(),
+            "notes": notes,
         },
         "objects": objects,
         "rows": rows,

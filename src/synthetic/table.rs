@@ -102,3 +102,89 @@ pub fn table_md(rows: &[Value], methods: &[&str], conditions: &[&str], notes: &[
     }
     s
 }
+
+/// Mean and standard error of the mean of `v` (`(NaN, NaN)` when empty; s.e. NaN for one value).
+pub fn mean_se(v: &[f64]) -> (f64, f64) {
+    let n = v.len() as f64;
+    let m = mean(v);
+    if v.len() < 2 {
+        return (m, f64::NAN);
+    }
+    let var = v.iter().map(|x| (x - m) * (x - m)).sum::<f64>() / (n - 1.0);
+    (m, (var / n).sqrt())
+}
+
+/// CD-L1 of `method` under `condition` per (object index, seed) over pooled rows (rows without
+/// a `seed` count as seed 0).
+fn cd_by_pair(
+    rows: &[Value],
+    method: &str,
+    condition: &str,
+) -> std::collections::BTreeMap<(u64, u64), f64> {
+    rows.iter()
+        .filter(|r| r["method"] == method && r["condition"] == condition)
+        .filter_map(|r| {
+            let key = (r["object_index"].as_u64()?, r["seed"].as_u64().unwrap_or(0));
+            Some((key, r["cd_l1"].as_f64()?))
+        })
+        .collect()
+}
+
+/// The part of a pooled `table.md` (`bench synthetic --seeds`) that the one-seed table has not:
+/// per condition, each method's mean CD-L1 per seed, the mean over seeds with its standard error
+/// (over objects × seeds), and each method's **paired** difference of CD-L1 to the first method
+/// (over the (object, seed) pairs both have; mean ± standard error and in per cent of the first
+/// method's mean on those pairs): the seed-to-seed spread of one method is several times the
+/// difference between two, the paired difference is what tells them apart.
+pub fn seeds_md(rows: &[Value], methods: &[&str], conditions: &[&str], seeds: &[u64]) -> String {
+    let mut s = String::new();
+    for c in conditions {
+        s.push_str(&format!("## condition {c} — CD-L1 per seed\n\n| method |"));
+        for sd in seeds {
+            s.push_str(&format!(" seed {sd} |"));
+        }
+        s.push_str(" mean ± s.e. | paired difference to ");
+        s.push_str(methods.first().copied().unwrap_or("–"));
+        s.push_str(" |\n| --- |");
+        for _ in seeds {
+            s.push_str(" --- |");
+        }
+        s.push_str(" --- | --- |\n");
+        let first = methods.first().map(|m| cd_by_pair(rows, m, c));
+        for m in methods {
+            let by = cd_by_pair(rows, m, c);
+            s.push_str(&format!("| {m} |"));
+            for sd in seeds {
+                let v: Vec<f64> = by
+                    .iter()
+                    .filter(|((_, k), _)| k == sd)
+                    .map(|(_, &x)| x)
+                    .collect();
+                s.push_str(&format!(" {} |", fmt(mean(&v))));
+            }
+            let all: Vec<f64> = by.values().copied().collect();
+            let (mu, se) = mean_se(&all);
+            s.push_str(&format!(" {} ± {} |", fmt(mu), fmt(se)));
+            let paired = first.as_ref().and_then(|f| {
+                let (d, base): (Vec<f64>, Vec<f64>) = by
+                    .iter()
+                    .filter_map(|(k, &x)| f.get(k).map(|&b| (x - b, b)))
+                    .unzip();
+                (!d.is_empty()).then(|| (mean_se(&d), mean(&base), d.len()))
+            });
+            match paired {
+                Some(((dm, dse), base, n)) if Some(*m) != methods.first().copied() => {
+                    s.push_str(&format!(
+                        " {:+.6} ± {} ({:+.1} %, {n} pairs) |\n",
+                        dm,
+                        fmt(dse),
+                        100.0 * dm / base
+                    ));
+                }
+                _ => s.push_str(" – |\n"),
+            }
+        }
+        s.push('\n');
+    }
+    s
+}
