@@ -296,7 +296,7 @@ fn synthetic_bad_options_are_usage_errors() {
         (vec!["--occluder", "left"], "--occluder"),
         (vec!["--side", "4"], "--side"),
         (vec!["--methods", "gt-voxels"], "needs a network method"),
-        (vec!["--seeds", "4-3"], "runs upwards"),
+        (vec!["--seeds", "4-3"], "must run upwards"),
         (vec!["--seeds", "1,0-2"], "seed 1 twice"),
         (vec!["--seeds", "x"], "not a seed"),
         (vec!["--seed", "1", "--seeds", "2-3"], "give one"),

@@ -138,9 +138,9 @@ fn parse_seeds(s: &str) -> Result<Vec<u64>> {
             None => (num(part)?, num(part)?),
         };
         if a > b {
-            return Err(bad("a range runs upwards"));
+            return Err(bad("a range must run upwards"));
         }
-        if b - a >= 1000 {
+        if b - a >= 1000 || out.len() + (b - a) as usize >= 1000 {
             return Err(bad("at most 1000 seeds"));
         }
         for v in a..=b {
