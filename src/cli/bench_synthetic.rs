@@ -208,17 +208,9 @@ fn run_seeds<B: crate::backend::Backend>(
         None => notes.push(pooled),
     }
     protocol["notes"] = notes.clone().into();
-    let strs = |key: &str| -> Vec<String> {
-        protocol[key]
-            .as_array()
-            .into_iter()
-            .flatten()
-            .filter_map(|v| v.as_str().map(str::to_string))
-            .collect()
-    };
-    let (methods, conditions) = (strs("methods"), strs("conditions"));
-    let methods: Vec<&str> = methods.iter().map(String::as_str).collect();
-    let conditions: Vec<&str> = conditions.iter().map(String::as_str).collect();
+    // the order of the one-seed tables (`synthetic::run`'s)
+    let methods: Vec<&str> = o.methods.iter().map(|m| m.name()).collect();
+    let conditions: Vec<&str> = o.conditions.iter().map(|c| c.name()).collect();
     // the per-seed section goes before the paper's reference block
     let mut md = crate::synthetic::table::table_md(&rows, &methods, &conditions, &notes);
     let per_seed = crate::synthetic::table::seeds_md(&rows, &methods, &conditions, seeds);
